@@ -1,0 +1,176 @@
+"""The ``policylib`` command line. Commands parse arguments and call library functions;
+they hold no logic of their own. Errors print one ``error: ...`` line and exit non-zero.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from policylib.errors import PolicylibError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="LoRA policy libraries for Meta-World robots: train, store, serve.")
+report_app = typer.Typer(no_args_is_help=True, help="The paper's accounting, computed from real models.")
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (print medians and p99; write docs/benchmarks.md).")
+app.add_typer(report_app, name="report")
+app.add_typer(bench_app, name="bench")
+
+logger = logging.getLogger("policylib")
+
+
+def _setup_logging(verbose: bool = False) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def _fail(msg: str, code: int = 2) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code)
+
+
+def _run(fn, *args, **kwargs):
+    try:
+        return fn(*args, **kwargs)
+    except PolicylibError as e:
+        _fail(str(e))
+    except _store_errors() as e:  # adapters_store errors carry their own clear messages
+        _fail(str(e))
+
+
+def _store_errors():
+    from adapters_store.errors import StoreError
+
+    return StoreError
+
+
+TASK_HELP = "Meta-World task name, e.g. pick-place-v3 (see `policylib tasks`)."
+
+
+@app.command()
+def tasks() -> None:
+    """List the Meta-World v3 task names."""
+    from policylib.envs import list_tasks
+
+    for t in list_tasks():
+        typer.echo(t)
+
+
+def _train(cfg, resume: bool) -> None:
+    from policylib.training import train
+
+    result = _run(train, cfg, resume=resume)
+    rec = result.record
+    fe = rec["final_eval"] or {}
+    typer.echo(json.dumps({k: rec[k] for k in ("status", "task", "mode", "timesteps", "timesteps_to_success",
+                                               "env_steps_per_second", "wall_seconds", "artifacts")}
+                          | {"final_success": fe.get("success_rate")}, indent=1))
+    if result.interrupted_by is not None:
+        raise typer.Exit(128 + int(result.interrupted_by))
+
+
+@app.command("train-base")
+def train_base(
+    task: str = typer.Option("pick-place-v3", help=TASK_HELP),
+    timesteps: int = typer.Option(3_000_000, help="Step budget."),
+    out: Path = typer.Option(..., help="Run directory (checkpoints, base.safetensors, run.json)."),
+    seed: int = typer.Option(0, help="Seed of the training envs and PPO."),
+    resume: bool = typer.Option(False, help="Continue the run in --out from its last checkpoint."),
+    eval_every: int = typer.Option(100_000, help="Steps between evaluations/checkpoints (at rollout boundaries)."),
+    eval_episodes: int = typer.Option(50, help="Episodes per evaluation."),
+    early_stop: bool = typer.Option(True, help="Stop when evaluation success >= --success-threshold."),
+    success_threshold: float = typer.Option(0.98, help="Early-stopping success rate."),
+    hyperparams: Optional[Path] = typer.Option(None, help="Hyperparameter YAML (default: the paper's)."),
+    threads: int = typer.Option(1, help="torch threads (1 lets two trainings share 2 cores)."),
+    tensorboard: Optional[Path] = typer.Option(None, help="TensorBoard log dir (needs `pip install tensorboard`)."),
+    progress: bool = typer.Option(False, help="Show a progress bar."),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Train a base PPO policy (default: pick-place-v3 with the paper's hyperparameters)."""
+    _setup_logging(verbose)
+    from policylib.training import TrainConfig
+
+    _train(TrainConfig(task=task, mode="base", out=out, timesteps=timesteps, seed=seed, eval_every=eval_every,
+                       eval_episodes=eval_episodes, early_stop=early_stop, success_threshold=success_threshold,
+                       hyperparams_file=hyperparams, threads=threads, tensorboard_log=tensorboard,
+                       progress_bar=progress), resume)
+
+
+@app.command()
+def finetune(
+    base: Optional[Path] = typer.Option(None, help="Base policy file (base.safetensors); needed for lora/full."),
+    task: str = typer.Option(..., help=TASK_HELP),
+    mode: str = typer.Option("lora", help="lora | full | scratch (PPO from scratch, the transfer baseline)."),
+    rank: Optional[int] = typer.Option(None, help="LoRA rank (mode lora; the paper uses 1-12)."),
+    lora_alpha: Optional[float] = typer.Option(None, help="LoRA alpha (scaling = alpha / rank); default = rank."),
+    target: Optional[list[str]] = typer.Option(None, help="LoRA target layer (repeat); default: the six hidden layers."),
+    max_timesteps: int = typer.Option(2_000_000, help="Step budget."),
+    eval_every: int = typer.Option(100_000, help="Steps between evaluations/checkpoints (at rollout boundaries)."),
+    eval_episodes: int = typer.Option(50, help="Episodes per evaluation."),
+    success_threshold: float = typer.Option(0.98, help="Early-stopping success rate."),
+    early_stop: bool = typer.Option(True, help="Stop when evaluation success >= --success-threshold."),
+    seed: int = typer.Option(0, help="Seed of the training envs and PPO."),
+    out: Path = typer.Option(..., help="Run directory."),
+    resume: bool = typer.Option(False, help="Continue the run in --out from its last checkpoint."),
+    hyperparams: Optional[Path] = typer.Option(None, help="Hyperparameter YAML (default: the paper's)."),
+    threads: int = typer.Option(1, help="torch threads."),
+    tensorboard: Optional[Path] = typer.Option(None, help="TensorBoard log dir."),
+    progress: bool = typer.Option(False, help="Show a progress bar."),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Fine-tune a base policy on a task with LoRA or fully, stopping early at >= 98% success."""
+    _setup_logging(verbose)
+    from policylib.policies import validate_targets
+    from policylib.training import TrainConfig
+
+    if mode not in ("lora", "full", "scratch"):
+        _fail(f"--mode must be lora, full or scratch, got {mode!r}")
+    if mode == "lora" and rank is None:
+        _fail("--mode lora needs --rank")
+    targets = _run(validate_targets, target) if target else None
+    _train(TrainConfig(task=task, mode=mode, out=out, timesteps=max_timesteps, base_path=base if mode != "scratch" else None,
+                       rank=rank, lora_alpha=lora_alpha, lora_targets=targets, seed=seed, eval_every=eval_every,
+                       eval_episodes=eval_episodes, success_threshold=success_threshold, early_stop=early_stop,
+                       hyperparams_file=hyperparams, threads=threads, tensorboard_log=tensorboard,
+                       progress_bar=progress), resume)
+
+
+@app.command("eval")
+def eval_cmd(
+    policy: Path = typer.Option(..., help="A base/full policy file, or an adapter (then also --base)."),
+    task: str = typer.Option(..., help=TASK_HELP),
+    base: Optional[Path] = typer.Option(None, help="Base file, when --policy is an adapter."),
+    episodes: int = typer.Option(50, help="Episodes (50 visits each of the task's goals once)."),
+    seed: int = typer.Option(1000, help="Evaluation env seed."),
+    json_out: bool = typer.Option(False, "--json", help="Print JSON."),
+) -> None:
+    """Evaluate a policy deterministically; print success rate with a 95% Wilson interval."""
+    from policylib.artifacts import load_policy
+    from policylib.envs import check_task, evaluate
+
+    _run(check_task, task)
+    if episodes <= 0:
+        _fail("--episodes must be > 0")
+    loaded = _run(load_policy, policy, base)
+    res = evaluate(loaded.actor(), task, episodes=episodes, seed=seed)
+    lo, hi = res.wilson_interval()
+    if json_out:
+        typer.echo(json.dumps({"task": task, "policy": loaded.description, "episodes": res.episodes,
+                               "successes": int(sum(res.successes)), "success_rate": res.success_rate,
+                               "wilson95": [lo, hi], "success_vector": [int(s) for s in res.successes]}))
+    else:
+        typer.echo(f"{task}: success {res.success_rate:.2%} ({sum(res.successes)}/{res.episodes}), "
+                   f"95% Wilson [{lo:.2%}, {hi:.2%}]  ({loaded.description})")
+
+
+def main() -> None:  # console-script entry point
+    app()
+
+
+if __name__ == "__main__":
+    main()
