@@ -18,7 +18,9 @@ _ACTIVATIONS = {"tanh": np.tanh, "relu": lambda x, out: np.maximum(x, 0.0, out=o
 def _np(x) -> np.ndarray:
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()
-    return np.ascontiguousarray(x, dtype=np.float32)
+    if isinstance(x, np.ndarray) and x.dtype == np.float32 and x.flags.c_contiguous and not x.flags.writeable:
+        return x  # shared, immutable (e.g. the runtime's frozen base)
+    return np.array(x, dtype=np.float32, order="C")
 
 
 class Actor:
@@ -30,14 +32,25 @@ class Actor:
     :param low, high: action bounds for the final clip (as SB3's ``predict``).
     """
 
-    __slots__ = ("layers", "head", "shift", "inv_std", "clip", "low", "high", "_act", "_x", "_bufs", "_out",
-                 "obs_dim", "act_dim")
+    __slots__ = ("layers", "head", "lowrank", "shift", "inv_std", "clip", "low", "high", "_act", "_x", "_bufs",
+                 "_out", "_tmp", "obs_dim", "act_dim", "nbytes_private")
 
-    def __init__(self, state: Mapping, mean, var, clip: float, epsilon: float, low, high, activation: str = "tanh"):
+    def __init__(self, state: Mapping, mean, var, clip: float, epsilon: float, low, high, activation: str = "tanh",
+                 lowrank: Mapping[str, tuple] | None = None):
         idx = sorted(int(k.split(".")[2]) for k in state if k.startswith("mlp_extractor.policy_net.") and k.endswith(".weight"))
-        self.layers = tuple((_np(state[f"mlp_extractor.policy_net.{i}.weight"]), _np(state[f"mlp_extractor.policy_net.{i}.bias"]))
-                            for i in idx)
+        names = [f"mlp_extractor.policy_net.{i}" for i in idx]
+        # Arrays already float32 and read-only (a shared base) are used as they are, not copied.
+        self.layers = tuple((_np(state[f"{n}.weight"]), _np(state[f"{n}.bias"])) for n in names)
         self.head = (_np(state["action_net.weight"]), _np(state["action_net.bias"]))
+        # Unmerged LoRA: per layer (lora_A, scaling * lora_B) or None; h = W x + sB (A x).
+        lowrank = dict(lowrank or {})
+        unknown = set(lowrank) - set(names) - {"action_net"}
+        if unknown:
+            raise ValueError(f"low-rank terms for unknown actor layers {sorted(unknown)}")
+        self.lowrank = tuple(tuple(_np(t) for t in lowrank[n]) if n in lowrank else None for n in [*names, "action_net"])
+        self._tmp = tuple(None if lr is None else (np.empty(lr[0].shape[0], np.float32), np.empty(lr[1].shape[0], np.float32))
+                          for lr in self.lowrank)
+        self.nbytes_private = sum(a.nbytes for lr in self.lowrank if lr for a in lr)
         self.shift = _np(mean)
         self.inv_std = (1.0 / np.sqrt(np.asarray(var, dtype=np.float64) + float(epsilon))).astype(np.float32)
         self.clip = np.float32(clip)
@@ -48,7 +61,8 @@ class Actor:
         self._x = np.empty(self.obs_dim, np.float32)
         self._bufs = tuple(np.empty(w.shape[0], np.float32) for w, _ in self.layers)
         self._out = np.empty(self.act_dim, np.float32)
-        for a in (*[w for l in self.layers for w in l], *self.head, self.shift, self.inv_std, self.low, self.high):
+        for a in (*[w for l in self.layers for w in l], *self.head, self.shift, self.inv_std, self.low, self.high,
+                  *[a for lr in self.lowrank if lr for a in lr]):
             a.setflags(write=False)
 
     def act_into(self, obs: np.ndarray) -> np.ndarray:
@@ -61,13 +75,19 @@ class Actor:
         np.subtract(obs, self.shift, out=x, casting="unsafe")
         np.multiply(x, self.inv_std, out=x)
         np.clip(x, -self.clip, self.clip, out=x)
-        for (w, b), h in zip(self.layers, self._bufs):
+        for (w, b), lr, t, h in zip(self.layers, self.lowrank, self._tmp, self._bufs):
             np.matmul(w, x, out=h)
+            if lr is not None:
+                np.add(h, np.matmul(lr[1], np.matmul(lr[0], x, out=t[0]), out=t[1]), out=h)
             np.add(h, b, out=h)
             self._act(h, out=h)
             x = h
         out = self._out
         np.matmul(self.head[0], x, out=out)
+        lr = self.lowrank[-1]
+        if lr is not None:
+            t = self._tmp[-1]
+            np.add(out, np.matmul(lr[1], np.matmul(lr[0], x, out=t[0]), out=t[1]), out=out)
         np.add(out, self.head[1], out=out)
         np.clip(out, self.low, self.high, out=out)
         return out
