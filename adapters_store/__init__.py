@@ -18,6 +18,8 @@ See ``docs/store.md`` for the layout and guarantees.
 
 from __future__ import annotations
 
+import logging
+
 from . import formats, names
 from .errors import (
     BadMetadata,
@@ -79,3 +81,6 @@ __all__ = [
 ]
 
 __version__ = "0.1.0"
+
+# Library logging: silent unless the application configures logging.
+logging.getLogger(__name__).addHandler(logging.NullHandler())

@@ -419,7 +419,10 @@ def read_header(data: bytes | bytearray | memoryview, *, source: str | None = No
         raise NotSafetensors(f"{where}not a safetensors file: {total} bytes, need at least 8 for the header length")
     (n,) = struct.unpack_from("<Q", data, 0)
     if n > MAX_HEADER_BYTES:
-        raise HeaderTooLarge(f"{where}safetensors header too large: {n} bytes declared, at most {MAX_HEADER_BYTES} allowed")
+        hint = f" (and the file has only {total} bytes: probably not a safetensors file)" if 8 + n > total else ""
+        raise HeaderTooLarge(
+            f"{where}safetensors header too large: {n} bytes declared, at most {MAX_HEADER_BYTES} allowed{hint}"
+        )
     if n < 2:
         raise NotSafetensors(f"{where}not a safetensors file: header length {n} is too small")
     if 8 + n > total:

@@ -27,7 +27,6 @@ Guarantees:
 from __future__ import annotations
 
 import contextlib
-import errno
 import hashlib
 import json
 import logging
@@ -239,16 +238,21 @@ class Store:
         :class:`LockTimeout`.
     :param tmp_max_age: temp files older than this are swept on open even if
         their writer still seems alive.
+    :param fsync: fsync files and directories on every write (default).  With
+        ``False`` a killed process still leaves no partial object (rename is
+        atomic), but a power loss may; use it only for throwaway stores
+        (tests, benchmarks).
 
     Opening a store sweeps stale temp files: those whose writer PID (on this
     host) is dead, and those older than ``tmp_max_age``.
     """
 
     def __init__(self, root: Path | str | None = None, *, create: bool = True, lock_timeout: float = 60.0,
-                 tmp_max_age: float = TMP_MAX_AGE_SECONDS) -> None:
+                 tmp_max_age: float = TMP_MAX_AGE_SECONDS, fsync: bool = True) -> None:
         self.root = Path(root).expanduser() if root is not None else default_root()
         self.lock_timeout = lock_timeout
         self.tmp_max_age = tmp_max_age
+        self.fsync = fsync
         self._objects = self.root / "objects" / "sha256"
         self._tmp = self.root / "tmp"
         self._quarantine_dir = self.root / "quarantine"
@@ -302,6 +306,10 @@ class Store:
         finally:
             self._lock.release()
 
+    def _sync_dir(self, path: Path) -> None:
+        if self.fsync:
+            _fsync_dir(path)
+
     # ------------------------------------------------------------------ temp files
 
     def _temp_name(self, what: str) -> Path:
@@ -316,7 +324,8 @@ class Store:
             while view:
                 n = os.write(fd, view)
                 view = view[n:]
-            os.fsync(fd)
+            if self.fsync:
+                os.fsync(fd)
             os.fchmod(fd, mode)
         except BaseException:
             os.close(fd)
@@ -334,7 +343,7 @@ class Store:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
             raise
-        _fsync_dir(dest.parent)
+        self._sync_dir(dest.parent)
 
     def sweep_temp(self, *, max_age: float | None = None) -> int:
         """Remove stale temp files and return how many were removed.
@@ -401,6 +410,49 @@ class Store:
         for d, _p in self._iter_object_files():
             out.append(d)
         return sorted(out)
+
+    def list_objects(self, kind: str | None = None) -> list[Digest]:
+        """Return the digests of the objects present, optionally only of one kind.
+
+        The kind is read from each object's header without verifying its
+        digest (use :meth:`get` or :meth:`verify` for that); objects whose
+        header cannot be read are left out when ``kind`` is given.
+
+        :param kind: ``"base"``, ``"adapter"`` or ``None`` for all.
+        """
+        if kind is not None and kind not in formats.KINDS:
+            raise ValueError(f"unknown kind {kind!r}; expected one of {formats.KINDS}")
+        out = []
+        for d, p in self._iter_object_files():
+            if kind is None or self._peek_kind(p) == kind:
+                out.append(d)
+        return sorted(out)
+
+    def kind(self, digest: str) -> str | None:
+        """Return the kind an object's header declares (unverified), or ``None`` if unreadable.
+
+        :raises ObjectNotFound: no such object.
+        """
+        p = self._obj_path(Digest(digest))
+        if not p.is_file():
+            raise ObjectNotFound(f"object {digest} not found in store {self.root}")
+        return self._peek_kind(p)
+
+    @staticmethod
+    def _peek_kind(p: Path) -> str | None:
+        try:
+            with open(p, "rb") as f:
+                head = f.read(8)
+                if len(head) != 8:
+                    return None
+                n = int.from_bytes(head, "little")
+                if n > formats.MAX_HEADER_BYTES:
+                    return None
+                hdr = json.loads(f.read(n))
+            kind = hdr.get("__metadata__", {}).get(formats.KIND_KEY)
+            return kind if kind in formats.KINDS else None
+        except (OSError, ValueError, AttributeError):
+            return None
 
     def _iter_object_files(self, strays: list[Path] | None = None) -> Iterator[tuple[Digest, Path]]:
         try:
@@ -476,7 +528,7 @@ class Store:
                     return None  # replaced by a good copy meanwhile
                 self._quarantine_dir.mkdir(parents=True, exist_ok=True)
                 os.rename(p, dest)
-                _fsync_dir(p.parent)
+                self._sync_dir(p.parent)
                 with contextlib.suppress(OSError):
                     (dest.parent / (dest.name + ".reason")).write_text(
                         json.dumps({"digest": digest, "reason": reason, "time": time.time(),
@@ -616,10 +668,10 @@ class Store:
                     fan = dest.parent
                     if not fan.is_dir():
                         fan.mkdir(parents=True, exist_ok=True)
-                        _fsync_dir(fan.parent)
+                        self._sync_dir(fan.parent)
                     os.rename(tmp, dest)
                     tmp = None
-                    _fsync_dir(fan)
+                    self._sync_dir(fan)
                     log.debug("stored %s (%d bytes)", digest, len(data))
                 if requires is not None:
                     with contextlib.suppress(OSError):
@@ -655,9 +707,12 @@ class Store:
         except OSError as e:
             raise StoreError(f"cannot read {p}: {e.strerror or e}") from None
 
-    def add_base(self, data: bytes | Path | str, *, dry_run: bool = False) -> AddResult:
-        """Validate and store a base policy (bytes or file path)."""
-        source = str(data) if isinstance(data, (str, Path)) else None
+    def add_base(self, data: bytes | Path | str, *, dry_run: bool = False, source: str | None = None) -> AddResult:
+        """Validate and store a base policy (bytes or file path).
+
+        :param source: a name for error messages (default: the file path).
+        """
+        source = str(data) if isinstance(data, (str, Path)) else source
         raw = self._read_input(data) if isinstance(data, (str, Path)) else bytes(data)
         digest = digest_of(raw)
         if dry_run:
@@ -667,7 +722,7 @@ class Store:
         return AddResult(digest, KIND_BASE, len(raw), None, None, None, existed, False)
 
     def add_adapter(self, data: bytes | Path | str, task: str, *, dry_run: bool = False,
-                    base: bytes | Path | str | None = None) -> AddResult:
+                    base: bytes | Path | str | None = None, source: str | None = None) -> AddResult:
         """Validate an adapter, store it and point ``task`` at it, atomically.
 
         The object write and the ref update happen under the store lock, so a
@@ -677,12 +732,13 @@ class Store:
         :param task: task name (see :func:`~adapters_store.names.validate_task_name`).
         :param dry_run: validate only; write nothing.
         :param base: the base (bytes or path) if not yet in the store.
+        :param source: a name for error messages (default: the file path).
         :raises InvalidName: bad task name.
         :raises InvalidObject: validation failure.
         :raises IncompatibleAdapter: base missing or dims mismatch.
         """
         validate_task_name(task)
-        source = str(data) if isinstance(data, (str, Path)) else None
+        source = str(data) if isinstance(data, (str, Path)) else source
         raw = self._read_input(data) if isinstance(data, (str, Path)) else bytes(data)
         if isinstance(base, (str, Path)):
             base = self._read_input(base)
@@ -755,7 +811,7 @@ class Store:
         :raises UnknownTask: no ref for that task.
         :raises ObjectNotFound: no object with that digest or prefix.
         """
-        s = str(task_or_digest).strip()
+        s = str(task_or_digest)
         if s.lower().startswith(DIGEST_PREFIX):
             h = s[len(DIGEST_PREFIX):].lower()
             if len(h) == 64:
@@ -820,7 +876,7 @@ class Store:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
             raise
-        _fsync_dir(self._ref_dir)
+        self._sync_dir(self._ref_dir)
         log.info("task %s -> %s (%s; was %s)", task, digest, action, previous)
         return previous
 
@@ -832,13 +888,18 @@ class Store:
         try:
             size = os.fstat(fd).st_size
             if size and os.pread(fd, 1, size - 1) != b"\n":
-                line = b"\n" + line  # close a line torn by a crash
+                # a line torn by a crash (appends are whole lines under the lock): drop the partial tail
+                tail = os.pread(fd, min(size, 1 << 16), max(0, size - (1 << 16)))
+                keep = size - len(tail) + tail.rfind(b"\n") + 1 if b"\n" in tail else 0
+                log.warning("dropping a torn history line (%d bytes) at the end of %s", size - keep, p)
+                os.ftruncate(fd, keep)
             os.write(fd, line)
-            os.fsync(fd)
+            if self.fsync:
+                os.fsync(fd)
         finally:
             os.close(fd)
         if created:
-            _fsync_dir(self._hist_dir)
+            self._sync_dir(self._hist_dir)
 
     def history(self, task: str) -> list[dict[str, Any]]:
         """Return the task's history, oldest first.
@@ -952,7 +1013,7 @@ class Store:
             self._append_history(task, {"time": time.time(), "task": task, "action": "remove",
                                         "digest": None, "previous": str(prev)})
             os.unlink(self._ref_path(task))
-            _fsync_dir(self._ref_dir)
+            self._sync_dir(self._ref_dir)
             log.info("removed ref of task %s (was %s)", task, prev)
             return prev
 
@@ -1144,13 +1205,15 @@ class Store:
                 rep.problems.append(Problem("stray-file", rel(p), "unexpected file in refs/history"))
                 continue
             try:
-                lines = p.read_text("utf-8").splitlines()
+                text = p.read_text("utf-8")
             except (OSError, UnicodeDecodeError) as e:
                 rep.problems.append(Problem("bad-history", rel(p), f"cannot read: {e}"))
                 continue
+            lines = text.splitlines()
+            torn = bool(text) and not text.endswith("\n")
             for i, line in enumerate(lines, 1):
-                if not line.strip():
-                    continue
+                if not line.strip() or (torn and i == len(lines)):
+                    continue  # a torn last line is crash residue, dropped by the next append
                 try:
                     e = json.loads(line)
                     if not isinstance(e, dict) or "action" not in e:

@@ -168,6 +168,104 @@ def eval_cmd(
                    f"95% Wilson [{lo:.2%}, {hi:.2%}]  ({loaded.description})")
 
 
+@app.command("import-base")
+def import_base(
+    model_zip: Path = typer.Argument(..., help="A TRUSTED SB3 PPO zip (SB3's loader unpickles parts of it)."),
+    out: Path = typer.Option(..., help="Base file to write (.safetensors)."),
+    vecnormalize: Optional[Path] = typer.Option(None, help="The run's TRUSTED VecNormalize pickle (obs statistics)."),
+    task: Optional[str] = typer.Option(None, help="Task the model was trained on (metadata)."),
+) -> None:
+    """Turn a trusted SB3 PPO zip into a policylib base (safetensors + JSON metadata)."""
+    from policylib.interop import import_sb3
+
+    digest = _run(import_sb3, model_zip, out, vecnormalize, {"task": task} if task else None)
+    typer.echo(digest)
+
+
+@app.command()
+def export(
+    base: Path = typer.Option(..., help="Base (or full fine-tune) file."),
+    adapter: Optional[Path] = typer.Option(None, help="Adapter to merge into the base."),
+    out: Path = typer.Option(..., help="SB3 zip to write; the VecNormalize pickle goes beside it."),
+) -> None:
+    """Write a merged plain SB3 PPO zip that `PPO.load` runs (+ <stem>.vecnormalize.pkl)."""
+    from policylib.artifacts import load_adapter, load_base
+    from policylib.interop import export_sb3
+
+    b = _run(load_base, base)
+    a = _run(load_adapter, adapter, b) if adapter else None
+    zip_path, vn_path = _run(export_sb3, b, out, a)
+    typer.echo(f"{zip_path}\n{vn_path}")
+
+
+@report_app.command("params")
+def report_params(out: Path = typer.Option(Path("docs/report"), help="Directory for params.md/.json.")) -> None:
+    """Trainable parameters per configuration (paper Table II)."""
+    from policylib import report
+
+    rows = report.params_table()
+    md = report.render_params(rows)
+    report.write(out, "params", md, rows)
+    typer.echo(md)
+
+
+@report_app.command("storage")
+def report_storage(
+    base: Optional[Path] = typer.Option(None, help="Trained base file (else fresh files of the same shape)."),
+    adapter: Optional[Path] = typer.Option(None, help="Trained rank-8 adapter (full form)."),
+    adapter_actor: Optional[Path] = typer.Option(None, help="Trained rank-8 adapter (actor-only form)."),
+    full: Optional[Path] = typer.Option(None, help="Trained full fine-tune file."),
+    out: Path = typer.Option(Path("docs/report"), help="Directory for storage.md/.json."),
+) -> None:
+    """Library storage for N = 2, 5, 10, 50 policies (paper Table III), from real files."""
+    from policylib import report
+
+    sizes = _run(report.artifact_sizes, base, adapter, adapter_actor, full)
+    rows = report.storage_table(sizes)
+    md = report.render_storage(rows, sizes)
+    report.write(out, "storage", md, {"sizes": sizes, "rows": rows})
+    typer.echo(md)
+
+
+@report_app.command("flops")
+def report_flops(
+    task: str = typer.Option("pick-place-v3", help=TASK_HELP),
+    config: Optional[list[str]] = typer.Option(None, help="Configurations (lora-1 .. lora-12, full); default all."),
+    out: Path = typer.Option(Path("docs/report"), help="Directory for flops.md/.json."),
+) -> None:
+    """FLOPs per PPO env step over one real update (paper Table IV), with FlopCounterMode."""
+    from policylib import report
+    from policylib.envs import check_task
+
+    _run(check_task, task)
+    bad = [c for c in (config or []) if c not in report.configs()]
+    if bad:
+        _fail(f"unknown configuration(s) {bad}; valid: {', '.join(report.configs())}")
+    _setup_logging()
+    rows = report.flops_table(task, config or None)
+    md = report.render_flops(rows)
+    report.write(out, "flops", md, rows)
+    typer.echo(md)
+
+
+@bench_app.command("train")
+def bench_train_cmd(
+    task: str = typer.Option("drawer-open-v3", help=TASK_HELP),
+    repeats: int = typer.Option(3, help="Rollout + update repeats per configuration."),
+    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file to update."),
+) -> None:
+    """Env-steps/s LoRA r8 vs full vs raw sim, and one PPO update LoRA vs full."""
+    from policylib.bench import bench_train
+    from policylib.envs import check_task
+
+    _run(check_task, task)
+    if repeats <= 0:
+        _fail("--repeats must be > 0")
+    _setup_logging()
+    res = bench_train(task, repeats, out_md=out)
+    typer.echo(json.dumps(res, indent=1))
+
+
 def main() -> None:  # console-script entry point
     app()
 

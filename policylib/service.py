@@ -1,0 +1,397 @@
+"""The zenoh edge of the policy runtime: ``policylib serve``.
+
+One process serves one robot id. It holds a :class:`~policylib.runtime.Runtime` (frozen
+base + adapter cache + the active policy) and answers the queryables of
+:mod:`policylib.protocol`:
+
+- ``act`` runs on a dedicated thread that drains a FIFO channel, so acts are serialized
+  and never wait behind a select or an upload. The hot path is: size check, msgpack
+  decode, validation, normalization + actor MLP (:meth:`Runtime.act`), encode, reply. No
+  store I/O, no info-level logging.
+- ``select``, ``status`` and ``adapters/add`` each have their own thread (off the hot
+  path). A select prepares the new policy completely, then swaps one reference; an act
+  in flight finishes with the policy it started with.
+- ``events`` carries ``started``, ``task_switched``, ``adapter_added`` and ``error``
+  publications (and the controller's ``episode`` reports, published by the controller).
+
+Every request that fails gets an error reply (``Query.reply_err``) with a code from
+:class:`policylib.protocol.ErrorCode`; nothing a client sends stops the server. The
+active task is persisted under the store root (``runtime/<robot>.json``) at every select
+and restored at start, so a restart (even after ``kill -9``) comes back with it.
+
+Run ``python -m policylib.service --help`` (same options as ``policylib serve``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import struct
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from policylib import __version__, protocol, zconfig
+from policylib.protocol import ACT, ADD, SELECT, STATUS, Keys
+
+logger = logging.getLogger(__name__)
+
+#: Capacity of each queryable's FIFO channel (queries beyond it wait in zenoh).
+QUEUE_SIZE = 256
+
+
+def state_file_for(store_root: Path, robot: str) -> Path:
+    """Where the active task of ``robot`` is persisted: ``<store>/runtime/<robot>.json``."""
+    return Path(store_root) / "runtime" / f"{protocol.validate_robot(robot)}.json"
+
+
+def find_base(store) -> str:
+    """The digest of the only base in ``store``.
+
+    :raises policylib.errors.ArtifactError: none, or several (pass one with ``--base``).
+    """
+    from adapters_store import formats
+
+    from policylib.errors import ArtifactError
+
+    lister = getattr(store, "list_objects", None)
+    if lister is not None:
+        bases = [str(getattr(o, "digest", o)) for o in lister(kind="base")]
+    else:  # a store without list_objects: read each object's safetensors header
+        bases = []
+        for d in store.objects():
+            try:
+                with open(store.path(d, verify=False), "rb") as f:
+                    (n,) = struct.unpack("<Q", f.read(8))
+                    header = json.loads(f.read(min(n, formats.MAX_HEADER_BYTES)))
+                if header.get("__metadata__", {}).get(formats.KIND_KEY) == formats.KIND_BASE:
+                    bases.append(str(d))
+            except Exception as e:  # unreadable objects are the store's business (verify)
+                logger.debug("skipping %s while looking for the base: %s", d, e)
+    if len(bases) != 1:
+        raise ArtifactError(f"the store {store.root} holds {len(bases)} bases; choose one with --base "
+                            f"({', '.join(bases) or 'none: add one with policylib add-base'})")
+    return bases[0]
+
+
+class PolicyServer:
+    """The policy service for one robot, usable in-process (demo, tests) or via :func:`serve`.
+
+    ::
+
+        with PolicyServer(store_dir, robot="robot0", config=zconfig.server_config()) as server:
+            server.wait()
+
+    :param store: an :class:`adapters_store.Store`, a store directory, or ``None`` for the
+        default store.
+    :param robot: robot id (the ``<robot>`` chunk of every key).
+    :param config: the zenoh config (default: :func:`policylib.zconfig.server_config`).
+    :param task: task to select at start when no persisted state restores one.
+    :param base: base digest to serve (default: the only base in the store).
+    :param cache_bytes: adapter cache budget.
+    :param merge: fold LoRA into private weights at select (faster act, slower select).
+    :param state_file: where the active task is persisted (default :func:`state_file_for`).
+    :param session: an already open zenoh session to use (it is not closed by :meth:`stop`).
+    """
+
+    def __init__(self, store=None, *, robot: str = protocol.DEFAULT_ROBOT, config: zenoh.Config | None = None,
+                 task: str | None = None, base: str | None = None, cache_bytes: int | None = None,
+                 merge: bool = False, state_file: Path | None = None, session: zenoh.Session | None = None,
+                 queue_size: int = QUEUE_SIZE) -> None:
+        from adapters_store import Store
+
+        from policylib.runtime import DEFAULT_CACHE_BYTES, Runtime
+
+        self.keys = Keys(robot)
+        self.robot = robot
+        self.store = store if isinstance(store, Store) else Store(store)
+        self.state_file = Path(state_file) if state_file else state_file_for(self.store.root, robot)
+        self.runtime = Runtime(self.store, base or find_base(self.store),
+                               cache_bytes=DEFAULT_CACHE_BYTES if cache_bytes is None else cache_bytes,
+                               state_file=self.state_file, merge=merge)
+        self.config = config if config is not None else zconfig.server_config()
+        self.initial_task = task
+        self.queue_size = int(queue_size)
+        self._session = session
+        self._own_session = session is None
+        self._publisher: Any = None
+        self._pub_lock = threading.Lock()
+        self._threads: list[threading.Thread] = []
+        self._queryables: list[Any] = []
+        self._stopped = threading.Event()
+        self._started_at: float | None = None
+        self.served = {ep: 0 for ep in protocol.QUERYABLES}  # each entry written by one thread only
+        self.errors = {ep: 0 for ep in protocol.QUERYABLES}
+
+    # -- lifecycle ---------------------------------------------------------------------
+    def _initial_select(self) -> None:
+        restored = None
+        try:
+            restored = self.runtime.restore()
+        except Exception as e:
+            logger.warning("could not restore the last active task from %s: %s", self.state_file, e)
+        if restored is not None:
+            logger.info("restored active task %s (%s)", restored.task, restored.digest)
+        elif self.initial_task:
+            self.runtime.select(self.initial_task)  # an explicit --task that fails is a start error
+
+    def start(self) -> "PolicyServer":
+        """Select the initial task, open the session, declare the queryables, start the threads."""
+        self._initial_select()
+        if self._session is None:
+            self._session = zenoh.open(self.config)
+        s = self._session
+        self._publisher = s.declare_publisher(self.keys.events)
+        loops: list[tuple[str, Callable[..., None]]] = [(ACT, self._act_loop), (SELECT, self._control_loop),
+                                                        (STATUS, self._control_loop), (ADD, self._control_loop)]
+        handlers = {SELECT: self._handle_select, STATUS: self._handle_status, ADD: self._handle_add}
+        for endpoint, loop in loops:
+            q = s.declare_queryable(protocol.key(self.robot, endpoint), zenoh.handlers.FifoChannel(self.queue_size))
+            self._queryables.append(q)
+            args = (q,) if endpoint == ACT else (q, endpoint, handlers[endpoint])
+            t = threading.Thread(target=loop, args=args, name=f"policylib-{endpoint.replace('/', '-')}", daemon=True)
+            self._threads.append(t)
+        self._started_at = time.time()
+        for t in self._threads:
+            t.start()
+        active = self.runtime.active
+        self.publish("started", task=active.task if active else None, adapter=active.digest if active else None,
+                     base=self.runtime.base_digest, version=__version__)
+        logger.info("serving robot %s (base %s, active task %s) on %s", self.robot, self.runtime.base_digest,
+                    active.task if active else None, ", ".join(self.locators()) or "(no listeners)")
+        return self
+
+    def locators(self) -> list[str]:
+        """The endpoints this server listens on (from the config)."""
+        try:
+            eps = json.loads(self.config.get_json("listen/endpoints"))
+        except Exception:
+            return []
+        if isinstance(eps, dict):  # per-mode form {"peer": [...], "router": [...]}
+            eps = [e for v in eps.values() for e in (v or [])]
+        return [str(e) for e in (eps or [])]
+
+    def stop(self) -> None:
+        """Stop serving: close the session (which ends the serving threads), join them."""
+        if self._stopped.is_set():
+            return
+        self._stopped.set()
+        try:
+            self.publish("stopped")
+        except Exception:
+            pass
+        if self._session is not None:
+            if self._own_session:
+                self._session.close()  # closes the channels: each loop's recv() raises and returns
+            else:
+                for q in self._queryables:
+                    try:
+                        q.undeclare()
+                    except Exception as e:
+                        logger.debug("undeclare: %s", e)
+        for t in self._threads:
+            t.join(timeout=5)
+        logger.info("stopped serving robot %s", self.robot)
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until :meth:`stop` (or ``timeout`` seconds); True once stopped."""
+        return self._stopped.wait(timeout)
+
+    @property
+    def stopped(self) -> bool:
+        return self._stopped.is_set()
+
+    def __enter__(self) -> "PolicyServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # -- events ------------------------------------------------------------------------
+    def publish(self, event: str, **fields: Any) -> None:
+        """Publish one event on ``policylib/<robot>/events`` (never raises)."""
+        pub = self._publisher
+        if pub is None:
+            return
+        try:
+            data = protocol.encode_event(event, robot=self.robot, **fields)
+            with self._pub_lock:
+                pub.put(data)
+        except Exception as e:
+            logger.debug("could not publish %s event: %s", event, e)
+
+    # -- serving loops -------------------------------------------------------------------
+    def _reply_error(self, query, exc: BaseException, endpoint: str) -> None:
+        try:
+            code, payload = protocol.error_payload(exc)
+            if code == protocol.ErrorCode.INTERNAL.value:
+                logger.error("internal error on %s: %s", endpoint, exc, exc_info=exc)
+            else:
+                logger.debug("%s error reply %s: %s", endpoint, code, exc)
+            query.reply_err(payload)
+            self.errors[endpoint] += 1
+            self.publish("error", endpoint=endpoint, code=code, message=protocol.error_message(exc))
+        except Exception as e:  # the querier may be gone; never let this kill the loop
+            logger.debug("could not send an error reply on %s: %s", endpoint, e)
+
+    def _act_loop(self, queryable) -> None:
+        """The hot path. One thread, FIFO: acts are computed one at a time, in order."""
+        runtime = self.runtime
+        reply_key = zenoh.KeyExpr(self.keys.act)
+        decode, encode = protocol.decode_act, protocol.encode_act_reply
+        limit = protocol.MAX_PAYLOAD[ACT]
+        served = self.served
+        while True:
+            try:
+                query = queryable.recv()
+            except zenoh.ZError:
+                return  # session closed
+            with query:
+                try:
+                    payload = query.payload
+                    if payload is None:
+                        raise protocol.BadRequest("act needs a payload: {\"obs\": <39 x float32>}")
+                    if len(payload) > limit:
+                        raise protocol.TooLarge(f"act payload of {len(payload)} bytes exceeds the {limit} byte limit")
+                    obs, seq, task = decode(payload.to_bytes())
+                    r = runtime.act(obs, task)
+                    query.reply(reply_key, encode(r.action, r.task, r.digest, seq))
+                    served[ACT] += 1
+                except Exception as e:
+                    self._reply_error(query, e, ACT)
+
+    def _control_loop(self, queryable, endpoint: str, handler: Callable[[bytes | None], bytes]) -> None:
+        reply_key = zenoh.KeyExpr(protocol.key(self.robot, endpoint))
+        limit = protocol.MAX_PAYLOAD[endpoint]
+        while True:
+            try:
+                query = queryable.recv()
+            except zenoh.ZError:
+                return
+            with query:
+                try:
+                    payload = query.payload
+                    data = None
+                    if payload is not None:
+                        if len(payload) > limit:
+                            raise protocol.TooLarge(f"{endpoint} payload of {len(payload)} bytes exceeds "
+                                                    f"the {limit} byte limit")
+                        data = payload.to_bytes()
+                    query.reply(reply_key, handler(data))
+                    self.served[endpoint] += 1
+                except Exception as e:
+                    self._reply_error(query, e, endpoint)
+
+    def _handle_select(self, data: bytes | None) -> bytes:
+        if data is None:
+            raise protocol.BadRequest('select needs a payload: {"task": <name>}')
+        req = protocol.decode_request(SELECT, data)
+        prev = self.runtime.active
+        r = self.runtime.select(req.task)
+        self.publish("task_switched", task=r.task, adapter=r.digest, swap_ms=r.swap_ms, cached=r.cached,
+                     previous=prev.task if prev else None)
+        return protocol.SelectReply(task=r.task, adapter=r.digest, swap_ms=r.swap_ms, cached=r.cached).encode()
+
+    def status(self) -> protocol.StatusReply:
+        """The current status (what the ``status`` queryable replies)."""
+        active = self.runtime.active
+        try:
+            tasks = sorted(self.store.refs())
+        except Exception as e:
+            logger.warning("cannot list the store's tasks: %s", e)
+            tasks = []
+        return protocol.StatusReply(
+            robot=self.robot, active_task=active.task if active else None, adapter=active.digest if active else None,
+            base=self.runtime.base_digest, cached_tasks=self.runtime.cached(), tasks=tasks,
+            served=sum(self.served.values()), errors=sum(self.errors.values()),
+            uptime_s=time.time() - (self._started_at or time.time()), version=__version__,
+            protocol=protocol.PROTOCOL_VERSION)
+
+    def _handle_status(self, data: bytes | None) -> bytes:
+        protocol.decode_request(STATUS, data)
+        return self.status().encode()
+
+    def add_adapter(self, task: str, bundle: bytes, digest: str | None = None) -> protocol.AddReply:
+        """Verify an adapter bundle against this server's base, store it under ``task``, cache it.
+
+        :raises protocol.DigestMismatch, IncompatibleAdapterError, adapters_store errors:
+        """
+        from adapters_store import formats
+
+        from policylib.errors import ArtifactError, IncompatibleAdapterError
+
+        got = protocol.bundle_digest(bundle)
+        if digest is not None and digest != got:
+            raise protocol.DigestMismatch(f"bundle hashes to {got}, not the announced {digest} (corrupted in transit?)")
+        parsed = formats.parse_object(bundle, source=f"pushed bundle {got[:19]}")
+        if parsed.kind != formats.KIND_ADAPTER:
+            raise ArtifactError(f"pushed bundle {got[:19]} is a {parsed.kind!r} file, not an adapter")
+        bd = parsed.meta.get("base_digest")
+        if bd != self.runtime.base_digest:
+            raise IncompatibleAdapterError(f"adapter was trained on base {bd}, this robot serves base "
+                                           f"{self.runtime.base_digest}")
+        formats.validate_adapter(bundle, self.runtime.base_meta, source=f"pushed bundle {got[:19]}")
+        res = self.store.add_adapter(bundle, task)
+        self.runtime.preload(task)  # verified, loadable, and the next select is a cache hit
+        logger.info("added adapter %s for task %s (%d bytes%s)", res.digest, task, len(bundle),
+                    ", already stored" if res.existed else "")
+        self.publish("adapter_added", task=task, adapter=str(res.digest), previous=res.previous, size=len(bundle))
+        return protocol.AddReply(task=task, adapter=str(res.digest), existed=bool(res.existed))
+
+    def _handle_add(self, data: bytes | None) -> bytes:
+        if data is None:
+            raise protocol.BadRequest('adapters/add needs a payload: {"task": <name>, "bundle": <bytes>}')
+        req = protocol.decode_request(ADD, data)
+        return self.add_adapter(req.task, req.bundle, req.digest).encode()
+
+
+def serve(store: Path | str | None = None, *, robot: str = protocol.DEFAULT_ROBOT, task: str | None = None,
+          base: str | None = None, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
+          mode: str = "peer", zenoh_config: Path | str | None = None, cache_bytes: int | None = None,
+          merge: bool = False, multicast: bool = False) -> int:
+    """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
+
+    With no ``listen``/``connect``/``zenoh_config`` this is the embedded default: a peer
+    listening on ``tcp/127.0.0.1:7447`` with multicast scouting off.
+    """
+    conf = zconfig.server_config(listen=listen, connect=connect, mode=mode, config_file=zenoh_config,
+                                 multicast=multicast)
+    server = PolicyServer(store, robot=robot, config=conf, task=task, base=base, cache_bytes=cache_bytes, merge=merge)
+    stop = threading.Event()
+    received: list[int] = []
+
+    def _on_signal(signum, _frame) -> None:
+        received.append(signum)
+        stop.set()
+
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            old[sig] = signal.signal(sig, _on_signal)
+    try:
+        with server:
+            while not stop.wait(0.25):
+                pass
+            logger.info("received %s, shutting down", signal.Signals(received[0]).name if received else "stop")
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+    return 0
+
+
+def main() -> None:
+    """``python -m policylib.service``: the same options as ``policylib serve``."""
+    import typer
+
+    from policylib.service_cli import serve_cmd
+
+    typer.run(serve_cmd)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# Create/refresh the project's virtual environment (.venv). Used by the README's two
+# commands and by .ci/run. torch==2.13.0 goes first: it is the CPU wheel on this machine's
+# disk, and any other torch requirement would pull a multi-GB CUDA build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  "$PY" -m venv .venv
+fi
+. .venv/bin/activate
+python -m pip install -q --upgrade pip
+python -m pip install -q torch==2.13.0
+python -m pip install -q -e ".[test]"
+python -c "import torch, metaworld, zenoh, stable_baselines3; print('setup ok: torch', torch.__version__)"

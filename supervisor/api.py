@@ -1,0 +1,235 @@
+"""Supervisor API: select tasks, read status, run plans.
+
+A plan (YAML) is a sequence of steps; each step selects a task and then waits until the
+first of: ``duration`` seconds elapsed, the controller reported a successful episode
+(``until: success``), or ``episodes`` episode reports arrived, bounded by ``timeout``::
+
+    robot: robot0            # optional; the CLI's --robot wins
+    repeat: 1                # run the whole sequence this many times
+    steps:
+      - task: reach-v3
+        duration: 10         # seconds
+      - task: push-v3
+        until: success       # the controller's {"event": "episode", "success": true} on events
+        timeout: 120
+      - task: pick-place-v3
+        episodes: 5          # wait for 5 episode reports of this task
+        timeout: 300
+
+Episode reports count for a step only if they name the step's task and arrive after the
+select was acknowledged.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from policylib import protocol, zconfig
+from policylib.client import PolicyClient
+from policylib.errors import PolicylibError
+
+logger = logging.getLogger(__name__)
+
+#: Default bound of an ``until``/``episodes`` step, in seconds.
+DEFAULT_STEP_TIMEOUT = 300.0
+
+
+class PlanError(PolicylibError):
+    """A plan file that cannot be read or does not follow the schema."""
+
+
+class PlanStep(BaseModel):
+    """One step of a plan (see the module docstring)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    task: str = Field(min_length=1, max_length=128)
+    duration: float | None = Field(None, gt=0)
+    until: Literal["success"] | None = None
+    episodes: int | None = Field(None, gt=0)
+    timeout: float | None = Field(None, gt=0)
+
+    @model_validator(mode="after")
+    def _has_end(self) -> "PlanStep":
+        if self.duration is None and self.until is None and self.episodes is None:
+            raise ValueError(f"step for {self.task!r} needs 'duration', 'until: success' or 'episodes'")
+        return self
+
+    @property
+    def deadline_s(self) -> float:
+        """Seconds after the select at which the step ends at the latest."""
+        if self.until is None and self.episodes is None:
+            return float(self.duration)  # type: ignore[arg-type]
+        limit = self.timeout if self.timeout is not None else DEFAULT_STEP_TIMEOUT
+        return min(limit, self.duration) if self.duration is not None else limit
+
+
+class Plan(BaseModel):
+    """A task plan."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    robot: str | None = None
+    repeat: int = Field(1, gt=0)
+    steps: list[PlanStep] = Field(min_length=1)
+
+
+def load_plan(path: Path | str) -> Plan:
+    """Read a YAML plan.
+
+    :raises PlanError: unreadable file, bad YAML, or a schema violation (with the field).
+    """
+    import yaml
+
+    p = Path(path)
+    try:
+        raw = yaml.safe_load(p.read_text())
+    except OSError as e:
+        raise PlanError(f"cannot read plan {p}: {e.strerror or e}") from None
+    except yaml.YAMLError as e:
+        raise PlanError(f"plan {p} is not valid YAML: {e}") from None
+    try:
+        return Plan.model_validate(raw)
+    except ValidationError as e:
+        first = e.errors(include_url=False)[0]
+        loc = ".".join(str(x) for x in first["loc"]) or "plan"
+        raise PlanError(f"plan {p}: {loc}: {first['msg']}") from None
+
+
+@dataclass
+class StepResult:
+    """What happened in one plan step.
+
+    :ivar outcome: ``duration``, ``success``, ``episodes`` (the step's end condition was
+        met) or ``timeout`` (an ``until``/``episodes`` step ran out of time).
+    """
+
+    task: str
+    adapter: str
+    swap_ms: float
+    cached: bool
+    outcome: str
+    elapsed_s: float
+    episodes: int = 0
+    successes: int = 0
+    reports: list[dict] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.outcome != "timeout"
+
+
+class Supervisor:
+    """Controls one robot over Zenoh.
+
+    :param robot: robot id.
+    :param config: zenoh config (default :func:`policylib.zconfig.client_config`).
+    :param timeout: seconds to wait for a select/status acknowledgement.
+    """
+
+    def __init__(self, robot: str = protocol.DEFAULT_ROBOT, config: zenoh.Config | None = None, *,
+                 timeout: float = 10.0, session: zenoh.Session | None = None) -> None:
+        self.robot = robot
+        self.client = PolicyClient(robot, config if config is not None else zconfig.client_config(),
+                                   timeout=timeout, session=session)
+
+    def close(self) -> None:
+        self.client.close()
+
+    def __enter__(self) -> "Supervisor":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def select(self, task: str, timeout: float | None = None) -> protocol.SelectReply:
+        """Switch the robot to ``task``; returns the acknowledgement (digest, swap time).
+
+        :raises ServiceError: error reply (e.g. ``unknown_task``) or no reply in time.
+        """
+        return self.client.select(task, timeout=timeout)
+
+    def status(self, timeout: float | None = None) -> protocol.StatusReply:
+        return self.client.status(timeout=timeout)
+
+    def wait_ready(self, timeout: float = 30.0) -> protocol.StatusReply:
+        return self.client.wait_ready(timeout=timeout)
+
+    def run(self, plan: Plan, *, on_step: Callable[[StepResult], None] | None = None,
+            on_event: Callable[[protocol.Event], None] | None = None) -> list[StepResult]:
+        """Run every step of ``plan`` (``repeat`` times); returns one result per step run.
+
+        A select that fails raises (the plan stops); a step that times out is recorded as
+        ``timeout`` and the plan goes on.
+        """
+        events: queue.Queue[protocol.Event] = queue.Queue()
+
+        def _on_event(ev: protocol.Event) -> None:
+            events.put(ev)
+            if on_event is not None:
+                on_event(ev)
+
+        sub = self.client.subscribe_events(_on_event)
+        results: list[StepResult] = []
+        try:
+            for _ in range(plan.repeat):
+                for step in plan.steps:
+                    r = self._run_step(step, events)
+                    results.append(r)
+                    logger.info("step %s: %s after %.1f s (%d/%d successful episodes)", step.task, r.outcome,
+                                r.elapsed_s, r.successes, r.episodes)
+                    if on_step is not None:
+                        on_step(r)
+        finally:
+            try:
+                sub.undeclare()
+            except Exception as e:
+                logger.debug("undeclare events subscriber: %s", e)
+        return results
+
+    def _run_step(self, step: PlanStep, events: queue.Queue) -> StepResult:
+        ack = self.select(step.task)
+        t0 = time.monotonic()
+        while True:  # reports from before the acknowledged switch do not count
+            try:
+                events.get_nowait()
+            except queue.Empty:
+                break
+        res = StepResult(task=step.task, adapter=ack.adapter, swap_ms=ack.swap_ms, cached=ack.cached,
+                         outcome="duration", elapsed_s=0.0)
+        deadline = t0 + step.deadline_s
+        end_by_event = step.until is not None or step.episodes is not None
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                by_duration = step.duration is not None and step.duration <= step.deadline_s
+                res.outcome = "duration" if by_duration or not end_by_event else "timeout"
+                break
+            try:
+                ev = events.get(timeout=min(left, 0.5))
+            except queue.Empty:
+                continue
+            if ev.event != "episode" or ev.task != ack.task:
+                continue
+            extra = ev.model_extra or {}
+            success = bool(extra.get("success", False))
+            res.episodes += 1
+            res.successes += int(success)
+            res.reports.append({"success": success, **{k: v for k, v in extra.items() if k != "success"}})
+            if step.until == "success" and success:
+                res.outcome = "success"
+                break
+            if step.episodes is not None and res.episodes >= step.episodes:
+                res.outcome = "episodes"
+                break
+        res.elapsed_s = time.monotonic() - t0
+        return res

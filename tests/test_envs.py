@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+
+from policylib.envs import check_task, evaluate, list_tasks, make_env, wilson_interval
+from policylib.errors import UnknownTaskError
+
+
+def test_tasks_include_paper_suite():
+    tasks = list_tasks()
+    for t in ["pick-place-v3", "basketball-v3", "peg-unplug-side-v3", "button-press-topdown-wall-v3",
+              "hammer-v3", "drawer-open-v3", "window-open-v3"]:
+        assert t in tasks
+
+
+@pytest.mark.parametrize("bad", ["pick-place-v2", "", "../etc", "PICK-PLACE-V3"])
+def test_unknown_task_lists_valid(bad):
+    with pytest.raises(UnknownTaskError, match="valid tasks: .*pick-place-v3"):
+        check_task(bad)
+    with pytest.raises(UnknownTaskError, match="unknown task"):
+        make_env(bad, 0)
+
+
+def test_wilson():
+    lo, hi = wilson_interval(49, 50)
+    assert 0.89 < lo < 0.9 and hi > 0.99
+    assert wilson_interval(0, 50)[0] == 0.0
+    assert wilson_interval(50, 50)[1] == 1.0
+
+
+def _scripted_reach():
+    from metaworld.policies import SawyerReachV3Policy
+
+    p = SawyerReachV3Policy()
+    return lambda obs: np.clip(p.get_action(obs), -1, 1)
+
+
+def test_eval_goals_are_distinct_and_seeded():
+    env = make_env("reach-v3", 5, evaluation=True)
+    goals = []
+    for _ in range(50):
+        obs, _ = env.reset()
+        goals.append(tuple(np.round(obs[-3:], 6)))
+    assert len(set(goals)) == 50  # each of the task's 50 goals once
+    env2 = make_env("reach-v3", 5, evaluation=True)
+    assert tuple(np.round(env2.reset()[0][-3:], 6)) == goals[0]
+
+
+def test_same_seed_same_success_vector():
+    # A deterministic but imperfect controller: the scripted reach policy with its actions damped,
+    # so some goals are reached within the step limit and the vector is not trivially constant.
+    scripted = _scripted_reach()
+    act = lambda obs: 0.05 * scripted(obs)  # noqa: E731
+    r1 = evaluate(act, "reach-v3", episodes=6, seed=11)
+    r2 = evaluate(act, "reach-v3", episodes=6, seed=11)
+    assert r1.successes == r2.successes and r1.episode_steps == r2.episode_steps
+    assert r1.episodes == 6
+
+
+def test_success_at_any_step_counts():
+    res = evaluate(_scripted_reach(), "reach-v3", episodes=3, seed=2)
+    assert res.success_rate == 1.0
+    assert all(s < 500 for s in res.episode_steps)  # stopped at first success

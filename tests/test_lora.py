@@ -1,0 +1,84 @@
+import pytest
+import torch
+import torch.nn as nn
+
+from policylib.errors import ConfigError
+from policylib.lora import LoRALinear, inject_lora, lora_layers, merge_lora, unmerge_lora
+
+
+def _mlp():
+    torch.manual_seed(0)
+    return nn.Sequential(nn.Linear(39, 400), nn.Tanh(), nn.Linear(400, 400), nn.Tanh(), nn.Linear(400, 4))
+
+
+def test_fresh_adapter_is_exact_noop():
+    base = _mlp()
+    x = torch.randn(32, 39)
+    ref = base(x).detach().clone()
+    inject_lora(base, ["0", "2", "4"], r=8)
+    assert torch.equal(base(x), ref)
+
+
+def test_scaling_default_alpha_is_rank_and_paper_formula():
+    layer = LoRALinear(nn.Linear(5, 3), r=4)
+    assert layer.scaling == 1.0
+    nn.init.normal_(layer.lora_B)
+    x = torch.randn(7, 5)
+    expected = layer.base_layer(x) + (x @ layer.lora_A.T) @ layer.lora_B.T
+    torch.testing.assert_close(layer(x), expected)
+    assert LoRALinear(nn.Linear(5, 3), r=4, lora_alpha=8).scaling == 2.0
+
+
+def test_merge_unmerge_agree():
+    model = _mlp()
+    inject_lora(model, ["0", "2", "4"], r=4, lora_alpha=8)
+    for l in lora_layers(model).values():
+        nn.init.normal_(l.lora_B, std=0.05)
+    x = torch.randn(64, 39)
+    unmerged = model(x).detach()
+    w0 = model[0].base_layer.weight.detach().clone()
+    merge_lora(model)
+    torch.testing.assert_close(model(x).detach(), unmerged, atol=1e-5, rtol=0)
+    unmerge_lora(model)
+    torch.testing.assert_close(model(x).detach(), unmerged, atol=1e-5, rtol=0)
+    torch.testing.assert_close(model[0].base_layer.weight, w0, atol=1e-6, rtol=0)
+    with pytest.raises(RuntimeError, match="not merged"):
+        model[0].unmerge()
+    model[0].merge()
+    with pytest.raises(RuntimeError, match="already merged"):
+        model[0].merge()
+
+
+def test_base_frozen_lora_trainable():
+    layer = LoRALinear(nn.Linear(5, 3), r=2)
+    assert not layer.base_layer.weight.requires_grad and not layer.base_layer.bias.requires_grad
+    assert layer.lora_A.requires_grad and layer.lora_B.requires_grad
+    assert torch.count_nonzero(layer.lora_B) == 0
+
+
+@pytest.mark.parametrize("r", [0, -1, 1.5, "8", True, None])
+def test_bad_rank(r):
+    with pytest.raises(ConfigError, match="LoRA rank must be a positive integer"):
+        LoRALinear(nn.Linear(5, 3), r=r)
+
+
+@pytest.mark.parametrize("alpha", [0, -2.0, float("nan"), float("inf")])
+def test_bad_alpha(alpha):
+    with pytest.raises(ConfigError, match="lora_alpha must be a positive number"):
+        LoRALinear(nn.Linear(5, 3), r=2, lora_alpha=alpha)
+
+
+def test_inject_validates_everything_before_mutating():
+    model = _mlp()
+    before = [type(m) for m in model]
+    with pytest.raises(ConfigError, match="not found"):
+        inject_lora(model, ["0", "nope"], r=2)
+    with pytest.raises(ConfigError, match="not nn.Linear"):
+        inject_lora(model, ["0", "1"], r=2)
+    with pytest.raises(ConfigError, match="duplicate"):
+        inject_lora(model, ["0", "0"], r=2)
+    with pytest.raises(ConfigError, match="lora_alpha"):
+        inject_lora(model, ["0", "2"], r=2, lora_alpha=-1)
+    assert [type(m) for m in model] == before  # nothing was replaced
+    with pytest.raises(ConfigError, match="at least one"):
+        inject_lora(model, [], r=2)

@@ -1,0 +1,126 @@
+"""Real (tiny) train-base / finetune / eval runs through the CLI, resume and bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tests.conftest import REPO, load_record, run_cli
+
+
+def test_train_base_record_and_artifact(tiny_base):
+    rec = load_record(tiny_base)
+    assert rec["mode"] == "base" and rec["task"] == "pick-place-v3" and rec["seed"] == 3
+    assert rec["timesteps"] >= 512 and rec["status"] in ("budget_exhausted", "solved")
+    assert rec["eval_curve"] and rec["eval_curve"][0]["timesteps"] == 0
+    assert rec["env_steps_per_second"] > 0 and rec["wall_seconds"] > 0
+    assert rec["artifacts"]["base.safetensors"].startswith("sha256:")
+    assert not any(p.suffix in (".zip", ".pkl") for p in tiny_base.rglob("*"))  # no pickle anywhere
+
+
+def test_finetune_lora_outputs(tiny_adapter, tiny_base):
+    rec = load_record(tiny_adapter)
+    assert rec["mode"] == "lora" and rec["rank"] == 4
+    assert rec["base_digest"] == load_record(tiny_base)["artifacts"]["base.safetensors"]
+    assert set(rec["artifacts"]) == {"adapter.safetensors", "adapter.actor.safetensors"}
+    fe = rec["final_eval"]
+    assert 0.0 <= fe["wilson95"][0] <= fe["success_rate"] <= fe["wilson95"][1] <= 1.0
+
+
+def test_eval_cli_prints_wilson(tiny_adapter, tiny_base):
+    p = run_cli("eval", "--policy", str(tiny_adapter / "adapter.actor.safetensors"), "--base",
+                str(tiny_base / "base.safetensors"), "--task", "drawer-open-v3", "--episodes", "2", "--json")
+    out = json.loads(p.stdout)
+    assert out["episodes"] == 2 and len(out["wilson95"]) == 2 and len(out["success_vector"]) == 2
+    p = run_cli("eval", "--policy", str(tiny_base / "base.safetensors"), "--task", "pick-place-v3", "--episodes", "1")
+    assert "95% Wilson" in p.stdout
+
+
+def test_full_finetune_writes_base_format(tiny_base, tiny_hp, tmp_path):
+    out = tmp_path / "full"
+    run_cli("finetune", "--base", str(tiny_base / "base.safetensors"), "--task", "window-open-v3", "--mode", "full",
+            "--max-timesteps", "512", "--eval-every", "512", "--eval-episodes", "1", "--hyperparams", str(tiny_hp),
+            "--out", str(out))
+    rec = load_record(out)
+    assert "policy.safetensors" in rec["artifacts"]
+    from policylib.artifacts import load_base
+
+    b = load_base(out / "policy.safetensors")
+    assert b.meta["parent_base_digest"] == rec["base_digest"] and b.meta["task"] == "window-open-v3"
+
+
+def test_sigint_then_resume(tiny_base, tiny_hp, tmp_path):
+    out = tmp_path / "resume"
+    args = [sys.executable, "-m", "policylib.cli", "finetune", "--base", str(tiny_base / "base.safetensors"),
+            "--task", "drawer-open-v3", "--mode", "lora", "--rank", "2", "--max-timesteps", "4096",
+            "--eval-every", "512", "--eval-episodes", "1", "--hyperparams", str(tiny_hp), "--out", str(out)]
+    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # wait for the first checkpoint after t=0, then interrupt
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        pointer = out / "checkpoints" / "latest.json"
+        if pointer.exists() and json.loads(pointer.read_text())["num_timesteps"] >= 512:
+            break
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 128 + signal.SIGINT, err[-2000:]
+    rec = load_record(out)
+    assert rec["status"] == "interrupted" and rec["artifacts"] == {}
+    stopped_at = rec["timesteps"]
+    assert 512 <= stopped_at < 4096
+    # without --resume the run directory is protected
+    p = run_cli(*args[3:], check=False)
+    assert p.returncode != 0 and "pass --resume" in p.stderr
+    run_cli(*args[3:], "--resume")
+    rec = load_record(out)
+    assert rec["status"] in ("budget_exhausted", "solved") and rec["sessions"] == 2
+    assert rec["timesteps"] >= 4096 or rec["status"] == "solved"
+    ts = [c["timesteps"] for c in rec["eval_curve"]]
+    assert ts == sorted(ts) and ts[0] == 0
+    assert (out / "adapter.safetensors").is_file()
+
+
+def test_resume_without_checkpoint(tmp_path, tiny_hp):
+    p = run_cli("train-base", "--timesteps", "512", "--out", str(tmp_path / "none"), "--resume",
+                "--hyperparams", str(tiny_hp), check=False)
+    assert p.returncode == 2 and "nothing to resume" in p.stderr
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["train-base", "--task", "pick-place-v9", "--timesteps", "10", "--out", "X"], "unknown task 'pick-place-v9'; valid tasks:"),
+    (["finetune", "--base", "B", "--task", "drawer-open-v3", "--mode", "lora", "--rank", "0", "--out", "X"],
+     "LoRA rank must be a positive integer"),
+    (["finetune", "--base", "B", "--task", "drawer-open-v3", "--mode", "lora", "--out", "X"], "--mode lora needs --rank"),
+    (["finetune", "--base", "B", "--task", "drawer-open-v3", "--mode", "half", "--out", "X"], "--mode must be"),
+    (["finetune", "--base", "/nope.safetensors", "--task", "drawer-open-v3", "--mode", "full", "--out", "X"], "not found"),
+    (["finetune", "--task", "drawer-open-v3", "--mode", "full", "--out", "X"], "needs a base policy"),
+    (["finetune", "--base", "B", "--task", "drawer-open-v3", "--mode", "lora", "--rank", "2", "--target", "foo",
+      "--out", "X"], "invalid LoRA targets"),
+    (["eval", "--policy", "P", "--task", "nope-v3"], "unknown task"),
+    (["train-base", "--timesteps", "0", "--out", "X"], "timesteps must be > 0"),
+])
+def test_cli_bad_input(args, msg, tmp_path):
+    args = [a if a != "X" else str(tmp_path / "x") for a in args]
+    p = run_cli(*args, check=False)
+    assert p.returncode == 2, p.stderr
+    assert msg in p.stderr
+    assert "Traceback" not in p.stderr
+    assert p.stderr.strip().count("\n") == 0  # one clear line
+
+
+def test_bad_hyperparams_yaml(tmp_path):
+    y = tmp_path / "bad.yml"
+    y.write_text("default:\n  n_steps: -5\n")
+    p = run_cli("train-base", "--timesteps", "10", "--out", str(tmp_path / "o"), "--hyperparams", str(y), check=False)
+    assert p.returncode == 2 and "n_steps" in p.stderr
+    y.write_text("default:\n  learning_rate: !!python/object/apply:os.system ['true']\n")
+    p = run_cli("train-base", "--timesteps", "10", "--out", str(tmp_path / "o"), "--hyperparams", str(y), check=False)
+    assert p.returncode == 2 and "cannot read hyperparameters" in p.stderr
+    y.write_text("default:\n  n_stepz: 5\n")
+    p = run_cli("train-base", "--timesteps", "10", "--out", str(tmp_path / "o"), "--hyperparams", str(y), check=False)
+    assert p.returncode == 2 and "n_stepz" in p.stderr
