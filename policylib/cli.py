@@ -16,7 +16,9 @@ from policylib.errors import PolicylibError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="LoRA policy libraries for Meta-World robots: train, store, serve.")
-report_app = typer.Typer(no_args_is_help=True, help="The paper's accounting, computed from real models.")
+report_app = typer.Typer(invoke_without_command=True,
+                         help="The paper's accounting, computed from real models; with no subcommand, "
+                              "regenerate docs/reproduction.md from the run records.")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (print medians and p99; write docs/benchmarks.md).")
 app.add_typer(report_app, name="report")
 app.add_typer(bench_app, name="bench")
@@ -196,6 +198,18 @@ def export(
     a = _run(load_adapter, adapter, b) if adapter else None
     zip_path, vn_path = _run(export_sb3, b, out, a)
     typer.echo(f"{zip_path}\n{vn_path}")
+
+
+@report_app.callback()
+def report_main(ctx: typer.Context,
+                runs: Path = typer.Option(Path("runs"), help="Directory of run records (run.json)."),
+                docs: Path = typer.Option(Path("docs"), help="Docs directory to write into.")) -> None:
+    """Regenerate docs/reproduction.md and docs/figures/*.png (when no subcommand is given)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from policylib.reproduction import build
+
+    typer.echo(str(build(runs, docs)))
 
 
 @report_app.command("params")

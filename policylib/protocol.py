@@ -290,8 +290,8 @@ def error_message(exc: BaseException) -> str:
 # --------------------------------------------------------------------------- codec
 
 
-def _reject_ext(code: int, data: bytes) -> Any:
-    raise BadRequest(f"msgpack ext type {code} is not allowed")
+def _reject_ext(code: int, data: bytes) -> Any:  # belt and braces: max_ext_len=0 rejects them first
+    raise BadRequest(f"msgpack ext types are not allowed (got type {code})")
 
 
 def _unpack_limits(max_bin: int, max_array: int, max_map: int) -> dict[str, Any]:
@@ -340,6 +340,8 @@ def unpack(data: bytes | bytearray | memoryview, endpoint: str, *, reply: bool =
     except ProtocolError:
         raise
     except Exception as e:  # msgpack raises ValueError, TypeError, UnicodeDecodeError, StackError, ...
+        if "max_ext_len" in str(e):
+            raise BadRequest(f"msgpack ext types are not allowed in {endpoint} payloads") from None
         detail = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
         raise BadRequest(f"malformed msgpack in {endpoint} payload ({detail})") from None
     if not isinstance(obj, dict):

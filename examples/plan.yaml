@@ -1,0 +1,17 @@
+# A task plan for `policylib-supervisor run examples/plan.yaml`.
+# Each step selects a task, then waits until the first of:
+#   duration: N       N seconds have passed
+#   until: success    the controller reported a successful episode on policylib/<robot>/events
+#   episodes: N       N episode reports of this task arrived
+# bounded by timeout (seconds, default 300) for `until`/`episodes` steps.
+robot: robot0
+repeat: 1
+steps:
+  - task: reach-v3
+    duration: 10
+  - task: push-v3
+    until: success
+    timeout: 120
+  - task: pick-place-v3
+    episodes: 3
+    timeout: 300

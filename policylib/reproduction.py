@@ -1,0 +1,220 @@
+"""``policylib report``: regenerate docs/reproduction.md and its figures from run records.
+
+Inputs are only committed, real things: the run records ``runs/**/run.json`` written by
+``train-base``/``finetune``, the tables of ``policylib report params|storage|flops`` in
+``docs/report/*.json``, and the shipped library's files. Every table and figure states how
+many runs it stands on and puts the paper's numbers beside ours.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+PAPER_TASKS = ["basketball-v3", "peg-unplug-side-v3", "button-press-topdown-wall-v3", "hammer-v3",
+               "drawer-open-v3", "window-open-v3"]
+PAPER_RUNS_PER_CONFIG = 100
+BUDGET = 2_000_000
+
+
+def load_records(root: Path = Path("runs")) -> list[dict[str, Any]]:
+    recs = []
+    for p in sorted(Path(root).rglob("run.json")):
+        try:
+            r = json.loads(p.read_text())
+        except (OSError, ValueError) as e:
+            logger.warning("skipping unreadable run record %s: %s", p, e)
+            continue
+        r["_path"] = str(p)
+        recs.append(r)
+    return recs
+
+
+def config_name(r: dict[str, Any]) -> str:
+    return f"lora-{r['rank']}" if r["mode"] == "lora" else r["mode"]
+
+
+def summarize(records: list[dict[str, Any]]) -> dict[tuple[str, str], dict[str, Any]]:
+    """Per (task, config): finished runs, successes, failures, timesteps-to-success."""
+    out: dict[tuple[str, str], dict[str, Any]] = defaultdict(lambda: {"runs": 0, "solved": 0, "failed": 0,
+                                                                       "in_progress": 0, "tts": [], "final": []})
+    for r in records:
+        if r["mode"] == "base":
+            continue
+        s = out[(r["task"], config_name(r))]
+        if r["status"] == "interrupted":
+            s["in_progress"] += 1
+            continue
+        s["runs"] += 1
+        if r["timesteps_to_success"] is not None:
+            s["solved"] += 1
+            s["tts"].append(r["timesteps_to_success"])
+        else:
+            s["failed"] += 1
+        if r.get("final_eval"):
+            s["final"].append(r["final_eval"]["success_rate"])
+    return dict(out)
+
+
+def _fig_boxplot(summary, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = [t for t in PAPER_TASKS if any(k[0] == t for k in summary)]
+    if not tasks:
+        return
+    cfgs = sorted({k[1] for k in summary}, key=lambda c: (c == "full", c == "scratch", int(c.split("-")[1]) if c.startswith("lora-") else 0))
+    fig, axes = plt.subplots(len(tasks), 1, figsize=(7, 1.9 * len(tasks)), squeeze=False)
+    for ax, t in zip(axes[:, 0], tasks):
+        data, labels = [], []
+        for c in cfgs:
+            s = summary.get((t, c))
+            if not s:
+                continue
+            data.append(np.asarray(s["tts"], float) / 1e6 if s["tts"] else np.asarray([np.nan]))
+            labels.append(f"{c}\nfail {s['failed']}/{s['runs']}")
+        ax.boxplot([d[~np.isnan(d)] if np.any(~np.isnan(d)) else [] for d in data], vert=False, labels=labels)
+        ax.set_xlim(0, BUDGET / 1e6)
+        ax.set_title(t, fontsize=9)
+        ax.tick_params(labelsize=7)
+    axes[-1, 0].set_xlabel("timesteps to >= 98% success (millions)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _fig_curves(records, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = [t for t in PAPER_TASKS if any(r["task"] == t and r["mode"] != "base" for r in records)]
+    if not tasks:
+        return
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3), squeeze=False)
+    for ax, t in zip(axes[0], tasks):
+        by_cfg = defaultdict(list)
+        for r in records:
+            if r["task"] == t and r["mode"] != "base":
+                by_cfg[config_name(r)].append(r)
+        for c, rs in sorted(by_cfg.items()):
+            for i, r in enumerate(rs):
+                xs = [p["timesteps"] / 1e6 for p in r["eval_curve"]]
+                ys = [p["success_rate"] for p in r["eval_curve"]]
+                ax.plot(xs, ys, label=f"{c} (n={len(rs)})" if i == 0 else None, alpha=0.8)
+        ax.axhline(0.98, color="grey", lw=0.5, ls="--")
+        ax.set_title(t, fontsize=9)
+        ax.set_xlabel("timesteps (M)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.legend(fontsize=6)
+    axes[0, 0].set_ylabel("eval success (50 episodes)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _fig_storage(storage_rows, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ns = [r["n"] for r in storage_rows]
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.plot(ns, [r["full_mb"] for r in storage_rows], "o-", label="full fine-tunes")
+    ax.plot(ns, [r["base_lora_mb"] for r in storage_rows], "o-", label="base + LoRA r8")
+    ax.plot(ns, [r["base_lora_actor_mb"] for r in storage_rows], "o-", label="base + actor-only r8")
+    ax.set_xlabel("policies in the library")
+    ax.set_ylabel("storage (MB)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def build(runs: Path = Path("runs"), docs: Path = Path("docs")) -> Path:
+    """Write ``docs/reproduction.md`` and ``docs/figures/*.png``; returns the md path."""
+    records = load_records(runs)
+    summary = summarize(records)
+    figs = docs / "figures"
+    figs.mkdir(parents=True, exist_ok=True)
+    _fig_boxplot(summary, figs / "timesteps_to_success.png")
+    _fig_curves(records, figs / "success_curves.png")
+    rep = docs / "report"
+    tables = {}
+    for name in ("params", "storage", "flops"):
+        p = rep / f"{name}.json"
+        tables[name] = json.loads(p.read_text()) if p.exists() else None
+    if tables["storage"]:
+        _fig_storage(tables["storage"]["rows"], figs / "storage.png")
+
+    lines = ["# Reproduction report", "",
+             "Generated by `policylib report` from the committed run records (`runs/**/run.json`) and the tables of",
+             "`policylib report params|storage|flops` (`docs/report/`). Re-run it after new runs land.", ""]
+    bases = [r for r in records if r["mode"] == "base"]
+    lines += ["## Base policy", ""]
+    if not bases:
+        lines += ["No base run record yet.", ""]
+    for r in bases:
+        fe = r.get("final_eval") or {}
+        lo, hi = fe.get("wilson95", [None, None])
+        lines.append(f"- `{r['task']}` seed {r['seed']}: status **{r['status']}**, {r['timesteps']:,} steps, "
+                     f"final eval {fe.get('success_rate', float('nan')):.0%} ({fe.get('successes')}/{fe.get('episodes')}; "
+                     f"95% Wilson [{(lo or 0):.0%}, {(hi or 0):.0%}]), wall {r['wall_seconds'] / 3600:.2f} h, "
+                     f"{r['env_steps_per_second']} env-steps/s (training only). Curve: "
+                     + ", ".join(f"{p['timesteps'] / 1e6:.2f}M: {p['success_rate']:.0%}" for p in r["eval_curve"]))
+    lines += ["", "## Fine-tunes: timesteps to >= 98% success (paper Fig. 4)", "",
+              f"The paper ran {PAPER_RUNS_PER_CONFIG} runs per configuration; the column `runs` says how many we ran.",
+              "`in progress` counts runs interrupted at a session end (they resume with `--resume`).", "",
+              "| task | config | runs | solved | failed (budget 2M) | in progress | median timesteps to success | final eval success (mean) |",
+              "|---|---|---|---|---|---|---|---|"]
+    for (t, c), s in sorted(summary.items()):
+        med = f"{int(np.median(s['tts'])):,}" if s["tts"] else "—"
+        fin = f"{np.mean(s['final']):.0%}" if s["final"] else "—"
+        lines.append(f"| {t} | {c} | {s['runs']} | {s['solved']} | {s['failed']} | {s['in_progress']} | {med} | {fin} |")
+    if not summary:
+        lines.append("| (no fine-tune records yet) | | | | | | | |")
+    lines += ["", "![timesteps to success](figures/timesteps_to_success.png)", "",
+              "![success curves](figures/success_curves.png)", ""]
+    from policylib import report as rpt
+
+    if tables["params"]:
+        lines += [rpt.render_params(tables["params"]), ""]
+    if tables["storage"]:
+        lines += [rpt.render_storage(tables["storage"]["rows"], tables["storage"]["sizes"]),
+                  "![storage](figures/storage.png)", ""]
+    if tables["flops"]:
+        lines += [rpt.render_flops(tables["flops"]), flops_discussion(tables["flops"]), ""]
+    md = docs / "reproduction.md"
+    md.write_text("\n".join(lines) + "\n")
+    return md
+
+
+def flops_discussion(rows: list[dict[str, Any]]) -> str:
+    """Explain the difference to the paper from the measured rows (no fixed numbers)."""
+    by = {r["config"]: r for r in rows}
+    full, r8 = by.get("full"), by.get("lora-8")
+    if not full:
+        return ""
+    fwd = full["rollout_forward_flop_per_step"]
+    text = (f"Our full fine-tuning count is {full['ratio_to_paper']:.2f}x the paper's. One forward pass of the "
+            f"actor and critic costs {fwd / 1e6:.2f} MFLOP per sample (our rollout column, 2 FLOP per "
+            f"multiply-accumulate); {full['n_epochs']} epochs of forward + backward give "
+            f"{full['flop_per_step'] / 1e6:.1f} MFLOP/step. Counting multiply-accumulates instead would give "
+            f"{full['flop_per_step'] / 2e6:.1f} M against the paper's {full['paper_flop_per_step'] / 1e6:.1f} M; the "
+            "paper does not state its counter, so we cannot close the rest of the gap.")
+    if r8:
+        paper_saving = 100 * (1 - r8["paper_flop_per_step"] / full["paper_flop_per_step"])
+        text += (f" The relative saving carries over: rank 8 saves {r8['savings_pct']:.1f}% here vs "
+                 f"{paper_saving:.1f}% in the paper.")
+    return text
