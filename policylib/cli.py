@@ -20,8 +20,21 @@ report_app = typer.Typer(invoke_without_command=True,
                          help="The paper's accounting, computed from real models; with no subcommand, "
                               "regenerate docs/reproduction.md from the run records.")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (print medians and p99; write docs/benchmarks.md).")
+library_app = typer.Typer(no_args_is_help=True, help="The shipped policy library (policylib/library/).")
 app.add_typer(report_app, name="report")
 app.add_typer(bench_app, name="bench")
+app.add_typer(library_app, name="library")
+
+
+def _mount_store_cli() -> None:
+    from policylib.store_cli import adapters_app, add_adapter_cmd, add_base_cmd
+
+    app.add_typer(adapters_app, name="adapters")
+    app.command("add-adapter")(add_adapter_cmd)
+    app.command("add-base")(add_base_cmd)
+
+
+_mount_store_cli()
 
 logger = logging.getLogger("policylib")
 
@@ -278,6 +291,49 @@ def bench_train_cmd(
     _setup_logging()
     res = bench_train(task, repeats, out_md=out)
     typer.echo(json.dumps(res, indent=1))
+
+
+@bench_app.command("store")
+def bench_store_cmd(
+    n: int = typer.Option(2000, help="Iterations for put/get."),
+    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file to update."),
+) -> None:
+    """Put / verified get of a rank-8 adapter and store verify throughput vs SB3 PPO.load + VecNormalize.load."""
+    from policylib.bench_store import run_store_bench
+
+    if n <= 0:
+        _fail("--n must be > 0")
+    _setup_logging()
+    run_store_bench(out_md=out, n=n)
+
+
+@library_app.command("build")
+def library_build(
+    base_run: Path = typer.Option(..., help="Run directory of the base (holds base.safetensors, run.json)."),
+    runs: list[Path] = typer.Argument(..., help="LoRA run directories (the best run per task is shipped)."),
+    out: Path = typer.Option(None, help="Library directory (default: the package's policylib/library)."),
+) -> None:
+    """Build the shipped library: store with base + actor-only adapters, and library.json."""
+    from policylib.library import LIBRARY_DIR, build_library
+
+    listing = _run(build_library, base_run, runs, out or LIBRARY_DIR)
+    typer.echo(json.dumps(listing, indent=1))
+
+
+@library_app.command("list")
+def library_list(json_out: bool = typer.Option(False, "--json", help="Print JSON.")) -> None:
+    """Tasks of the shipped library with their measured success and whether they reached the bar."""
+    from policylib.library import read_listing
+
+    listing = _run(read_listing)
+    if json_out:
+        typer.echo(json.dumps(listing, indent=1))
+        return
+    b = listing["base"]
+    typer.echo(f"base {b['digest']} ({b['task']}, eval success {b['eval_success']})")
+    for task, e in listing["tasks"].items():
+        mark = "ok" if e["reached_bar"] else f"BELOW {listing['success_bar']:.0%} BAR"
+        typer.echo(f"{task:32s} r{e['rank']:<2d} success {e['eval_success']:.0%}  {mark}  {e['adapter']}")
 
 
 def main() -> None:  # console-script entry point
