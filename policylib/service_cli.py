@@ -160,7 +160,7 @@ def build_placeholder_library(root: Path, tasks: tuple[str, ...] | list[str] = P
     label = {"placeholder": True, "note": "random untrained weights (policylib demo --placeholder)", "seed": seed}
     base = ActorCriticPolicy(obs_space, act_space, lambda _: 3e-4, **kwargs)
     with torch.no_grad():
-        base.action_net.weight.normal_(0.0, 0.1)
+        base.action_net.weight.normal_(0.0, 0.03)
     base_digest = save_base(files / "base.safetensors", base, norm(), {"task": "placeholder-base", **label})
     store.add_base(files / "base.safetensors")
     lora = LoRAActorCriticPolicy(obs_space, act_space, lambda _: 3e-4, lora_rank=rank, **kwargs)

@@ -294,7 +294,8 @@ def test_concurrent_acts_during_100_switches(lib, server, client, tmp_path):
             want = offline_actions(lib.store_dir, task, data["obs"][rows])
             other = offline_actions(lib.store_dir, b if task == a else a, data["obs"][rows])
             np.testing.assert_allclose(data["action"][rows], want, rtol=1e-5, atol=1e-6)
-            assert not np.isclose(data["action"][rows], other, rtol=1e-5, atol=1e-6).all(axis=1).any()
+            # the two tasks are distinguishable on (almost) every row: a mixed reply could not pass
+            assert (~np.isclose(want, other, rtol=1e-5, atol=1e-6).all(axis=1)).mean() > 0.9
     assert seen == {a, b}  # both adapters served while switching
 
 

@@ -867,9 +867,15 @@ def _ref_writer(root: str, base: bytes, seeds: list[int], out: "mp.Queue") -> No
     try:
         for sd in seeds:
             r = s.add_adapter(h.make_adapter(base, seed=sd), "shared")
-            s.get(r.digest)
-            if sd % 3 == 0:
-                s.set_ref("shared", r.digest)
+            try:
+                s.get(r.digest)
+                if sd % 3 == 0:
+                    s.set_ref("shared", r.digest)
+            except ObjectNotFound:
+                # Legitimate: another writer moved the ref and gc(grace 0, prune_history) collected our
+                # now-unreferenced object. set_ref must refuse a missing object rather than name it.
+                if s.ref("shared") == r.digest:
+                    raise
         out.put(("ok", len(seeds)))
     except Exception as e:  # pragma: no cover
         out.put(("err", repr(e)))
