@@ -55,13 +55,11 @@ def bench_train(task: str = "drawer-open-v3", repeats: int = 3, rank: int = 8, o
     Fine-tune rate = rollout steps / (rollout time + update time), as in training.
     """
     import torch
-    from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import CallbackList
-    from stable_baselines3.common.vec_env import VecNormalize
 
     from policylib.config import load_hyperparams
     from policylib.envs import make_train_vec_env
-    from policylib.policies import LoRAActorCriticPolicy
+    from policylib.training import build_ppo, make_vec_normalize
 
     torch.set_num_threads(threads)
     hp = load_hyperparams(task)
@@ -79,12 +77,8 @@ def bench_train(task: str = "drawer-open-v3", repeats: int = 3, rank: int = 8, o
         raw_s.append(time.perf_counter() - t0)
         venv.close()
         for cfg in ("lora", "full"):
-            venv = VecNormalize(make_train_vec_env(task, hp.n_envs, rep), gamma=hp.gamma)
-            kw = hp.policy_kwargs()
-            policy: Any = "MlpPolicy"
-            if cfg == "lora":
-                policy, kw["lora_rank"] = LoRAActorCriticPolicy, rank
-            model = PPO(policy, venv, policy_kwargs=kw, device="cpu", seed=rep, verbose=0, **hp.ppo_kwargs())
+            venv = make_vec_normalize(task, hp, rep)
+            model = build_ppo(hp, venv, rank=rank if cfg == "lora" else None, seed=rep)
             model._setup_learn(steps, callback=None)
             cb = CallbackList([])
             cb.init_callback(model)

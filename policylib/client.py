@@ -94,7 +94,7 @@ class PolicyClient:
         return self._first_reply(replies, key, t)
 
     # -- the API -------------------------------------------------------------------------
-    def act(self, obs: np.ndarray | list[float], task: str | None = None, seq: int | None = None) -> protocol.ActReply:
+    def act(self, obs: np.ndarray | list[float], task: str | None = None, seq: int | None = None) -> protocol.Action:
         """The active policy's action for one observation.
 
         :param task: if given, the server refuses (``task_mismatch``) when another task is active.

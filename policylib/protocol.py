@@ -35,7 +35,7 @@ import math
 import re
 import time
 from enum import Enum
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any, ClassVar, NamedTuple
 
 import msgpack
 import numpy as np
@@ -606,12 +606,37 @@ def encode_act_reply(action: np.ndarray, task: str, adapter: str, seq: int | Non
     return msgpack.packb(m, use_bin_type=True)
 
 
-def decode_act_reply(data: bytes) -> ActReply:
-    """Decode an ``act`` reply.
+_DIGEST_RE = re.compile(r"sha256:[0-9a-f]{64}")
+
+
+class Action(NamedTuple):
+    """A decoded ``act`` reply: the fields of :class:`ActReply` in a plain tuple (cheaper on the hot path)."""
+
+    action: np.ndarray
+    task: str
+    adapter: str
+    seq: int | None = None
+
+
+def decode_act_reply(data: bytes) -> Action:
+    """Decode an ``act`` reply (same rules as :class:`ActReply`, without pydantic per call).
 
     :raises BadReply:
     """
-    return decode_reply(ACT, data)  # type: ignore[return-value]
+    try:
+        m = unpack(data, ACT, reply=True)
+    except ProtocolError as e:
+        raise BadReply(f"malformed act reply: {e}") from None
+    action, task, adapter, seq = m.get("action"), m.get("task"), m.get("adapter"), m.get("seq")
+    if type(action) is not bytes or len(action) != 4 * ACT_DIM:
+        raise BadReply(f"malformed act reply: action must be {ACT_DIM} float32 ({4 * ACT_DIM} bytes of bin)")
+    if type(task) is not str:
+        raise BadReply("malformed act reply: task must be a string")
+    if type(adapter) is not str or not _DIGEST_RE.fullmatch(adapter):
+        raise BadReply("malformed act reply: adapter must match sha256:<64 hex>")
+    if seq is not None and type(seq) is not int:
+        raise BadReply("malformed act reply: seq must be an integer")
+    return Action(np.frombuffer(action, _F32LE).copy(), task, adapter, seq)
 
 
 def encode_error(code: str, message: str) -> bytes:

@@ -29,21 +29,16 @@ PAPER_FLOPS = {"lora-1": 12_223_888, "lora-2": 12_329_916, "lora-4": 12_541_972,
 
 
 def _model(config: str, task: str = "pick-place-v3", n_envs: int | None = None):
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import VecNormalize
-
+    """A real PPO (paper hyperparameters, real Meta-World envs) for a configuration name."""
     from policylib.config import load_hyperparams
-    from policylib.envs import make_train_vec_env
-    from policylib.policies import LoRAActorCriticPolicy
+    from policylib.training import build_ppo, make_vec_normalize
 
     hp = load_hyperparams(task)
-    venv = VecNormalize(make_train_vec_env(task, n_envs or hp.n_envs, 0), gamma=hp.gamma)
-    kw = hp.policy_kwargs()
-    policy: Any = "MlpPolicy"
-    if config.startswith("lora-"):
-        policy = LoRAActorCriticPolicy
-        kw["lora_rank"] = int(config.split("-")[1])
-    return PPO(policy, venv, policy_kwargs=kw, device="cpu", seed=0, verbose=0, **hp.ppo_kwargs()), venv, hp
+    if n_envs is not None:
+        hp = hp.model_copy(update={"n_envs": n_envs})
+    venv = make_vec_normalize(task, hp, 0)
+    rank = int(config.split("-")[1]) if config.startswith("lora-") else None
+    return build_ppo(hp, venv, rank=rank), venv, hp
 
 
 def configs() -> list[str]:

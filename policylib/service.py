@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import logging
 import signal
-import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -55,24 +54,9 @@ def find_base(store) -> str:
 
     :raises policylib.errors.ArtifactError: none, or several (pass one with ``--base``).
     """
-    from adapters_store import formats
-
     from policylib.errors import ArtifactError
 
-    lister = getattr(store, "list_objects", None)
-    if lister is not None:
-        bases = [str(getattr(o, "digest", o)) for o in lister(kind="base")]
-    else:  # a store without list_objects: read each object's safetensors header
-        bases = []
-        for d in store.objects():
-            try:
-                with open(store.path(d, verify=False), "rb") as f:
-                    (n,) = struct.unpack("<Q", f.read(8))
-                    header = json.loads(f.read(min(n, formats.MAX_HEADER_BYTES)))
-                if header.get("__metadata__", {}).get(formats.KIND_KEY) == formats.KIND_BASE:
-                    bases.append(str(d))
-            except Exception as e:  # unreadable objects are the store's business (verify)
-                logger.debug("skipping %s while looking for the base: %s", d, e)
+    bases = [str(d) for d in store.list_objects(kind="base")]
     if len(bases) != 1:
         raise ArtifactError(f"the store {store.root} holds {len(bases)} bases; choose one with --base "
                             f"({', '.join(bases) or 'none: add one with policylib add-base'})")

@@ -362,8 +362,8 @@ def _demo(episodes_per_task: int, max_steps: int, tasks: Optional[List[str]], pl
                 raise controller.error
             st = client.status()
         table = Table(title=f"policylib demo: robot {robot}" + (" (PLACEHOLDER adapters)" if is_placeholder else ""))
-        for col in ("task", "success (demo)", "success (library)", "act p50 ms", "act p99 ms", "acts", "switch ms"):
-            table.add_column(col, justify="left" if col == "task" else "right")
+        for col in ("task", "success", "library", "act p50 ms", "act p99 ms", "acts", "switch ms"):
+            table.add_column(col, justify="left" if col == "task" else "right", no_wrap=True)
         for r in results:
             lat = controller.latency.get(r.task, [])
             lib_s = measured.get(r.task)
@@ -371,8 +371,29 @@ def _demo(episodes_per_task: int, max_steps: int, tasks: Optional[List[str]], pl
                           f"{_percentile_ms(lat, 50):.3f}", f"{_percentile_ms(lat, 99):.3f}", str(len(lat)),
                           f"{r.swap_ms:.2f}")
         console.print(table)
-        console.print(f"server: {st.served} requests served, {st.errors} errors, cached tasks {st.cached_tasks}")
+        console.print("success: episodes of this demo; library: success measured when the library was built; "
+                      "act: round trip over Zenoh as seen by the controller (server in this process).")
+        console.print(f"server: {st.served} requests served, {st.errors} error replies (task_mismatch when a switch "
+                      f"interrupts an episode), cached tasks {', '.join(st.cached_tasks)}")
         if any(r.outcome == "timeout" for r in results):
             raise typer.Exit(1)
     finally:
         tmp.cleanup()
+
+
+# --------------------------------------------------------------------------- bench
+
+
+def bench_serve_cmd(
+    n: int = typer.Option(10000, help="Requests per act row (p50/p99 need >= 10,000)."),
+    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Serve section is replaced."),
+) -> None:
+    """Serving benchmark: act over Zenoh vs raw echo vs in-process vs SB3, select vs PPO.load, memory."""
+    from policylib.bench_serve import run_serve_bench
+
+    _setup_logging(False)
+    res = run_serve_bench(out, n)
+    t = res["targets"]
+    typer.echo(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in t.items()}, indent=1))
+    typer.echo(f"wrote the Serve section of {out}")
+

@@ -88,6 +88,11 @@ class TrainConfig:
             raise ConfigError(f"--rank applies to --mode lora only (mode is {self.mode})")
         if self.threads <= 0:
             raise ConfigError("threads must be > 0")
+        if self.tensorboard_log is not None:
+            import importlib.util
+
+            if importlib.util.find_spec("tensorboard") is None:
+                raise ConfigError("--tensorboard needs the tensorboard package: pip install 'policylib[tensorboard]'")
         return self
 
     def to_json(self) -> dict[str, Any]:
@@ -120,20 +125,33 @@ class RunState:
 
 
 # ---------------------------------------------------------------------------------------
-def _build_model(cfg: TrainConfig, hp: PPOHyperparams, venv, base):
+def build_ppo(hp: PPOHyperparams, venv, *, rank: int | None = None, lora_alpha: float | None = None,
+              lora_targets: tuple[str, ...] | None = None, seed: int = 0, tensorboard_log: Path | None = None):
+    """An SB3 PPO with the hyperparameters ``hp``: the LoRA policy if ``rank`` is given, else MlpPolicy."""
     from stable_baselines3 import PPO
 
     from policylib.policies import PAPER_LORA_TARGETS, LoRAActorCriticPolicy
 
     policy_kwargs = hp.policy_kwargs()
     policy: Any = "MlpPolicy"
-    if cfg.mode == "lora":
+    if rank is not None:
         policy = LoRAActorCriticPolicy
-        policy_kwargs.update(lora_rank=cfg.rank, lora_alpha=cfg.lora_alpha,
-                             lora_targets=tuple(cfg.lora_targets or PAPER_LORA_TARGETS))
-    model = PPO(policy, venv, policy_kwargs=policy_kwargs, seed=cfg.seed, device="cpu", verbose=0,
-                tensorboard_log=None if cfg.tensorboard_log is None else str(cfg.tensorboard_log),
-                **hp.ppo_kwargs())
+        policy_kwargs.update(lora_rank=rank, lora_alpha=lora_alpha, lora_targets=tuple(lora_targets or PAPER_LORA_TARGETS))
+    return PPO(policy, venv, policy_kwargs=policy_kwargs, seed=seed, device="cpu", verbose=0,
+               tensorboard_log=None if tensorboard_log is None else str(tensorboard_log), **hp.ppo_kwargs())
+
+
+def make_vec_normalize(task: str, hp: PPOHyperparams, seed: int):
+    """The training envs: ``hp.n_envs`` Meta-World envs under ``VecNormalize`` (obs and reward)."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    return VecNormalize(make_train_vec_env(task, hp.n_envs, seed), norm_obs=hp.norm_obs,
+                        norm_reward=hp.norm_reward, clip_obs=hp.clip_obs, gamma=hp.gamma)
+
+
+def _build_model(cfg: TrainConfig, hp: PPOHyperparams, venv, base):
+    model = build_ppo(hp, venv, rank=cfg.rank if cfg.mode == "lora" else None, lora_alpha=cfg.lora_alpha,
+                      lora_targets=cfg.lora_targets, seed=cfg.seed, tensorboard_log=cfg.tensorboard_log)
     if base is not None:
         if base.meta["net_arch"] != {"pi": list(hp.net_arch.pi), "vf": list(hp.net_arch.vf)}:
             raise ConfigError(f"base net_arch {base.meta['net_arch']} differs from the hyperparameters' {hp.net_arch}")
@@ -191,7 +209,6 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
     """Run (or resume) one training run; see the module docstring for the steps."""
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.vec_env import VecNormalize
 
     from policylib.artifacts import ObsNorm, load_base, make_actor
     from policylib.checkpoint import has_checkpoint, load_checkpoint, restore_vecnormalize, save_checkpoint
@@ -210,8 +227,7 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
         raise ConfigError(f"{cfg.base_path} is an actor-only base; fine-tuning needs the critic too")
 
     # 1. envs and model
-    venv = VecNormalize(make_train_vec_env(cfg.task, hp.n_envs, cfg.seed), norm_obs=hp.norm_obs,
-                        norm_reward=hp.norm_reward, clip_obs=hp.clip_obs, gamma=hp.gamma)
+    venv = make_vec_normalize(cfg.task, hp, cfg.seed)
     model = _build_model(cfg, hp, venv, base)
     state = RunState()
     # 2./3. starting point

@@ -1,0 +1,547 @@
+"""``policylib bench serve``: the serving path against its floor and against the SB3 way.
+
+In one run, side by side:
+
+- **act latency** (p50/p99 over ``n`` requests each, interleaved in blocks so they see the
+  same machine load): a raw zenoh-python query/reply echo with the same payload sizes
+  and the same server threading (the floor), ``act`` over Zenoh (client -> server
+  subprocess -> client), the in-process :meth:`Runtime.act`, and SB3's
+  ``policy.predict``;
+- **switch latency**: ``select`` of a cached adapter (server-side swap time and round
+  trip), a cold ``select`` from the store (server-side: read + sha256 + validation +
+  prepare), and the SB3 way (``PPO.load`` of a full policy + ``VecNormalize.load``);
+- **resident memory** (psutil RSS, one fresh subprocess per configuration) with 0, 10,
+  100 and 1,000 cached adapters vs the same number of full SB3 policies (1,000 SB3
+  policies extrapolated linearly from 100).
+
+Results go between ``<!-- bench:serve:start -->`` and ``<!-- bench:serve:end -->`` in
+``docs/benchmarks.md`` (other sections are kept). Run ``python -m policylib.bench_serve``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import logging
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+_START, _END = "<!-- bench:serve:start -->", "<!-- bench:serve:end -->"
+ECHO_KEY = "policylib/bench/echo"
+ROBOT = "bench"
+MEM_COUNTS = (0, 10, 100, 1000)
+SB3_MEM_COUNTS = (0, 10, 100)
+TARGETS = {
+    "act_zenoh_vs_echo_p50": 1.15, "act_zenoh_p99_ms": 1.0, "act_inproc_p50_us": 30.0,
+    "select_cached_p99_ms": 1.0, "select_cold_p99_ms": 5.0, "speedup_vs_sb3": 30.0, "mem_ratio": 1.2,
+}
+
+
+def _pct(samples_s: list[float], scale: float = 1e6) -> dict[str, float]:
+    a = np.asarray(samples_s, dtype=np.float64) * scale
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+def _repo_env() -> dict[str, str]:
+    root = str(Path(__file__).resolve().parents[1])
+    return dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""), PYTHONWARNINGS="ignore")
+
+
+# --------------------------------------------------------------------------- subprocess roles
+
+
+def _echo_server(listen: str, reply_size: int) -> None:
+    """The floor: a queryable answering every query with ``reply_size`` bytes, same threading as ``act``."""
+    import zenoh
+
+    from policylib.zconfig import build_config
+
+    reply = b"\x00" * reply_size
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with zenoh.open(build_config("peer", listen=[listen])) as session:
+        q = session.declare_queryable(ECHO_KEY, zenoh.handlers.FifoChannel(256))
+        key = zenoh.KeyExpr(ECHO_KEY)
+
+        def loop() -> None:
+            while True:
+                try:
+                    query = q.recv()
+                except zenoh.ZError:
+                    return
+                with query:
+                    payload = query.payload
+                    if payload is not None:
+                        payload.to_bytes()
+                    query.reply(key, reply)
+
+        threading.Thread(target=loop, daemon=True).start()
+        while not stop.wait(0.25):
+            pass
+
+
+def _rss() -> int:
+    import psutil
+
+    gc.collect()
+    return psutil.Process().memory_info().rss
+
+
+def _mem_adapters(store_dir: Path, count: int) -> dict[str, Any]:
+    """RSS of a runtime holding ``count`` cached adapters (plus the frozen base)."""
+    from adapters_store import Store
+    from policylib.runtime import Runtime
+    from policylib.service import find_base
+
+    store = Store(store_dir)
+    rt = Runtime(store, find_base(store), cache_bytes=1 << 40)
+    tasks = sorted(t for t in store.refs() if t.startswith("mem-"))[:count]
+    if len(tasks) < count:
+        raise RuntimeError(f"only {len(tasks)} mem-* tasks in {store_dir}")
+    before = _rss()
+    for t in tasks:
+        rt.preload(t)
+    after = _rss()
+    return {"count": count, "rss_before": before, "rss_after": after, "tensor_bytes": rt.cache_nbytes(),
+            "base_actor_bytes": rt.base_nbytes}
+
+
+def _mem_sb3(store_dir: Path, count: int) -> dict[str, Any]:
+    """RSS of ``count`` full SB3 ``ActorCriticPolicy`` objects (one per task, LoRA merged)."""
+    import torch
+
+    from adapters_store import Store
+    from policylib.artifacts import build_policy, load_adapter, load_base
+    from policylib.service import find_base
+
+    torch.set_num_threads(1)
+    store = Store(store_dir)
+    base = load_base(store.get(find_base(store)))
+    adapter = load_adapter(store.get(store.resolve(sorted(store.refs())[0])), base)
+    build_policy(base, adapter)  # warm up torch's allocator and lazy imports
+    before = _rss()
+    keep = [build_policy(base, adapter) for _ in range(count)]
+    after = _rss()
+    params = sum(p.numel() * p.element_size() for p in keep[0].parameters()) if keep else 0
+    return {"count": count, "rss_before": before, "rss_after": after, "tensor_bytes": params * count}
+
+
+# --------------------------------------------------------------------------- helpers of the main run
+
+
+def _library_with_mem_tasks(root: Path, n_mem: int) -> tuple[Path, dict[str, Any]]:
+    """A placeholder library (2 tasks) plus ``n_mem`` distinct rank-8 adapters ``mem-0000``..."""
+    from safetensors.numpy import load, save
+
+    from adapters_store import Store, formats
+    from policylib.service_cli import build_placeholder_library
+
+    lib = build_placeholder_library(root, ("reach-v3", "push-v3"))
+    store = Store(root / "store")
+    proto = (root / "files" / "reach-v3.safetensors").read_bytes()
+    tensors, meta = load(proto), formats.parse_object(proto).meta
+    rng = np.random.default_rng(1)
+    for i in range(n_mem):
+        t = {k: (rng.normal(0.0, 0.05, v.shape).astype(np.float32) if k.endswith(".lora_B") else v)
+             for k, v in tensors.items()}
+        store.add_adapter(save(t, metadata=formats.make_metadata("adapter", dict(meta, task=f"mem-{i:04d}"))),
+                          f"mem-{i:04d}")
+    return root / "store", lib
+
+
+def _sb3_switch(workdir: Path, iterations: int) -> dict[str, float]:
+    """``PPO.load`` of a full paper-shape policy + ``VecNormalize.load`` (the SB3 way to switch)."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    class _Box39(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (39,), np.float32)
+        action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            return np.zeros(39, np.float32), {}
+
+        def step(self, action):
+            return np.zeros(39, np.float32), 0.0, False, False, {}
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        norm = VecNormalize(DummyVecEnv([_Box39]))
+        model = PPO("MlpPolicy", norm, device="cpu", seed=0,
+                    policy_kwargs=dict(net_arch=dict(pi=[400] * 3, vf=[400] * 3), activation_fn=torch.nn.Tanh))
+        model.save(workdir / "ppo.zip")
+        norm.save(str(workdir / "vecnormalize.pkl"))
+        samples = []
+        for _ in range(iterations):
+            t0 = time.perf_counter()
+            PPO.load(workdir / "ppo.zip", device="cpu")
+            VecNormalize.load(str(workdir / "vecnormalize.pkl"), DummyVecEnv([_Box39]))
+            samples.append(time.perf_counter() - t0)
+        return _pct(samples, 1e3)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _sb3_predict(store_dir: Path, obs: np.ndarray, n: int) -> dict[str, float]:
+    import torch
+
+    from adapters_store import Store
+    from policylib.artifacts import build_policy, load_adapter, load_base
+    from policylib.service import find_base
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        store = Store(store_dir)
+        base = load_base(store.get(find_base(store)))
+        policy = build_policy(base, load_adapter(store.get(store.resolve("reach-v3")), base))
+        for o in obs[:200]:
+            policy.predict(o, deterministic=True)
+        samples = []
+        for i in range(n):
+            o = obs[i % len(obs)]
+            t0 = time.perf_counter()
+            policy.predict(o, deterministic=True)
+            samples.append(time.perf_counter() - t0)
+        return _pct(samples)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _inproc_act(store_dir: Path, obs: np.ndarray, n: int, merge: bool) -> dict[str, float]:
+    from adapters_store import Store
+    from policylib.runtime import Runtime
+    from policylib.service import find_base
+
+    store = Store(store_dir)
+    rt = Runtime(store, find_base(store), merge=merge)
+    rt.select("reach-v3")
+    for o in obs[:500]:
+        rt.act(o)
+    samples = []
+    for i in range(n):
+        o = obs[i % len(obs)]
+        t0 = time.perf_counter()
+        rt.act(o)
+        samples.append(time.perf_counter() - t0)
+    return _pct(samples)
+
+
+def _cold_selects(store_dir: Path, n: int) -> dict[str, float]:
+    from adapters_store import Store
+    from policylib.runtime import Runtime
+    from policylib.service import find_base
+
+    store = Store(store_dir)
+    rt = Runtime(store, find_base(store), cache_bytes=0)  # nothing but the active adapter stays cached
+    swaps = []
+    for i in range(n):
+        r = rt.select("push-v3" if i % 2 else "reach-v3")
+        if i > 0:
+            assert not r.cached
+            swaps.append(r.swap_ms / 1e3)
+    return _pct(swaps, 1e3)
+
+
+def _wait_echo(session, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            session.get(ECHO_KEY, payload=b"x", timeout=1.0).recv()
+            return
+        except Exception:
+            time.sleep(0.1)
+    raise RuntimeError("the echo server did not answer")
+
+
+def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 1000) -> dict[str, Any]:
+    from policylib import protocol
+    from policylib.client import PolicyClient
+    from policylib.zconfig import build_config, free_port, tcp_endpoint
+
+    ep_srv, ep_echo = tcp_endpoint(free_port()), tcp_endpoint(free_port())
+    sample_req = protocol.encode_act(obs[0])
+    sample_rep = protocol.encode_act_reply(np.zeros(4, np.float32), "reach-v3", "sha256:" + "0" * 64)
+    env = dict(_repo_env(), OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    echo = subprocess.Popen([sys.executable, "-m", "policylib.bench_serve", "echo", "--listen", ep_echo,
+                             "--reply-size", str(len(sample_rep))], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    srv = subprocess.Popen([sys.executable, "-m", "policylib.service", "--store", str(store_dir), "--robot", ROBOT,
+                            "--listen", ep_srv, "--task", "reach-v3"], env=env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+    try:
+        conf = build_config("peer", connect=[ep_srv, ep_echo])
+        with PolicyClient(ROBOT, conf) as client:
+            client.wait_ready(timeout=60)
+            client.select("reach-v3")
+            _wait_echo(client.session)
+            echo_q = client.session.declare_querier(ECHO_KEY, timeout=5.0)
+            echo_lat: list[float] = []
+            act_lat: list[float] = []
+            for i in range(500):  # warm-up
+                echo_q.get(payload=sample_req).recv()
+                client.act(obs[i % len(obs)])
+            for b in range(max(1, n // block)):
+                order = (0, 1) if b % 2 == 0 else (1, 0)
+                for which in order:
+                    if which == 0:
+                        for i in range(block):
+                            payload = protocol.encode_act(obs[i % len(obs)])
+                            t0 = time.perf_counter()
+                            echo_q.get(payload=payload).recv().ok.payload.to_bytes()
+                            echo_lat.append(time.perf_counter() - t0)
+                    else:
+                        for i in range(block):
+                            o = obs[i % len(obs)]
+                            t0 = time.perf_counter()
+                            client.act(o)
+                            act_lat.append(time.perf_counter() - t0)
+            swaps, rtts = [], []
+            for i in range(n_select):
+                t0 = time.perf_counter()
+                ack = client.select("push-v3" if i % 2 == 0 else "reach-v3")
+                rtts.append(time.perf_counter() - t0)
+                if i >= 2:
+                    assert ack.cached
+                    swaps.append(ack.swap_ms / 1e3)
+            status = client.status()
+            echo_q.undeclare()
+    finally:
+        for p in (srv, echo):
+            p.send_signal(signal.SIGTERM)
+        for p in (srv, echo):
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    return {"echo": _pct(echo_lat), "act": _pct(act_lat), "select_cached": _pct(swaps, 1e3),
+            "select_cached_rtt": _pct(rtts, 1e3), "request_bytes": len(sample_req), "reply_bytes": len(sample_rep),
+            "server_errors": status.errors}
+
+
+def _memory(store_dir: Path, counts: tuple[int, ...] = MEM_COUNTS,
+            sb3_counts: tuple[int, ...] = SB3_MEM_COUNTS) -> dict[str, Any]:
+    def run(what: str, count: int) -> dict[str, Any]:
+        out = subprocess.run([sys.executable, "-m", "policylib.bench_serve", "mem", "--store", str(store_dir),
+                              "--what", what, "--count", str(count)], env=_repo_env(), capture_output=True,
+                             text=True, timeout=1800)
+        if out.returncode != 0:
+            raise RuntimeError(f"memory probe {what} x{count} failed: {out.stderr[-2000:]}")
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    adapters = [run("adapters", c) for c in counts]
+    sb3 = [run("sb3", c) for c in sb3_counts]
+    top, last = max(counts), sb3[-1]
+    if top > last["count"] > 0:  # full SB3 policies beyond the last measured count: linear extrapolation
+        k = top / last["count"]
+        sb3.append({"count": top, "extrapolated": True, "rss_before": last["rss_before"],
+                    "rss_after": int(last["rss_before"] + (last["rss_after"] - last["rss_before"]) * k),
+                    "tensor_bytes": int(last["tensor_bytes"] * k)})
+    return {"adapters": adapters, "sb3": sb3}
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _write_section(out_md: Path, body: str) -> None:
+    out_md = Path(out_md)
+    out_md.parent.mkdir(parents=True, exist_ok=True)
+    text = out_md.read_text("utf-8") if out_md.exists() else "# Benchmarks\n"
+    block = f"{_START}\n{body.rstrip()}\n{_END}"
+    if _START in text and _END in text:
+        text = re.sub(re.escape(_START) + r".*?" + re.escape(_END), lambda _m: block, text, count=1, flags=re.S)
+    else:
+        text = text.rstrip() + "\n\n## Serve\n\n" + block + "\n"
+    tmp = out_md.with_name(out_md.name + ".tmp")
+    tmp.write_text(text, "utf-8")
+    os.replace(tmp, out_md)
+
+
+def _met(ok: bool) -> str:
+    return "**met**" if ok else "**not met**"
+
+
+def _markdown(r: dict[str, Any]) -> str:
+    w, ip, mem = r["wire"], r["inproc"], r["memory"]
+    lines = [
+        f"Run {r['date']} on {r['machine']}. {r['note']}",
+        "",
+        f"Act latency, {r['n']} requests per row (the two Zenoh rows interleaved in blocks of 1000 so they see the "
+        f"same load); payloads: request {w['request_bytes']} B (39 x f32 bin), reply {w['reply_bytes']} B.",
+        "",
+        "| path | p50 (µs) | p99 (µs) |",
+        "| --- | ---: | ---: |",
+        f"| raw zenoh-python query/reply echo, same payload sizes (the floor) | {w['echo']['p50']:.1f} | "
+        f"{w['echo']['p99']:.1f} |",
+        f"| **act over Zenoh** (PolicyClient.act -> server subprocess -> reply) | {w['act']['p50']:.1f} | "
+        f"{w['act']['p99']:.1f} |",
+        f"| in-process `Runtime.act` (LoRA unmerged, the server default) | {ip['unmerged']['p50']:.1f} | "
+        f"{ip['unmerged']['p99']:.1f} |",
+        f"| in-process `Runtime.act` (LoRA merged, `--merge`) | {ip['merged']['p50']:.1f} | {ip['merged']['p99']:.1f} |",
+        f"| SB3 `policy.predict(obs, deterministic=True)` (torch, 1 thread) | {r['sb3_predict']['p50']:.1f} | "
+        f"{r['sb3_predict']['p99']:.1f} |",
+        "",
+        "| switch | p50 (ms) | p99 (ms) | n |",
+        "| --- | ---: | ---: | ---: |",
+        f"| select, cached adapter (server-side swap) | {w['select_cached']['p50']:.3f} | "
+        f"{w['select_cached']['p99']:.3f} | {w['select_cached']['n']} |",
+        f"| select, cached adapter (client round trip, incl. state file write) | {w['select_cached_rtt']['p50']:.3f} | "
+        f"{w['select_cached_rtt']['p99']:.3f} | {w['select_cached_rtt']['n']} |",
+        f"| select, cold from the store (server-side: read + sha256 + validate + prepare) | "
+        f"{r['select_cold']['p50']:.3f} | {r['select_cold']['p99']:.3f} | {r['select_cold']['n']} |",
+        f"| SB3 way: `PPO.load` (full policy) + `VecNormalize.load` | {r['sb3_switch']['p50']:.3f} | "
+        f"{r['sb3_switch']['p99']:.3f} | {r['sb3_switch']['n']} |",
+        "",
+        "Resident memory (psutil RSS delta after loading, fresh subprocess per row):",
+        "",
+        "| count | cached adapters: RSS delta (MB) | per adapter (kB) | tensor kB | ratio | "
+        "full SB3 policies: RSS delta (MB) | per policy (kB) |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    sb3 = {m["count"]: m for m in mem["sb3"]}
+    sb3_counts_measured = [m["count"] for m in mem["sb3"] if not m.get("extrapolated")]
+    for a in mem["adapters"]:
+        c = a["count"]
+        d = (a["rss_after"] - a["rss_before"]) / 1e6
+        s = sb3.get(c)
+        sd = (s["rss_after"] - s["rss_before"]) / 1e6 if s else float("nan")
+        ex = f" (extrapolated from {sb3_counts_measured[-1]})" if s and s.get("extrapolated") else ""
+        if c:
+            per, tens = d * 1e3 / c, a["tensor_bytes"] / c / 1e3
+            lines.append(f"| {c} | {d:.2f} | {per:.1f} | {tens:.1f} | {per / tens:.2f} | {sd:.1f}{ex} | "
+                         f"{sd * 1e3 / c:.0f} |")
+        else:
+            lines.append(f"| 0 | 0 (process RSS {a['rss_after'] / 1e6:.0f} MB incl. the frozen base) | - | - | - | "
+                         f"0 (process RSS {s['rss_after'] / 1e6:.0f} MB) | - |")
+    t = r["targets"]
+    lines += [
+        "",
+        "Targets:",
+        "",
+        f"- act over Zenoh p50 <= 1.15x the raw echo p50: {t['act_vs_echo']:.2f}x -- {_met(t['act_vs_echo_ok'])}",
+        f"- act over Zenoh p99 <= 1 ms: {w['act']['p99'] / 1e3:.3f} ms -- {_met(t['act_p99_ok'])}",
+        f"- in-process act p50 <= 30 µs: {ip['unmerged']['p50']:.1f} µs unmerged -- {_met(t['inproc_ok'])}"
+        f" ({ip['merged']['p50']:.1f} µs merged)",
+        f"- cached select p99 <= 1 ms (server-side): {w['select_cached']['p99']:.3f} ms -- "
+        f"{_met(t['cached_ok'])}; {t['cached_speedup']:.0f}x faster than the SB3 way at p50 -- "
+        f"{_met(t['cached_speedup_ok'])}",
+        f"- cold select p99 <= 5 ms (server-side): {r['select_cold']['p99']:.3f} ms -- {_met(t['cold_ok'])}; "
+        f"{t['cold_speedup']:.0f}x faster than the SB3 way at p50 -- {_met(t['cold_speedup_ok'])}",
+        f"- memory per cached adapter <= 1.2x its tensor bytes: {t['mem_ratio']:.2f}x at "
+        f"{max(m['count'] for m in mem['adapters'])} adapters -- "
+        f"{_met(t['mem_ok'])}",
+        "",
+        "The act over Zenoh adds the server's decode + `Runtime.act` + encode (the in-process row) to the floor, so "
+        "its ratio to the echo depends on how the act's cost compares with the round trip on the machine. "
+        "Select times are measured by the server (`swap_ms` in the reply: everything up to the reference swap). "
+        "The memory per SB3 policy counts the whole torch module (actor and critic), which is what loading a "
+        "policy per task holds.",
+    ]
+    return "\n".join(lines)
+
+
+def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *, n_select: int | None = None,
+                    n_cold: int = 2000, sb3_loads: int = 30, mem_counts: tuple[int, ...] = MEM_COUNTS,
+                    sb3_mem_counts: tuple[int, ...] = SB3_MEM_COUNTS) -> dict:
+    """Run the serving benchmark; write its section of ``out_md``; return the figures.
+
+    :param n: requests per act row (>= 10,000 for the documented figures).
+    :param n_select: cached selects over the wire (default ``n``).
+    :param n_cold: cold selects (in-process runtime with an empty cache budget).
+    :param sb3_loads: ``PPO.load`` + ``VecNormalize.load`` repetitions.
+    :param mem_counts: numbers of cached adapters measured (0, 10, 100, 1000).
+    :param sb3_mem_counts: numbers of full SB3 policies measured (the largest of ``mem_counts`` is
+        extrapolated linearly from the last one).
+    """
+    la = os.getloadavg()
+    res: dict[str, Any] = {
+        "date": time.strftime("%Y-%m-%d %H:%M"), "n": n,
+        "machine": f"{os.uname().machine}, {os.cpu_count()} cores, load average {la[0]:.2f} at start",
+        "note": "Other processes (trainings) shared the CPU during this run, so absolute figures are pessimistic "
+                "and noisy; rows of one table ran back to back.",
+    }
+    rng = np.random.default_rng(0)
+    obs = rng.normal(0.0, 1.0, (1000, 39)).astype(np.float32)
+    rt_log = logging.getLogger("policylib.runtime")
+    level = rt_log.level
+    rt_log.setLevel(logging.WARNING)  # thousands of selects: no per-select info lines
+    with tempfile.TemporaryDirectory(prefix="policylib-bench-serve-") as tmp:
+        t0 = time.time()
+        n_mem = max(mem_counts)
+        store_dir, _lib = _library_with_mem_tasks(Path(tmp) / "lib", n_mem)
+        logger.info("library with %d adapters built in %.0f s", n_mem + 2, time.time() - t0)
+        res["wire"] = _wire(store_dir, obs, n, n if n_select is None else n_select)
+        logger.info("wire: %s", res["wire"])
+        res["inproc"] = {"unmerged": _inproc_act(store_dir, obs, n, merge=False),
+                         "merged": _inproc_act(store_dir, obs, n, merge=True)}
+        res["sb3_predict"] = _sb3_predict(store_dir, obs, n)
+        res["select_cold"] = _cold_selects(store_dir, n_cold)
+        res["sb3_switch"] = _sb3_switch(Path(tmp), sb3_loads)
+        logger.info("in-process and switch rows done")
+        res["memory"] = _memory(store_dir, mem_counts, sb3_mem_counts)
+    rt_log.setLevel(level)
+    w = res["wire"]
+    a1000 = next(m for m in res["memory"]["adapters"] if m["count"] == max(mem_counts))
+    mem_ratio = (a1000["rss_after"] - a1000["rss_before"]) / a1000["tensor_bytes"]
+    sb3_p50 = res["sb3_switch"]["p50"]
+    res["targets"] = {
+        "act_vs_echo": w["act"]["p50"] / w["echo"]["p50"],
+        "act_vs_echo_ok": w["act"]["p50"] <= TARGETS["act_zenoh_vs_echo_p50"] * w["echo"]["p50"],
+        "act_p99_ok": w["act"]["p99"] <= TARGETS["act_zenoh_p99_ms"] * 1e3,
+        "inproc_ok": res["inproc"]["unmerged"]["p50"] <= TARGETS["act_inproc_p50_us"],
+        "cached_ok": w["select_cached"]["p99"] <= TARGETS["select_cached_p99_ms"],
+        "cached_speedup": sb3_p50 / w["select_cached"]["p50"],
+        "cached_speedup_ok": sb3_p50 / w["select_cached"]["p50"] >= TARGETS["speedup_vs_sb3"],
+        "cold_ok": res["select_cold"]["p99"] <= TARGETS["select_cold_p99_ms"],
+        "cold_speedup": sb3_p50 / res["select_cold"]["p50"],
+        "cold_speedup_ok": sb3_p50 / res["select_cold"]["p50"] >= TARGETS["speedup_vs_sb3"],
+        "mem_ratio": mem_ratio, "mem_ok": mem_ratio <= TARGETS["mem_ratio"],
+    }
+    _write_section(out_md, _markdown(res))
+    return res
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m policylib.bench_serve", description="policylib serving benchmark")
+    sub = p.add_subparsers(dest="cmd")
+    r = sub.add_parser("run", help="run the benchmark (default)")
+    r.add_argument("--n", type=int, default=10000)
+    r.add_argument("--out", type=Path, default=Path("docs/benchmarks.md"))
+    e = sub.add_parser("echo", help="(internal) the raw echo server")
+    e.add_argument("--listen", required=True)
+    e.add_argument("--reply-size", type=int, required=True)
+    m = sub.add_parser("mem", help="(internal) one memory probe")
+    m.add_argument("--store", type=Path, required=True)
+    m.add_argument("--what", choices=["adapters", "sb3"], required=True)
+    m.add_argument("--count", type=int, required=True)
+    args = p.parse_args(argv)
+    if args.cmd == "echo":
+        _echo_server(args.listen, args.reply_size)
+    elif args.cmd == "mem":
+        fn = _mem_adapters if args.what == "adapters" else _mem_sb3
+        print(json.dumps(fn(args.store, args.count)))
+    else:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        res = run_serve_bench(getattr(args, "out", Path("docs/benchmarks.md")), getattr(args, "n", 10000))
+        print(json.dumps(res["targets"], indent=1))
+
+
+if __name__ == "__main__":
+    main()
