@@ -42,6 +42,8 @@ logger = logging.getLogger(__name__)
 _START, _END = "<!-- bench:serve:start -->", "<!-- bench:serve:end -->"
 ECHO_KEY = "policylib/bench/echo"
 ROBOT = "bench"
+#: Idle time between in-process acts in the "cache-cold" row (about one Zenoh round trip).
+GAP_S = 300e-6
 MEM_COUNTS = (0, 10, 100, 1000)
 SB3_MEM_COUNTS = (0, 10, 100)
 TARGETS = {
@@ -225,7 +227,7 @@ def _sb3_predict(store_dir: Path, obs: np.ndarray, n: int) -> dict[str, float]:
         torch.set_num_threads(threads)
 
 
-def _inproc_act(store_dir: Path, obs: np.ndarray, n: int, merge: bool) -> dict[str, float]:
+def _inproc_act(store_dir: Path, obs: np.ndarray, n: int, merge: bool, gap_s: float = 0.0) -> dict[str, float]:
     from adapters_store import Store
     from policylib.runtime import Runtime
     from policylib.service import find_base
@@ -238,6 +240,8 @@ def _inproc_act(store_dir: Path, obs: np.ndarray, n: int, merge: bool) -> dict[s
     samples = []
     for i in range(n):
         o = obs[i % len(obs)]
+        if gap_s:
+            time.sleep(gap_s)  # idle like a server between requests: caches go cold meanwhile
         t0 = time.perf_counter()
         rt.act(o)
         samples.append(time.perf_counter() - t0)
@@ -395,6 +399,8 @@ def _markdown(r: dict[str, Any]) -> str:
         f"| in-process `Runtime.act` (LoRA unmerged, the server default) | {ip['unmerged']['p50']:.1f} | "
         f"{ip['unmerged']['p99']:.1f} |",
         f"| in-process `Runtime.act` (LoRA merged, `--merge`) | {ip['merged']['p50']:.1f} | {ip['merged']['p99']:.1f} |",
+        f"| in-process `Runtime.act`, {GAP_S * 1e6:.0f} µs idle before each call (caches cold, as in the server) | "
+        f"{ip['gaps']['p50']:.1f} | {ip['gaps']['p99']:.1f} |",
         f"| SB3 `policy.predict(obs, deterministic=True)` (torch, 1 thread) | {r['sb3_predict']['p50']:.1f} | "
         f"{r['sb3_predict']['p99']:.1f} |",
         "",
@@ -448,8 +454,11 @@ def _markdown(r: dict[str, Any]) -> str:
         f"{max(m['count'] for m in mem['adapters'])} adapters -- "
         f"{_met(t['mem_ok'])}",
         "",
-        "The act over Zenoh adds the server's decode + `Runtime.act` + encode (the in-process row) to the floor, so "
-        "its ratio to the echo depends on how the act's cost compares with the round trip on the machine. "
+        "The act over Zenoh adds the server's decode + `Runtime.act` + encode to the floor. In the server, each act "
+        "follows an idle wait, so the actor's 1.35 MB of float32 weights are read from a cache that the other "
+        "processes on the two cores have meanwhile evicted: the cache-cold in-process row, not the hot loop, is "
+        "what the server pays, and it accounts for most of the difference to the echo (whose server touches no "
+        "weights). "
         "Select times are measured by the server (`swap_ms` in the reply: everything up to the reference swap). "
         "The memory per SB3 policy counts the whole torch module (actor and critic), which is what loading a "
         "policy per task holds.",
@@ -485,12 +494,17 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
     with tempfile.TemporaryDirectory(prefix="policylib-bench-serve-") as tmp:
         t0 = time.time()
         n_mem = max(mem_counts)
+        store_log = logging.getLogger("adapters_store")
+        store_level = store_log.level
+        store_log.setLevel(logging.WARNING)
         store_dir, _lib = _library_with_mem_tasks(Path(tmp) / "lib", n_mem)
+        store_log.setLevel(store_level)
         logger.info("library with %d adapters built in %.0f s", n_mem + 2, time.time() - t0)
         res["wire"] = _wire(store_dir, obs, n, n if n_select is None else n_select)
         logger.info("wire: %s", res["wire"])
         res["inproc"] = {"unmerged": _inproc_act(store_dir, obs, n, merge=False),
-                         "merged": _inproc_act(store_dir, obs, n, merge=True)}
+                         "merged": _inproc_act(store_dir, obs, n, merge=True),
+                         "gaps": _inproc_act(store_dir, obs, n, merge=False, gap_s=GAP_S)}
         res["sb3_predict"] = _sb3_predict(store_dir, obs, n)
         res["select_cold"] = _cold_selects(store_dir, n_cold)
         res["sb3_switch"] = _sb3_switch(Path(tmp), sb3_loads)

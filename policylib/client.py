@@ -28,7 +28,7 @@ import numpy as np
 import zenoh
 
 from policylib import protocol, zconfig
-from policylib.protocol import ACT, ADD, SELECT, STATUS, Keys
+from policylib.protocol import ADD, SELECT, STATUS, Keys
 
 logger = logging.getLogger(__name__)
 

@@ -80,13 +80,15 @@ class PolicyServer:
     :param cache_bytes: adapter cache budget.
     :param merge: fold LoRA into private weights at select (faster act, slower select).
     :param state_file: where the active task is persisted (default :func:`state_file_for`).
-    :param session: an already open zenoh session to use (it is not closed by :meth:`stop`).
+    :param queue_size: capacity of each queryable's FIFO channel.
+
+    The server owns its zenoh session: :meth:`stop` closes it, which is what ends the
+    serving threads blocked in ``recv()``.
     """
 
     def __init__(self, store=None, *, robot: str = protocol.DEFAULT_ROBOT, config: zenoh.Config | None = None,
                  task: str | None = None, base: str | None = None, cache_bytes: int | None = None,
-                 merge: bool = False, state_file: Path | None = None, session: zenoh.Session | None = None,
-                 queue_size: int = QUEUE_SIZE) -> None:
+                 merge: bool = False, state_file: Path | None = None, queue_size: int = QUEUE_SIZE) -> None:
         from adapters_store import Store
 
         from policylib.runtime import DEFAULT_CACHE_BYTES, Runtime
@@ -101,8 +103,7 @@ class PolicyServer:
         self.config = config if config is not None else zconfig.server_config()
         self.initial_task = task
         self.queue_size = int(queue_size)
-        self._session = session
-        self._own_session = session is None
+        self._session: zenoh.Session | None = None
         self._publisher: Any = None
         self._pub_lock = threading.Lock()
         self._threads: list[threading.Thread] = []
@@ -127,19 +128,22 @@ class PolicyServer:
     def start(self) -> "PolicyServer":
         """Select the initial task, open the session, declare the queryables, start the threads."""
         self._initial_select()
-        if self._session is None:
-            self._session = zenoh.open(self.config)
-        s = self._session
-        self._publisher = s.declare_publisher(self.keys.events)
-        loops: list[tuple[str, Callable[..., None]]] = [(ACT, self._act_loop), (SELECT, self._control_loop),
-                                                        (STATUS, self._control_loop), (ADD, self._control_loop)]
-        handlers = {SELECT: self._handle_select, STATUS: self._handle_status, ADD: self._handle_add}
-        for endpoint, loop in loops:
-            q = s.declare_queryable(protocol.key(self.robot, endpoint), zenoh.handlers.FifoChannel(self.queue_size))
-            self._queryables.append(q)
-            args = (q,) if endpoint == ACT else (q, endpoint, handlers[endpoint])
-            t = threading.Thread(target=loop, args=args, name=f"policylib-{endpoint.replace('/', '-')}", daemon=True)
-            self._threads.append(t)
+        self._session = s = zenoh.open(self.config)
+        try:
+            self._publisher = s.declare_publisher(self.keys.events)
+            loops: list[tuple[str, Callable[..., None]]] = [(ACT, self._act_loop), (SELECT, self._control_loop),
+                                                            (STATUS, self._control_loop), (ADD, self._control_loop)]
+            handlers = {SELECT: self._handle_select, STATUS: self._handle_status, ADD: self._handle_add}
+            for endpoint, loop in loops:
+                q = s.declare_queryable(protocol.key(self.robot, endpoint),
+                                        zenoh.handlers.FifoChannel(self.queue_size))
+                self._queryables.append(q)
+                args = (q,) if endpoint == ACT else (q, endpoint, handlers[endpoint])
+                self._threads.append(threading.Thread(target=loop, args=args, daemon=True,
+                                                      name=f"policylib-{endpoint.replace('/', '-')}"))
+        except BaseException:
+            s.close()
+            raise
         self._started_at = time.time()
         for t in self._threads:
             t.start()
@@ -170,14 +174,7 @@ class PolicyServer:
         except Exception:
             pass
         if self._session is not None:
-            if self._own_session:
-                self._session.close()  # closes the channels: each loop's recv() raises and returns
-            else:
-                for q in self._queryables:
-                    try:
-                        q.undeclare()
-                    except Exception as e:
-                        logger.debug("undeclare: %s", e)
+            self._session.close()  # closes the channels: each loop's recv() raises and returns
         for t in self._threads:
             t.join(timeout=5)
         logger.info("stopped serving robot %s", self.robot)
@@ -334,6 +331,19 @@ class PolicyServer:
         return self.add_adapter(req.task, req.bundle, req.digest).encode()
 
 
+def _default_store():
+    """The default store; on a fresh robot (no base yet) seeded from the shipped library, if any."""
+    from adapters_store import Store
+
+    from policylib.library import LIBRARY_DIR, listing_path, seed_store
+
+    store = Store()
+    if not store.list_objects(kind="base") and listing_path(LIBRARY_DIR).is_file():
+        n = seed_store(store, LIBRARY_DIR)
+        logger.info("seeded the default store %s from the shipped library (%d tasks)", store.root, n)
+    return store
+
+
 def serve(store: Path | str | None = None, *, robot: str = protocol.DEFAULT_ROBOT, task: str | None = None,
           base: str | None = None, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
           mode: str = "peer", zenoh_config: Path | str | None = None, cache_bytes: int | None = None,
@@ -341,10 +351,13 @@ def serve(store: Path | str | None = None, *, robot: str = protocol.DEFAULT_ROBO
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
     With no ``listen``/``connect``/``zenoh_config`` this is the embedded default: a peer
-    listening on ``tcp/127.0.0.1:7447`` with multicast scouting off.
+    listening on ``tcp/127.0.0.1:7447`` with multicast scouting off. With no ``store``, the
+    default store is used, seeded from the shipped library on a fresh robot.
     """
     conf = zconfig.server_config(listen=listen, connect=connect, mode=mode, config_file=zenoh_config,
                                  multicast=multicast)
+    if store is None:
+        store = _default_store()
     server = PolicyServer(store, robot=robot, config=conf, task=task, base=base, cache_bytes=cache_bytes, merge=merge)
     stop = threading.Event()
     received: list[int] = []

@@ -128,8 +128,10 @@ def build_placeholder_library(root: Path, tasks: tuple[str, ...] | list[str] = P
     computes different actions. The action head is re-initialized with a larger scale so
     actions are not all ~0.
 
-    Layout: ``root/store`` (an :class:`adapters_store.Store`) and ``root/library.json``
-    (``{"placeholder": true, "base": ..., "tasks": [{"task", "adapter", "success": null}]}``).
+    Layout: ``root/store`` (an :class:`adapters_store.Store`) and ``root/library.json`` in the
+    format of :mod:`policylib.library` (``{"base": {"digest", ...}, "tasks": {task: {"adapter",
+    "eval_success": null, ...}}}``) plus ``"placeholder": true``, so
+    :func:`policylib.library.seed_store` accepts it like the shipped library.
 
     :returns: the ``library.json`` content.
     """
@@ -165,7 +167,7 @@ def build_placeholder_library(root: Path, tasks: tuple[str, ...] | list[str] = P
     store.add_base(files / "base.safetensors")
     lora = LoRAActorCriticPolicy(obs_space, act_space, lambda _: 3e-4, lora_rank=rank, **kwargs)
     lora.load_base_state_dict(base.state_dict())
-    entries = []
+    entries: dict[str, Any] = {}
     for task in tasks:
         with torch.no_grad():
             for layer in lora_layers(lora).values():
@@ -174,8 +176,11 @@ def build_placeholder_library(root: Path, tasks: tuple[str, ...] | list[str] = P
         save_adapter(path, lora, norm(), base_digest, {"task": task, "eval_success": None, **label},
                      actor_only=actor_only)
         res = store.add_adapter(path, task)
-        entries.append({"task": task, "adapter": str(res.digest), "success": None, "rank": rank})
-    lib = {"placeholder": True, "note": label["note"], "store": "store", "base": base_digest, "tasks": entries}
+        entries[task] = {"adapter": str(res.digest), "rank": rank, "size_bytes": res.size, "eval_success": None,
+                         "reached_bar": False, "placeholder": True}
+    lib = {"placeholder": True, "note": label["note"], "success_bar": 0.98,
+           "base": {"digest": base_digest, "task": "placeholder-base", "eval_success": None, "placeholder": True},
+           "tasks": entries}
     (root / LIBRARY_FILE).write_text(json.dumps(lib, indent=1) + "\n")
     logger.info("wrote placeholder library (%d tasks) to %s", len(entries), root)
     return lib
@@ -183,41 +188,32 @@ def build_placeholder_library(root: Path, tasks: tuple[str, ...] | list[str] = P
 
 def default_library_dir() -> Path:
     """The shipped library: ``policylib/library/`` (``store/`` + ``library.json``)."""
-    return Path(__file__).resolve().parent / "library"
+    from policylib.library import LIBRARY_DIR
+
+    return LIBRARY_DIR
 
 
-def load_library(directory: Path) -> tuple[Path, list[str], dict[str, float | None], bool]:
-    """Read a library directory: ``(store_dir, tasks, measured_success, placeholder)``.
+def load_library(directory: Path) -> tuple[list[str], dict[str, float | None], bool]:
+    """Read a library listing (:mod:`policylib.library` format): ``(tasks, measured_success, placeholder)``.
 
-    ``library.json`` may list tasks as names, as ``{"task", "success"|"success_rate"}``
-    objects, or as a ``{task: success-or-object}`` map; without it (or without a task
-    list) the store's task refs are used.
+    :raises FileNotFoundError: no ``library.json`` / ``store`` there (with what to do).
     """
-    from adapters_store import Store
-
     directory = Path(directory)
-    lib: dict[str, Any] = {}
-    if (directory / LIBRARY_FILE).is_file():
-        lib = json.loads((directory / LIBRARY_FILE).read_text())
-    store_dir = directory / str(lib.get("store", "store"))
-    if not (store_dir / "store.json").is_file():
-        raise FileNotFoundError(f"no policy library store at {store_dir}; build one with `policylib demo --placeholder` "
-                                "or populate policylib/library/ with real adapters")
+    if not (directory / LIBRARY_FILE).is_file() or not (directory / "store" / "store.json").is_file():
+        raise FileNotFoundError(f"no policy library at {directory} (needs library.json and store/); run "
+                                "`policylib demo --placeholder` for a placeholder library of random adapters, "
+                                "or build the real one with `policylib library build`")
+    from policylib.library import read_listing
+
+    lib = read_listing(directory)
+    raw = lib.get("tasks") or {}
+    if isinstance(raw, list):  # tolerate a list of names / {"task": ...} objects
+        raw = {(t if isinstance(t, str) else t["task"]): ({} if isinstance(t, str) else t) for t in raw}
     success: dict[str, float | None] = {}
-    tasks: list[str] = []
-    raw = lib.get("tasks")
-    if isinstance(raw, dict):
-        raw = [{"task": k, **(v if isinstance(v, dict) else {"success": v})} for k, v in raw.items()]
-    for item in raw or []:
-        if isinstance(item, str):
-            tasks.append(item)
-        elif isinstance(item, dict) and isinstance(item.get("task"), str):
-            tasks.append(item["task"])
-            s = item.get("success", item.get("success_rate"))
-            success[item["task"]] = float(s) if isinstance(s, (int, float)) else None
-    if not tasks:
-        tasks = sorted(Store(store_dir, create=False).refs())
-    return store_dir, tasks, success, bool(lib.get("placeholder", False))
+    for task, entry in raw.items():
+        v = entry.get("eval_success", entry.get("success")) if isinstance(entry, dict) else entry
+        success[task] = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+    return sorted(raw), success, bool(lib.get("placeholder", False))
 
 
 # --------------------------------------------------------------------------- demo
@@ -327,7 +323,7 @@ def _demo(episodes_per_task: int, max_steps: int, tasks: Optional[List[str]], pl
             build_placeholder_library(lib_dir)
         else:
             lib_dir = library or default_library_dir()
-        store_dir, lib_tasks, measured, is_placeholder = load_library(lib_dir)
+        lib_tasks, measured, is_placeholder = load_library(lib_dir)
         chosen = [t for item in (tasks or []) for t in item.split(",") if t] or lib_tasks
         for t in chosen:
             check_task(t)
@@ -338,8 +334,13 @@ def _demo(episodes_per_task: int, max_steps: int, tasks: Optional[List[str]], pl
             endpoint = zconfig.tcp_endpoint(zconfig.free_port())
         console.print(f"library {lib_dir}{' [yellow](placeholder)[/]' if is_placeholder else ''}: "
                       f"tasks {', '.join(chosen)}; serving robot {robot} on {endpoint}")
-        server = PolicyServer(store_dir, robot=robot, config=zconfig.server_config(listen=[endpoint]),
-                              state_file=Path(tmp.name) / "runtime" / f"{robot}.json")
+        from adapters_store import Store
+
+        from policylib.library import seed_store
+
+        store = Store(Path(tmp.name) / "store")  # a scratch copy: the demo never writes into the library
+        seed_store(store, lib_dir)
+        server = PolicyServer(store, robot=robot, config=zconfig.server_config(listen=[endpoint]))
         with server, PolicyClient(robot, zconfig.client_config([endpoint])) as client, \
                 Supervisor(robot, zconfig.client_config([endpoint])) as sup:
             client.wait_ready()

@@ -86,8 +86,8 @@ def build_library(root: Path, tasks: tuple[str, ...] = TASKS) -> Library:
     files = root / "files"
     bundles = {t: (files / f"{t}.safetensors").read_bytes() for t in tasks}
     foreign_base = make_paper_base(seed=7)
-    return Library(root=root, store_dir=root / "store", base=lib["base"],
-                   adapters={e["task"]: e["adapter"] for e in lib["tasks"]}, bundles=bundles,
+    return Library(root=root, store_dir=root / "store", base=lib["base"]["digest"],
+                   adapters={t: e["adapter"] for t, e in lib["tasks"].items()}, bundles=bundles,
                    extra_bundle=_variant(bundles[tasks[0]], EXTRA_TASK, 3.0),
                    foreign_bundle=make_paper_adapter(foreign_base, seed=1, rank=8),
                    base_bundle=(files / "base.safetensors").read_bytes(), meta=lib)

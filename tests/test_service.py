@@ -112,14 +112,26 @@ def test_push_cli_and_push_adapter(lib, server, tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.strip() == lib.adapters[TASKS[2]]
+    push = [sys.executable, "-c", "import typer; from policylib.service_cli import push_cmd; typer.run(push_cmd)"]
+    proc = subprocess.run([*push, str(f), "--task", "pick-place-copy3", "--robot", "r1", "--connect",
+                           server["endpoint"]], cwd=REPO, env=subprocess_env(), capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == lib.adapters[TASKS[2]], proc.stderr[-2000:]
+    bad = tmp_path / "foreign.safetensors"
+    bad.write_bytes(lib.foreign_bundle)
+    proc = subprocess.run([*push, str(bad), "--task", "foreign-v3", "--robot", "r1", "--connect", server["endpoint"]],
+                          cwd=REPO, env=subprocess_env(), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and proc.stderr.startswith("error: incompatible_adapter: adapter was trained on base")
 
 
 # --------------------------------------------------------------------------- bad input on every key
 
 
-def _raw_error(client, endpoint: str, payload: bytes | None) -> P.ServiceError:
-    with pytest.raises(P.ServiceError) as info:
+def _raw_error(client, endpoint: str, payload: bytes | None, code: str, match: str = "") -> P.ServiceError:
+    """Send raw bytes; expect an error reply ``code: ...match...``; check the server still answers."""
+    with pytest.raises(P.ServiceError, match=f"^{code}: .*{match}") as info:
         client.request(endpoint, payload, timeout=30)
+    assert info.value.code == code
     assert_alive(client)
     return info.value
 
@@ -132,14 +144,12 @@ def _raw_error(client, endpoint: str, payload: bytes | None) -> P.ServiceError:
     (msgpack.packb({"task": msgpack.ExtType(1, b"z")}), "bad_request"),
 ])
 def test_malformed_payloads(client, endpoint, payload, code):
-    err = _raw_error(client, endpoint, payload)
-    assert err.code == code, err
+    _raw_error(client, endpoint, payload, code, "msgpack|must be a msgpack map")
 
 
 @pytest.mark.parametrize("endpoint", [P.ACT, P.SELECT, P.STATUS, P.ADD])
 def test_oversize_payloads(client, endpoint):
-    err = _raw_error(client, endpoint, b"\x00" * (P.MAX_PAYLOAD[endpoint] + 1))
-    assert err.code == "too_large" and "byte limit" in err.message
+    _raw_error(client, endpoint, b"\x00" * (P.MAX_PAYLOAD[endpoint] + 1), "too_large", "exceeds the .* byte limit")
 
 
 @pytest.mark.parametrize(("obs", "match"), [
@@ -156,13 +166,12 @@ def test_oversize_payloads(client, endpoint):
     ([0.0] * 38 + [-float("inf")], "NaN or Inf"),
 ])
 def test_bad_observations(client, obs, match):
-    err = _raw_error(client, P.ACT, msgpack.packb({"obs": obs}, use_bin_type=True))
-    assert err.code == "bad_obs" and match in err.message, err
+    _raw_error(client, P.ACT, msgpack.packb({"obs": obs}, use_bin_type=True), "bad_obs", match)
 
 
 def test_act_without_payload_or_obs(client):
-    assert _raw_error(client, P.ACT, None).code == "bad_request"
-    assert _raw_error(client, P.ACT, msgpack.packb({"seq": 1})).code == "bad_request"
+    _raw_error(client, P.ACT, None, "bad_request", "act needs a payload")
+    _raw_error(client, P.ACT, msgpack.packb({"seq": 1}), "bad_request", "obs: Field required")
 
 
 def test_task_mismatch_is_refused(client):
@@ -187,8 +196,8 @@ def test_select_errors_keep_the_active_task(client, task, error, match):
 
 
 def test_select_without_task(client):
-    assert _raw_error(client, P.SELECT, msgpack.packb({})).code == "bad_request"
-    assert _raw_error(client, P.SELECT, None).code == "bad_request"
+    _raw_error(client, P.SELECT, msgpack.packb({}), "bad_request", "task: Field required")
+    _raw_error(client, P.SELECT, None, "bad_request", "select needs a payload")
 
 
 def _add_payload(task: str, bundle: bytes, digest: str | None = None) -> bytes:
@@ -208,18 +217,15 @@ def test_add_corrupted_bundles(lib, client):
     good = lib.bundles[TASKS[1]]
     flipped = bytearray(good)
     flipped[len(good) // 2] ^= 0x01  # still parses: only the digest tells
-    err = _raw_error(client, P.ADD, _add_payload("corrupt-v3", bytes(flipped), P.bundle_digest(good)))
-    assert err.code == "corrupt_adapter" and "not the announced" in err.message
-    err = _raw_error(client, P.ADD, _add_payload("corrupt-v3", good[: len(good) // 2]))
-    assert err.code == "corrupt_adapter" and "truncated" in err.message
-    err = _raw_error(client, P.ADD, _add_payload("corrupt-v3", b"\x08" + b"\x00" * 200))
-    assert err.code == "corrupt_adapter"
-    err = _raw_error(client, P.ADD, _add_payload("corrupt-v3", lib.base_bundle))
-    assert err.code == "corrupt_adapter" and "not an adapter" in err.message
-    err = _raw_error(client, P.ADD, _add_payload("bad/name", good))
-    assert err.code == "bad_request"
-    err = _raw_error(client, P.ADD, _add_payload("corrupt-v3", good, "sha256:xyz"))
-    assert err.code == "bad_request"
+    _raw_error(client, P.ADD, _add_payload("corrupt-v3", bytes(flipped), P.bundle_digest(good)), "corrupt_adapter",
+               "not the announced")
+    _raw_error(client, P.ADD, _add_payload("corrupt-v3", good[: len(good) // 2]), "corrupt_adapter", "truncated")
+    _raw_error(client, P.ADD, _add_payload("corrupt-v3", b"\x08" + b"\x00" * 200), "corrupt_adapter",
+               "not a safetensors file")
+    _raw_error(client, P.ADD, _add_payload("corrupt-v3", lib.base_bundle), "corrupt_adapter", "not an adapter")
+    _raw_error(client, P.ADD, _add_payload("bad/name", good), "bad_request", "invalid task name")
+    _raw_error(client, P.ADD, _add_payload("corrupt-v3", good, "sha256:xyz"), "bad_request",
+               "digest: String should match pattern")
     assert "corrupt-v3" not in client.status().tasks
 
 
@@ -422,3 +428,17 @@ def test_build_config():
     assert json.loads(zconfig.client_config().get_json("connect/endpoints")) == [zconfig.DEFAULT_ENDPOINT]
     with pytest.raises(ValueError, match="unknown zenoh mode 'mesh'"):
         zconfig.build_config("mesh")
+
+
+def test_demo_with_a_placeholder_library():
+    port = str(zconfig.free_port())
+    proc = subprocess.run([sys.executable, "-c", "import typer; from policylib.service_cli import demo_cmd; "
+                           "typer.run(demo_cmd)", "--placeholder", "--episodes-per-task", "1", "--max-steps", "40",
+                           "--tasks", "reach-v3,push-v3", "--port", port],
+                          cwd=REPO, env=subprocess_env(COLUMNS="200"), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-3000:]
+    out = proc.stdout
+    assert "PLACEHOLDER" in out and f"tcp/127.0.0.1:{port}" in out
+    for task in ("reach-v3", "push-v3"):
+        assert f"{task}: 0/1 successful episodes" in out
+    assert "act p50 ms" in out and "act p99 ms" in out

@@ -1,0 +1,39 @@
+# The training plan for issue 5, in priority order. `python scripts/train_queue.py` runs it
+# two at a time (one torch thread each), resuming any run that has a checkpoint and
+# skipping runs whose run.json is final. Safe to stop at any time (SIGTERM checkpoints).
+base: runs/base/pick-place-v3-s0/base.safetensors
+parallel: 2
+runs:
+  # rank 8 and full on the six target tasks, seed 0
+  - {task: window-open-v3, mode: lora, rank: 8, seed: 0}
+  - {task: button-press-topdown-wall-v3, mode: lora, rank: 8, seed: 0}
+  - {task: hammer-v3, mode: lora, rank: 8, seed: 0}
+  - {task: drawer-open-v3, mode: lora, rank: 8, seed: 0}
+  - {task: window-open-v3, mode: full, seed: 0}
+  - {task: button-press-topdown-wall-v3, mode: full, seed: 0}
+  - {task: hammer-v3, mode: full, seed: 0}
+  - {task: drawer-open-v3, mode: full, seed: 0}
+  - {task: basketball-v3, mode: lora, rank: 8, seed: 0}
+  - {task: peg-unplug-side-v3, mode: lora, rank: 8, seed: 0}
+  - {task: basketball-v3, mode: full, seed: 0}
+  - {task: peg-unplug-side-v3, mode: full, seed: 0}
+  # rank sweep on window-open and basketball
+  - {task: window-open-v3, mode: lora, rank: 1, seed: 0}
+  - {task: window-open-v3, mode: lora, rank: 2, seed: 0}
+  - {task: window-open-v3, mode: lora, rank: 4, seed: 0}
+  - {task: window-open-v3, mode: lora, rank: 12, seed: 0}
+  - {task: basketball-v3, mode: lora, rank: 1, seed: 0}
+  - {task: basketball-v3, mode: lora, rank: 2, seed: 0}
+  - {task: basketball-v3, mode: lora, rank: 4, seed: 0}
+  - {task: basketball-v3, mode: lora, rank: 12, seed: 0}
+  # PPO from scratch on drawer-open (transfer baseline)
+  - {task: drawer-open-v3, mode: scratch, seed: 0}
+  - {task: drawer-open-v3, mode: scratch, seed: 1}
+  - {task: drawer-open-v3, mode: scratch, seed: 2}
+  # more seeds
+  - {task: window-open-v3, mode: lora, rank: 8, seed: 1}
+  - {task: button-press-topdown-wall-v3, mode: lora, rank: 8, seed: 1}
+  - {task: hammer-v3, mode: lora, rank: 8, seed: 1}
+  - {task: drawer-open-v3, mode: lora, rank: 8, seed: 1}
+  - {task: basketball-v3, mode: lora, rank: 8, seed: 1}
+  - {task: peg-unplug-side-v3, mode: lora, rank: 8, seed: 1}
