@@ -34,7 +34,17 @@ def _mount_store_cli() -> None:
     app.command("add-base")(add_base_cmd)
 
 
+def _mount_service_cli() -> None:
+    from policylib.service_cli import bench_serve_cmd, demo_cmd, push_cmd, serve_cmd
+
+    app.command("serve")(serve_cmd)
+    app.command("push")(push_cmd)
+    app.command("demo")(demo_cmd)
+    bench_app.command("serve")(bench_serve_cmd)
+
+
 _mount_store_cli()
+_mount_service_cli()
 
 logger = logging.getLogger("policylib")
 
@@ -87,6 +97,7 @@ def _train(cfg, resume: bool) -> None:
                           | {"final_success": fe.get("success_rate")}, indent=1))
     if result.interrupted_by is not None:
         raise typer.Exit(128 + int(result.interrupted_by))
+    return rec
 
 
 @app.command("train-base")
@@ -136,6 +147,9 @@ def finetune(
     threads: int = typer.Option(1, help="torch threads."),
     tensorboard: Optional[Path] = typer.Option(None, help="TensorBoard log dir."),
     progress: bool = typer.Option(False, help="Show a progress bar."),
+    publish: bool = typer.Option(False, help="After training, push the actor-only adapter to a robot (adapters/add)."),
+    robot: str = typer.Option("robot0", help="Robot id to publish to (with --publish)."),
+    connect: Optional[list[str]] = typer.Option(None, help="Zenoh endpoint(s) to connect to (with --publish)."),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Fine-tune a base policy on a task with LoRA or fully, stopping early at >= 98% success."""
@@ -147,12 +161,21 @@ def finetune(
         _fail(f"--mode must be lora, full or scratch, got {mode!r}")
     if mode == "lora" and rank is None:
         _fail("--mode lora needs --rank")
+    if publish and mode != "lora":
+        _fail("--publish pushes a LoRA adapter: it needs --mode lora")
     targets = _run(validate_targets, target) if target else None
-    _train(TrainConfig(task=task, mode=mode, out=out, timesteps=max_timesteps, base_path=base if mode != "scratch" else None,
+    record = _train(TrainConfig(task=task, mode=mode, out=out, timesteps=max_timesteps, base_path=base if mode != "scratch" else None,
                        rank=rank, lora_alpha=lora_alpha, lora_targets=targets, seed=seed, eval_every=eval_every,
                        eval_episodes=eval_episodes, success_threshold=success_threshold, early_stop=early_stop,
                        hyperparams_file=hyperparams, threads=threads, tensorboard_log=tensorboard,
                        progress_bar=progress), resume)
+    if publish:
+        from policylib.client import push_adapter
+        from policylib.zconfig import DEFAULT_ENDPOINT, build_config
+
+        cfg = build_config(mode="peer", connect=list(connect or [DEFAULT_ENDPOINT]))
+        digest = _run(push_adapter, out / "adapter.actor.safetensors", task, robot=robot, config=cfg)
+        typer.echo(f"published {task} -> {digest} on robot {robot}")
 
 
 @app.command("eval")
