@@ -54,6 +54,18 @@ class BadObservation(RuntimeError_, ValueError):
     """Wrong length, dtype or a non-finite value."""
 
 
+def find_base(store) -> str:
+    """The digest of the only base in ``store``.
+
+    :raises ArtifactError: none, or several (choose one with ``--base``).
+    """
+    bases = [str(d) for d in store.list_objects(kind="base")]
+    if len(bases) != 1:
+        raise ArtifactError(f"the store {store.root} holds {len(bases)} bases; choose one with --base "
+                            f"({', '.join(bases) or 'none: add one with policylib add-base'})")
+    return bases[0]
+
+
 def _np_tensors(data: bytes) -> dict[str, np.ndarray]:
     from safetensors.numpy import load
 
@@ -120,7 +132,7 @@ class Runtime:
         self._cache_lock = threading.Lock()
         self._select_lock = threading.Lock()
         self._active: PreparedPolicy | None = None
-        self.base_digest = base_digest or self._only_base()
+        self.base_digest = base_digest or find_base(store)
         data = store.get(self.base_digest)
         try:
             parsed = formats.validate_base(data)
@@ -140,13 +152,6 @@ class Runtime:
         self._zeros = np.zeros(self.obs_dim, np.float32)
         self.started = time.time()
         logger.info("runtime: base %s (%d actor bytes)", self.base_digest, self.base_nbytes)
-
-    def _only_base(self) -> str:
-        bases = self.store.list_objects(kind="base")
-        if len(bases) != 1:
-            raise ArtifactError(f"the store holds {len(bases)} bases; choose one with --base "
-                                f"({', '.join(bases) or 'none: add one with policylib add-base'})")
-        return bases[0]
 
     # -- cache ---------------------------------------------------------------------------
     def _load(self, digest: str) -> CachedAdapter:

@@ -37,6 +37,7 @@ import zenoh
 
 from policylib import __version__, protocol, zconfig
 from policylib.protocol import ACT, ADD, SELECT, STATUS, Keys
+from policylib.runtime import find_base  # noqa: F401  (re-exported for callers of the service edge)
 
 logger = logging.getLogger(__name__)
 
@@ -47,20 +48,6 @@ QUEUE_SIZE = 256
 def state_file_for(store_root: Path, robot: str) -> Path:
     """Where the active task of ``robot`` is persisted: ``<store>/runtime/<robot>.json``."""
     return Path(store_root) / "runtime" / f"{protocol.validate_robot(robot)}.json"
-
-
-def find_base(store) -> str:
-    """The digest of the only base in ``store``.
-
-    :raises policylib.errors.ArtifactError: none, or several (pass one with ``--base``).
-    """
-    from policylib.errors import ArtifactError
-
-    bases = [str(d) for d in store.list_objects(kind="base")]
-    if len(bases) != 1:
-        raise ArtifactError(f"the store {store.root} holds {len(bases)} bases; choose one with --base "
-                            f"({', '.join(bases) or 'none: add one with policylib add-base'})")
-    return bases[0]
 
 
 class PolicyServer:
@@ -97,7 +84,7 @@ class PolicyServer:
         self.robot = robot
         self.store = store if isinstance(store, Store) else Store(store)
         self.state_file = Path(state_file) if state_file else state_file_for(self.store.root, robot)
-        self.runtime = Runtime(self.store, base or find_base(self.store),
+        self.runtime = Runtime(self.store, base,
                                cache_bytes=DEFAULT_CACHE_BYTES if cache_bytes is None else cache_bytes,
                                state_file=self.state_file, merge=merge)
         self.config = config if config is not None else zconfig.server_config()
