@@ -18,6 +18,7 @@ from collections.abc import Iterable
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from policylib.errors import ConfigError
 
@@ -60,6 +61,8 @@ class LoRALinear(nn.Module):
         # PEFT's default: Kaiming-uniform A, zero B.
         nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))
         self.merged = False
+        # Inference-only merged weight (see freeze_inference); never used with grad enabled.
+        self._inference_weight: torch.Tensor | None = None
 
     @property
     def in_features(self) -> int:
@@ -74,10 +77,29 @@ class LoRALinear(nn.Module):
         return (self.lora_B @ self.lora_A) * self.scaling
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = self.base_layer(x)
         if self.merged:
-            return out
-        return out + (x @ self.lora_A.T) @ self.lora_B.T * self.scaling
+            return self.base_layer(x)
+        w = self._inference_weight
+        if w is not None and not torch.is_grad_enabled():
+            return F.linear(x, w, self.base_layer.bias)
+        out = self.base_layer(x)
+        flat = out.reshape(-1, out.shape[-1])
+        # one fused op: out + scaling * (x A^T) B^T
+        delta_in = x.reshape(-1, x.shape[-1]) @ self.lora_A.T
+        return torch.addmm(flat, delta_in, self.lora_B.T, alpha=self.scaling).reshape(out.shape)
+
+    @torch.no_grad()
+    def freeze_inference(self) -> None:
+        """Cache ``W + delta`` for no-grad forwards (rollouts), leaving ``base_layer`` untouched.
+
+        The cache is a snapshot: call again after the LoRA tensors change, or
+        :meth:`release_inference` before training. Forwards with grad enabled ignore it.
+        """
+        self._inference_weight = (self.base_layer.weight + self.delta_weight()).detach()
+
+    def release_inference(self) -> None:
+        """Drop the inference cache (see :meth:`freeze_inference`)."""
+        self._inference_weight = None
 
     @torch.no_grad()
     def merge(self) -> None:

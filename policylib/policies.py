@@ -75,6 +75,20 @@ class LoRAActorCriticPolicy(ActorCriticPolicy):
             [p for p in self.parameters() if p.requires_grad], lr=lr_schedule(1), **self.optimizer_kwargs
         )
 
+    def set_training_mode(self, mode: bool) -> None:
+        """SB3's switch between rollouts (False) and updates (True).
+
+        For rollouts the LoRA layers use a merged snapshot of ``W + delta`` (one matmul per
+        layer, as fast as the plain policy); for updates the snapshot is dropped and the
+        low-rank path runs with autograd. ``base_layer`` weights are never modified.
+        """
+        super().set_training_mode(mode)
+        for layer in lora_layers(self).values():
+            if mode:
+                layer.release_inference()
+            else:
+                layer.freeze_inference()
+
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(

@@ -82,3 +82,27 @@ def test_inject_validates_everything_before_mutating():
     assert [type(m) for m in model] == before  # nothing was replaced
     with pytest.raises(ConfigError, match="at least one"):
         inject_lora(model, [], r=2)
+
+
+def test_inference_snapshot_matches_and_leaves_base_untouched():
+    model = _mlp()
+    inject_lora(model, ["0", "2", "4"], r=4)
+    for l in lora_layers(model).values():
+        nn.init.normal_(l.lora_B, std=0.05)
+    x = torch.randn(16, 39)
+    ref = model(x).detach()
+    w0 = model[2].base_layer.weight.detach().clone()
+    for l in lora_layers(model).values():
+        l.freeze_inference()
+    with torch.no_grad():
+        torch.testing.assert_close(model(x), ref, atol=1e-5, rtol=0)
+    # with grad enabled the snapshot is ignored: a stale snapshot can never leak into training
+    nn.init.normal_(model[2].lora_B, std=0.05)
+    y = model(x)
+    assert y.requires_grad
+    assert not torch.allclose(y.detach(), ref, atol=1e-5)
+    assert torch.equal(model[2].base_layer.weight, w0)
+    for l in lora_layers(model).values():
+        l.release_inference()
+    with torch.no_grad():
+        torch.testing.assert_close(model(x), y.detach())
