@@ -1,7 +1,8 @@
 # The training plan for issue 5, in priority order. `python scripts/train_queue.py` runs it
 # two at a time (one torch thread each), resuming any run that has a checkpoint and
 # skipping runs whose run.json is final. Safe to stop at any time (SIGTERM checkpoints).
-base: runs/base/pick-place-v3-s0/base.safetensors
+# the pick-place-v3 base (runs/base/pick-place-v3-s0), resolved in the shipped store
+base: sha256:83fea7cda2668779b41006051292d29c4b3e474e8b1fdc82f5d72280dc2c990d
 parallel: 2
 runs:
   # rank 8 and full on the six target tasks, seed 0

@@ -47,6 +47,16 @@ def command(e: dict, base: str, resume: bool) -> list[str]:
     return cmd + (["--resume"] if resume else [])
 
 
+def resolve_base(ref: str) -> str:
+    """A base file path: a path in the repo, or a digest resolved in the shipped library's store."""
+    if ref.startswith("sha256:"):
+        sys.path.insert(0, str(REPO))
+        from adapters_store import Store
+
+        return str(Store(REPO / "policylib" / "library" / "store").path(ref))
+    return str(REPO / ref)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--plan", default=str(REPO / "runs" / "plan.yaml"))
@@ -54,7 +64,7 @@ def main() -> int:
     ap.add_argument("--dry-run", action="store_true")
     args = ap.parse_args()
     plan = yaml.safe_load(Path(args.plan).read_text())
-    base = str(REPO / plan["base"])
+    base = resolve_base(plan["base"])
     parallel = args.parallel or plan.get("parallel", 2)
     todo = [e for e in plan["runs"] if state(run_dir(e)) != "done"]
     for e in plan["runs"]:
