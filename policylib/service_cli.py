@@ -313,7 +313,7 @@ def _demo(episodes_per_task: int, max_steps: int, tasks: Optional[List[str]], pl
     from policylib.service import PolicyServer
     from supervisor.api import Plan, PlanStep, Supervisor
 
-    console = Console()
+    console = Console(width=None if sys.stdout.isatty() else 120)  # full table when piped to a log
     tmp = tempfile.TemporaryDirectory(prefix="policylib-demo-")
     try:
         if placeholder:
