@@ -124,3 +124,31 @@ def test_bad_hyperparams_yaml(tmp_path):
     y.write_text("default:\n  n_stepz: 5\n")
     p = run_cli("train-base", "--timesteps", "10", "--out", str(tmp_path / "o"), "--hyperparams", str(y), check=False)
     assert p.returncode == 2 and "n_stepz" in p.stderr
+
+
+def test_finetune_publish_to_a_running_robot(tiny_base, tiny_hp, tmp_path):
+    from adapters_store import Store
+    from policylib import zconfig
+    from tests.service_helpers import client_for, start_server, stop_server
+
+    store_dir = tmp_path / "robot-store"
+    Store(store_dir).add_base(tiny_base / "base.safetensors")
+    ep = zconfig.tcp_endpoint(zconfig.free_port())
+    proc = start_server(store_dir, ep, "pub")
+    try:
+        with client_for(ep, "pub") as c:
+            c.wait_ready(timeout=60)
+        p = run_cli("finetune", "--base", str(tiny_base / "base.safetensors"), "--task", "reach-v3", "--mode", "lora",
+                    "--rank", "2", "--max-timesteps", "512", "--eval-every", "512", "--eval-episodes", "1",
+                    "--hyperparams", str(tiny_hp), "--out", str(tmp_path / "pub"), "--publish", "--robot", "pub",
+                    "--connect", ep)
+        line = [l for l in p.stdout.splitlines() if l.startswith("published")][0]
+        digest = line.split(" -> ")[1].split()[0]
+        assert digest == load_record(tmp_path / "pub")["artifacts"]["adapter.actor.safetensors"]
+        with client_for(ep, "pub") as c:
+            assert c.select("reach-v3").adapter == digest
+    finally:
+        stop_server(proc)
+    p = run_cli("finetune", "--base", "B", "--task", "reach-v3", "--mode", "full", "--out", str(tmp_path / "x"),
+                "--publish", check=False)
+    assert p.returncode == 2 and "--publish pushes a LoRA adapter" in p.stderr
