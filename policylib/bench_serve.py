@@ -275,7 +275,12 @@ def _wait_echo(session, timeout: float = 60.0) -> None:
     raise RuntimeError("the echo server did not answer")
 
 
-def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 1000) -> dict[str, Any]:
+def _set_nice(value: int) -> None:
+    os.setpriority(os.PRIO_PROCESS, 0, value)
+
+
+def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 1000,
+          nice: int | None = None) -> dict[str, Any]:
     from policylib import protocol
     from policylib.client import PolicyClient
     from policylib.zconfig import build_config, free_port, tcp_endpoint
@@ -284,12 +289,17 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
     sample_req = protocol.encode_act(obs[0])
     sample_rep = protocol.encode_act_reply(np.zeros(4, np.float32), "reach-v3", "sha256:" + "0" * 64)
     env = dict(_repo_env(), OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    # With ``nice``, the echo server, the policy server and this client all run at that
+    # priority (as a robot would run its control stack), so the comparison stays fair.
+    pre = (lambda: _set_nice(nice)) if nice is not None else None
+    if nice is not None:
+        _set_nice(nice)
     echo = subprocess.Popen([sys.executable, "-m", "policylib.bench_serve", "echo", "--listen", ep_echo,
                              "--reply-size", str(len(sample_rep))], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+                            stderr=subprocess.DEVNULL, preexec_fn=pre)
     srv = subprocess.Popen([sys.executable, "-m", "policylib.service", "--store", str(store_dir), "--robot", ROBOT,
                             "--listen", ep_srv, "--task", "reach-v3"], env=env, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL)
+                           stderr=subprocess.DEVNULL, preexec_fn=pre)
     try:
         conf = build_config("peer", connect=[ep_srv, ep_echo])
         with PolicyClient(ROBOT, conf) as client:
@@ -468,7 +478,7 @@ def _markdown(r: dict[str, Any]) -> str:
 
 def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *, n_select: int | None = None,
                     n_cold: int = 2000, sb3_loads: int = 30, mem_counts: tuple[int, ...] = MEM_COUNTS,
-                    sb3_mem_counts: tuple[int, ...] = SB3_MEM_COUNTS) -> dict:
+                    sb3_mem_counts: tuple[int, ...] = SB3_MEM_COUNTS, nice: int | None = None) -> dict:
     """Run the serving benchmark; write its section of ``out_md``; return the figures.
 
     :param n: requests per act row (>= 10,000 for the documented figures).
@@ -478,13 +488,16 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
     :param mem_counts: numbers of cached adapters measured (0, 10, 100, 1000).
     :param sb3_mem_counts: numbers of full SB3 policies measured (the largest of ``mem_counts`` is
         extrapolated linearly from the last one).
+    :param nice: run the wire rows (echo server, policy server, client) at this niceness
+        (negative needs root), as a robot would prioritise its control stack over training.
     """
     la = os.getloadavg()
     res: dict[str, Any] = {
         "date": time.strftime("%Y-%m-%d %H:%M"), "n": n,
         "machine": f"{os.uname().machine}, {os.cpu_count()} cores, load average {la[0]:.2f} at start",
         "note": "Other processes (trainings) shared the CPU during this run, so absolute figures are pessimistic "
-                "and noisy; rows of one table ran back to back.",
+                "and noisy; rows of one table ran back to back. Wire rows ran at niceness "
+                f"{0 if nice is None else nice} (echo server, policy server and client alike).",
     }
     rng = np.random.default_rng(0)
     obs = rng.normal(0.0, 1.0, (1000, 39)).astype(np.float32)
@@ -500,7 +513,11 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
         store_dir, _lib = _library_with_mem_tasks(Path(tmp) / "lib", n_mem)
         store_log.setLevel(store_level)
         logger.info("library with %d adapters built in %.0f s", n_mem + 2, time.time() - t0)
-        res["wire"] = _wire(store_dir, obs, n, n if n_select is None else n_select)
+        try:
+            res["wire"] = _wire(store_dir, obs, n, n if n_select is None else n_select, nice=nice)
+        finally:
+            if nice is not None:
+                _set_nice(0)
         logger.info("wire: %s", res["wire"])
         res["inproc"] = {"unmerged": _inproc_act(store_dir, obs, n, merge=False),
                          "merged": _inproc_act(store_dir, obs, n, merge=True),

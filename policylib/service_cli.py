@@ -388,12 +388,14 @@ def _demo(episodes_per_task: int, max_steps: int, tasks: Optional[List[str]], pl
 def bench_serve_cmd(
     n: int = typer.Option(10000, help="Requests per act row (p50/p99 need >= 10,000)."),
     out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Serve section is replaced."),
+    nice: Optional[int] = typer.Option(None, help="Niceness of the wire rows' processes (echo, server, client); "
+                                                  "negative values need root."),
 ) -> None:
     """Serving benchmark: act over Zenoh vs raw echo vs in-process vs SB3, select vs PPO.load, memory."""
     from policylib.bench_serve import run_serve_bench
 
     _setup_logging(False)
-    res = run_serve_bench(out, n)
+    res = run_serve_bench(out, n, nice=nice)
     t = res["targets"]
     typer.echo(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in t.items()}, indent=1))
     typer.echo(f"wrote the Serve section of {out}")
