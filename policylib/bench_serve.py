@@ -25,7 +25,6 @@ import gc
 import json
 import logging
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -375,17 +374,9 @@ def _memory(store_dir: Path, counts: tuple[int, ...] = MEM_COUNTS,
 
 
 def _write_section(out_md: Path, body: str) -> None:
-    out_md = Path(out_md)
-    out_md.parent.mkdir(parents=True, exist_ok=True)
-    text = out_md.read_text("utf-8") if out_md.exists() else "# Benchmarks\n"
-    block = f"{_START}\n{body.rstrip()}\n{_END}"
-    if _START in text and _END in text:
-        text = re.sub(re.escape(_START) + r".*?" + re.escape(_END), lambda _m: block, text, count=1, flags=re.S)
-    else:
-        text = text.rstrip() + "\n\n## Serve\n\n" + block + "\n"
-    tmp = out_md.with_name(out_md.name + ".tmp")
-    tmp.write_text(text, "utf-8")
-    os.replace(tmp, out_md)
+    from policylib.bench import write_section
+
+    write_section("serve", body, out_md, heading="## Serve")
 
 
 def _met(ok: bool) -> str:

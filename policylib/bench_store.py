@@ -23,7 +23,6 @@ from __future__ import annotations
 import logging
 import os
 import platform
-import re
 import struct
 import tempfile
 import time
@@ -115,17 +114,9 @@ def _sb3_baseline(workdir: Path, iterations: int) -> dict[str, Any]:
 
 
 def _write_section(out_md: Path, body: str) -> None:
-    out_md = Path(out_md)
-    out_md.parent.mkdir(parents=True, exist_ok=True)
-    text = out_md.read_text("utf-8") if out_md.exists() else "# Benchmarks\n"
-    block = f"{_START}\n{body.rstrip()}\n{_END}"
-    if _START in text and _END in text:
-        text = re.sub(re.escape(_START) + r".*?" + re.escape(_END), lambda _m: block, text, count=1, flags=re.S)
-    else:
-        text = text.rstrip() + "\n\n## Store\n\n" + block + "\n"
-    tmp = out_md.with_name(out_md.name + ".tmp")
-    tmp.write_text(text, "utf-8")
-    os.replace(tmp, out_md)
+    from policylib.bench import write_section
+
+    write_section("store", body, out_md, heading="## Store")
 
 
 def _markdown(res: dict[str, Any]) -> str:

@@ -97,7 +97,6 @@ def _train(cfg, resume: bool) -> None:
                           | {"final_success": fe.get("success_rate")}, indent=1))
     if result.interrupted_by is not None:
         raise typer.Exit(128 + int(result.interrupted_by))
-    return rec
 
 
 @app.command("train-base")
@@ -164,7 +163,7 @@ def finetune(
     if publish and mode != "lora":
         _fail("--publish pushes a LoRA adapter: it needs --mode lora")
     targets = _run(validate_targets, target) if target else None
-    record = _train(TrainConfig(task=task, mode=mode, out=out, timesteps=max_timesteps, base_path=base if mode != "scratch" else None,
+    _train(TrainConfig(task=task, mode=mode, out=out, timesteps=max_timesteps, base_path=base if mode != "scratch" else None,
                        rank=rank, lora_alpha=lora_alpha, lora_targets=targets, seed=seed, eval_every=eval_every,
                        eval_episodes=eval_episodes, success_threshold=success_threshold, early_stop=early_stop,
                        hyperparams_file=hyperparams, threads=threads, tensorboard_log=tensorboard,

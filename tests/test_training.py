@@ -1,7 +1,6 @@
 """Real (tiny) train-base / finetune / eval runs through the CLI, resume and bad input."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
