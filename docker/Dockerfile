@@ -2,7 +2,7 @@
 # the trainer all run from this one image.
 #
 #   docker build -f docker/Dockerfile -t policylib:cpu .          # from the repository root
-#   docker run --rm -p 7447:7447 policylib:cpu serve --listen tcp/0.0.0.0:7447 --task reach-v3
+#   docker run --rm -p 7447:7447 policylib:cpu serve --listen tcp/0.0.0.0:7447 --task window-open-v3
 #
 # See docker/README.md and docker/compose.yaml.
 FROM python:3.11-slim

@@ -61,7 +61,7 @@ services:
   policy-server:
     <<: *policylib
     command: ["serve", "--mode", "client", "--connect", "tcp/router:7447", "--robot", "${ROBOT:-robot0}",
-              "--store", "/data/store", "--task", "${START_TASK:-reach-v3}"]
+              "--store", "/data/store", "--task", "${START_TASK:-window-open-v3}"]
     depends_on:
       router:
         condition: service_started

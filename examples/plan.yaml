@@ -7,11 +7,11 @@
 robot: robot0
 repeat: 1
 steps:
-  - task: reach-v3
+  - task: window-open-v3
     duration: 10
-  - task: push-v3
+  - task: button-press-topdown-wall-v3
     until: success
     timeout: 120
-  - task: pick-place-v3
+  - task: hammer-v3
     episodes: 3
     timeout: 300

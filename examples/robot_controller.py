@@ -12,7 +12,7 @@ dropped, not reported.
 
 ::
 
-    policylib serve --task reach-v3 &
+    policylib serve --task window-open-v3 &
     python examples/robot_controller.py --episodes 3
     python examples/robot_controller.py --task push-v3 --connect tcp/192.168.1.10:7447
 """
