@@ -82,7 +82,7 @@ def _fig_boxplot(summary, path: Path) -> None:
                 continue
             data.append(np.asarray(s["tts"], float) / 1e6 if s["tts"] else np.asarray([np.nan]))
             labels.append(f"{c}\nfail {s['failed']}/{s['runs']}")
-        ax.boxplot([d[~np.isnan(d)] if np.any(~np.isnan(d)) else [] for d in data], vert=False, labels=labels)
+        ax.boxplot([d[~np.isnan(d)] if np.any(~np.isnan(d)) else [] for d in data], orientation="horizontal", tick_labels=labels)
         ax.set_xlim(0, BUDGET / 1e6)
         ax.set_title(t, fontsize=9)
         ax.tick_params(labelsize=7)
@@ -184,7 +184,7 @@ def build(runs: Path = Path("runs"), docs: Path = Path("docs")) -> Path:
         lines.append(f"| {t} | {c} | {s['runs']} | {s['solved']} | {s['failed']} | {s['in_progress']} | {med} | {fin} |")
     if not summary:
         lines.append("| (no fine-tune records yet) | | | | | | | |")
-    lines += ["", "![timesteps to success](figures/timesteps_to_success.png)", "",
+    lines += ["", *_comparisons(records, summary), "", "![timesteps to success](figures/timesteps_to_success.png)", "",
               "![success curves](figures/success_curves.png)", ""]
     from policylib import report as rpt
 
@@ -198,6 +198,29 @@ def build(runs: Path = Path("runs"), docs: Path = Path("docs")) -> Path:
     md = docs / "reproduction.md"
     md.write_text("\n".join(lines) + "\n")
     return md
+
+
+def _comparisons(records: list[dict[str, Any]], summary) -> list[str]:
+    """Statements computed from the records: resolution, and the paper's transfer claim."""
+    out = []
+    fts = [r for r in records if r["mode"] != "base"]
+    if fts:
+        ev = sorted({r["config"]["eval_every"] for r in fts})
+        roll = sorted({r["rollout_size"] for r in fts})
+        out.append(f"Resolution: evaluations ran every >= {', '.join(f'{e:,}' for e in ev)} steps at rollout "
+                   f"boundaries ({', '.join(f'{x:,}' for x in roll)} steps), so timesteps-to-success are multiples of "
+                   "the evaluation interval (the paper does not state its interval).")
+    scratch, lora = summary.get(("drawer-open-v3", "scratch")), summary.get(("drawer-open-v3", "lora-8"))
+    if scratch and lora and scratch["runs"] and lora["runs"]:
+        def med(s):
+            return f"{int(np.median(s['tts'])):,}" if s["tts"] else "n/a"
+        out.append(f"Transfer on drawer-open-v3 (the paper: PPO from scratch struggles, fine-tunes succeed): from "
+                   f"scratch {scratch['solved']}/{scratch['runs']} runs reached the bar (median {med(scratch)} steps); "
+                   f"LoRA r8 from the pick-place base {lora['solved']}/{lora['runs']} (median {med(lora)}). "
+                   + ("With these few runs, our data do not show the paper's advantage of transfer on this task."
+                      if scratch["solved"] / scratch["runs"] >= lora["solved"] / lora["runs"] else
+                      "Transfer helped here, as in the paper."))
+    return out
 
 
 def flops_discussion(rows: list[dict[str, Any]]) -> str:

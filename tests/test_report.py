@@ -19,3 +19,18 @@ def test_storage_from_real_files():
     by_n = {r["n"]: r for r in rows}
     assert by_n[10]["savings_pct"] > 85 and by_n[50]["savings_pct"] > 90
     assert by_n[50]["full_mb"] == round(50 * sizes["full"] / 1e6, 2)
+
+
+def test_reproduction_report_from_real_run_records(tiny_base, tiny_adapter, tmp_path):
+    import shutil
+
+    from policylib.reproduction import build
+
+    runs = tmp_path / "runs"
+    shutil.copytree(tiny_base, runs / "base", ignore=shutil.ignore_patterns("checkpoints"))
+    shutil.copytree(tiny_adapter, runs / "lora", ignore=shutil.ignore_patterns("checkpoints"))
+    md = build(runs, tmp_path / "docs").read_text()
+    assert "## Base policy" in md and "`pick-place-v3` seed 3" in md
+    assert "| drawer-open-v3 | lora-4 | 1 |" in md
+    assert (tmp_path / "docs" / "figures" / "timesteps_to_success.png").stat().st_size > 1000
+    assert (tmp_path / "docs" / "figures" / "success_curves.png").stat().st_size > 1000
