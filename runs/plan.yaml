@@ -5,6 +5,9 @@
 base: sha256:83fea7cda2668779b41006051292d29c4b3e474e8b1fdc82f5d72280dc2c990d
 parallel: 2
 runs:
+  # the two hard tasks first (2M budget each; they gate the shipped library)
+  - {task: basketball-v3, mode: lora, rank: 8, seed: 0}
+  - {task: peg-unplug-side-v3, mode: lora, rank: 8, seed: 0}
   # rank 8 and full on the six target tasks, seed 0
   - {task: window-open-v3, mode: lora, rank: 8, seed: 0}
   - {task: button-press-topdown-wall-v3, mode: lora, rank: 8, seed: 0}
@@ -14,8 +17,6 @@ runs:
   - {task: button-press-topdown-wall-v3, mode: full, seed: 0}
   - {task: hammer-v3, mode: full, seed: 0}
   - {task: drawer-open-v3, mode: full, seed: 0}
-  - {task: basketball-v3, mode: lora, rank: 8, seed: 0}
-  - {task: peg-unplug-side-v3, mode: lora, rank: 8, seed: 0}
   - {task: basketball-v3, mode: full, seed: 0}
   - {task: peg-unplug-side-v3, mode: full, seed: 0}
   # rank sweep on window-open and basketball
