@@ -195,3 +195,61 @@ def load_checkpoint(root: Path) -> Checkpoint:
     except (OSError, ValueError, KeyError, SafetensorError) as e:
         raise CheckpointError(f"checkpoint in {root} is unreadable: {e}") from None
     return Checkpoint(path=path, policy=policy, optimizer=opt, vecnorm_arrays=arrays, state=state)
+
+
+# ---------------------------------------------------------------------------------------
+# Light checkpoints: small enough for git, so a LoRA run survives a fresh machine.
+LIGHT_DIR = "resume"
+
+
+def save_light(run_dir: Path, model, venv, state: dict[str, Any]) -> Path:
+    """Save the trainable tensors (LoRA + ``log_std``), normalization and counters, no optimizer.
+
+    About 130 KB for a rank-8 run. Resuming from it restarts Adam's moments; everything
+    else continues where it was.
+    """
+    d = Path(run_dir) / LIGHT_DIR
+    tmp = Path(run_dir) / f".{LIGHT_DIR}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    trainable = {n: p.detach().contiguous() for n, p in model.policy.named_parameters() if p.requires_grad}
+    save_file(trainable, tmp / "trainable.safetensors")
+    arrays, scalars = vecnormalize_state(venv)
+    np_save_file(arrays, tmp / "vecnormalize.safetensors")
+    full_state = dict(state, num_timesteps=int(model.num_timesteps), n_updates=int(model._n_updates),
+                      episode_num=int(model._episode_num), vecnormalize=scalars)
+    (tmp / "state.json").write_text(json.dumps(full_state, indent=1))
+    old = Path(run_dir) / f".{LIGHT_DIR}.old-{os.getpid()}"
+    if d.exists():
+        os.replace(d, old)
+    os.replace(tmp, d)
+    shutil.rmtree(old, ignore_errors=True)
+    return d
+
+
+def has_light(run_dir: Path) -> bool:
+    return (Path(run_dir) / LIGHT_DIR / "state.json").is_file()
+
+
+@dataclass
+class LightCheckpoint:
+    trainable: dict[str, torch.Tensor]
+    vecnorm_arrays: dict[str, np.ndarray]
+    state: dict[str, Any]
+
+
+def load_light(run_dir: Path) -> LightCheckpoint:
+    """Load a light checkpoint. :raises CheckpointError: missing or unreadable files."""
+    d = Path(run_dir) / LIGHT_DIR
+    try:
+        return LightCheckpoint(trainable=load_file(d / "trainable.safetensors"),
+                               vecnorm_arrays=np_load_file(d / "vecnormalize.safetensors"),
+                               state=json.loads((d / "state.json").read_text()))
+    except FileNotFoundError as e:
+        raise CheckpointError(f"light checkpoint in {d} is incomplete: {e.filename} missing") from None
+    except (OSError, ValueError, SafetensorError) as e:
+        raise CheckpointError(f"light checkpoint in {d} is unreadable: {e}") from None
+
+
+def remove_light(run_dir: Path) -> None:
+    shutil.rmtree(Path(run_dir) / LIGHT_DIR, ignore_errors=True)

@@ -211,15 +211,16 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
     from stable_baselines3.common.callbacks import BaseCallback
 
     from policylib.artifacts import ObsNorm, load_base, make_actor
-    from policylib.checkpoint import has_checkpoint, load_checkpoint, restore_vecnormalize, save_checkpoint
+    from policylib.checkpoint import (has_checkpoint, has_light, load_checkpoint, load_light, remove_light,
+                                      restore_vecnormalize, save_checkpoint, save_light)
 
     cfg.validate()
     out = Path(cfg.out)
     ckpt_dir = out / CHECKPOINT_DIR
-    if has_checkpoint(ckpt_dir) and not resume:
+    if (has_checkpoint(ckpt_dir) or has_light(out)) and not resume:
         raise CheckpointError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-    if resume and not has_checkpoint(ckpt_dir):
-        raise CheckpointError(f"nothing to resume in {out} (no {CHECKPOINT_DIR}/latest.json)")
+    if resume and not (has_checkpoint(ckpt_dir) or has_light(out)):
+        raise CheckpointError(f"nothing to resume in {out} (no {CHECKPOINT_DIR}/latest.json or resume/)")
     torch.set_num_threads(cfg.threads)
     hp = load_hyperparams(cfg.task, cfg.hyperparams_file)
     base = load_base(cfg.base_path) if cfg.base_path is not None else None
@@ -232,11 +233,21 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
     state = RunState()
     # 2./3. starting point
     if resume:
-        ck = load_checkpoint(ckpt_dir)
+        full = has_checkpoint(ckpt_dir)
+        ck = load_checkpoint(ckpt_dir) if full else load_light(out)
         if ck.state.get("config", {}).get("task") != cfg.task or ck.state.get("config", {}).get("mode") != cfg.mode:
-            raise CheckpointError(f"checkpoint in {ckpt_dir} is for {ck.state.get('config')}, not this run")
-        model.policy.load_state_dict(ck.policy)
-        model.policy.optimizer.load_state_dict(ck.optimizer)
+            raise CheckpointError(f"checkpoint in {out} is for {ck.state.get('config')}, not this run")
+        if full:
+            model.policy.load_state_dict(ck.policy)
+            model.policy.optimizer.load_state_dict(ck.optimizer)
+        else:  # light: the frozen weights come from the base, Adam restarts
+            own = dict(model.policy.named_parameters())
+            if set(ck.trainable) != {n for n, p in own.items() if p.requires_grad}:
+                raise CheckpointError(f"light checkpoint in {out} does not match this run's trainable tensors")
+            with torch.no_grad():
+                for n, t in ck.trainable.items():
+                    own[n].copy_(t)
+            logger.warning("resumed %s from its light checkpoint (no optimizer state): Adam moments restart", out)
         restore_vecnormalize(venv, ck.vecnorm_arrays, ck.state["vecnormalize"])
         model.num_timesteps = int(ck.state["num_timesteps"])
         model._n_updates = int(ck.state["n_updates"])
@@ -250,7 +261,10 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
     rollout = hp.n_steps * hp.n_envs
 
     def checkpoint() -> None:
-        save_checkpoint(ckpt_dir, model, venv, {"config": cfg.to_json(), "run": state.to_json()})
+        snapshot = {"config": cfg.to_json(), "run": state.to_json()}
+        save_checkpoint(ckpt_dir, model, venv, snapshot)
+        if cfg.mode == "lora":  # small enough for git: survives a fresh machine
+            save_light(out, model, venv, snapshot)
 
     def run_eval() -> float:
         t0 = time.perf_counter()
@@ -315,6 +329,8 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
     # 5. artifacts and run record
     status = "interrupted" if interrupted is not None else ("solved" if state.timesteps_to_success is not None else "budget_exhausted")
     artifacts = _write_artifacts(cfg, model, venv, base, state) if interrupted is None else {}
+    if interrupted is None:
+        remove_light(out)  # finished: the artifacts and run.json are what stays
     final = state.curve[-1] if state.curve else None
     record = {
         "policylib_version": __version__,

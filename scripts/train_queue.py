@@ -33,7 +33,8 @@ def state(d: Path) -> str:
     rec = d / "run.json"
     if rec.exists() and json.loads(rec.read_text()).get("status") in ("solved", "budget_exhausted"):
         return "done"
-    return "resume" if (d / "checkpoints" / "latest.json").exists() else "new"
+    resumable = (d / "checkpoints" / "latest.json").exists() or (d / "resume" / "state.json").exists()
+    return "resume" if resumable else "new"
 
 
 def command(e: dict, base: str, resume: bool) -> list[str]:

@@ -75,13 +75,20 @@ def test_sigint_then_resume(tiny_base, tiny_hp, tmp_path):
     # without --resume the run directory is protected
     p = run_cli(*args[3:], check=False)
     assert p.returncode != 0 and "pass --resume" in p.stderr
-    run_cli(*args[3:], "--resume")
+    # a fresh machine has only what git carries: drop the full checkpoint, resume from the light one
+    import shutil
+
+    assert (out / "resume" / "trainable.safetensors").stat().st_size < 64 * 1024
+    shutil.rmtree(out / "checkpoints")
+    p = run_cli(*args[3:], "--resume")
+    assert "light checkpoint" in p.stderr
     rec = load_record(out)
     assert rec["status"] in ("budget_exhausted", "solved") and rec["sessions"] == 2
     assert rec["timesteps"] >= 4096 or rec["status"] == "solved"
     ts = [c["timesteps"] for c in rec["eval_curve"]]
     assert ts == sorted(ts) and ts[0] == 0
     assert (out / "adapter.safetensors").is_file()
+    assert not (out / "resume").exists()  # finished runs keep only artifacts + run.json
 
 
 def test_resume_without_checkpoint(tmp_path, tiny_hp):
