@@ -107,11 +107,12 @@ def _fig_curves(records, path: Path) -> None:
         for r in records:
             if r["task"] == t and r["mode"] != "base":
                 by_cfg[config_name(r)].append(r)
-        for c, rs in sorted(by_cfg.items()):
+        for k, (c, rs) in enumerate(sorted(by_cfg.items())):
             for i, r in enumerate(rs):
                 xs = [p["timesteps"] / 1e6 for p in r["eval_curve"]]
                 ys = [p["success_rate"] for p in r["eval_curve"]]
-                ax.plot(xs, ys, label=f"{c} (n={len(rs)})" if i == 0 else None, alpha=0.8)
+                ls = ":" if r["status"] == "interrupted" else "-"  # dotted: in progress
+                ax.plot(xs, ys, ls, color=f"C{k}", label=f"{c} (n={len(rs)})" if i == 0 else None, alpha=0.8)
         ax.axhline(0.98, color="grey", lw=0.5, ls="--")
         ax.set_title(t, fontsize=9)
         ax.set_xlabel("timesteps (M)")
