@@ -568,11 +568,22 @@ def decode_reply(endpoint: str, data: bytes) -> Message:
 # -- the hot path: hand-rolled equivalents of ActRequest / ActReply (no pydantic per request)
 
 
+#: The canonical encoding of ``{"obs": <39 x f32 bin>}`` (what :func:`encode_act` writes
+#: without seq and task): fixmap(1), fixstr "obs", bin8 of 156 bytes, then the floats.
+_ACT_FAST_PREFIX = b"\x81\xa3obs\xc4" + bytes([4 * OBS_DIM])
+_ACT_FAST_LEN = len(_ACT_FAST_PREFIX) + 4 * OBS_DIM
+
+
 def decode_act(data: bytes | bytearray | memoryview) -> tuple[np.ndarray, int | None, str | None]:
     """Decode an ``act`` request into ``(obs, seq, task)`` (same rules as :class:`ActRequest`).
 
+    The canonical request (exactly ``{"obs": <39 x f32 bin>}``) is read straight from its
+    fixed layout; anything else goes through msgpack. Both give the same result.
+
     :raises TooLarge, BadRequest, BadObs:
     """
+    if len(data) == _ACT_FAST_LEN and data[:7] == _ACT_FAST_PREFIX:
+        return np.frombuffer(data, _F32LE, OBS_DIM, 7), None, None
     m = unpack(data, ACT)
     try:
         obs = m["obs"]
@@ -606,6 +617,32 @@ def encode_act_reply(action: np.ndarray, task: str, adapter: str, seq: int | Non
     return msgpack.packb(m, use_bin_type=True)
 
 
+class ActReplyEncoder:
+    """:func:`encode_act_reply` for one ``(task, adapter)``, with the constant bytes packed once.
+
+    ``encoder(action, seq)`` returns exactly the bytes of ``encode_act_reply(action, task,
+    adapter, seq)`` for a float32 action of :data:`ACT_DIM` values (other shapes fall back
+    to it).
+    """
+
+    __slots__ = ("task", "adapter", "_head3", "_head4", "_tail", "_seq_key")
+
+    def __init__(self, task: str, adapter: str) -> None:
+        self.task, self.adapter = task, adapter
+        action_key = msgpack.packb("action") + b"\xc4" + bytes([4 * ACT_DIM])
+        self._head3 = b"\x83" + action_key  # fixmap(3): action, task, adapter
+        self._head4 = b"\x84" + action_key  # fixmap(4): ... seq
+        self._tail = msgpack.packb("task") + msgpack.packb(task) + msgpack.packb("adapter") + msgpack.packb(adapter)
+        self._seq_key = msgpack.packb("seq")
+
+    def __call__(self, action: np.ndarray, seq: int | None = None) -> bytes:
+        if action.dtype != _F32LE or action.shape != (ACT_DIM,):  # (also: not little-endian)
+            return encode_act_reply(action, self.task, self.adapter, seq)
+        if seq is None:
+            return b"".join((self._head3, action.tobytes(), self._tail))
+        return b"".join((self._head4, action.tobytes(), self._tail, self._seq_key, msgpack.packb(seq)))
+
+
 _DIGEST_RE = re.compile(r"sha256:[0-9a-f]{64}")
 
 
@@ -618,11 +655,24 @@ class Action(NamedTuple):
     seq: int | None = None
 
 
+_REPLY_FAST_HEAD = b"\x83\xa6action\xc4" + bytes([4 * ACT_DIM])
+_REPLY_FAST_OFF = len(_REPLY_FAST_HEAD) + 4 * ACT_DIM
+#: tails (the packed ``task`` and ``adapter`` fields) of replies already fully validated
+_reply_tails: dict[bytes, tuple[str, str]] = {}
+
+
 def decode_act_reply(data: bytes) -> Action:
     """Decode an ``act`` reply (same rules as :class:`ActReply`, without pydantic per call).
 
+    A reply laid out as :class:`ActReplyEncoder` writes it (no seq) whose ``task`` and
+    ``adapter`` bytes equal those of an earlier, fully validated reply skips msgpack.
+
     :raises BadReply:
     """
+    if data[:_REPLY_FAST_OFF - 4 * ACT_DIM] == _REPLY_FAST_HEAD:
+        known = _reply_tails.get(data[_REPLY_FAST_OFF:])
+        if known is not None:
+            return Action(np.frombuffer(data, _F32LE, ACT_DIM, len(_REPLY_FAST_HEAD)).copy(), known[0], known[1])
     try:
         m = unpack(data, ACT, reply=True)
     except ProtocolError as e:
@@ -636,6 +686,10 @@ def decode_act_reply(data: bytes) -> Action:
         raise BadReply("malformed act reply: adapter must match sha256:<64 hex>")
     if seq is not None and type(seq) is not int:
         raise BadReply("malformed act reply: seq must be an integer")
+    if seq is None and data[:len(_REPLY_FAST_HEAD)] == _REPLY_FAST_HEAD:
+        if len(_reply_tails) >= 256:
+            _reply_tails.clear()
+        _reply_tails[bytes(data[_REPLY_FAST_OFF:])] = (task, adapter)
     return Action(np.frombuffer(action, _F32LE).copy(), task, adapter, seq)
 
 

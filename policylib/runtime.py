@@ -24,7 +24,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -103,8 +103,9 @@ class SelectResult:
     cached: bool
 
 
-@dataclass(frozen=True)
-class ActResult:
+class ActResult(NamedTuple):
+    """One action and the policy that computed it (a tuple: cheap on the hot path)."""
+
     action: np.ndarray
     task: str
     digest: str
@@ -118,12 +119,12 @@ class Runtime:
     :param cache_bytes: byte budget of the adapter cache (the active adapter is never evicted).
     :param state_file: where the active task is persisted (restored on restart).
     :param merge: fold LoRA into a private copy of the actor weights at select time
-        (fastest act, ~1.3 MB per prepared policy) instead of applying the low-rank terms
-        at act time (shared base weights, cheapest select).
+        (the default: fastest act, ~1.3 MB for the active policy only) instead of applying
+        the low-rank terms at act time (shared base weights, cheapest select).
     """
 
     def __init__(self, store, base_digest: str | None = None, *, cache_bytes: int = DEFAULT_CACHE_BYTES,
-                 state_file: Path | None = None, merge: bool = False) -> None:
+                 state_file: Path | None = None, merge: bool = True) -> None:
         self.store = store
         self.cache_bytes = int(cache_bytes)
         self.state_file = Path(state_file) if state_file else None
@@ -145,7 +146,10 @@ class Runtime:
         space = self.base_meta.get("action_space") or {}
         self._low = np.asarray(space.get("low", [-1.0] * self.act_dim), np.float32)
         self._high = np.asarray(space.get("high", [1.0] * self.act_dim), np.float32)
-        self._base_actor = {k: v for k, v in t.items() if k.startswith(("mlp_extractor.policy_net.", "action_net."))}
+        # Weights kept in Fortran order (W^T contiguous): both the merge at select and the
+        # unmerged act then run BLAS on contiguous memory in its faster layout.
+        self._base_actor = {k: (np.asfortranarray(v) if v.ndim == 2 else v) for k, v in t.items()
+                            if k.startswith(("mlp_extractor.policy_net.", "action_net."))}
         for v in self._base_actor.values():
             v.setflags(write=False)
         self.base_nbytes = sum(v.nbytes for v in self._base_actor.values())
@@ -217,15 +221,8 @@ class Runtime:
         digest = self.store.resolve(task)
         entry = self._load(digest)
         norm = entry.meta["obs_norm"]
-        if self.merge:
-            state = {k: v.copy() for k, v in self._base_actor.items()}
-            for layer, (a, b) in entry.lowrank.items():
-                state[f"{layer}.weight"] += b @ a
-            lowrank = None
-        else:
-            state, lowrank = self._base_actor, entry.lowrank
-        actor = Actor(state, entry.mean, entry.var, norm["clip"], norm["epsilon"], self._low, self._high,
-                      self.base_meta.get("activation", "tanh"), lowrank=lowrank)
+        actor = Actor(self._base_actor, entry.mean, entry.var, norm["clip"], norm["epsilon"], self._low, self._high,
+                      self.base_meta.get("activation", "tanh"), lowrank=entry.lowrank, merge=self.merge)
         return PreparedPolicy(task=task, digest=digest, actor=actor)
 
     def select(self, task: str) -> SelectResult:
@@ -260,7 +257,8 @@ class Runtime:
             raise TaskMismatch(f"active task is {p.task!r}, request is for {task!r}")
         if obs.shape != (self.obs_dim,):
             raise BadObservation(f"observation must have {self.obs_dim} values, got shape {obs.shape}")
-        if not np.isfinite(np.dot(obs, self._zeros)):  # NaN/Inf anywhere makes the dot NaN
+        s = float(obs.dot(self._zeros))  # NaN/Inf anywhere makes the dot NaN
+        if s != s:
             raise BadObservation("observation contains NaN or Inf")
         with p.lock:
             action = p.actor.act_into(obs).copy()

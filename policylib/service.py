@@ -65,7 +65,7 @@ class PolicyServer:
     :param task: task to select at start when no persisted state restores one.
     :param base: base digest to serve (default: the only base in the store).
     :param cache_bytes: adapter cache budget.
-    :param merge: fold LoRA into private weights at select (faster act, slower select).
+    :param merge: fold LoRA into private weights at select (the default: faster act, slower select).
     :param state_file: where the active task is persisted (default :func:`state_file_for`).
     :param queue_size: capacity of each queryable's FIFO channel.
 
@@ -75,7 +75,7 @@ class PolicyServer:
 
     def __init__(self, store=None, *, robot: str = protocol.DEFAULT_ROBOT, config: zenoh.Config | None = None,
                  task: str | None = None, base: str | None = None, cache_bytes: int | None = None,
-                 merge: bool = False, state_file: Path | None = None, queue_size: int = QUEUE_SIZE) -> None:
+                 merge: bool = True, state_file: Path | None = None, queue_size: int = QUEUE_SIZE) -> None:
         from adapters_store import Store
 
         from policylib.runtime import DEFAULT_CACHE_BYTES, Runtime
@@ -211,9 +211,10 @@ class PolicyServer:
         """The hot path. One thread, FIFO: acts are computed one at a time, in order."""
         runtime = self.runtime
         reply_key = zenoh.KeyExpr(self.keys.act)
-        decode, encode = protocol.decode_act, protocol.encode_act_reply
+        decode = protocol.decode_act
         limit = protocol.MAX_PAYLOAD[ACT]
         served = self.served
+        encode = protocol.ActReplyEncoder("", "")  # replaced on the first act of each adapter
         while True:
             try:
                 query = queryable.recv()
@@ -228,7 +229,9 @@ class PolicyServer:
                         raise protocol.TooLarge(f"act payload of {len(payload)} bytes exceeds the {limit} byte limit")
                     obs, seq, task = decode(payload.to_bytes())
                     r = runtime.act(obs, task)
-                    query.reply(reply_key, encode(r.action, r.task, r.digest, seq))
+                    if r.digest is not encode.adapter or r.task is not encode.task:
+                        encode = protocol.ActReplyEncoder(r.task, r.digest)
+                    query.reply(reply_key, encode(r.action, seq))
                     served[ACT] += 1
                 except Exception as e:
                     self._reply_error(query, e, ACT)
@@ -334,7 +337,7 @@ def _default_store():
 def serve(store: Path | str | None = None, *, robot: str = protocol.DEFAULT_ROBOT, task: str | None = None,
           base: str | None = None, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
           mode: str = "peer", zenoh_config: Path | str | None = None, cache_bytes: int | None = None,
-          merge: bool = False, multicast: bool = False) -> int:
+          merge: bool = True, multicast: bool = False) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
     With no ``listen``/``connect``/``zenoh_config`` this is the embedded default: a peer

@@ -70,8 +70,8 @@ def serve_cmd(
     mode: str = typer.Option("peer", help=MODE_HELP),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help=ZCONF_HELP),
     cache_mb: float = typer.Option(256.0, help="Adapter cache budget in MiB (the active adapter is never evicted)."),
-    merge: bool = typer.Option(False, "--merge/--no-merge", help="Fold LoRA into private weights at select "
-                                                                 "(faster act, ~1.3 MB and a few ms per select)."),
+    merge: bool = typer.Option(True, "--merge/--no-merge", help="Fold LoRA into private weights at select "
+                                                                 "(the default: faster act; ~1.3 MB for the active policy and a few hundred µs per select)."),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging."),
 ) -> None:
     """Serve the robot's policy library over Zenoh until SIGTERM/SIGINT."""

@@ -67,6 +67,54 @@ def test_act_reply_round_trip(action, seq, task):
     assert same_bits(r.action, action) and r.task == task and r.adapter == DIGEST and r.seq == seq
 
 
+digests = st.binary(min_size=32, max_size=32).map(lambda b: "sha256:" + b.hex())
+action4 = st.lists(f32, min_size=4, max_size=4).map(lambda v: np.array(v, np.float32))
+
+
+@FAST
+@given(action=action4, seq=seqs, task=st.text(min_size=1, max_size=128), adapter=digests)
+def test_act_reply_encoder_writes_the_generic_bytes(action, seq, task, adapter):
+    enc = P.ActReplyEncoder(task, adapter)
+    data = enc(action, seq)
+    assert data == P.encode_act_reply(action, task, adapter, seq)
+    for _ in range(2):  # the first decode validates fully; the second may take the cached-tail path
+        r = P.decode_act_reply(data)
+        assert same_bits(r.action, action) and (r.task, r.adapter, r.seq) == (task, adapter, seq)
+
+
+def test_act_reply_encoder_falls_back_for_other_shapes_and_dtypes():
+    enc = P.ActReplyEncoder("reach-v3", DIGEST)
+    for a in (np.zeros(5, np.float32), np.zeros(4, np.float64), np.zeros(4, ">f4")):
+        assert enc(a) == P.encode_act_reply(a, "reach-v3", DIGEST)
+
+
+def test_cached_reply_tail_never_admits_an_unvalidated_reply():
+    good = P.ActReplyEncoder("reach-v3", DIGEST)(np.ones(4, np.float32))
+    P.decode_act_reply(good)  # validated: its tail is now known
+    bad_digest = P.ActReplyEncoder("reach-v3", "sha256:" + "zz" * 32)(np.ones(4, np.float32))
+    with pytest.raises(P.BadReply, match="adapter must match"):
+        P.decode_act_reply(bad_digest)
+    with pytest.raises(P.BadReply, match="malformed act reply"):
+        P.decode_act_reply(good + b"\x00")  # trailing bytes: not the known tail, and not msgpack
+    with pytest.raises(P.BadReply, match="malformed act reply"):
+        P.decode_act_reply(good[:-1])
+
+
+@FAST
+@given(obs=obs39)
+def test_canonical_act_request_fast_path_agrees_with_msgpack(obs):
+    data = P.encode_act(obs)
+    assert data[:7] == b"\x81\xa3obs\xc4\x9c" and len(data) == 163  # the fast layout
+    fast = P.decode_act(data)
+    model = P.decode_request(P.ACT, data)
+    assert same_bits(fast[0], model.obs) and same_bits(fast[0], obs) and fast[1:] == (None, None)
+    # the same obs in a non-canonical encoding (bin16 header) takes msgpack and agrees
+    bin16 = b"\x81\xa3obs\xc5\x00\x9c" + obs.astype("<f4").tobytes()
+    assert same_bits(P.decode_act(bin16)[0], obs)
+    with pytest.raises(P.BadRequest, match="malformed msgpack"):
+        P.decode_act(data + b"\x00")  # one byte more: not the fast layout, and msgpack refuses it
+
+
 @FAST
 @given(task=st.text(min_size=1, max_size=128), swap=st.floats(allow_nan=False), cached=st.booleans(),
        bundle=st.binary(min_size=1, max_size=2000))
