@@ -234,6 +234,7 @@ def _inproc_act(store_dir: Path, obs: np.ndarray, n: int, merge: bool, gap_s: fl
     store = Store(store_dir)
     rt = Runtime(store, find_base(store), merge=merge)
     rt.select("reach-v3")
+    rt.settle()  # with merge: the merged policy is swapped in by then
     for o in obs[:500]:
         rt.act(o)
     samples = []
@@ -346,7 +347,7 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
                 p.kill()
     return {"echo": _pct(echo_lat), "act": _pct(act_lat), "select_cached": _pct(swaps, 1e3),
             "select_cached_rtt": _pct(rtts, 1e3), "request_bytes": len(sample_req), "reply_bytes": len(sample_rep),
-            "server_errors": status.errors}
+            "server_errors": status.errors, "server_act_us": status.act_us}
 
 
 def _memory(store_dir: Path, counts: tuple[int, ...] = MEM_COUNTS,
@@ -397,9 +398,13 @@ def _markdown(r: dict[str, Any]) -> str:
         f"{w['echo']['p99']:.1f} |",
         f"| **act over Zenoh** (PolicyClient.act -> server subprocess -> reply) | {w['act']['p50']:.1f} | "
         f"{w['act']['p99']:.1f} |",
-        f"| in-process `Runtime.act` (LoRA unmerged, the server default) | {ip['unmerged']['p50']:.1f} | "
+        f"| ... of which server-side (status `act_us`: receipt -> decode -> act -> encode -> reply sent, last "
+        f"{w['server_act_us'].get('n', 0):.0f}) | {w['server_act_us'].get('p50', float('nan')):.1f} | "
+        f"{w['server_act_us'].get('p99', float('nan')):.1f} |",
+        f"| in-process `Runtime.act` (LoRA merged, the server default) | {ip['merged']['p50']:.1f} | "
+        f"{ip['merged']['p99']:.1f} |",
+        f"| in-process `Runtime.act` (LoRA unmerged, `--no-merge`) | {ip['unmerged']['p50']:.1f} | "
         f"{ip['unmerged']['p99']:.1f} |",
-        f"| in-process `Runtime.act` (LoRA merged, `--merge`) | {ip['merged']['p50']:.1f} | {ip['merged']['p99']:.1f} |",
         f"| in-process `Runtime.act`, {GAP_S * 1e6:.0f} µs idle before each call (caches cold, as in the server) | "
         f"{ip['gaps']['p50']:.1f} | {ip['gaps']['p99']:.1f} |",
         f"| SB3 `policy.predict(obs, deterministic=True)` (torch, 1 thread) | {r['sb3_predict']['p50']:.1f} | "
@@ -444,8 +449,8 @@ def _markdown(r: dict[str, Any]) -> str:
         "",
         f"- act over Zenoh p50 <= 1.15x the raw echo p50: {t['act_vs_echo']:.2f}x -- {_met(t['act_vs_echo_ok'])}",
         f"- act over Zenoh p99 <= 1 ms: {w['act']['p99'] / 1e3:.3f} ms -- {_met(t['act_p99_ok'])}",
-        f"- in-process act p50 <= 30 µs: {ip['unmerged']['p50']:.1f} µs unmerged -- {_met(t['inproc_ok'])}"
-        f" ({ip['merged']['p50']:.1f} µs merged)",
+        f"- in-process act p50 <= 30 µs: {ip['merged']['p50']:.1f} µs (merged, the default) -- "
+        f"{_met(t['inproc_ok'])} ({ip['unmerged']['p50']:.1f} µs unmerged)",
         f"- cached select p99 <= 1 ms (server-side): {w['select_cached']['p99']:.3f} ms -- "
         f"{_met(t['cached_ok'])}; {t['cached_speedup']:.0f}x faster than the SB3 way at p50 -- "
         f"{_met(t['cached_speedup_ok'])}",
@@ -510,9 +515,9 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
             if nice is not None:
                 _set_nice(0)
         logger.info("wire: %s", res["wire"])
-        res["inproc"] = {"unmerged": _inproc_act(store_dir, obs, n, merge=False),
-                         "merged": _inproc_act(store_dir, obs, n, merge=True),
-                         "gaps": _inproc_act(store_dir, obs, n, merge=False, gap_s=GAP_S)}
+        res["inproc"] = {"merged": _inproc_act(store_dir, obs, n, merge=True),
+                         "unmerged": _inproc_act(store_dir, obs, n, merge=False),
+                         "gaps": _inproc_act(store_dir, obs, n, merge=True, gap_s=GAP_S)}
         res["sb3_predict"] = _sb3_predict(store_dir, obs, n)
         res["select_cold"] = _cold_selects(store_dir, n_cold)
         res["sb3_switch"] = _sb3_switch(Path(tmp), sb3_loads)
@@ -527,7 +532,7 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
         "act_vs_echo": w["act"]["p50"] / w["echo"]["p50"],
         "act_vs_echo_ok": w["act"]["p50"] <= TARGETS["act_zenoh_vs_echo_p50"] * w["echo"]["p50"],
         "act_p99_ok": w["act"]["p99"] <= TARGETS["act_zenoh_p99_ms"] * 1e3,
-        "inproc_ok": res["inproc"]["unmerged"]["p50"] <= TARGETS["act_inproc_p50_us"],
+        "inproc_ok": res["inproc"]["merged"]["p50"] <= TARGETS["act_inproc_p50_us"],
         "cached_ok": w["select_cached"]["p99"] <= TARGETS["select_cached_p99_ms"],
         "cached_speedup": sb3_p50 / w["select_cached"]["p50"],
         "cached_speedup_ok": sb3_p50 / w["select_cached"]["p50"] >= TARGETS["speedup_vs_sb3"],

@@ -490,6 +490,9 @@ class StatusReply(Message):
     served: int = 0
     errors: int = 0
     uptime_s: float = 0.0
+    #: server-side time of the recent successful acts (from receipt to reply sent), in µs:
+    #: ``{"p50": .., "p99": .., "n": ..}``; empty before the first act
+    act_us: dict[str, float] = {}
     version: str = __version__
     protocol: int = PROTOCOL_VERSION
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import queue
 import threading
 import time
 from collections import OrderedDict
@@ -118,9 +119,9 @@ class Runtime:
     :param base_digest: the base to hold; default: the only base in the store.
     :param cache_bytes: byte budget of the adapter cache (the active adapter is never evicted).
     :param state_file: where the active task is persisted (restored on restart).
-    :param merge: fold LoRA into a private copy of the actor weights at select time
-        (the default: fastest act, ~1.3 MB for the active policy only) instead of applying
-        the low-rank terms at act time (shared base weights, cheapest select).
+    :param merge: after each select, fold LoRA into a private copy of the actor weights in
+        the background (the default: fastest act, ~1.3 MB for the active policy only);
+        ``False`` keeps applying the low-rank terms at act time over the shared base weights.
     """
 
     def __init__(self, store, base_digest: str | None = None, *, cache_bytes: int = DEFAULT_CACHE_BYTES,
@@ -133,6 +134,8 @@ class Runtime:
         self._cache_lock = threading.Lock()
         self._select_lock = threading.Lock()
         self._active: PreparedPolicy | None = None
+        self._merge_q: queue.Queue[PreparedPolicy | None] = queue.Queue()
+        self._merger: threading.Thread | None = None
         self.base_digest = base_digest or find_base(store)
         data = store.get(self.base_digest)
         try:
@@ -216,28 +219,81 @@ class Runtime:
         return self._load(self.store.resolve(task))
 
     # -- select / act ------------------------------------------------------------------
-    def prepare(self, task: str) -> PreparedPolicy:
-        """Build (but do not activate) the policy of ``task``; raises on any problem."""
-        digest = self.store.resolve(task)
+    def _build(self, task: str, digest: str, merge: bool) -> PreparedPolicy:
         entry = self._load(digest)
         norm = entry.meta["obs_norm"]
         actor = Actor(self._base_actor, entry.mean, entry.var, norm["clip"], norm["epsilon"], self._low, self._high,
-                      self.base_meta.get("activation", "tanh"), lowrank=entry.lowrank, merge=self.merge)
+                      self.base_meta.get("activation", "tanh"), lowrank=entry.lowrank, merge=merge)
         return PreparedPolicy(task=task, digest=digest, actor=actor)
 
+    def prepare(self, task: str, merge: bool | None = None) -> PreparedPolicy:
+        """Build (but do not activate) the policy of ``task``; raises on any problem.
+
+        :param merge: fold the LoRA terms into private weights (default: the runtime's ``merge``).
+        """
+        return self._build(task, self.store.resolve(task), self.merge if merge is None else merge)
+
     def select(self, task: str) -> SelectResult:
-        """Make ``task`` active. On failure the previous task stays active and the error propagates."""
+        """Make ``task`` active. On failure the previous task stays active and the error propagates.
+
+        The swap installs the unmerged policy (shared base weights plus the adapter's
+        low-rank terms: the cheapest to build). With ``merge``, a background thread then
+        folds the LoRA terms into private weights and swaps that in, if the task is still
+        active: the same adapter, faster per action (results equal to float32 rounding).
+        :meth:`settle` waits for it.
+        """
         t0 = time.perf_counter()
         with self._select_lock:
             digest = self.store.resolve(task)
             with self._cache_lock:
                 was_cached = digest in self._cache
-            prepared = self.prepare(task)
+            prepared = self._build(task, digest, merge=False)
             self._active = prepared  # the swap: one reference assignment
             swap_ms = (time.perf_counter() - t0) * 1e3
             self._persist(task)
+            if self.merge:
+                self._merge_later(prepared)
         logger.info("selected %s (%s) in %.3f ms%s", task, prepared.digest, swap_ms, " (cached)" if was_cached else "")
         return SelectResult(task=task, digest=prepared.digest, swap_ms=swap_ms, cached=was_cached)
+
+    # -- background merge --------------------------------------------------------------
+    def _merge_later(self, prepared: PreparedPolicy) -> None:
+        if self._merger is None:
+            self._merger = threading.Thread(target=self._merge_loop, name="policylib-merge", daemon=True)
+            self._merger.start()
+        self._merge_q.put(prepared)
+
+    def _merge_loop(self) -> None:
+        q = self._merge_q
+        while True:
+            p = q.get()
+            try:
+                if p is None:
+                    return
+                if self._active is not p:
+                    continue  # superseded by another select meanwhile
+                merged = self._build(p.task, p.digest, merge=True)
+                with self._select_lock:
+                    if self._active is p:
+                        self._active = merged
+            except Exception as e:  # e.g. the adapter was evicted and its object removed meanwhile
+                logger.warning("could not merge %s (%s); it keeps serving unmerged: %s", p.task, p.digest, e)
+            finally:
+                q.task_done()
+
+    def settle(self, timeout: float | None = None) -> bool:
+        """Wait until the background merge of the selected policy is done; True if it is."""
+        q = self._merge_q
+        with q.all_tasks_done:
+            return q.all_tasks_done.wait_for(lambda: q.unfinished_tasks == 0, timeout)
+
+    def close(self) -> None:
+        """Stop the background merge thread (the runtime still acts, unmerged from then on)."""
+        self.merge = False
+        if self._merger is not None:
+            self._merge_q.put(None)
+            self._merger.join(timeout=5)
+            self._merger = None
 
     @property
     def active(self) -> PreparedPolicy | None:

@@ -33,6 +33,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from policylib import __version__, protocol, zconfig
@@ -43,6 +44,8 @@ logger = logging.getLogger(__name__)
 
 #: Capacity of each queryable's FIFO channel (queries beyond it wait in zenoh).
 QUEUE_SIZE = 256
+#: server-side act times kept for ``status`` (a power of two)
+ACT_TIMES = 4096
 
 
 def state_file_for(store_root: Path, robot: str) -> Path:
@@ -99,6 +102,7 @@ class PolicyServer:
         self._started_at: float | None = None
         self.served = {ep: 0 for ep in protocol.QUERYABLES}  # each entry written by one thread only
         self.errors = {ep: 0 for ep in protocol.QUERYABLES}
+        self._act_times = np.zeros(ACT_TIMES, np.float64)  # ring of server-side act times (s)
 
     # -- lifecycle ---------------------------------------------------------------------
     def _initial_select(self) -> None:
@@ -164,6 +168,7 @@ class PolicyServer:
             self._session.close()  # closes the channels: each loop's recv() raises and returns
         for t in self._threads:
             t.join(timeout=5)
+        self.runtime.close()
         logger.info("stopped serving robot %s", self.robot)
 
     def wait(self, timeout: float | None = None) -> bool:
@@ -215,11 +220,13 @@ class PolicyServer:
         limit = protocol.MAX_PAYLOAD[ACT]
         served = self.served
         encode = protocol.ActReplyEncoder("", "")  # replaced on the first act of each adapter
+        ring, mask, clock = self._act_times, len(self._act_times) - 1, time.perf_counter
         while True:
             try:
                 query = queryable.recv()
             except zenoh.ZError:
                 return  # session closed
+            t0 = clock()
             with query:
                 try:
                     payload = query.payload
@@ -232,6 +239,7 @@ class PolicyServer:
                     if r.digest is not encode.adapter or r.task is not encode.task:
                         encode = protocol.ActReplyEncoder(r.task, r.digest)
                     query.reply(reply_key, encode(r.action, seq))
+                    ring[served[ACT] & mask] = clock() - t0
                     served[ACT] += 1
                 except Exception as e:
                     self._reply_error(query, e, ACT)
@@ -280,8 +288,17 @@ class PolicyServer:
             robot=self.robot, active_task=active.task if active else None, adapter=active.digest if active else None,
             base=self.runtime.base_digest, cached_tasks=self.runtime.cached(), tasks=tasks,
             served=sum(self.served.values()), errors=sum(self.errors.values()),
-            uptime_s=time.time() - (self._started_at or time.time()), version=__version__,
+            uptime_s=time.time() - (self._started_at or time.time()), act_us=self.act_times_us(),
+            version=__version__,
             protocol=protocol.PROTOCOL_VERSION)
+
+    def act_times_us(self) -> dict[str, float]:
+        """p50/p99 (µs) of the server-side time of the last (up to 4096) successful acts."""
+        n = min(self.served[ACT], len(self._act_times))
+        if n == 0:
+            return {}
+        t = self._act_times[:n] * 1e6
+        return {"p50": float(np.percentile(t, 50)), "p99": float(np.percentile(t, 99)), "n": float(n)}
 
     def _handle_status(self, data: bytes | None) -> bytes:
         protocol.decode_request(STATUS, data)

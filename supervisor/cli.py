@@ -90,7 +90,10 @@ def status(
     typer.echo(f"robot        {st.robot}\nactive task  {st.active_task}\nadapter      {st.adapter}\n"
                f"base         {st.base}\ncached       {', '.join(st.cached_tasks) or '-'}\n"
                f"tasks        {', '.join(st.tasks) or '-'}\nserved       {st.served}\nerrors       {st.errors}\n"
-               f"uptime       {st.uptime_s:.1f} s\nversion      {st.version} (protocol {st.protocol})")
+               f"uptime       {st.uptime_s:.1f} s\n"
+               + (f"act (server) p50 {st.act_us['p50']:.0f} µs, p99 {st.act_us['p99']:.0f} µs "
+                  f"(last {st.act_us['n']:.0f})\n" if st.act_us else "")
+               + f"version      {st.version} (protocol {st.protocol})")
 
 
 @app.command()

@@ -70,6 +70,8 @@ def test_status_act_select_round_trip(lib, client):
             assert (r.task, r.adapter, r.seq) == (task, lib.adapters[task], 100 + i)
             np.testing.assert_allclose(r.action, want[i], rtol=1e-5, atol=1e-6)
     assert client.status().cached_tasks and TASKS[1] in client.status().cached_tasks
+    t = client.status().act_us  # server-side act times of the acts above (and any before)
+    assert t["n"] >= 10 and 0 < t["p50"] <= t["p99"]
 
 
 def test_obs_may_be_a_list_of_numbers(client):
