@@ -226,26 +226,39 @@ def _sb3_predict(store_dir: Path, obs: np.ndarray, n: int) -> dict[str, float]:
         torch.set_num_threads(threads)
 
 
-def _inproc_act(store_dir: Path, obs: np.ndarray, n: int, merge: bool, gap_s: float = 0.0) -> dict[str, float]:
+def _inproc_act(store_dir: Path, obs: np.ndarray, n: int, block: int = 1000) -> dict[str, dict[str, float]]:
+    """In-process ``Runtime.act``: merged (the default), unmerged, and merged after idle gaps.
+
+    The three rows run interleaved in blocks of ``block`` calls, so they see the same machine.
+    """
     from adapters_store import Store
     from policylib.runtime import Runtime
     from policylib.service import find_base
 
     store = Store(store_dir)
-    rt = Runtime(store, find_base(store), merge=merge)
-    rt.select("reach-v3")
-    rt.settle()  # with merge: the merged policy is swapped in by then
-    for o in obs[:500]:
-        rt.act(o)
-    samples = []
-    for i in range(n):
-        o = obs[i % len(obs)]
-        if gap_s:
-            time.sleep(gap_s)  # idle like a server between requests: caches go cold meanwhile
-        t0 = time.perf_counter()
-        rt.act(o)
-        samples.append(time.perf_counter() - t0)
-    return _pct(samples)
+    rows = {"merged": (True, 0.0), "unmerged": (False, 0.0), "gaps": (True, GAP_S)}
+    rts = {}
+    for name, (merge, _gap) in rows.items():
+        rt = Runtime(store, find_base(store), merge=merge)
+        rt.select("reach-v3")
+        rt.settle()  # with merge: the merged policy is swapped in by then
+        for o in obs[:500]:
+            rt.act(o)
+        rts[name] = rt
+    samples: dict[str, list[float]] = {name: [] for name in rows}
+    for b in range(max(1, n // block)):
+        for name in (list(rows) if b % 2 == 0 else list(rows)[::-1]):
+            rt, gap_s, out = rts[name], rows[name][1], samples[name]
+            for i in range(block):
+                o = obs[i % len(obs)]
+                if gap_s:
+                    time.sleep(gap_s)  # idle like a server between requests: caches go cold meanwhile
+                t0 = time.perf_counter()
+                rt.act(o)
+                out.append(time.perf_counter() - t0)
+    for rt in rts.values():
+        rt.close()
+    return {name: _pct(v) for name, v in samples.items()}
 
 
 def _cold_selects(store_dir: Path, n: int) -> dict[str, float]:
@@ -401,7 +414,8 @@ def _markdown(r: dict[str, Any]) -> str:
         f"| ... of which server-side (status `act_us`: receipt -> decode -> act -> encode -> reply sent, last "
         f"{w['server_act_us'].get('n', 0):.0f}) | {w['server_act_us'].get('p50', float('nan')):.1f} | "
         f"{w['server_act_us'].get('p99', float('nan')):.1f} |",
-        f"| in-process `Runtime.act` (LoRA merged, the server default) | {ip['merged']['p50']:.1f} | "
+        f"| in-process `Runtime.act` (LoRA merged, the server default; the three in-process rows interleaved in "
+        f"blocks of 1000) | {ip['merged']['p50']:.1f} | "
         f"{ip['merged']['p99']:.1f} |",
         f"| in-process `Runtime.act` (LoRA unmerged, `--no-merge`) | {ip['unmerged']['p50']:.1f} | "
         f"{ip['unmerged']['p99']:.1f} |",
@@ -460,11 +474,13 @@ def _markdown(r: dict[str, Any]) -> str:
         f"{max(m['count'] for m in mem['adapters'])} adapters -- "
         f"{_met(t['mem_ok'])}",
         "",
-        "The act over Zenoh adds the server's decode + `Runtime.act` + encode to the floor. In the server, each act "
-        "follows an idle wait, so the actor's 1.35 MB of float32 weights are read from a cache that the other "
-        "processes on the two cores have meanwhile evicted: the cache-cold in-process row, not the hot loop, is "
-        "what the server pays, and it accounts for most of the difference to the echo (whose server touches no "
-        "weights). "
+        "The act over Zenoh adds the server's decode + `Runtime.act` + encode to the floor, and the status row shows "
+        "what the server itself spends per act. That time is several times the in-process hot loop: in the server "
+        "each act follows an idle wait, and on this 2-vCPU VM everything that runs right after a wake-up is slow "
+        "(caches and predictors cold; the idle-gap in-process row shows the same effect without Zenoh). Each extra "
+        "microsecond of server work also lengthens the client's sleep, which on this VM makes its own wake-up "
+        "costlier, so the act row grows by more than the server-side time. Tried and measured, not adopted: "
+        "busy-polling the queryable (server and echo alike; no better ratio on 2 cores, and it burns a core). "
         "Select times are measured by the server (`swap_ms` in the reply: everything up to the reference swap). "
         "The memory per SB3 policy counts the whole torch module (actor and critic), which is what loading a "
         "policy per task holds.",
@@ -515,9 +531,7 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
             if nice is not None:
                 _set_nice(0)
         logger.info("wire: %s", res["wire"])
-        res["inproc"] = {"merged": _inproc_act(store_dir, obs, n, merge=True),
-                         "unmerged": _inproc_act(store_dir, obs, n, merge=False),
-                         "gaps": _inproc_act(store_dir, obs, n, merge=True, gap_s=GAP_S)}
+        res["inproc"] = _inproc_act(store_dir, obs, n)
         res["sb3_predict"] = _sb3_predict(store_dir, obs, n)
         res["select_cold"] = _cold_selects(store_dir, n_cold)
         res["sb3_switch"] = _sb3_switch(Path(tmp), sb3_loads)

@@ -193,16 +193,17 @@ class Runtime:
             arr.setflags(write=False)
         with self._cache_lock:
             self._cache[digest] = entry
-            self._evict()
+            self._evict(keep=digest)  # the adapter being selected stays until the swap
         return entry
 
-    def _evict(self) -> None:
+    def _evict(self, keep: str | None = None) -> None:
+        """Drop least recently used entries above the budget; never the active one or ``keep``."""
         active = self._active.digest if self._active else None
         total = sum(e.nbytes for e in self._cache.values())
         for d in list(self._cache):
             if total <= self.cache_bytes:
                 break
-            if d == active:
+            if d == active or d == keep:
                 continue
             total -= self._cache.pop(d).nbytes
 
@@ -250,6 +251,8 @@ class Runtime:
             prepared = self._build(task, digest, merge=False)
             self._active = prepared  # the swap: one reference assignment
             swap_ms = (time.perf_counter() - t0) * 1e3
+            with self._cache_lock:
+                self._evict()  # the previous task is now evictable
             self._persist(task)
             if self.merge:
                 self._merge_later(prepared)
