@@ -108,6 +108,8 @@ def train_base(
     resume: bool = typer.Option(False, help="Continue the run in --out from its last checkpoint."),
     eval_every: int = typer.Option(100_000, help="Steps between evaluations/checkpoints (at rollout boundaries)."),
     eval_episodes: int = typer.Option(50, help="Episodes per evaluation."),
+    eval_screen: bool = typer.Option(True, help="End an evaluation early once the success threshold is out of reach "
+                                                "(after >= 10 episodes); the final evaluation always runs in full."),
     early_stop: bool = typer.Option(True, help="Stop when evaluation success >= --success-threshold."),
     success_threshold: float = typer.Option(0.98, help="Early-stopping success rate."),
     hyperparams: Optional[Path] = typer.Option(None, help="Hyperparameter YAML (default: the paper's)."),
@@ -121,7 +123,8 @@ def train_base(
     from policylib.training import TrainConfig
 
     _train(TrainConfig(task=task, mode="base", out=out, timesteps=timesteps, seed=seed, eval_every=eval_every,
-                       eval_episodes=eval_episodes, early_stop=early_stop, success_threshold=success_threshold,
+                       eval_episodes=eval_episodes, eval_screen=eval_screen, early_stop=early_stop,
+                       success_threshold=success_threshold,
                        hyperparams_file=hyperparams, threads=threads, tensorboard_log=tensorboard,
                        progress_bar=progress), resume)
 
@@ -137,6 +140,8 @@ def finetune(
     max_timesteps: int = typer.Option(2_000_000, help="Step budget."),
     eval_every: int = typer.Option(100_000, help="Steps between evaluations/checkpoints (at rollout boundaries)."),
     eval_episodes: int = typer.Option(50, help="Episodes per evaluation."),
+    eval_screen: bool = typer.Option(True, help="End an evaluation early once the success threshold is out of reach "
+                                                "(after >= 10 episodes); the final evaluation always runs in full."),
     success_threshold: float = typer.Option(0.98, help="Early-stopping success rate."),
     early_stop: bool = typer.Option(True, help="Stop when evaluation success >= --success-threshold."),
     seed: int = typer.Option(0, help="Seed of the training envs and PPO."),
@@ -165,7 +170,8 @@ def finetune(
     targets = _run(validate_targets, target) if target else None
     _train(TrainConfig(task=task, mode=mode, out=out, timesteps=max_timesteps, base_path=base if mode != "scratch" else None,
                        rank=rank, lora_alpha=lora_alpha, lora_targets=targets, seed=seed, eval_every=eval_every,
-                       eval_episodes=eval_episodes, success_threshold=success_threshold, early_stop=early_stop,
+                       eval_episodes=eval_episodes, eval_screen=eval_screen, success_threshold=success_threshold,
+                       early_stop=early_stop,
                        hyperparams_file=hyperparams, threads=threads, tensorboard_log=tensorboard,
                        progress_bar=progress), resume)
     if publish:

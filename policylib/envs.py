@@ -7,6 +7,8 @@ so 50 episodes visit each of the 50 goals exactly once, in an order fixed by the
 
 from __future__ import annotations
 
+import math
+
 import logging
 import warnings
 from dataclasses import dataclass, field
@@ -86,6 +88,8 @@ class EvalResult:
     seed: int
     successes: list[bool]
     episode_steps: list[int] = field(default_factory=list)
+    #: ended before all requested episodes because the success bar was out of reach
+    aborted: bool = False
 
     @property
     def episodes(self) -> int:
@@ -120,6 +124,8 @@ def evaluate(
     episodes: int = 50,
     seed: int = 1000,
     stop_on_success: bool = True,
+    abort_below: float | None = None,
+    min_episodes: int = 10,
 ) -> EvalResult:
     """Run ``episodes`` deterministic episodes and record success per episode.
 
@@ -132,10 +138,17 @@ def evaluate(
         (see :func:`policylib.artifacts.make_actor`).
     :param seed: seeds the evaluation env; the same seed gives the same goal order and,
         on the same machine, the same success vector.
+    :param abort_below: a success bar (e.g. 0.98): once so many episodes have failed that
+        the full evaluation can no longer reach it, stop after at least ``min_episodes``
+        (``aborted`` is then set and the rate covers the episodes run). Whether the bar is
+        reached is decided exactly as by the full evaluation; only the estimate of a rate
+        below the bar is coarser (and comes from the first goals of the fixed goal order).
     """
+    max_failures = episodes if abort_below is None else episodes - math.ceil(abort_below * episodes - 1e-9)
     env = make_env(task, seed, evaluation=True)
     successes: list[bool] = []
     steps: list[int] = []
+    aborted = False
     try:
         for _ in range(episodes):
             obs, _ = env.reset()
@@ -151,6 +164,10 @@ def evaluate(
                     break
             successes.append(success)
             steps.append(t)
+            if len(successes) < episodes and len(successes) - sum(successes) > max_failures \
+                    and len(successes) >= min_episodes:
+                aborted = True
+                break
     finally:
         env.close()
-    return EvalResult(task=task, seed=seed, successes=successes, episode_steps=steps)
+    return EvalResult(task=task, seed=seed, successes=successes, episode_steps=steps, aborted=aborted)

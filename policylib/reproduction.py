@@ -118,7 +118,7 @@ def _fig_curves(records, path: Path) -> None:
         ax.set_xlabel("timesteps (M)")
         ax.set_ylim(-0.02, 1.02)
         ax.legend(fontsize=6)
-    axes[0, 0].set_ylabel("eval success (50 episodes)")
+    axes[0, 0].set_ylabel("eval success (up to 50 episodes)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -186,7 +186,11 @@ def build(runs: Path = Path("runs"), docs: Path = Path("docs")) -> Path:
     if not summary:
         lines.append("| (no fine-tune records yet) | | | | | | | |")
     lines += ["", *_comparisons(records, summary), "", "![timesteps to success](figures/timesteps_to_success.png)", "",
-              "![success curves](figures/success_curves.png)", ""]
+              "![success curves](figures/success_curves.png)", "",
+              "Evaluations use 50 episodes. Runs started after session 1 screen them: an evaluation stops after "
+              "at least 10 episodes once 98% over 50 is out of reach (marked `aborted` in the run record), so a curve "
+              "point below the bar may rest on 10+ episodes of the first goals; whether and when a run reached the "
+              "bar is decided exactly as before, and the final evaluation of every run covers all 50 episodes.", ""]
     from policylib import report as rpt
 
     if tables["params"]:

@@ -49,6 +49,9 @@ class TrainConfig:
     :param timesteps: step budget (the fine-tune budget is the paper's 2M).
     :param eval_every: evaluate (and checkpoint) at the first rollout boundary at least this
         many steps after the previous evaluation.
+    :param eval_screen: end an evaluation early (after >= 10 episodes) once it can no longer
+        reach ``success_threshold``; the early-stop decision is unchanged, and the final
+        evaluation of a run always covers all ``eval_episodes``.
     """
 
     task: str
@@ -63,6 +66,7 @@ class TrainConfig:
     eval_every: int = 100_000
     eval_episodes: int = 50
     eval_seed: int | None = None
+    eval_screen: bool = True
     success_threshold: float = 0.98
     early_stop: bool = True
     hyperparams_file: Path | None = None
@@ -266,23 +270,29 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
         if cfg.mode == "lora":  # small enough for git: survives a fresh machine
             save_light(out, model, venv, snapshot)
 
-    def run_eval() -> float:
+    def run_eval(screen: bool = cfg.eval_screen) -> bool:
+        """Evaluate; True if the success threshold is reached."""
         t0 = time.perf_counter()
         model.policy.set_training_mode(False)
         result = evaluate(make_actor(model.policy, ObsNorm.from_vecnormalize(venv)), cfg.task,
-                          episodes=cfg.eval_episodes, seed=eval_seed)
+                          episodes=cfg.eval_episodes, seed=eval_seed,
+                          abort_below=cfg.success_threshold if screen else None)
         dt = time.perf_counter() - t0
         state.eval_seconds += dt
         rate = result.success_rate
-        state.curve.append({"timesteps": int(model.num_timesteps), "success_rate": rate,
-                            "successes": int(sum(result.successes)), "episodes": result.episodes,
-                            "eval_seconds": round(dt, 2)})
+        point = {"timesteps": int(model.num_timesteps), "success_rate": rate,
+                 "successes": int(sum(result.successes)), "episodes": result.episodes,
+                 "eval_seconds": round(dt, 2)}
+        if result.aborted:
+            point["aborted"] = True  # the bar was out of reach after these episodes
+        state.curve.append(point)
         state.last_eval_at = int(model.num_timesteps)
-        if rate >= cfg.success_threshold and state.timesteps_to_success is None:
+        reached = not result.aborted and rate >= cfg.success_threshold
+        if reached and state.timesteps_to_success is None:
             state.timesteps_to_success = int(model.num_timesteps)
-        logger.info("%s %s t=%d eval success %.2f (%d/%d) in %.1fs", cfg.task, cfg.mode, model.num_timesteps,
-                    rate, sum(result.successes), result.episodes, dt)
-        return rate
+        logger.info("%s %s t=%d eval success %.2f (%d/%d%s) in %.1fs", cfg.task, cfg.mode, model.num_timesteps,
+                    rate, sum(result.successes), result.episodes, ", bar out of reach" if result.aborted else "", dt)
+        return reached
 
     solved = state.timesteps_to_success is not None and cfg.early_stop
 
@@ -297,8 +307,7 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
         def _on_rollout_start(self) -> None:
             due = state.last_eval_at is None or self.num_timesteps >= state.last_eval_at + cfg.eval_every
             if due and not self.solved:
-                rate = run_eval()
-                self.solved = cfg.early_stop and rate >= cfg.success_threshold
+                self.solved = cfg.early_stop and run_eval()
                 checkpoint()
 
         def _on_step(self) -> bool:
@@ -317,10 +326,12 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
             state.train_seconds += (time.perf_counter() - t0) - (state.eval_seconds - eval_before)
             solved = cb.solved
         interrupted = stop.signum
-        # a final evaluation at the budget if the last one is stale
-        if interrupted is None and not solved and state.last_eval_at != model.num_timesteps:
-            rate = run_eval()
-            solved = cfg.early_stop and rate >= cfg.success_threshold
+        # a final evaluation at the budget if the last one is stale or was cut short
+        last_aborted = bool(state.curve and state.curve[-1].get("aborted"))
+        if interrupted is None and not solved and (state.last_eval_at != model.num_timesteps or last_aborted):
+            if state.last_eval_at == model.num_timesteps:
+                state.curve.pop()  # replaced by the full evaluation at the same step
+            solved = cfg.early_stop and run_eval(screen=False)
         state.wall_seconds += time.perf_counter() - t_start
         checkpoint()
     steps_this_session = model.num_timesteps - steps_start

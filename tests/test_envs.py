@@ -60,3 +60,22 @@ def test_success_at_any_step_counts():
     res = evaluate(_scripted_reach(), "reach-v3", episodes=3, seed=2)
     assert res.success_rate == 1.0
     assert all(s < 500 for s in res.episode_steps)  # stopped at first success
+
+
+def test_screened_eval_stops_once_the_bar_is_out_of_reach():
+    res = evaluate(lambda obs: np.zeros(4, np.float32), "reach-v3", episodes=50, seed=3, abort_below=0.98,
+                   min_episodes=3)
+    assert res.aborted and res.episodes == 3 and res.success_rate == 0.0  # 2 failures already exclude 98%
+    ok = evaluate(_scripted_reach(), "reach-v3", episodes=10, seed=3, abort_below=0.9, min_episodes=1)
+    assert not ok.aborted and ok.episodes == 10 and ok.success_rate == 1.0
+
+
+@pytest.mark.parametrize("bar", [0.5, 0.8, 1.0])
+def test_screened_eval_decides_like_the_full_one(bar):
+    scripted = _scripted_reach()
+    act = lambda obs: 0.05 * scripted(obs)  # noqa: E731  (mixed successes, as above)
+    full = evaluate(act, "reach-v3", episodes=6, seed=11)
+    screened = evaluate(act, "reach-v3", episodes=6, seed=11, abort_below=bar, min_episodes=1)
+    assert screened.successes == full.successes[: screened.episodes]  # a prefix of the same episodes
+    assert (not screened.aborted and screened.success_rate >= bar) == (full.success_rate >= bar)
+    assert screened.aborted == (screened.episodes < 6)

@@ -52,6 +52,19 @@ def test_full_finetune_writes_base_format(tiny_base, tiny_hp, tmp_path):
     assert b.meta["parent_base_digest"] == rec["base_digest"] and b.meta["task"] == "window-open-v3"
 
 
+def test_screened_evals_and_a_full_final_eval(tiny_hp, tmp_path):
+    out = tmp_path / "scratch"
+    run_cli("finetune", "--task", "drawer-open-v3", "--mode", "scratch", "--max-timesteps", "512",
+            "--eval-every", "512", "--eval-episodes", "11", "--hyperparams", str(tiny_hp), "--out", str(out))
+    rec = load_record(out)
+    first, final = rec["eval_curve"][0], rec["final_eval"]
+    # an untrained policy fails drawer-open: after 10 episodes 98% of 11 is out of reach
+    assert first["aborted"] is True and first["episodes"] == 10 and first["successes"] == 0
+    assert "aborted" not in final and final["episodes"] == 11  # the last evaluation always runs in full
+    assert rec["status"] == "budget_exhausted" and rec["timesteps_to_success"] is None
+    assert rec["config"]["eval_screen"] is True
+
+
 def test_sigint_then_resume(tiny_base, tiny_hp, tmp_path):
     out = tmp_path / "resume"
     args = [sys.executable, "-m", "policylib.cli", "finetune", "--base", str(tiny_base / "base.safetensors"),
