@@ -214,6 +214,7 @@ class PolicyServer:
 
     def _act_loop(self, queryable) -> None:
         """The hot path. One thread, FIFO: acts are computed one at a time, in order."""
+        np.seterr(invalid="ignore")  # this thread only: a NaN/Inf obs is an error reply, not also a warning
         runtime = self.runtime
         reply_key = zenoh.KeyExpr(self.keys.act)
         decode = protocol.decode_act
