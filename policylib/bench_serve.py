@@ -71,6 +71,7 @@ def _echo_server(listen: str, reply_size: int) -> None:
     from policylib.zconfig import build_config
 
     reply = b"\x00" * reply_size
+    times: list[float] = []  # server-side time per query, as the policy server's status `act_us`
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with zenoh.open(build_config("peer", listen=[listen])) as session:
@@ -83,15 +84,19 @@ def _echo_server(listen: str, reply_size: int) -> None:
                     query = q.recv()
                 except zenoh.ZError:
                     return
+                t0 = time.perf_counter()
                 with query:
                     payload = query.payload
                     if payload is not None:
                         payload.to_bytes()
                     query.reply(key, reply)
+                times.append(time.perf_counter() - t0)
 
         threading.Thread(target=loop, daemon=True).start()
         while not stop.wait(0.25):
             pass
+    last = times[-4096:]
+    print(json.dumps(_pct(last) if last else {}), flush=True)
 
 
 def _rss() -> int:
@@ -308,7 +313,7 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
     if nice is not None:
         _set_nice(nice)
     echo = subprocess.Popen([sys.executable, "-m", "policylib.bench_serve", "echo", "--listen", ep_echo,
-                             "--reply-size", str(len(sample_rep))], env=env, stdout=subprocess.DEVNULL,
+                             "--reply-size", str(len(sample_rep))], env=env, stdout=subprocess.PIPE, text=True,
                             stderr=subprocess.DEVNULL, preexec_fn=pre)
     srv = subprocess.Popen([sys.executable, "-m", "policylib.service", "--store", str(store_dir), "--robot", ROBOT,
                             "--listen", ep_srv, "--task", "reach-v3"], env=env, stdout=subprocess.DEVNULL,
@@ -358,9 +363,14 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
+        try:
+            echo_server = json.loads((echo.stdout.read() if echo.stdout else "") or "{}")
+        except ValueError:
+            echo_server = {}
     return {"echo": _pct(echo_lat), "act": _pct(act_lat), "select_cached": _pct(swaps, 1e3),
             "select_cached_rtt": _pct(rtts, 1e3), "request_bytes": len(sample_req), "reply_bytes": len(sample_rep),
-            "server_errors": status.errors, "server_act_us": status.act_us}
+            "server_errors": status.errors, "server_act_us": status.act_us,
+            "server_echo_us": echo_server}
 
 
 def _memory(store_dir: Path, counts: tuple[int, ...] = MEM_COUNTS,
@@ -409,9 +419,13 @@ def _markdown(r: dict[str, Any]) -> str:
         "| --- | ---: | ---: |",
         f"| raw zenoh-python query/reply echo, same payload sizes (the floor) | {w['echo']['p50']:.1f} | "
         f"{w['echo']['p99']:.1f} |",
+        f"| ... the echo server's own time per query (receipt -> reply sent, last "
+        f"{w['server_echo_us'].get('n', 0):.0f}) | {w['server_echo_us'].get('p50', float('nan')):.1f} | "
+        f"{w['server_echo_us'].get('p99', float('nan')):.1f} |",
         f"| **act over Zenoh** (PolicyClient.act -> server subprocess -> reply) | {w['act']['p50']:.1f} | "
         f"{w['act']['p99']:.1f} |",
-        f"| ... of which server-side (status `act_us`: receipt -> decode -> act -> encode -> reply sent, last "
+        f"| ... the policy server's own time per act (status `act_us`: receipt -> decode -> act -> encode -> "
+        f"reply sent, last "
         f"{w['server_act_us'].get('n', 0):.0f}) | {w['server_act_us'].get('p50', float('nan')):.1f} | "
         f"{w['server_act_us'].get('p99', float('nan')):.1f} |",
         f"| in-process `Runtime.act` (LoRA merged, the server default; the three in-process rows interleaved in "
