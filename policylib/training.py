@@ -16,8 +16,10 @@ Read top to bottom, :func:`train` is the whole pipeline:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
 import platform
 import signal
 import time
@@ -209,8 +211,63 @@ class RunResult:
     interrupted_by: int | None = None
 
 
+LOCK_FILE = ".lock"
+
+
+@contextlib.contextmanager
+def run_lock(out: Path):
+    """Hold an exclusive lock on the run directory ``out`` (one training per directory).
+
+    :raises CheckpointError: another process holds it (the message names its pid).
+    """
+    import fcntl
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / LOCK_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            raise CheckpointError(f"{out} is in use by another training (pid {other}); "
+                                  "wait for it or stop it first") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def run_dir_busy(out: Path) -> bool:
+    """True if a training holds the lock of run directory ``out`` right now."""
+    import fcntl
+
+    path = Path(out) / LOCK_FILE
+    if not path.is_file():
+        return False
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+
+
 def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
-    """Run (or resume) one training run; see the module docstring for the steps."""
+    """Run (or resume) one training run; see the module docstring for the steps.
+
+    The run directory is locked for the duration (:func:`run_lock`): a second training
+    on the same directory fails at once instead of corrupting the first one's checkpoints.
+    """
+    cfg.validate()
+    with run_lock(Path(cfg.out)):
+        return _train(cfg, resume=resume)
+
+
+def _train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -218,7 +275,6 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
     from policylib.checkpoint import (has_checkpoint, has_light, load_checkpoint, load_light, remove_light,
                                       restore_vecnormalize, save_checkpoint, save_light)
 
-    cfg.validate()
     out = Path(cfg.out)
     ckpt_dir = out / CHECKPOINT_DIR
     if (has_checkpoint(ckpt_dir) or has_light(out)) and not resume:

@@ -19,6 +19,9 @@ runs:
   - {task: drawer-open-v3, mode: full, seed: 0}
   - {task: basketball-v3, mode: full, seed: 0}
   - {task: peg-unplug-side-v3, mode: full, seed: 0}
+  # short resumes first (light / full checkpoints on this machine)
+  - {task: hammer-v3, mode: lora, rank: 8, seed: 1}
+  - {task: drawer-open-v3, mode: scratch, seed: 2}
   # rank sweep on window-open and basketball
   - {task: window-open-v3, mode: lora, rank: 1, seed: 0}
   - {task: window-open-v3, mode: lora, rank: 2, seed: 0}
@@ -31,11 +34,9 @@ runs:
   # PPO from scratch on drawer-open (transfer baseline)
   - {task: drawer-open-v3, mode: scratch, seed: 0}
   - {task: drawer-open-v3, mode: scratch, seed: 1}
-  - {task: drawer-open-v3, mode: scratch, seed: 2}
   # more seeds
   - {task: window-open-v3, mode: lora, rank: 8, seed: 1}
   - {task: button-press-topdown-wall-v3, mode: lora, rank: 8, seed: 1}
-  - {task: hammer-v3, mode: lora, rank: 8, seed: 1}
   - {task: drawer-open-v3, mode: lora, rank: 8, seed: 1}
   - {task: basketball-v3, mode: lora, rank: 8, seed: 1}
   - {task: peg-unplug-side-v3, mode: lora, rank: 8, seed: 1}

@@ -104,6 +104,29 @@ def test_sigint_then_resume(tiny_base, tiny_hp, tmp_path):
     assert not (out / "resume").exists()  # finished runs keep only artifacts + run.json
 
 
+def test_one_training_per_run_directory(tiny_base, tiny_hp, tmp_path):
+    from policylib.training import run_dir_busy
+
+    out = tmp_path / "locked"
+    args = ["finetune", "--base", str(tiny_base / "base.safetensors"), "--task", "drawer-open-v3", "--mode", "lora",
+            "--rank", "2", "--max-timesteps", "1000000", "--eval-every", "512", "--eval-episodes", "1",
+            "--hyperparams", str(tiny_hp), "--out", str(out)]
+    proc = subprocess.Popen([sys.executable, "-m", "policylib.cli", *args], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and not (out / "checkpoints" / "latest.json").exists():
+            time.sleep(0.5)
+        assert run_dir_busy(out)
+        p = run_cli(*args, "--resume", check=False)  # a second trainer on the same directory
+        assert p.returncode != 0 and f"in use by another training (pid {proc.pid})" in p.stderr
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
+    assert not run_dir_busy(out) and load_record(out)["status"] == "interrupted"
+
+
 def test_resume_without_checkpoint(tmp_path, tiny_hp):
     p = run_cli("train-base", "--timesteps", "512", "--out", str(tmp_path / "none"), "--resume",
                 "--hyperparams", str(tiny_hp), check=False)
