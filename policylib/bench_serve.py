@@ -251,6 +251,7 @@ def _inproc_act(store_dir: Path, obs: np.ndarray, n: int, block: int = 1000) -> 
             rt.act(o)
         rts[name] = rt
     samples: dict[str, list[float]] = {name: [] for name in rows}
+    block = max(1, min(block, n))
     for b in range(max(1, n // block)):
         for name in (list(rows) if b % 2 == 0 else list(rows)[::-1]):
             rt, gap_s, out = rts[name], rows[name][1], samples[name]
@@ -330,6 +331,7 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
             for i in range(500):  # warm-up
                 echo_q.get(payload=sample_req).recv()
                 client.act(obs[i % len(obs)])
+            block = max(1, min(block, n))
             for b in range(max(1, n // block)):
                 order = (0, 1) if b % 2 == 0 else (1, 0)
                 for which in order:
@@ -407,6 +409,29 @@ def _met(ok: bool) -> str:
     return "**met**" if ok else "**not met**"
 
 
+def _qos_lines(r: dict[str, Any]) -> list[str]:
+    q = r.get("wire_qos") or {}
+    head = ["With a CPU latency request of 0 µs held during the rows (`policylib serve --cpu-latency-us 0`: idle "
+            "CPUs poll instead of sleeping; here the benchmark holds it for all three processes):", ""]
+    if "unavailable" in q:
+        return head + [f"not measured: {q['unavailable']}", ""]
+    if not q:
+        return []
+    return head + [
+        "| path | p50 (µs) | p99 (µs) |",
+        "| --- | ---: | ---: |",
+        f"| raw echo (the floor) | {q['echo']['p50']:.1f} | {q['echo']['p99']:.1f} |",
+        f"| ... the echo server's own time per query | {q['server_echo_us'].get('p50', float('nan')):.1f} | "
+        f"{q['server_echo_us'].get('p99', float('nan')):.1f} |",
+        f"| **act over Zenoh** | {q['act']['p50']:.1f} | {q['act']['p99']:.1f} |",
+        f"| ... the policy server's own time per act | {q['server_act_us'].get('p50', float('nan')):.1f} | "
+        f"{q['server_act_us'].get('p99', float('nan')):.1f} |",
+        f"| select, cached adapter (server-side swap; µs) | {q['select_cached']['p50'] * 1e3:.1f} | "
+        f"{q['select_cached']['p99'] * 1e3:.1f} |",
+        "",
+    ]
+
+
 def _markdown(r: dict[str, Any]) -> str:
     w, ip, mem = r["wire"], r["inproc"], r["memory"]
     lines = [
@@ -438,6 +463,7 @@ def _markdown(r: dict[str, Any]) -> str:
         f"| SB3 `policy.predict(obs, deterministic=True)` (torch, 1 thread) | {r['sb3_predict']['p50']:.1f} | "
         f"{r['sb3_predict']['p99']:.1f} |",
         "",
+        *_qos_lines(r),
         "| switch | p50 (ms) | p99 (ms) | n |",
         "| --- | ---: | ---: | ---: |",
         f"| select, cached adapter (server-side swap) | {w['select_cached']['p50']:.3f} | "
@@ -477,6 +503,9 @@ def _markdown(r: dict[str, Any]) -> str:
         "",
         f"- act over Zenoh p50 <= 1.15x the raw echo p50: {t['act_vs_echo']:.2f}x -- {_met(t['act_vs_echo_ok'])}",
         f"- act over Zenoh p99 <= 1 ms: {w['act']['p99'] / 1e3:.3f} ms -- {_met(t['act_p99_ok'])}",
+        *([f"- with the CPU latency request of 0 µs: act over Zenoh p50 {t['qos_act_vs_echo']:.2f}x the echo p50 -- "
+           f"{_met(t['qos_act_vs_echo_ok'])}; p99 {r['wire_qos']['act']['p99'] / 1e3:.3f} ms -- "
+           f"{_met(t['qos_act_p99_ok'])}"] if "qos_act_vs_echo" in t else []),
         f"- in-process act p50 <= 30 µs: {ip['merged']['p50']:.1f} µs (merged, the default) -- "
         f"{_met(t['inproc_ok'])} ({ip['unmerged']['p50']:.1f} µs unmerged)",
         f"- cached select p99 <= 1 ms (server-side): {w['select_cached']['p99']:.3f} ms -- "
@@ -495,6 +524,9 @@ def _markdown(r: dict[str, Any]) -> str:
         "microsecond of server work also lengthens the client's sleep, which on this VM makes its own wake-up "
         "costlier, so the act row grows by more than the server-side time. Tried and measured, not adopted: "
         "busy-polling the queryable (server and echo alike; no better ratio on 2 cores, and it burns a core). "
+        "The CPU latency request removes the wake-up cost for every process alike: the floor falls several-fold "
+        "and so does the act, but the act's fixed Python work (decode, `Runtime.act`, encode, client decode) then "
+        "weighs more against the smaller floor, so the ratio grows while the absolute latency and its tail shrink. "
         "Select times are measured by the server (`swap_ms` in the reply: everything up to the reference swap). "
         "The memory per SB3 policy counts the whole torch module (actor and critic), which is what loading a "
         "policy per task holds.",
@@ -545,6 +577,17 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
             if nice is not None:
                 _set_nice(0)
         logger.info("wire: %s", res["wire"])
+        from policylib.latency import LatencyQosError, cpu_latency_request
+
+        try:  # the same rows while this process holds a CPU latency request of 0 µs (system-wide)
+            with cpu_latency_request(0):
+                res["wire_qos"] = _wire(store_dir, obs, n, min(n, 2000), nice=nice)
+        except LatencyQosError as e:
+            res["wire_qos"] = {"unavailable": str(e)}
+        finally:
+            if nice is not None:
+                _set_nice(0)
+        logger.info("wire with the CPU latency request: %s", res["wire_qos"])
         res["inproc"] = _inproc_act(store_dir, obs, n)
         res["sb3_predict"] = _sb3_predict(store_dir, obs, n)
         res["select_cold"] = _cold_selects(store_dir, n_cold)
@@ -569,6 +612,13 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
         "cold_speedup_ok": sb3_p50 / res["select_cold"]["p50"] >= TARGETS["speedup_vs_sb3"],
         "mem_ratio": mem_ratio, "mem_ok": mem_ratio <= TARGETS["mem_ratio"],
     }
+    q = res.get("wire_qos") or {}
+    if "act" in q:
+        res["targets"].update({
+            "qos_act_vs_echo": q["act"]["p50"] / q["echo"]["p50"],
+            "qos_act_vs_echo_ok": q["act"]["p50"] <= TARGETS["act_zenoh_vs_echo_p50"] * q["echo"]["p50"],
+            "qos_act_p99_ok": q["act"]["p99"] <= TARGETS["act_zenoh_p99_ms"] * 1e3,
+        })
     _write_section(out_md, _markdown(res))
     return res
 

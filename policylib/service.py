@@ -24,6 +24,7 @@ Run ``python -m policylib.service --help`` (same options as ``policylib serve``)
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import signal
@@ -355,13 +356,27 @@ def _default_store():
 def serve(store: Path | str | None = None, *, robot: str = protocol.DEFAULT_ROBOT, task: str | None = None,
           base: str | None = None, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
           mode: str = "peer", zenoh_config: Path | str | None = None, cache_bytes: int | None = None,
-          merge: bool = True, multicast: bool = False) -> int:
+          merge: bool = True, multicast: bool = False, cpu_latency_us: int | None = None) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
     With no ``listen``/``connect``/``zenoh_config`` this is the embedded default: a peer
     listening on ``tcp/127.0.0.1:7447`` with multicast scouting off. With no ``store``, the
     default store is used, seeded from the shipped library on a fresh robot.
+
+    :param cpu_latency_us: hold a Linux CPU latency request of this many µs while serving
+        (``0``: idle CPUs poll instead of sleeping; see :mod:`policylib.latency`).
+    :raises policylib.latency.LatencyQosError: the request cannot be made.
     """
+    from policylib.latency import cpu_latency_request
+
+    with contextlib.ExitStack() as stack:
+        if cpu_latency_us is not None:  # first: a request that cannot be made is a start error
+            stack.enter_context(cpu_latency_request(cpu_latency_us))
+        return _serve(store, robot=robot, task=task, base=base, listen=listen, connect=connect, mode=mode,
+                      zenoh_config=zenoh_config, cache_bytes=cache_bytes, merge=merge, multicast=multicast)
+
+
+def _serve(store, *, robot, task, base, listen, connect, mode, zenoh_config, cache_bytes, merge, multicast) -> int:
     conf = zconfig.server_config(listen=listen, connect=connect, mode=mode, config_file=zenoh_config,
                                  multicast=multicast)
     if store is None:

@@ -72,6 +72,10 @@ def serve_cmd(
     cache_mb: float = typer.Option(256.0, help="Adapter cache budget in MiB (the active adapter is never evicted)."),
     merge: bool = typer.Option(True, "--merge/--no-merge", help="Fold LoRA into private weights at select "
                                                                  "(the default: faster act; ~1.3 MB for the active policy and a few hundred µs per select)."),
+    cpu_latency_us: Optional[int] = typer.Option(
+        None, "--cpu-latency-us", help="Hold a Linux CPU latency request (/dev/cpu_dma_latency) while serving: 0 keeps "
+                                       "idle CPUs polling instead of sleeping (lowest latency, burns idle CPU; needs "
+                                       "root or write access to the device)."),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging."),
 ) -> None:
     """Serve the robot's policy library over Zenoh until SIGTERM/SIGINT."""
@@ -84,7 +88,8 @@ def serve_cmd(
         _fail("--mode client needs --connect ENDPOINT (a zenoh router) or --zenoh-config")
     try:
         code = serve(store, robot=robot, task=task, base=base, listen=listen or None, connect=connect or None,
-                     mode=mode, zenoh_config=zenoh_config, cache_bytes=int(cache_mb * 2**20), merge=merge)
+                     mode=mode, zenoh_config=zenoh_config, cache_bytes=int(cache_mb * 2**20), merge=merge,
+                     cpu_latency_us=cpu_latency_us)
     except _user_errors() as e:
         _fail(str(e))
     raise typer.Exit(code)

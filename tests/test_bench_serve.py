@@ -1,0 +1,22 @@
+"""`policylib bench serve` runs end to end on a small scale (no timing is asserted)."""
+
+from __future__ import annotations
+
+from policylib.bench_serve import run_serve_bench
+
+
+def test_bench_serve_small(tmp_path):
+    md = tmp_path / "benchmarks.md"
+    md.write_text("# Benchmarks\n\nkept text\n")
+    res = run_serve_bench(md, n=200, n_select=20, n_cold=20, sb3_loads=2, mem_counts=(0, 10), sb3_mem_counts=(0, 2))
+    text = md.read_text()
+    assert "kept text" in text and "act over Zenoh" in text and "Targets:" in text
+    w = res["wire"]
+    assert w["act"]["n"] == 200 and w["echo"]["n"] == 200 and w["server_errors"] == 0
+    assert w["server_act_us"]["n"] > 0 and w["server_echo_us"]["n"] > 0
+    assert set(res["inproc"]) == {"merged", "unmerged", "gaps"}
+    q = res["wire_qos"]
+    assert ("unavailable" in q) or (q["act"]["n"] == 200 and "CPU latency request of 0 µs" in text)
+    for key in ("act_vs_echo", "cached_speedup", "cold_speedup"):
+        assert res["targets"][key] > 0
+    assert abs(res["targets"]["mem_ratio"]) < 1e3  # an RSS delta of 10 small adapters: may be noise, even < 0
