@@ -536,7 +536,8 @@ def _markdown(r: dict[str, Any]) -> str:
 
 def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *, n_select: int | None = None,
                     n_cold: int = 2000, sb3_loads: int = 30, mem_counts: tuple[int, ...] = MEM_COUNTS,
-                    sb3_mem_counts: tuple[int, ...] = SB3_MEM_COUNTS, nice: int | None = None) -> dict:
+                    sb3_mem_counts: tuple[int, ...] = SB3_MEM_COUNTS, nice: int | None = None,
+                    note: str | None = None) -> dict:
     """Run the serving benchmark; write its section of ``out_md``; return the figures.
 
     :param n: requests per act row (>= 10,000 for the documented figures).
@@ -548,13 +549,16 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
         extrapolated linearly from the last one).
     :param nice: run the wire rows (echo server, policy server, client) at this niceness
         (negative needs root), as a robot would prioritise its control stack over training.
+    :param note: what else ran on the machine (replaces the default remark in the output).
     """
     la = os.getloadavg()
     res: dict[str, Any] = {
         "date": time.strftime("%Y-%m-%d %H:%M"), "n": n,
         "machine": f"{os.uname().machine}, {os.cpu_count()} cores, load average {la[0]:.2f} at start",
-        "note": "Other processes (trainings) shared the CPU during this run, so absolute figures are pessimistic "
-                "and noisy; rows of one table ran back to back. Wire rows ran at niceness "
+        "note": (note.rstrip(".") + ". " if note else
+                 "Other processes may have shared the CPU during this run (see the load average), so absolute "
+                 "figures can be pessimistic and noisy. ")
+                + "Rows of one table ran back to back. Wire rows ran at niceness "
                 f"{0 if nice is None else nice} (echo server, policy server and client alike).",
     }
     rng = np.random.default_rng(0)

@@ -395,12 +395,13 @@ def bench_serve_cmd(
     out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Serve section is replaced."),
     nice: Optional[int] = typer.Option(None, help="Niceness of the wire rows' processes (echo, server, client); "
                                                   "negative values need root."),
+    note: Optional[str] = typer.Option(None, help="What else ran on the machine (replaces the default remark)."),
 ) -> None:
     """Serving benchmark: act over Zenoh vs raw echo vs in-process vs SB3, select vs PPO.load, memory."""
     from policylib.bench_serve import run_serve_bench
 
     _setup_logging(False)
-    res = run_serve_bench(out, n, nice=nice)
+    res = run_serve_bench(out, n, nice=nice, note=note)
     t = res["targets"]
     typer.echo(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in t.items()}, indent=1))
     typer.echo(f"wrote the Serve section of {out}")
