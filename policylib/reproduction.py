@@ -185,7 +185,8 @@ def build(runs: Path = Path("runs"), docs: Path = Path("docs")) -> Path:
         lines.append(f"| {t} | {c} | {s['runs']} | {s['solved']} | {s['failed']} | {s['in_progress']} | {med} | {fin} |")
     if not summary:
         lines.append("| (no fine-tune records yet) | | | | | | | |")
-    lines += ["", *_comparisons(records, summary), "", "![timesteps to success](figures/timesteps_to_success.png)", "",
+    lines += ["", *_comparisons(records, summary), "", *render_findings(paper_findings(summary)), "",
+              "![timesteps to success](figures/timesteps_to_success.png)", "",
               "![success curves](figures/success_curves.png)", "",
               "Evaluations use 50 episodes. Runs started after session 1 screen them: an evaluation stops after "
               "at least 10 episodes once 98% over 50 is out of reach (marked `aborted` in the run record), so a curve "
@@ -225,6 +226,96 @@ def _comparisons(records: list[dict[str, Any]], summary) -> list[str]:
                    + ("With these few runs, our data do not show the paper's advantage of transfer on this task."
                       if scratch["solved"] / scratch["runs"] >= lora["solved"] / lora["runs"] else
                       "Transfer helped here, as in the paper."))
+    return out
+
+
+EASY_TASKS = ["button-press-topdown-wall-v3", "hammer-v3", "drawer-open-v3", "window-open-v3"]
+HARD_TASKS = ["basketball-v3", "peg-unplug-side-v3"]
+
+
+def _frac(s: dict[str, Any] | None) -> str:
+    return f"{s['solved']}/{s['runs']}" if s and s["runs"] else "not run"
+
+
+def _median_tts(s: dict[str, Any] | None) -> str:
+    return f"{int(np.median(s['tts'])):,}" if s and s["tts"] else "n/a"
+
+
+def paper_findings(summary) -> list[tuple[str, str, str]]:
+    """The paper's stated results (its Results section), each checked against our finished runs.
+
+    :return: rows ``(paper's finding, what our runs show, verdict)``; the verdict is one of
+        ``agrees``, ``disagrees``, ``mixed`` or ``not run``, decided from the counts alone.
+    """
+    def get(t, c):
+        s = summary.get((t, c))
+        return s if s and s["runs"] else None
+
+    rows = []
+    # 1. Rank 1 consistently solves the four easier tasks.
+    r1 = {t: get(t, "lora-1") for t in EASY_TASKS}
+    ran = {t: s for t, s in r1.items() if s}
+    ours = "; ".join(f"{t}: {_frac(s)}{' solved' if s else ''}" for t, s in r1.items())
+    verdict = ("not run" if not ran else "agrees" if all(s["failed"] == 0 for s in ran.values())
+               else "disagrees")
+    if ran and len(ran) < len(EASY_TASKS) and verdict == "agrees":
+        verdict = "agrees (where run)"
+    rows.append(("Rank 1 consistently reaches the bar on button-press-topdown-wall, hammer, drawer-open and "
+                 "window-open, typically a little slower than higher ranks", ours, verdict))
+    # 2. The hard tasks need a rank of about 2 to 8.
+    parts, solved_mid, any_ran = [], [], False
+    for t in HARD_TASKS:
+        per = [(c, get(t, c)) for c in ("lora-1", "lora-2", "lora-4", "lora-8", "lora-12", "full")]
+        per = [(c, s) for c, s in per if s]
+        any_ran = any_ran or bool(per)
+        parts.append(f"{t}: " + (", ".join(f"{c} {_frac(s)}" for c, s in per) if per else "not run"))
+        solved_mid.append(any(s["solved"] for c, s in per if c in ("lora-2", "lora-4", "lora-8")))
+    verdict = ("not run" if not any_ran else "agrees" if all(solved_mid) else
+               "mixed" if any(solved_mid) else "disagrees")
+    rows.append(("basketball and peg-unplug-side are harder and need a rank of about 2 to 8",
+                 "; ".join(parts), verdict))
+    # 3. Rank 1 struggles on basketball: a high, not absolute, failure rate.
+    s = get("basketball-v3", "lora-1")
+    verdict = "not run" if not s else ("agrees" if 0 < s["failed"] < s["runs"] else
+                                       "agrees (all failed)" if s["failed"] == s["runs"] else "disagrees")
+    rows.append(("rank 1 struggles on basketball: a high but not absolute failure rate",
+                 f"{s['failed']}/{s['runs']} failed" if s else "not run", verdict))
+    # 4. Drawer-open: LoRA fails less often than the full fine-tune.
+    full = get("drawer-open-v3", "full")
+    loras = {c: get("drawer-open-v3", c) for c in ("lora-1", "lora-2", "lora-4", "lora-8", "lora-12")}
+    loras = {c: s for c, s in loras.items() if s}
+    if full and loras:
+        fr_full = full["failed"] / full["runs"]
+        fr_lora = sum(s["failed"] for s in loras.values()) / sum(s["runs"] for s in loras.values())
+        ours = (f"full {_frac(full)} solved (median {_median_tts(full)} steps); "
+                + "; ".join(f"{c} {_frac(s)} (median {_median_tts(s)})" for c, s in loras.items()))
+        verdict = ("agrees" if fr_lora < fr_full else "disagrees" if fr_lora > fr_full else
+                   "not distinguishable: same failure rate")
+    else:
+        ours, verdict = "not run", "not run"
+    rows.append(("drawer-open is the one task where LoRA beats the full fine-tune (fewer failures)", ours, verdict))
+    # 5. Drawer-open: from scratch struggles, fine-tuned policies succeed.
+    sc = get("drawer-open-v3", "scratch")
+    fts = [s for c, s in summary.items() if c[0] == "drawer-open-v3" and c[1] != "scratch" and s["runs"]]
+    if sc and fts:
+        fr_sc = sc["failed"] / sc["runs"]
+        fr_ft = sum(s["failed"] for s in fts) / sum(s["runs"] for s in fts)
+        ours = (f"from scratch {_frac(sc)} solved (median {_median_tts(sc)} steps); fine-tunes "
+                f"{sum(s['solved'] for s in fts)}/{sum(s['runs'] for s in fts)} solved")
+        verdict = "agrees" if fr_sc > fr_ft else "disagrees"
+    else:
+        ours, verdict = "not run", "not run"
+    rows.append(("drawer-open benefits from transfer: PPO from scratch struggles, fine-tunes succeed", ours, verdict))
+    return rows
+
+
+def render_findings(rows: list[tuple[str, str, str]]) -> list[str]:
+    out = ["### The paper's findings against our runs", "",
+           "Each finding as the paper states it (Results section; it gives boxplots, not numbers), with the counts "
+           "of our finished runs (solved/runs) and a verdict computed from those counts. With 1 to 3 runs per "
+           "configuration against the paper's 100, a verdict is a first indication, not a test.", "",
+           "| paper | ours | verdict |", "|---|---|---|"]
+    out += [f"| {a} | {b} | {c} |" for a, b, c in rows]
     return out
 
 

@@ -40,3 +40,30 @@ runs:
   - {task: drawer-open-v3, mode: lora, rank: 8, seed: 1}
   - {task: basketball-v3, mode: lora, rank: 8, seed: 1}
   - {task: peg-unplug-side-v3, mode: lora, rank: 8, seed: 1}
+  # session 3: cheap seeds first (easy tasks solve in 0.1-0.5M steps), toward 3 per configuration
+  - {task: window-open-v3, mode: lora, rank: 8, seed: 2}
+  - {task: button-press-topdown-wall-v3, mode: lora, rank: 8, seed: 2}
+  - {task: hammer-v3, mode: lora, rank: 8, seed: 2}
+  - {task: button-press-topdown-wall-v3, mode: lora, rank: 1, seed: 0}
+  - {task: hammer-v3, mode: lora, rank: 1, seed: 0}
+  - {task: window-open-v3, mode: full, seed: 1}
+  - {task: button-press-topdown-wall-v3, mode: full, seed: 1}
+  - {task: hammer-v3, mode: full, seed: 1}
+  - {task: window-open-v3, mode: lora, rank: 1, seed: 1}
+  - {task: window-open-v3, mode: lora, rank: 2, seed: 1}
+  - {task: window-open-v3, mode: lora, rank: 4, seed: 1}
+  - {task: window-open-v3, mode: lora, rank: 12, seed: 1}
+  - {task: window-open-v3, mode: full, seed: 2}
+  - {task: button-press-topdown-wall-v3, mode: full, seed: 2}
+  - {task: hammer-v3, mode: full, seed: 2}
+  - {task: window-open-v3, mode: lora, rank: 1, seed: 2}
+  - {task: window-open-v3, mode: lora, rank: 2, seed: 2}
+  - {task: window-open-v3, mode: lora, rank: 4, seed: 2}
+  - {task: window-open-v3, mode: lora, rank: 12, seed: 2}
+  # then the long ones
+  - {task: drawer-open-v3, mode: lora, rank: 1, seed: 0}
+  - {task: drawer-open-v3, mode: lora, rank: 8, seed: 2}
+  - {task: basketball-v3, mode: lora, rank: 8, seed: 2}
+  - {task: peg-unplug-side-v3, mode: lora, rank: 8, seed: 2}
+  - {task: peg-unplug-side-v3, mode: lora, rank: 4, seed: 0}
+  - {task: basketball-v3, mode: lora, rank: 2, seed: 1}

@@ -34,3 +34,34 @@ def test_reproduction_report_from_real_run_records(tiny_base, tiny_adapter, tmp_
     assert "| drawer-open-v3 | lora-4 | 1 |" in md
     assert (tmp_path / "docs" / "figures" / "timesteps_to_success.png").stat().st_size > 1000
     assert (tmp_path / "docs" / "figures" / "success_curves.png").stat().st_size > 1000
+
+
+def _s(runs, solved, tts=()):
+    return {"runs": runs, "solved": solved, "failed": runs - solved, "in_progress": 0, "tts": list(tts), "final": []}
+
+
+def test_paper_findings_verdicts_follow_the_counts():
+    from policylib.reproduction import paper_findings
+
+    assert all(v == "not run" for _, _, v in paper_findings({}))
+    summary = {
+        ("window-open-v3", "lora-1"): _s(2, 2, [1e5, 2e5]),
+        ("hammer-v3", "lora-1"): _s(1, 0),
+        ("basketball-v3", "lora-1"): _s(3, 1, [1.5e6]),
+        ("basketball-v3", "lora-4"): _s(1, 1, [1e6]),
+        ("peg-unplug-side-v3", "lora-8"): _s(1, 0),
+        ("drawer-open-v3", "full"): _s(2, 1, [1.8e6]),
+        ("drawer-open-v3", "lora-8"): _s(2, 2, [8e5, 9e5]),
+        ("drawer-open-v3", "scratch"): _s(3, 0),
+    }
+    rows = {a.split(":")[0].split(" ")[0] + str(i): (b, v) for i, (a, b, v) in enumerate(paper_findings(summary))}
+    (r1_ours, r1), (hard_ours, hard), (bb_ours, bb), (dr_ours, dr), (tr_ours, tr) = rows.values()
+    assert r1 == "disagrees" and "hammer-v3: 0/1" in r1_ours and "drawer-open-v3: not run;" in r1_ours
+    assert hard == "mixed" and "peg-unplug-side-v3: lora-8 0/1" in hard_ours
+    assert bb == "agrees" and bb_ours == "2/3 failed"
+    assert dr == "agrees" and "median 850,000" in dr_ours
+    assert tr == "agrees" and "from scratch 0/3" in tr_ours
+    summary[("drawer-open-v3", "scratch")] = _s(1, 1, [3e5])
+    summary[("hammer-v3", "lora-1")] = _s(1, 1, [3e5])
+    rows = paper_findings(summary)
+    assert rows[0][2] == "agrees (where run)" and rows[4][2] == "disagrees"
