@@ -8,8 +8,9 @@ Each entry becomes `policylib finetune ... --out runs/<mode>[rank]/<task>-s<seed
 SIGINT/SIGTERM to this script is forwarded to the children, which checkpoint and stop.
 Logs: runs/<...>.log (git-ignored).
 
-The plan is re-read whenever a slot may be free, so editing plan.yaml (order, new runs)
-takes effect without a restart. Trainings of the plan that are already running (started
+The plan is re-read whenever a slot may be free, so editing plan.yaml (order, new runs,
+``parallel``) takes effect without a restart; ``parallel: 0`` lets running trainings finish
+and starts no new ones (an idle machine for benchmarks). Trainings of the plan that are already running (started
 by an earlier queue or by hand; found by their ``--out`` and their run-directory lock) are
 adopted: counted against ``parallel``, never started twice, and stopped with the queue.
 A run that this queue started and that ended unfinished is not restarted by it.
@@ -116,7 +117,7 @@ def main() -> int:
     plan_path = Path(args.plan)
     plan = yaml.safe_load(plan_path.read_text())
     base = resolve_base(plan["base"])
-    parallel = args.parallel or plan.get("parallel", 2)
+    parallel = args.parallel if args.parallel is not None else int(plan.get("parallel", 2))
     elsewhere = trainings_running()
     for e in plan["runs"]:
         d = run_dir(e)
@@ -148,6 +149,11 @@ def main() -> int:
             plan = yaml.safe_load(plan_path.read_text())
         except (OSError, yaml.YAMLError) as err:
             print(f"cannot re-read {plan_path} ({err}); keeping the previous plan", flush=True)
+        if args.parallel is None:  # `parallel: 0` in the plan holds new starts (e.g. for an idle benchmark)
+            new = int(plan.get("parallel", 2))
+            if new != parallel:
+                print(f"parallel {parallel} -> {new} (plan.yaml)", flush=True)
+                parallel = new
         mine = {run_dir(e).resolve() for _, e in ours}
         elsewhere = trainings_running()
         for e in plan["runs"]:
