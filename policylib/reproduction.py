@@ -112,16 +112,38 @@ def _fig_curves(records, path: Path) -> None:
                 xs = [p["timesteps"] / 1e6 for p in r["eval_curve"]]
                 ys = [p["success_rate"] for p in r["eval_curve"]]
                 ls = ":" if r["status"] == "interrupted" else "-"  # dotted: in progress
-                ax.plot(xs, ys, ls, color=f"C{k}", label=f"{c} (n={len(rs)})" if i == 0 else None, alpha=0.8)
+                ax.plot(xs, ys, ls, color=f"C{k}", lw=0.8 if len(rs) > 1 else 1.2,
+                        label=f"{c} (n={len(rs)})" if i == 0 else None, alpha=0.5 if len(rs) > 1 else 0.8)
+            done = [r for r in rs if r["status"] != "interrupted"]
+            if len(done) > 1:  # the paper plots the mean over runs (here: over finished runs)
+                mx, my = mean_curve(done)
+                ax.plot(mx / 1e6, my, "-", color=f"C{k}", lw=2.2)
         ax.axhline(0.98, color="grey", lw=0.5, ls="--")
         ax.set_title(t, fontsize=9)
         ax.set_xlabel("timesteps (M)")
         ax.set_ylim(-0.02, 1.02)
         ax.legend(fontsize=6)
-    axes[0, 0].set_ylabel("eval success (up to 50 episodes)")
+    axes[0, 0].set_ylabel("eval success (up to 50 episodes)\nthick: mean over finished runs")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def mean_curve(records: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    """Mean eval success over runs at every evaluated timestep (the paper's success figure).
+
+    A run contributes its latest evaluation at or before each timestep; after its last
+    evaluation (early stop at the bar, or the budget) it keeps that value. Before its first
+    evaluation it counts as 0.
+    """
+    xs = np.asarray(sorted({p["timesteps"] for r in records for p in r["eval_curve"]}), dtype=np.int64)
+    ys = np.zeros(len(xs))
+    for r in records:
+        ts = np.asarray([p["timesteps"] for p in r["eval_curve"]], dtype=np.int64)
+        vs = np.asarray([p["success_rate"] for p in r["eval_curve"]], dtype=float)
+        idx = np.searchsorted(ts, xs, side="right") - 1
+        ys += np.where(idx >= 0, vs[np.clip(idx, 0, None)], 0.0) if len(ts) else 0.0
+    return xs, ys / max(1, len(records))
 
 
 def _fig_storage(storage_rows, path: Path) -> None:

@@ -65,3 +65,15 @@ def test_paper_findings_verdicts_follow_the_counts():
     summary[("hammer-v3", "lora-1")] = _s(1, 1, [3e5])
     rows = paper_findings(summary)
     assert rows[0][2] == "agrees (where run)" and rows[4][2] == "disagrees"
+
+
+def test_mean_curve_carries_each_run_forward():
+    import numpy as np
+
+    from policylib.reproduction import mean_curve
+
+    a = {"eval_curve": [{"timesteps": 100, "success_rate": 0.2}, {"timesteps": 200, "success_rate": 1.0}]}
+    b = {"eval_curve": [{"timesteps": 150, "success_rate": 0.4}, {"timesteps": 300, "success_rate": 0.6}]}
+    xs, ys = mean_curve([a, b])
+    assert xs.tolist() == [100, 150, 200, 300]
+    assert np.allclose(ys, [0.1, 0.3, 0.7, 0.8])  # b is 0 before its first eval; a stays at 1.0 after it stopped
