@@ -38,7 +38,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--robot", default=protocol.DEFAULT_ROBOT, help="robot id (default robot0)")
     p.add_argument("--connect", "-e", action="append", metavar="ENDPOINT",
                    help=f"zenoh endpoint to connect to (repeatable; default {zconfig.DEFAULT_ENDPOINT})")
-    p.add_argument("--mode", choices=["peer", "client"], default="peer", help="zenoh session mode")
+    p.add_argument("--mode", choices=["peer", "client"], default=None,
+                   help="zenoh session mode (default: the --zenoh-config file's mode, else peer)")
     p.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config file")
     p.add_argument("--episodes", type=int, default=3, help="episodes to run")
     p.add_argument("--max-steps", type=int, default=EPISODE_STEPS, help="steps per episode")

@@ -7,7 +7,7 @@ task is selectable from then on (``policylib-supervisor select TASK``).
 
 ::
 
-    python examples/trainer_push.py runs/lora/reach-v3/adapter.actor.safetensors --task reach-v3
+    python examples/trainer_push.py runs/lora8/window-open-v3-s0/adapter.actor.safetensors --task window-open-v3
     python examples/trainer_push.py adapter.safetensors --task push-v3 --robot arm2 --connect tcp/10.0.0.5:7447
 """
 
@@ -28,7 +28,8 @@ def main(argv=None) -> int:
     p.add_argument("--robot", default=protocol.DEFAULT_ROBOT, help="robot id (default robot0)")
     p.add_argument("--connect", "-e", action="append", metavar="ENDPOINT",
                    help=f"zenoh endpoint to connect to (repeatable; default {zconfig.DEFAULT_ENDPOINT})")
-    p.add_argument("--mode", choices=["peer", "client"], default="peer", help="zenoh session mode")
+    p.add_argument("--mode", choices=["peer", "client"], default=None,
+                   help="zenoh session mode (default: the --zenoh-config file's mode, else peer)")
     p.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config file")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the acknowledgement")
     args = p.parse_args(argv)

@@ -153,11 +153,20 @@ def finetune(
     progress: bool = typer.Option(False, help="Show a progress bar."),
     publish: bool = typer.Option(False, help="After training, push the actor-only adapter to a robot (adapters/add)."),
     robot: str = typer.Option("robot0", help="Robot id to publish to (with --publish)."),
-    connect: Optional[list[str]] = typer.Option(None, help="Zenoh endpoint(s) to connect to (with --publish)."),
+    connect: Optional[list[str]] = typer.Option(None, help="Zenoh endpoint(s) to connect to (with --publish; "
+                                                           "default tcp/127.0.0.1:7447 unless --zenoh-config)."),
+    zenoh_mode: Optional[str] = typer.Option(None, help="Zenoh mode for --publish: peer or client (default: the "
+                                                        "--zenoh-config file's mode, else peer)."),
+    zenoh_config: Optional[Path] = typer.Option(None, help="A zenoh JSON5 config file for --publish."),
+    publish_timeout: float = typer.Option(60.0, help="Seconds to wait for the robot's acknowledgement (--publish)."),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Fine-tune a base policy on a task with LoRA or fully, stopping early at >= 98% success."""
     _setup_logging(verbose)
+    if zenoh_mode not in (None, "peer", "client"):
+        _fail(f"--zenoh-mode must be peer or client, got {zenoh_mode!r}")
+    if zenoh_config is not None and not zenoh_config.is_file():
+        _fail(f"--zenoh-config {zenoh_config}: no such file")
     from policylib.policies import validate_targets
     from policylib.training import TrainConfig
 
@@ -176,10 +185,11 @@ def finetune(
                        progress_bar=progress), resume)
     if publish:
         from policylib.client import push_adapter
-        from policylib.zconfig import DEFAULT_ENDPOINT, build_config
+        from policylib.zconfig import client_config
 
-        cfg = build_config(mode="peer", connect=list(connect or [DEFAULT_ENDPOINT]))
-        digest = _run(push_adapter, out / "adapter.actor.safetensors", task, robot=robot, config=cfg)
+        cfg = _run(client_config, connect or None, mode=zenoh_mode, config_file=zenoh_config)
+        digest = _run(push_adapter, out / "adapter.actor.safetensors", task, robot=robot, config=cfg,
+                      timeout=publish_timeout)
         typer.echo(f"published {task} -> {digest} on robot {robot}")
 
 

@@ -522,7 +522,7 @@ class ErrorReply(Message):
 
 class Event(Message):
     """A publication on ``events``. Known kinds: ``started``, ``task_switched``,
-    ``adapter_added``, ``error`` (from the server) and ``episode`` (from the controller:
+    ``adapter_added``, ``error``, ``stopped`` (from the server) and ``episode`` (from the controller:
     ``task``, ``success``, ``steps``, ...). Extra keys are kept.
     """
 

@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from adapters_store import formats
-from adapters_store.errors import StoreError
+from adapters_store.errors import IncompatibleAdapter, StoreError
 from policylib.actor import Actor
 from policylib.errors import ArtifactError, IncompatibleAdapterError, PolicylibError
 
@@ -170,8 +170,10 @@ class Runtime:
         data = self.store.get(digest)  # verified size + sha256
         try:
             parsed = formats.validate_adapter(data, self.base_meta)
-        except StoreError as e:
+        except IncompatibleAdapter as e:  # another base's shapes or kind
             raise IncompatibleAdapterError(f"adapter {digest}: {e}") from None
+        except StoreError as e:  # not a usable adapter (e.g. a base, bad tensors or metadata)
+            raise ArtifactError(f"adapter {digest}: {e}") from None
         meta = parsed.meta
         if meta["base_digest"] != self.base_digest:
             raise IncompatibleAdapterError(f"adapter {digest} was trained on base {meta['base_digest']}, "

@@ -11,7 +11,7 @@ base + adapter cache + the active policy) and answers the queryables of
 - ``select``, ``status`` and ``adapters/add`` each have their own thread (off the hot
   path). A select prepares the new policy completely, then swaps one reference; an act
   in flight finishes with the policy it started with.
-- ``events`` carries ``started``, ``task_switched``, ``adapter_added`` and ``error``
+- ``events`` carries ``started``, ``task_switched``, ``adapter_added``, ``error`` and ``stopped``
   publications (and the controller's ``episode`` reports, published by the controller).
 
 Every request that fails gets an error reply (``Query.reply_err``) with a code from
@@ -355,7 +355,7 @@ def _default_store():
 
 def serve(store: Path | str | None = None, *, robot: str = protocol.DEFAULT_ROBOT, task: str | None = None,
           base: str | None = None, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
-          mode: str = "peer", zenoh_config: Path | str | None = None, cache_bytes: int | None = None,
+          mode: str | None = None, zenoh_config: Path | str | None = None, cache_bytes: int | None = None,
           merge: bool = True, multicast: bool = False, cpu_latency_us: int | None = None) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 

@@ -30,7 +30,8 @@ logger = logging.getLogger("policylib.service")
 ROBOT_HELP = "Robot id: the <robot> chunk of the key expressions policylib/<robot>/..."
 CONNECT_HELP = "Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447."
 LISTEN_HELP = "Zenoh endpoint to listen on (repeatable). Default for a peer: tcp/127.0.0.1:7447."
-MODE_HELP = "Zenoh session mode: peer (default) or client (then --connect a router)."
+MODE_HELP = ("Zenoh session mode: peer or client (then --connect a router). Default: the --zenoh-config "
+             "file's mode, else peer.")
 ZCONF_HELP = "A zenoh JSON5 config file, loaded first; the other options override it."
 #: Tasks of the placeholder library (real Meta-World v3 names, so the demo can run them).
 PLACEHOLDER_TASKS = ("reach-v3", "push-v3", "pick-place-v3")
@@ -67,7 +68,7 @@ def serve_cmd(
     base: Optional[str] = typer.Option(None, help="Base digest to serve (default: the only base in the store)."),
     listen: Optional[List[str]] = typer.Option(None, "--listen", "-l", help=LISTEN_HELP),
     connect: Optional[List[str]] = typer.Option(None, "--connect", "-e", help=CONNECT_HELP),
-    mode: str = typer.Option("peer", help=MODE_HELP),
+    mode: Optional[str] = typer.Option(None, help=MODE_HELP),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help=ZCONF_HELP),
     cache_mb: float = typer.Option(256.0, help="Adapter cache budget in MiB (the active adapter is never evicted)."),
     merge: bool = typer.Option(True, "--merge/--no-merge", help="Fold LoRA into private weights at select "
@@ -82,7 +83,7 @@ def serve_cmd(
     from policylib.service import serve
 
     _setup_logging(verbose)
-    if mode not in ("peer", "client"):
+    if mode not in (None, "peer", "client"):
         _fail(f"--mode must be peer or client, got {mode!r}")
     if mode == "client" and not connect and zenoh_config is None:
         _fail("--mode client needs --connect ENDPOINT (a zenoh router) or --zenoh-config")
@@ -99,11 +100,11 @@ def serve_cmd(
 
 
 def push_cmd(
-    file: Path = typer.Argument(..., help="Adapter file (safetensors), e.g. runs/lora/<task>/adapter.actor.safetensors."),
+    file: Path = typer.Argument(..., help="Adapter file (safetensors), e.g. runs/lora8/<task>-s0/adapter.actor.safetensors."),
     task: str = typer.Option(..., "--task", help="Task name the robot stores the adapter under."),
     robot: str = typer.Option("robot0", help=ROBOT_HELP),
     connect: Optional[List[str]] = typer.Option(None, "--connect", "-e", help=CONNECT_HELP),
-    mode: str = typer.Option("peer", help=MODE_HELP),
+    mode: Optional[str] = typer.Option(None, help=MODE_HELP),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help=ZCONF_HELP),
     timeout: float = typer.Option(60.0, help="Seconds to wait for the robot's acknowledgement."),
 ) -> None:

@@ -24,24 +24,26 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MODES = ("peer", "client", "router")
 
 
-def build_config(mode: str = "peer", listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
+def build_config(mode: str | None = "peer", listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
                  multicast: bool = False, config_file: str | Path | None = None) -> zenoh.Config:
     """Build a ``zenoh.Config``.
 
     :param mode: ``peer`` (default), ``client`` (needs ``connect``: a router or a peer) or
-        ``router``.
+        ``router``; ``None`` keeps the file's mode (zenoh's default, peer, without a file).
     :param listen: endpoints to listen on, e.g. ``["tcp/127.0.0.1:7447"]``; ``None`` keeps
         the file's (or zenoh's default) setting.
     :param connect: endpoints to connect to; ``None`` keeps the file's setting.
-    :param multicast: enable multicast scouting (off by default: explicit endpoints only).
-    :param config_file: a zenoh JSON5 configuration file loaded first; the other arguments
-        override its keys.
+    :param multicast: enable multicast scouting. Off unless asked for, also over a file that
+        enables it: policylib sessions find each other by explicit endpoints only.
+    :param config_file: a zenoh JSON5 configuration file loaded first; ``mode`` (unless
+        ``None``), ``listen``, ``connect`` and ``multicast`` override its keys.
     :raises ValueError: unknown mode.
     """
-    if mode not in MODES:
+    if mode is not None and mode not in MODES:
         raise ValueError(f"unknown zenoh mode {mode!r}; expected one of {', '.join(MODES)}")
     conf = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
+    if mode is not None or config_file is None:
+        conf.insert_json5("mode", json.dumps(mode or "peer"))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
@@ -50,19 +52,19 @@ def build_config(mode: str = "peer", listen: Sequence[str] | None = None, connec
     return conf
 
 
-def server_config(listen: Sequence[str] | None = None, connect: Sequence[str] | None = None, mode: str = "peer",
+def server_config(listen: Sequence[str] | None = None, connect: Sequence[str] | None = None, mode: str | None = None,
                   config_file: str | Path | None = None, multicast: bool = False) -> zenoh.Config:
     """The server's config: the embedded default unless told otherwise.
 
     A peer with no explicit ``listen``/``connect`` (and no file) listens on
     :data:`DEFAULT_ENDPOINT`; a client only connects.
     """
-    if mode == "peer" and not listen and not connect and config_file is None:
+    if mode in (None, "peer") and not listen and not connect and config_file is None:
         listen = [DEFAULT_ENDPOINT]
     return build_config(mode, listen=listen, connect=connect, multicast=multicast, config_file=config_file)
 
 
-def client_config(connect: Sequence[str] | None = None, mode: str = "peer", config_file: str | Path | None = None,
+def client_config(connect: Sequence[str] | None = None, mode: str | None = None, config_file: str | Path | None = None,
                   multicast: bool = False, listen: Sequence[str] | None = None) -> zenoh.Config:
     """A client-side config (supervisor, push, controller): connects to :data:`DEFAULT_ENDPOINT`
     unless ``connect`` (or the file) says otherwise.

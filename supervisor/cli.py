@@ -21,7 +21,7 @@ ROBOT_HELP = "Robot id (the <robot> of policylib/<robot>/...)."
 CONNECT_HELP = "Zenoh endpoint to connect to (repeatable). Default: tcp/127.0.0.1:7447."
 
 
-def _config(connect: Optional[List[str]], mode: str, zenoh_config: Optional[Path]):
+def _config(connect: Optional[List[str]], mode: Optional[str], zenoh_config: Optional[Path]):
     from policylib.zconfig import client_config
 
     return client_config(connect or None, mode=mode, config_file=zenoh_config)
@@ -42,7 +42,8 @@ def _errors() -> tuple[type[BaseException], ...]:
 
 _robot_opt = typer.Option("robot0", "--robot", "-r", help=ROBOT_HELP)
 _connect_opt = typer.Option(None, "--connect", "-e", help=CONNECT_HELP)
-_mode_opt = typer.Option("peer", "--mode", help="Zenoh mode: peer or client.")
+_mode_opt = typer.Option(None, "--mode", help="Zenoh mode: peer or client (default: the --zenoh-config file's "
+                                               "mode, else peer).")
 _zconf_opt = typer.Option(None, "--zenoh-config", help="A zenoh JSON5 config file (options override it).")
 _timeout_opt = typer.Option(10.0, "--timeout", help="Seconds to wait for the robot's reply.")
 
@@ -52,7 +53,7 @@ def select(
     task: str = typer.Argument(..., help="Task name (or adapter digest) to make active."),
     robot: str = _robot_opt,
     connect: Optional[List[str]] = _connect_opt,
-    mode: str = _mode_opt,
+    mode: Optional[str] = _mode_opt,
     zenoh_config: Optional[Path] = _zconf_opt,
     timeout: float = _timeout_opt,
 ) -> None:
@@ -71,7 +72,7 @@ def select(
 def status(
     robot: str = _robot_opt,
     connect: Optional[List[str]] = _connect_opt,
-    mode: str = _mode_opt,
+    mode: Optional[str] = _mode_opt,
     zenoh_config: Optional[Path] = _zconf_opt,
     timeout: float = _timeout_opt,
     as_json: bool = typer.Option(False, "--json", help="Print the raw status as JSON."),
@@ -101,7 +102,7 @@ def run(
     plan: Path = typer.Argument(..., help="Plan YAML (see examples/plan.yaml)."),
     robot: Optional[str] = typer.Option(None, "--robot", "-r", help=ROBOT_HELP + " Default: the plan's, else robot0."),
     connect: Optional[List[str]] = _connect_opt,
-    mode: str = _mode_opt,
+    mode: Optional[str] = _mode_opt,
     zenoh_config: Optional[Path] = _zconf_opt,
     timeout: float = _timeout_opt,
     wait: float = typer.Option(10.0, help="Seconds to wait for the robot to answer before starting."),

@@ -9,6 +9,8 @@ import pytest
 
 from adapters_store import Store
 from adapters_store.errors import StoreError
+from policylib import protocol
+from policylib.errors import ArtifactError
 from policylib.runtime import BadObservation, NoActiveTask, Runtime, TaskMismatch
 from service_helpers import TASKS, build_library
 
@@ -100,6 +102,9 @@ def test_act_errors_and_failed_select_keep_the_active_task(lib):
             rt.act(o)
     with pytest.raises(StoreError, match="no-such-task"):
         rt.select("no-such-task")
+    with pytest.raises(ArtifactError, match="expected an adapter, got 'base'") as e:
+        rt.select(lib.base)  # a stored object that is not an adapter: corrupt_adapter on the wire
+    assert protocol.error_code(e.value) == "corrupt_adapter"
     assert rt.active.task == TASKS[0]
 
 

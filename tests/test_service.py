@@ -435,6 +435,18 @@ def test_build_config():
         zconfig.build_config("mesh")
 
 
+def test_config_file_mode_is_kept_unless_overridden(tmp_path):
+    f = tmp_path / "zenoh.json5"
+    f.write_text('{mode: "client", connect: {endpoints: ["tcp/10.0.0.9:7447"]}, scouting: {multicast: {enabled: true}}}')
+    conf = zconfig.client_config(config_file=f)  # no --mode: the file's mode
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/10.0.0.9:7447"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False  # explicit endpoints only
+    assert json.loads(zconfig.client_config(mode="peer", config_file=f).get_json("mode")) == "peer"
+    assert json.loads(zconfig.server_config(config_file=f).get_json("mode")) == "client"
+    assert json.loads(zconfig.build_config(None).get_json("mode")) == "peer"  # no file: peer
+
+
 def test_demo_with_a_placeholder_library():
     port = str(zconfig.free_port())
     proc = subprocess.run([sys.executable, "-c", "import typer; from policylib.service_cli import demo_cmd; "

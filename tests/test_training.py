@@ -177,13 +177,15 @@ def test_finetune_publish_to_a_running_robot(tiny_base, tiny_hp, tmp_path):
     Store(store_dir).add_base(tiny_base / "base.safetensors")
     ep = zconfig.tcp_endpoint(zconfig.free_port())
     proc = start_server(store_dir, ep, "pub")
+    zconf = tmp_path / "zenoh.json5"  # the endpoint comes from the file (its mode is kept: no --zenoh-mode)
+    zconf.write_text(f'{{mode: "peer", connect: {{endpoints: ["{ep}"]}}}}')
     try:
         with client_for(ep, "pub") as c:
             c.wait_ready(timeout=60)
         p = run_cli("finetune", "--base", str(tiny_base / "base.safetensors"), "--task", "reach-v3", "--mode", "lora",
                     "--rank", "2", "--max-timesteps", "512", "--eval-every", "512", "--eval-episodes", "1",
                     "--hyperparams", str(tiny_hp), "--out", str(tmp_path / "pub"), "--publish", "--robot", "pub",
-                    "--connect", ep)
+                    "--zenoh-config", str(zconf), "--publish-timeout", "30")
         line = [l for l in p.stdout.splitlines() if l.startswith("published")][0]
         digest = line.split(" -> ")[1].split()[0]
         assert digest == load_record(tmp_path / "pub")["artifacts"]["adapter.actor.safetensors"]
@@ -194,3 +196,9 @@ def test_finetune_publish_to_a_running_robot(tiny_base, tiny_hp, tmp_path):
     p = run_cli("finetune", "--base", "B", "--task", "reach-v3", "--mode", "full", "--out", str(tmp_path / "x"),
                 "--publish", check=False)
     assert p.returncode == 2 and "--publish pushes a LoRA adapter" in p.stderr
+    for args, msg in ((["--zenoh-mode", "mesh"], "--zenoh-mode must be peer or client, got 'mesh'"),
+                      (["--zenoh-config", str(tmp_path / "nope.json5")], "nope.json5: no such file")):
+        p = run_cli("finetune", "--base", "B", "--task", "reach-v3", "--mode", "lora", "--rank", "2",
+                    "--out", str(tmp_path / "y"), "--publish", *args, check=False)
+        assert p.returncode == 2 and msg in p.stderr, p.stderr
+        assert not (tmp_path / "y").exists()  # refused before any training
