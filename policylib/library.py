@@ -15,6 +15,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from adapters_store import formats
 from policylib.errors import ArtifactError
 
 logger = logging.getLogger(__name__)
@@ -38,6 +39,22 @@ def read_listing(library: Path = LIBRARY_DIR) -> dict[str, Any]:
         raise ArtifactError(f"unreadable library listing {p}: {e}") from None
 
 
+def _read_record(run: Path) -> dict[str, Any]:
+    p = Path(run) / "run.json"
+    try:
+        rec = json.loads(p.read_text())
+    except OSError as e:
+        raise ArtifactError(f"{run} is not a run directory: cannot read {p}: {e.strerror or e}") from None
+    except ValueError as e:
+        raise ArtifactError(f"unreadable run record {p}: {e}") from None
+    missing = {"task", "mode", "status", "base_digest", "timesteps", "seed"} - set(rec)
+    if rec.get("mode") == "base":
+        missing -= {"base_digest"}
+    if missing:
+        raise ArtifactError(f"run record {p} lacks {', '.join(sorted(missing))}")
+    return rec
+
+
 def _best_run(records: list[tuple[Path, dict]]) -> tuple[Path, dict]:
     def key(item):
         rec = item[1]
@@ -56,27 +73,45 @@ def build_library(base_run: Path, adapter_runs: list[Path], out: Path = LIBRARY_
     at it; every task is listed with its measured success and ``reached_bar``.
     """
     from adapters_store import Store
+    from adapters_store.names import digest_of
 
     base_run = Path(base_run)
     base_file = base_run / "base.safetensors"
-    base_rec = json.loads((base_run / "run.json").read_text())
-    out = Path(out)
-    store = Store(out / "store")
-    base = store.add_base(base_file)
+    base_rec = _read_record(base_run)
+    # Validate everything (base, records, best adapters against the base) before writing anything.
+    try:
+        base_bytes = base_file.read_bytes()
+    except OSError as e:
+        raise ArtifactError(f"cannot read the base {base_file}: {e.strerror or e}") from None
+    formats.validate_base(base_bytes, source=str(base_file))
+    base_digest = str(digest_of(base_bytes))
     by_task: dict[str, list[tuple[Path, dict]]] = {}
     for run in adapter_runs:
         run = Path(run)
-        rec = json.loads((run / "run.json").read_text())
+        rec = _read_record(run)
         if rec["mode"] != "lora" or rec["status"] == "interrupted":
             logger.info("skipping %s (%s, %s)", run, rec["mode"], rec["status"])
             continue
-        if rec["base_digest"] != base.digest:
-            raise ArtifactError(f"{run} was trained on base {rec['base_digest']}, not {base.digest}")
+        if rec["base_digest"] != base_digest:
+            raise ArtifactError(f"{run} was trained on base {rec['base_digest']}, not {base_digest}")
         by_task.setdefault(rec["task"], []).append((run, rec))
+    best = {task: _best_run(runs) for task, runs in sorted(by_task.items())}
+    for task, (run, _rec) in best.items():
+        f = run / "adapter.actor.safetensors"
+        try:
+            data = f.read_bytes()
+        except OSError as e:
+            raise ArtifactError(f"cannot read {f}: {e.strerror or e}") from None
+        formats.validate_adapter(data, base_bytes, source=str(f))
+    out = Path(out)
+    store = Store(out / "store")
+    base = store.add_base(base_file)
     tasks: dict[str, Any] = {}
     for task, runs in sorted(by_task.items()):
-        run, rec = _best_run(runs)
-        res = store.add_adapter(run / "adapter.actor.safetensors", task)
+        run, rec = best[task]
+        res = store.add_adapter(run / "adapter.actor.safetensors", task, dry_run=True)  # validate, digest
+        if store.ref(task) != res.digest:  # a rebuild that changes nothing adds no history line
+            res = store.add_adapter(run / "adapter.actor.safetensors", task)
         fe = rec.get("final_eval") or {}
         tasks[task] = {
             "adapter": res.digest, "rank": rec["rank"], "size_bytes": res.size,
