@@ -55,3 +55,44 @@ def cpu_latency_request(max_us: int = 0, device: str = DEVICE) -> Iterator[None]
         yield
     finally:
         os.close(fd)  # the request ends with the file
+
+
+def parse_cpu_list(spec: str) -> set[int]:
+    """Parse a CPU list as ``taskset -c`` takes it: ``"1"``, ``"0,2"``, ``"2-3"``, ``"0,2-3"``.
+
+    :raises LatencyQosError: not a CPU list.
+    """
+    cpus: set[int] = set()
+    for part in str(spec).split(","):
+        part = part.strip()
+        lo, sep, hi = part.partition("-")
+        if not lo.isdigit() or (sep and not hi.isdigit()):
+            raise LatencyQosError(f"not a CPU list: {spec!r} (expected e.g. 1, 0,2 or 2-3)")
+        a, b = int(lo), int(hi) if sep else int(lo)
+        if b < a:
+            raise LatencyQosError(f"not a CPU list: {spec!r} (range {part} runs backwards)")
+        cpus.update(range(a, b + 1))
+    return cpus
+
+
+def pin_cpus(spec: str) -> set[int]:
+    """Restrict this process to the CPUs in ``spec`` (``sched_setaffinity``); returns them.
+
+    Call it before opening the Zenoh session: threads started afterwards (Zenoh's runtime,
+    the serving threads) inherit the mask. Keeping the server on its own CPU, away from the
+    controller, keeps its caches warm and avoids cross-CPU wake-ups (measured in
+    ``docs/benchmarks.md``).
+
+    :raises LatencyQosError: not a CPU list, or none of its CPUs is available to this process.
+    """
+    cpus = parse_cpu_list(spec)
+    allowed = os.sched_getaffinity(0)
+    if not cpus & allowed:
+        raise LatencyQosError(f"--cpus {spec}: none of these CPUs is available (this process may use "
+                              f"{','.join(map(str, sorted(allowed)))})")
+    try:
+        os.sched_setaffinity(0, cpus & allowed)
+    except OSError as e:
+        raise LatencyQosError(f"cannot pin to CPUs {spec}: {e.strerror or e}") from None
+    logger.info("pinned to CPUs %s", ",".join(map(str, sorted(cpus & allowed))))
+    return cpus & allowed

@@ -356,7 +356,8 @@ def _default_store():
 def serve(store: Path | str | None = None, *, robot: str = protocol.DEFAULT_ROBOT, task: str | None = None,
           base: str | None = None, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
           mode: str | None = None, zenoh_config: Path | str | None = None, cache_bytes: int | None = None,
-          merge: bool = True, multicast: bool = False, cpu_latency_us: int | None = None) -> int:
+          merge: bool = True, multicast: bool = False, cpu_latency_us: int | None = None,
+          cpus: str | None = None) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
     With no ``listen``/``connect``/``zenoh_config`` this is the embedded default: a peer
@@ -365,11 +366,18 @@ def serve(store: Path | str | None = None, *, robot: str = protocol.DEFAULT_ROBO
 
     :param cpu_latency_us: hold a Linux CPU latency request of this many µs while serving
         (``0``: idle CPUs poll instead of sleeping; see :mod:`policylib.latency`).
-    :raises policylib.latency.LatencyQosError: the request cannot be made.
+    :param cpus: pin the server process to these CPUs (``taskset -c`` syntax, e.g. ``"1"``)
+        before the session opens, so every thread inherits the mask.
+    :raises policylib.latency.LatencyQosError: the request cannot be made, or the CPUs are
+        not a valid, available list.
     """
-    from policylib.latency import cpu_latency_request
+    from policylib.latency import cpu_latency_request, parse_cpu_list, pin_cpus
 
+    if cpus is not None:
+        parse_cpu_list(cpus)  # a bad list is a start error before anything else happens
     with contextlib.ExitStack() as stack:
+        if cpus is not None:
+            pin_cpus(cpus)
         if cpu_latency_us is not None:  # first: a request that cannot be made is a start error
             stack.enter_context(cpu_latency_request(cpu_latency_us))
         return _serve(store, robot=robot, task=task, base=base, listen=listen, connect=connect, mode=mode,

@@ -77,6 +77,8 @@ def serve_cmd(
         None, "--cpu-latency-us", help="Hold a Linux CPU latency request (/dev/cpu_dma_latency) while serving: 0 keeps "
                                        "idle CPUs polling instead of sleeping (lowest latency, burns idle CPU; needs "
                                        "root or write access to the device)."),
+    cpus: Optional[str] = typer.Option(None, "--cpus", help="Pin the server to these CPUs (taskset -c syntax, "
+                                                            "e.g. 1 or 2-3), away from the controller."),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging."),
 ) -> None:
     """Serve the robot's policy library over Zenoh until SIGTERM/SIGINT."""
@@ -90,7 +92,7 @@ def serve_cmd(
     try:
         code = serve(store, robot=robot, task=task, base=base, listen=listen or None, connect=connect or None,
                      mode=mode, zenoh_config=zenoh_config, cache_bytes=int(cache_mb * 2**20), merge=merge,
-                     cpu_latency_us=cpu_latency_us)
+                     cpu_latency_us=cpu_latency_us, cpus=cpus)
     except _user_errors() as e:
         _fail(str(e))
     raise typer.Exit(code)

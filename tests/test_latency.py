@@ -59,3 +59,57 @@ def test_serve_with_a_cpu_latency_request(tmp_path):
     finally:
         assert stop_server(proc) == 0
     assert "holding a CPU latency request of 0 µs" in log.read_text()
+
+
+def test_cpu_lists():
+    from policylib.latency import parse_cpu_list
+
+    assert parse_cpu_list("1") == {1}
+    assert parse_cpu_list("0,2-4") == {0, 2, 3, 4}
+    for bad, msg in (("", "not a CPU list: ''"), ("a", "not a CPU list: 'a'"), ("1-", "not a CPU list"),
+                     ("3-1", "range 3-1 runs backwards"), ("-1", "not a CPU list")):
+        with pytest.raises(LatencyQosError, match=msg):
+            parse_cpu_list(bad)
+
+
+def test_pin_cpus_in_a_child_process():
+    import subprocess
+    import sys
+
+    code = ("import os; from policylib.latency import pin_cpus; "
+            "cpu = min(os.sched_getaffinity(0)); print(sorted(pin_cpus(str(cpu)))); print(sorted(os.sched_getaffinity(0)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
+    cpu = min(os.sched_getaffinity(0))
+    assert out[0] == out[1] == f"[{cpu}]"
+    with pytest.raises(LatencyQosError, match="none of these CPUs is available"):
+        from policylib.latency import pin_cpus
+
+        pin_cpus("4096")
+
+
+def test_serve_cli_reports_a_bad_cpu_list(tmp_path):
+    p = run_cli("serve", "--store", str(tmp_path / "store"), "--cpus", "x", check=False)
+    assert p.returncode == 2 and "error: not a CPU list: 'x'" in p.stderr
+    assert not (tmp_path / "store").exists()  # refused before anything was touched
+
+
+def test_serve_pinned_to_one_cpu(tmp_path):
+    import numpy as np
+
+    from policylib import zconfig
+    from service_helpers import TASKS, build_library, client_for, start_server, stop_server
+
+    cpu = max(os.sched_getaffinity(0))
+    lib = build_library(tmp_path / "lib", TASKS[:1])
+    endpoint = zconfig.tcp_endpoint(zconfig.free_port())
+    proc = start_server(lib.store_dir, endpoint, "pinned", "--task", TASKS[0], "--cpus", str(cpu))
+    try:
+        with client_for(endpoint, "pinned") as c:
+            c.wait_ready(timeout=60)
+            assert c.act(np.zeros(39, np.float32)).task == TASKS[0]
+        # the whole server, every thread of it, runs on that CPU only
+        tids = os.listdir(f"/proc/{proc.pid}/task")
+        assert len(tids) > 3
+        assert all(os.sched_getaffinity(int(t)) == {cpu} for t in tids)
+    finally:
+        assert stop_server(proc) == 0
