@@ -64,11 +64,16 @@ def _repo_env() -> dict[str, str]:
 # --------------------------------------------------------------------------- subprocess roles
 
 
-def _echo_server(listen: str, reply_size: int) -> None:
+def _echo_server(listen: str, reply_size: int, cpus: str | None = None) -> None:
     """The floor: a queryable answering every query with ``reply_size`` bytes, same threading as ``act``."""
     import zenoh
 
     from policylib.zconfig import build_config
+
+    if cpus is not None:  # as ``policylib serve --cpus``: before the session, so its threads inherit it
+        from policylib.latency import pin_cpus
+
+        pin_cpus(cpus)
 
     reply = b"\x00" * reply_size
     times: list[float] = []  # server-side time per query, as the policy server's status `act_us`
@@ -299,7 +304,9 @@ def _set_nice(value: int) -> None:
 
 
 def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 1000,
-          nice: int | None = None) -> dict[str, Any]:
+          nice: int | None = None, pin: tuple[int, int] | None = None) -> dict[str, Any]:
+    """The Zenoh rows. ``pin=(server_cpu, client_cpu)``: both servers run with ``--cpus
+    server_cpu`` (``policylib serve --cpus``), this client's session on ``client_cpu``."""
     from policylib import protocol
     from policylib.client import PolicyClient
     from policylib.zconfig import build_config, free_port, tcp_endpoint
@@ -313,13 +320,17 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
     pre = (lambda: _set_nice(nice)) if nice is not None else None
     if nice is not None:
         _set_nice(nice)
+    srv_pin = ["--cpus", str(pin[0])] if pin else []
     echo = subprocess.Popen([sys.executable, "-m", "policylib.bench_serve", "echo", "--listen", ep_echo,
-                             "--reply-size", str(len(sample_rep))], env=env, stdout=subprocess.PIPE, text=True,
+                             "--reply-size", str(len(sample_rep)), *srv_pin], env=env, stdout=subprocess.PIPE, text=True,
                             stderr=subprocess.DEVNULL, preexec_fn=pre)
     srv = subprocess.Popen([sys.executable, "-m", "policylib.service", "--store", str(store_dir), "--robot", ROBOT,
-                            "--listen", ep_srv, "--task", "reach-v3"], env=env, stdout=subprocess.DEVNULL,
+                            "--listen", ep_srv, "--task", "reach-v3", *srv_pin], env=env, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL, preexec_fn=pre)
+    allowed = os.sched_getaffinity(0)
     try:
+        if pin:  # the client's session threads inherit this at zenoh.open; restored below
+            os.sched_setaffinity(0, {pin[1]})
         conf = build_config("peer", connect=[ep_srv, ep_echo])
         with PolicyClient(ROBOT, conf) as client:
             client.wait_ready(timeout=60)
@@ -358,6 +369,7 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
             status = client.status()
             echo_q.undeclare()
     finally:
+        os.sched_setaffinity(0, allowed)
         for p in (srv, echo):
             p.send_signal(signal.SIGTERM)
         for p in (srv, echo):
@@ -372,7 +384,7 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
     return {"echo": _pct(echo_lat), "act": _pct(act_lat), "select_cached": _pct(swaps, 1e3),
             "select_cached_rtt": _pct(rtts, 1e3), "request_bytes": len(sample_req), "reply_bytes": len(sample_rep),
             "server_errors": status.errors, "server_act_us": status.act_us,
-            "server_echo_us": echo_server}
+            "server_echo_us": echo_server, **({"pin": list(pin)} if pin else {})}
 
 
 def _memory(store_dir: Path, counts: tuple[int, ...] = MEM_COUNTS,
@@ -432,6 +444,25 @@ def _qos_lines(r: dict[str, Any]) -> list[str]:
     ]
 
 
+def _pinned_lines(r: dict[str, Any]) -> list[str]:
+    q = r.get("wire_pinned") or {}
+    if not q:
+        return []
+    head = [f"With the echo server and the policy server pinned to CPU {q.get('pin', ['?'])[0]} and this client to "
+            f"CPU {q.get('pin', ['?', '?'])[1]} (`policylib serve --cpus N`; no CPU latency request):", ""]
+    if "unavailable" in q:
+        return head + [f"not measured: {q['unavailable']}", ""]
+    return head + [
+        "| path | p50 (µs) | p99 (µs) |",
+        "| --- | ---: | ---: |",
+        f"| raw echo (the floor) | {q['echo']['p50']:.1f} | {q['echo']['p99']:.1f} |",
+        f"| **act over Zenoh** | {q['act']['p50']:.1f} | {q['act']['p99']:.1f} |",
+        f"| ... the policy server's own time per act | {q['server_act_us'].get('p50', float('nan')):.1f} | "
+        f"{q['server_act_us'].get('p99', float('nan')):.1f} |",
+        "",
+    ]
+
+
 def _markdown(r: dict[str, Any]) -> str:
     w, ip, mem = r["wire"], r["inproc"], r["memory"]
     lines = [
@@ -464,6 +495,7 @@ def _markdown(r: dict[str, Any]) -> str:
         f"{r['sb3_predict']['p99']:.1f} |",
         "",
         *_qos_lines(r),
+        *_pinned_lines(r),
         "| switch | p50 (ms) | p99 (ms) | n |",
         "| --- | ---: | ---: | ---: |",
         f"| select, cached adapter (server-side swap) | {w['select_cached']['p50']:.3f} | "
@@ -506,6 +538,9 @@ def _markdown(r: dict[str, Any]) -> str:
         *([f"- with the CPU latency request of 0 µs: act over Zenoh p50 {t['qos_act_vs_echo']:.2f}x the echo p50 -- "
            f"{_met(t['qos_act_vs_echo_ok'])}; p99 {r['wire_qos']['act']['p99'] / 1e3:.3f} ms -- "
            f"{_met(t['qos_act_p99_ok'])}"] if "qos_act_vs_echo" in t else []),
+        *([f"- pinned (`serve --cpus`): act over Zenoh p50 {t['pinned_act_vs_echo']:.2f}x the echo p50 -- "
+           f"{_met(t['pinned_act_vs_echo_ok'])}; p99 {r['wire_pinned']['act']['p99'] / 1e3:.3f} ms -- "
+           f"{_met(t['pinned_act_p99_ok'])}"] if "pinned_act_vs_echo" in t else []),
         f"- in-process act p50 <= 30 µs: {ip['merged']['p50']:.1f} µs (merged, the default) -- "
         f"{_met(t['inproc_ok'])} ({ip['unmerged']['p50']:.1f} µs unmerged)",
         f"- cached select p99 <= 1 ms (server-side): {w['select_cached']['p99']:.3f} ms -- "
@@ -592,6 +627,16 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
             if nice is not None:
                 _set_nice(0)
         logger.info("wire with the CPU latency request: %s", res["wire_qos"])
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) >= 2:  # the servers on one CPU, the client on another (`policylib serve --cpus`)
+            try:
+                res["wire_pinned"] = _wire(store_dir, obs, n, min(n, 2000), nice=nice, pin=(cpus[-1], cpus[0]))
+            finally:
+                if nice is not None:
+                    _set_nice(0)
+        else:
+            res["wire_pinned"] = {"unavailable": "needs 2 CPUs"}
+        logger.info("wire pinned: %s", res["wire_pinned"])
         res["inproc"] = _inproc_act(store_dir, obs, n)
         res["sb3_predict"] = _sb3_predict(store_dir, obs, n)
         res["select_cold"] = _cold_selects(store_dir, n_cold)
@@ -616,6 +661,13 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
         "cold_speedup_ok": sb3_p50 / res["select_cold"]["p50"] >= TARGETS["speedup_vs_sb3"],
         "mem_ratio": mem_ratio, "mem_ok": mem_ratio <= TARGETS["mem_ratio"],
     }
+    pq = res.get("wire_pinned") or {}
+    if "act" in pq:
+        res["targets"].update({
+            "pinned_act_vs_echo": pq["act"]["p50"] / pq["echo"]["p50"],
+            "pinned_act_vs_echo_ok": pq["act"]["p50"] <= TARGETS["act_zenoh_vs_echo_p50"] * pq["echo"]["p50"],
+            "pinned_act_p99_ok": pq["act"]["p99"] <= TARGETS["act_zenoh_p99_ms"] * 1e3,
+        })
     q = res.get("wire_qos") or {}
     if "act" in q:
         res["targets"].update({
@@ -636,13 +688,14 @@ def main(argv: list[str] | None = None) -> None:
     e = sub.add_parser("echo", help="(internal) the raw echo server")
     e.add_argument("--listen", required=True)
     e.add_argument("--reply-size", type=int, required=True)
+    e.add_argument("--cpus", default=None)
     m = sub.add_parser("mem", help="(internal) one memory probe")
     m.add_argument("--store", type=Path, required=True)
     m.add_argument("--what", choices=["adapters", "sb3"], required=True)
     m.add_argument("--count", type=int, required=True)
     args = p.parse_args(argv)
     if args.cmd == "echo":
-        _echo_server(args.listen, args.reply_size)
+        _echo_server(args.listen, args.reply_size, args.cpus)
     elif args.cmd == "mem":
         fn = _mem_adapters if args.what == "adapters" else _mem_sb3
         print(json.dumps(fn(args.store, args.count)))

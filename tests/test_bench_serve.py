@@ -17,6 +17,8 @@ def test_bench_serve_small(tmp_path):
     assert set(res["inproc"]) == {"merged", "unmerged", "gaps"}
     q = res["wire_qos"]
     assert ("unavailable" in q) or (q["act"]["n"] == 200 and "CPU latency request of 0 µs" in text)
+    pq = res["wire_pinned"]
+    assert ("unavailable" in pq) or (pq["act"]["n"] == 200 and pq["server_errors"] == 0 and "`serve --cpus`" in text)
     for key in ("act_vs_echo", "cached_speedup", "cold_speedup"):
         assert res["targets"][key] > 0
     assert abs(res["targets"]["mem_ratio"]) < 1e3  # an RSS delta of 10 small adapters: may be noise, even < 0
