@@ -661,20 +661,14 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
         "cold_speedup_ok": sb3_p50 / res["select_cold"]["p50"] >= TARGETS["speedup_vs_sb3"],
         "mem_ratio": mem_ratio, "mem_ok": mem_ratio <= TARGETS["mem_ratio"],
     }
-    pq = res.get("wire_pinned") or {}
-    if "act" in pq:
-        res["targets"].update({
-            "pinned_act_vs_echo": pq["act"]["p50"] / pq["echo"]["p50"],
-            "pinned_act_vs_echo_ok": pq["act"]["p50"] <= TARGETS["act_zenoh_vs_echo_p50"] * pq["echo"]["p50"],
-            "pinned_act_p99_ok": pq["act"]["p99"] <= TARGETS["act_zenoh_p99_ms"] * 1e3,
-        })
-    q = res.get("wire_qos") or {}
-    if "act" in q:
-        res["targets"].update({
-            "qos_act_vs_echo": q["act"]["p50"] / q["echo"]["p50"],
-            "qos_act_vs_echo_ok": q["act"]["p50"] <= TARGETS["act_zenoh_vs_echo_p50"] * q["echo"]["p50"],
-            "qos_act_p99_ok": q["act"]["p99"] <= TARGETS["act_zenoh_p99_ms"] * 1e3,
-        })
+    for prefix, key in (("pinned", "wire_pinned"), ("qos", "wire_qos")):  # the same wire targets per variant
+        q = res.get(key) or {}
+        if "act" in q:
+            res["targets"].update({
+                f"{prefix}_act_vs_echo": q["act"]["p50"] / q["echo"]["p50"],
+                f"{prefix}_act_vs_echo_ok": q["act"]["p50"] <= TARGETS["act_zenoh_vs_echo_p50"] * q["echo"]["p50"],
+                f"{prefix}_act_p99_ok": q["act"]["p99"] <= TARGETS["act_zenoh_p99_ms"] * 1e3,
+            })
     _write_section(out_md, _markdown(res))
     return res
 

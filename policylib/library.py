@@ -96,6 +96,7 @@ def build_library(base_run: Path, adapter_runs: list[Path], out: Path = LIBRARY_
             raise ArtifactError(f"{run} was trained on base {rec['base_digest']}, not {base_digest}")
         by_task.setdefault(rec["task"], []).append((run, rec))
     best = {task: _best_run(runs) for task, runs in sorted(by_task.items())}
+    chosen: dict[str, bytes] = {}
     for task, (run, _rec) in best.items():
         f = run / "adapter.actor.safetensors"
         try:
@@ -103,18 +104,20 @@ def build_library(base_run: Path, adapter_runs: list[Path], out: Path = LIBRARY_
         except OSError as e:
             raise ArtifactError(f"cannot read {f}: {e.strerror or e}") from None
         formats.validate_adapter(data, base_bytes, source=str(f))
+        chosen[task] = data
     out = Path(out)
     store = Store(out / "store")
     base = store.add_base(base_file)
     tasks: dict[str, Any] = {}
     for task, runs in sorted(by_task.items()):
         run, rec = best[task]
-        res = store.add_adapter(run / "adapter.actor.safetensors", task, dry_run=True)  # validate, digest
-        if store.ref(task) != res.digest:  # a rebuild that changes nothing adds no history line
-            res = store.add_adapter(run / "adapter.actor.safetensors", task)
+        data = chosen[task]
+        digest = str(digest_of(data))
+        if store.ref(task) != digest:  # a rebuild that changes nothing adds no history line
+            store.add_adapter(data, task, source=str(run / "adapter.actor.safetensors"))
         fe = rec.get("final_eval") or {}
         tasks[task] = {
-            "adapter": res.digest, "rank": rec["rank"], "size_bytes": res.size,
+            "adapter": digest, "rank": rec["rank"], "size_bytes": len(data),
             "eval_success": fe.get("success_rate"), "eval_episodes": fe.get("episodes"),
             "wilson95": fe.get("wilson95"), "reached_bar": rec.get("timesteps_to_success") is not None,
             "timesteps_to_success": rec.get("timesteps_to_success"), "timesteps": rec["timesteps"],
