@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from policylib.latency import SERVE_POLL_US
+
 logger = logging.getLogger(__name__)
 
 _START, _END = "<!-- bench:serve:start -->", "<!-- bench:serve:end -->"
@@ -64,10 +66,16 @@ def _repo_env() -> dict[str, str]:
 # --------------------------------------------------------------------------- subprocess roles
 
 
-def _echo_server(listen: str, reply_size: int, cpus: str | None = None) -> None:
-    """The floor: a queryable answering every query with ``reply_size`` bytes, same threading as ``act``."""
+def _echo_server(listen: str, reply_size: int, cpus: str | None = None, poll_us: float = 0.0,
+                 key_expr: str = ECHO_KEY) -> None:
+    """The floor: a queryable answering every query with ``reply_size`` bytes, same threading as ``act``.
+
+    ``poll_us``: the policy server's busy-poll window (:class:`~policylib.service.QueryPoller`);
+    0, the default, is the raw zenoh-python echo.
+    """
     import zenoh
 
+    from policylib.service import QueryPoller
     from policylib.zconfig import build_config
 
     if cpus is not None:  # as ``policylib serve --cpus``: before the session, so its threads inherit it
@@ -80,13 +88,14 @@ def _echo_server(listen: str, reply_size: int, cpus: str | None = None) -> None:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with zenoh.open(build_config("peer", listen=[listen])) as session:
-        q = session.declare_queryable(ECHO_KEY, zenoh.handlers.FifoChannel(256))
-        key = zenoh.KeyExpr(ECHO_KEY)
+        q = session.declare_queryable(key_expr, zenoh.handlers.FifoChannel(256))
+        key = zenoh.KeyExpr(key_expr)
+        poller = QueryPoller(q, poll_us)
 
         def loop() -> None:
             while True:
                 try:
-                    query = q.recv()
+                    query = poller.next()
                 except zenoh.ZError:
                     return
                 t0 = time.perf_counter()
@@ -96,6 +105,7 @@ def _echo_server(listen: str, reply_size: int, cpus: str | None = None) -> None:
                         payload.to_bytes()
                     query.reply(key, reply)
                 times.append(time.perf_counter() - t0)
+                poller.answered()
 
         threading.Thread(target=loop, daemon=True).start()
         while not stop.wait(0.25):
@@ -288,11 +298,11 @@ def _cold_selects(store_dir: Path, n: int) -> dict[str, float]:
     return _pct(swaps, 1e3)
 
 
-def _wait_echo(session, timeout: float = 60.0) -> None:
+def _wait_echo(session, key: str, timeout: float = 60.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
-            session.get(ECHO_KEY, payload=b"x", timeout=1.0).recv()
+            session.get(key, payload=b"x", timeout=1.0).recv()
             return
         except Exception:
             time.sleep(0.1)
@@ -303,62 +313,84 @@ def _set_nice(value: int) -> None:
     os.setpriority(os.PRIO_PROCESS, 0, value)
 
 
+#: The wire rows: (row, server, busy-poll window in µs). ``act`` is ``policylib serve`` as
+#: shipped (its default window); ``echo`` is the raw zenoh-python echo, the issue's floor; the
+#: other two swap the poll window, for like-for-like ratios.
+WIRE_ROWS = (("echo", "echo", 0.0), ("echo_poll", "echo", SERVE_POLL_US),
+             ("act", "serve", SERVE_POLL_US), ("act_block", "serve", 0.0))
+
+
 def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 1000,
           nice: int | None = None, pin: tuple[int, int] | None = None) -> dict[str, Any]:
-    """The Zenoh rows. ``pin=(server_cpu, client_cpu)``: both servers run with ``--cpus
-    server_cpu`` (``policylib serve --cpus``), this client's session on ``client_cpu``."""
+    """The Zenoh rows of :data:`WIRE_ROWS`, interleaved in blocks of ``block`` requests.
+
+    Each row has its own server subprocess (echo servers on ``ECHO_KEY/<row>``, policy
+    servers as robot ``bench-<row>`` on one store). ``pin=(server_cpu, client_cpu)``: every
+    server runs with ``--cpus server_cpu`` (``policylib serve --cpus``), this client's
+    session on ``client_cpu``. The cached selects go to the ``act`` server.
+    """
+    import zenoh
+
     from policylib import protocol
     from policylib.client import PolicyClient
     from policylib.zconfig import build_config, free_port, tcp_endpoint
 
-    ep_srv, ep_echo = tcp_endpoint(free_port()), tcp_endpoint(free_port())
-    sample_req = protocol.encode_act(obs[0])
+    payloads = [protocol.encode_act(o) for o in obs]
+    sample_req = payloads[0]
     sample_rep = protocol.encode_act_reply(np.zeros(4, np.float32), "reach-v3", "sha256:" + "0" * 64)
     env = dict(_repo_env(), OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    # With ``nice``, the echo server, the policy server and this client all run at that
-    # priority (as a robot would run its control stack), so the comparison stays fair.
+    # With ``nice``, every server and this client run at that priority (as a robot would run
+    # its control stack), so the comparison stays fair.
     pre = (lambda: _set_nice(nice)) if nice is not None else None
     if nice is not None:
         _set_nice(nice)
     srv_pin = ["--cpus", str(pin[0])] if pin else []
-    echo = subprocess.Popen([sys.executable, "-m", "policylib.bench_serve", "echo", "--listen", ep_echo,
-                             "--reply-size", str(len(sample_rep)), *srv_pin], env=env, stdout=subprocess.PIPE, text=True,
-                            stderr=subprocess.DEVNULL, preexec_fn=pre)
-    srv = subprocess.Popen([sys.executable, "-m", "policylib.service", "--store", str(store_dir), "--robot", ROBOT,
-                            "--listen", ep_srv, "--task", "reach-v3", *srv_pin], env=env, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL, preexec_fn=pre)
+    procs: dict[str, subprocess.Popen] = {}
+    endpoints = {row: tcp_endpoint(free_port()) for row, _, _ in WIRE_ROWS}
+    for row, kind, poll in WIRE_ROWS:
+        if kind == "echo":
+            cmd = ["-m", "policylib.bench_serve", "echo", "--key", f"{ECHO_KEY}/{row}", "--reply-size",
+                   str(len(sample_rep))]
+        else:
+            cmd = ["-m", "policylib.service", "--store", str(store_dir), "--robot", f"{ROBOT}-{row}", "--task",
+                   "reach-v3"]
+        procs[row] = subprocess.Popen([sys.executable, *cmd, "--listen", endpoints[row], "--poll-us", str(poll),
+                                       *srv_pin], env=env, stdout=subprocess.PIPE, text=True,
+                                      stderr=subprocess.DEVNULL, preexec_fn=pre)
     allowed = os.sched_getaffinity(0)
+    lat: dict[str, list[float]] = {row: [] for row, _, _ in WIRE_ROWS}
+    clients: dict[str, PolicyClient] = {}
     try:
         if pin:  # the client's session threads inherit this at zenoh.open; restored below
             os.sched_setaffinity(0, {pin[1]})
-        conf = build_config("peer", connect=[ep_srv, ep_echo])
-        with PolicyClient(ROBOT, conf) as client:
-            client.wait_ready(timeout=60)
-            client.select("reach-v3")
-            _wait_echo(client.session)
-            echo_q = client.session.declare_querier(ECHO_KEY, timeout=5.0)
-            echo_lat: list[float] = []
-            act_lat: list[float] = []
+        with zenoh.open(build_config("peer", connect=list(endpoints.values()))) as session:
+            calls = {}
+            for row, kind, _ in WIRE_ROWS:
+                if kind == "echo":
+                    _wait_echo(session, f"{ECHO_KEY}/{row}")
+                    querier = session.declare_querier(f"{ECHO_KEY}/{row}", timeout=5.0)
+                    # the floor sends ready-made payloads: its time is the transport's alone
+                    calls[row] = lambda i, q=querier: q.get(payload=payloads[i]).recv().ok.payload.to_bytes()
+                else:
+                    c = clients[row] = PolicyClient(f"{ROBOT}-{row}", session=session)
+                    c.wait_ready(timeout=60)
+                    c.select("reach-v3")
+                    calls[row] = lambda i, act=c.act: act(obs[i])
             for i in range(500):  # warm-up
-                echo_q.get(payload=sample_req).recv()
-                client.act(obs[i % len(obs)])
+                for call in calls.values():
+                    call(i % len(obs))
             block = max(1, min(block, n))
+            rows = list(calls)
             for b in range(max(1, n // block)):
-                order = (0, 1) if b % 2 == 0 else (1, 0)
-                for which in order:
-                    if which == 0:
-                        for i in range(block):
-                            payload = protocol.encode_act(obs[i % len(obs)])
-                            t0 = time.perf_counter()
-                            echo_q.get(payload=payload).recv().ok.payload.to_bytes()
-                            echo_lat.append(time.perf_counter() - t0)
-                    else:
-                        for i in range(block):
-                            o = obs[i % len(obs)]
-                            t0 = time.perf_counter()
-                            client.act(o)
-                            act_lat.append(time.perf_counter() - t0)
+                for row in rows[b % len(rows):] + rows[:b % len(rows)]:  # rotate the order block by block
+                    call, out = calls[row], lat[row]
+                    for i in range(block):
+                        j = i % len(obs)
+                        t0 = time.perf_counter()
+                        call(j)
+                        out.append(time.perf_counter() - t0)
             swaps, rtts = [], []
+            client = clients["act"]
             for i in range(n_select):
                 t0 = time.perf_counter()
                 ack = client.select("push-v3" if i % 2 == 0 else "reach-v3")
@@ -366,25 +398,30 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
                 if i >= 2:
                     assert ack.cached
                     swaps.append(ack.swap_ms / 1e3)
-            status = client.status()
-            echo_q.undeclare()
+            statuses = {row: c.status() for row, c in clients.items()}
     finally:
         os.sched_setaffinity(0, allowed)
-        for p in (srv, echo):
+        for p in procs.values():
             p.send_signal(signal.SIGTERM)
-        for p in (srv, echo):
+        for p in procs.values():
             try:
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
-        try:
-            echo_server = json.loads((echo.stdout.read() if echo.stdout else "") or "{}")
-        except ValueError:
-            echo_server = {}
-    return {"echo": _pct(echo_lat), "act": _pct(act_lat), "select_cached": _pct(swaps, 1e3),
-            "select_cached_rtt": _pct(rtts, 1e3), "request_bytes": len(sample_req), "reply_bytes": len(sample_rep),
-            "server_errors": status.errors, "server_act_us": status.act_us,
-            "server_echo_us": echo_server, **({"pin": list(pin)} if pin else {})}
+    res: dict[str, Any] = {row: _pct(v) for row, v in lat.items()}
+    for row, kind, _ in WIRE_ROWS:  # what each server itself spent per request
+        if kind == "echo":
+            out = procs[row].stdout.read() if procs[row].stdout else ""
+            try:
+                res[f"server_{row}_us"] = json.loads(out or "{}")
+            except ValueError:
+                res[f"server_{row}_us"] = {}
+        else:
+            res[f"server_{row}_us"] = statuses[row].act_us
+            res[f"server_{row}_errors"] = statuses[row].errors
+    res.update({"select_cached": _pct(swaps, 1e3), "select_cached_rtt": _pct(rtts, 1e3), "poll_us": SERVE_POLL_US,
+                "request_bytes": len(sample_req), "reply_bytes": len(sample_rep), **({"pin": list(pin)} if pin else {})})
+    return res
 
 
 def _memory(store_dir: Path, counts: tuple[int, ...] = MEM_COUNTS,
@@ -421,46 +458,43 @@ def _met(ok: bool) -> str:
     return "**met**" if ok else "**not met**"
 
 
-def _qos_lines(r: dict[str, Any]) -> list[str]:
-    q = r.get("wire_qos") or {}
-    head = ["With a CPU latency request of 0 µs held during the rows (`policylib serve --cpu-latency-us 0`: idle "
-            "CPUs poll instead of sleeping; here the benchmark holds it for all three processes):", ""]
-    if "unavailable" in q:
-        return head + [f"not measured: {q['unavailable']}", ""]
-    if not q:
-        return []
-    return head + [
-        "| path | p50 (µs) | p99 (µs) |",
-        "| --- | ---: | ---: |",
-        f"| raw echo (the floor) | {q['echo']['p50']:.1f} | {q['echo']['p99']:.1f} |",
-        f"| ... the echo server's own time per query | {q['server_echo_us'].get('p50', float('nan')):.1f} | "
-        f"{q['server_echo_us'].get('p99', float('nan')):.1f} |",
-        f"| **act over Zenoh** | {q['act']['p50']:.1f} | {q['act']['p99']:.1f} |",
-        f"| ... the policy server's own time per act | {q['server_act_us'].get('p50', float('nan')):.1f} | "
-        f"{q['server_act_us'].get('p99', float('nan')):.1f} |",
-        f"| select, cached adapter (server-side swap; µs) | {q['select_cached']['p50'] * 1e3:.1f} | "
-        f"{q['select_cached']['p99'] * 1e3:.1f} |",
-        "",
-    ]
+def _wire_rows(w: dict[str, Any]) -> list[str]:
+    """The table rows of one wire variant (:data:`WIRE_ROWS`), each followed by its server's own time."""
+    poll = f"{w.get('poll_us', SERVE_POLL_US):g}"
+    names = {
+        "echo": "raw zenoh-python query/reply echo, same payload sizes (**the floor**)",
+        "echo_poll": f"... the same echo busy-polling as `serve` does (`QueryPoller`, {poll} µs window)",
+        "act": f"**act over Zenoh**, `policylib serve` as shipped (PolicyClient.act -> server subprocess -> reply; "
+               f"`--poll-us {poll}`)",
+        "act_block": "... act over Zenoh with `--poll-us 0` (the act thread always sleeps in `recv()`)",
+    }
+    nan = float("nan")
+    lines = []
+    for row, _kind, _poll in WIRE_ROWS:
+        srv = w.get(f"server_{row}_us") or {}
+        lines += [f"| {names[row]} | {w[row]['p50']:.1f} | {w[row]['p99']:.1f} |",
+                  f"| ... its server's own time per request (receipt -> reply sent, last {srv.get('n', 0):.0f}) | "
+                  f"{srv.get('p50', nan):.1f} | {srv.get('p99', nan):.1f} |"]
+    return lines
 
 
-def _pinned_lines(r: dict[str, Any]) -> list[str]:
-    q = r.get("wire_pinned") or {}
+def _variant_lines(r: dict[str, Any], key: str, head: str) -> list[str]:
+    q = r.get(key) or {}
     if not q:
         return []
-    head = [f"With the echo server and the policy server pinned to CPU {q.get('pin', ['?'])[0]} and this client to "
-            f"CPU {q.get('pin', ['?', '?'])[1]} (`policylib serve --cpus N`; no CPU latency request):", ""]
     if "unavailable" in q:
-        return head + [f"not measured: {q['unavailable']}", ""]
-    return head + [
-        "| path | p50 (µs) | p99 (µs) |",
-        "| --- | ---: | ---: |",
-        f"| raw echo (the floor) | {q['echo']['p50']:.1f} | {q['echo']['p99']:.1f} |",
-        f"| **act over Zenoh** | {q['act']['p50']:.1f} | {q['act']['p99']:.1f} |",
-        f"| ... the policy server's own time per act | {q['server_act_us'].get('p50', float('nan')):.1f} | "
-        f"{q['server_act_us'].get('p99', float('nan')):.1f} |",
-        "",
-    ]
+        return [head, "", f"not measured: {q['unavailable']}", ""]
+    return [head, "", "| path | p50 (µs) | p99 (µs) |", "| --- | ---: | ---: |", *_wire_rows(q),
+            f"| select, cached adapter (server-side swap; µs) | {q['select_cached']['p50'] * 1e3:.1f} | "
+            f"{q['select_cached']['p99'] * 1e3:.1f} |", ""]
+
+
+def _target_line(t: dict[str, Any], w: dict[str, Any], prefix: str, label: str) -> str:
+    p = f"{prefix}_" if prefix else ""
+    return (f"- {label}act over Zenoh p50 <= 1.15x the raw echo p50: {t[p + 'act_vs_echo']:.2f}x -- "
+            f"{_met(t[p + 'act_vs_echo_ok'])}; p99 <= 1 ms: {w['act']['p99'] / 1e3:.3f} ms -- "
+            f"{_met(t[p + 'act_p99_ok'])}. Like for like: {t[p + 'act_vs_echo_poll']:.2f}x the polling echo; "
+            f"with `--poll-us 0`, {t[p + 'block_vs_echo']:.2f}x the raw echo (p99 {w['act_block']['p99'] / 1e3:.3f} ms)")
 
 
 def _markdown(r: dict[str, Any]) -> str:
@@ -468,34 +502,29 @@ def _markdown(r: dict[str, Any]) -> str:
     lines = [
         f"Run {r['date']} on {r['machine']}. {r['note']}",
         "",
-        f"Act latency, {r['n']} requests per row (the two Zenoh rows interleaved in blocks of 1000 so they see the "
-        f"same load); payloads: request {w['request_bytes']} B (39 x f32 bin), reply {w['reply_bytes']} B.",
+        f"Act latency, {r['n']} requests per row (the Zenoh rows interleaved in blocks of 1000, in rotating order, "
+        f"so they see the same load); payloads: request {w['request_bytes']} B (39 x f32 bin), reply "
+        f"{w['reply_bytes']} B.",
         "",
         "| path | p50 (µs) | p99 (µs) |",
         "| --- | ---: | ---: |",
-        f"| raw zenoh-python query/reply echo, same payload sizes (the floor) | {w['echo']['p50']:.1f} | "
-        f"{w['echo']['p99']:.1f} |",
-        f"| ... the echo server's own time per query (receipt -> reply sent, last "
-        f"{w['server_echo_us'].get('n', 0):.0f}) | {w['server_echo_us'].get('p50', float('nan')):.1f} | "
-        f"{w['server_echo_us'].get('p99', float('nan')):.1f} |",
-        f"| **act over Zenoh** (PolicyClient.act -> server subprocess -> reply) | {w['act']['p50']:.1f} | "
-        f"{w['act']['p99']:.1f} |",
-        f"| ... the policy server's own time per act (status `act_us`: receipt -> decode -> act -> encode -> "
-        f"reply sent, last "
-        f"{w['server_act_us'].get('n', 0):.0f}) | {w['server_act_us'].get('p50', float('nan')):.1f} | "
-        f"{w['server_act_us'].get('p99', float('nan')):.1f} |",
+        *_wire_rows(w),
         f"| in-process `Runtime.act` (LoRA merged, the server default; the three in-process rows interleaved in "
         f"blocks of 1000) | {ip['merged']['p50']:.1f} | "
         f"{ip['merged']['p99']:.1f} |",
         f"| in-process `Runtime.act` (LoRA unmerged, `--no-merge`) | {ip['unmerged']['p50']:.1f} | "
         f"{ip['unmerged']['p99']:.1f} |",
-        f"| in-process `Runtime.act`, {GAP_S * 1e6:.0f} µs idle before each call (caches cold, as in the server) | "
-        f"{ip['gaps']['p50']:.1f} | {ip['gaps']['p99']:.1f} |",
+        f"| in-process `Runtime.act`, {GAP_S * 1e6:.0f} µs idle before each call (caches cold, as in a sleeping "
+        f"server) | {ip['gaps']['p50']:.1f} | {ip['gaps']['p99']:.1f} |",
         f"| SB3 `policy.predict(obs, deterministic=True)` (torch, 1 thread) | {r['sb3_predict']['p50']:.1f} | "
         f"{r['sb3_predict']['p99']:.1f} |",
         "",
-        *_qos_lines(r),
-        *_pinned_lines(r),
+        *_variant_lines(r, "wire_qos", "With a CPU latency request of 0 µs held during the rows (`policylib serve "
+                                       "--cpu-latency-us 0`: idle CPUs poll instead of sleeping; here the benchmark "
+                                       "holds it for all processes):"),
+        *_variant_lines(r, "wire_pinned", "With every server pinned to CPU {} and this client to CPU {} (`policylib "
+                                          "serve --cpus N`; no CPU latency request):".format(
+                                              *(r.get("wire_pinned") or {}).get("pin", ["?", "?"]))),
         "| switch | p50 (ms) | p99 (ms) | n |",
         "| --- | ---: | ---: | ---: |",
         f"| select, cached adapter (server-side swap) | {w['select_cached']['p50']:.3f} | "
@@ -533,14 +562,11 @@ def _markdown(r: dict[str, Any]) -> str:
         "",
         "Targets:",
         "",
-        f"- act over Zenoh p50 <= 1.15x the raw echo p50: {t['act_vs_echo']:.2f}x -- {_met(t['act_vs_echo_ok'])}",
-        f"- act over Zenoh p99 <= 1 ms: {w['act']['p99'] / 1e3:.3f} ms -- {_met(t['act_p99_ok'])}",
-        *([f"- with the CPU latency request of 0 µs: act over Zenoh p50 {t['qos_act_vs_echo']:.2f}x the echo p50 -- "
-           f"{_met(t['qos_act_vs_echo_ok'])}; p99 {r['wire_qos']['act']['p99'] / 1e3:.3f} ms -- "
-           f"{_met(t['qos_act_p99_ok'])}"] if "qos_act_vs_echo" in t else []),
-        *([f"- pinned (`serve --cpus`): act over Zenoh p50 {t['pinned_act_vs_echo']:.2f}x the echo p50 -- "
-           f"{_met(t['pinned_act_vs_echo_ok'])}; p99 {r['wire_pinned']['act']['p99'] / 1e3:.3f} ms -- "
-           f"{_met(t['pinned_act_p99_ok'])}"] if "pinned_act_vs_echo" in t else []),
+        _target_line(t, w, "", ""),
+        *([_target_line(t, r["wire_qos"], "qos", "with the CPU latency request of 0 µs: ")]
+          if "qos_act_vs_echo" in t else []),
+        *([_target_line(t, r["wire_pinned"], "pinned", "pinned (`serve --cpus`): ")]
+          if "pinned_act_vs_echo" in t else []),
         f"- in-process act p50 <= 30 µs: {ip['merged']['p50']:.1f} µs (merged, the default) -- "
         f"{_met(t['inproc_ok'])} ({ip['unmerged']['p50']:.1f} µs unmerged)",
         f"- cached select p99 <= 1 ms (server-side): {w['select_cached']['p99']:.3f} ms -- "
@@ -552,16 +578,16 @@ def _markdown(r: dict[str, Any]) -> str:
         f"{max(m['count'] for m in mem['adapters'])} adapters -- "
         f"{_met(t['mem_ok'])}",
         "",
-        "The act over Zenoh adds the server's decode + `Runtime.act` + encode to the floor, and the status row shows "
-        "what the server itself spends per act. That time is several times the in-process hot loop: in the server "
-        "each act follows an idle wait, and on this 2-vCPU VM everything that runs right after a wake-up is slow "
-        "(caches and predictors cold; the idle-gap in-process row shows the same effect without Zenoh). Each extra "
-        "microsecond of server work also lengthens the client's sleep, which on this VM makes its own wake-up "
-        "costlier, so the act row grows by more than the server-side time. Tried and measured, not adopted: "
-        "busy-polling the queryable (server and echo alike; no better ratio on 2 cores, and it burns a core). "
-        "The CPU latency request removes the wake-up cost for every process alike: the floor falls several-fold "
-        "and so does the act, but the act's fixed Python work (decode, `Runtime.act`, encode, client decode) then "
-        "weighs more against the smaller floor, so the ratio grows while the absolute latency and its tail shrink. "
+        "The act over Zenoh adds the server's decode + `Runtime.act` + encode to the floor; the server-time rows "
+        "show what each server spends per request. A server thread that sleeps between requests pays twice: the "
+        "wake-up, and an act on cold caches (a halted vCPU loses its cache contents; the idle-gap in-process row "
+        "shows it without Zenoh). `policylib serve` therefore busy-polls its act channel for up to `--poll-us` "
+        "after an act that came within that window of the previous one (`QueryPoller`): with back-to-back "
+        "requests, as here, the act thread never sleeps. That is why the shipped act can beat the raw echo, "
+        "which sleeps. The polling echo row is the like-for-like floor for that design, and the `--poll-us 0` "
+        "row the like-for-like act for the raw echo. The CPU latency request removes the wake-up cost for every "
+        "process alike, so the floor falls several-fold, and the act's fixed Python work (decode, `Runtime.act`, "
+        "encode, client decode) then weighs more against it. "
         "Select times are measured by the server (`swap_ms` in the reply: everything up to the reference swap). "
         "The memory per SB3 policy counts the whole torch module (actor and critic), which is what loading a "
         "policy per task holds.",
@@ -649,9 +675,6 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
     mem_ratio = (a1000["rss_after"] - a1000["rss_before"]) / a1000["tensor_bytes"]
     sb3_p50 = res["sb3_switch"]["p50"]
     res["targets"] = {
-        "act_vs_echo": w["act"]["p50"] / w["echo"]["p50"],
-        "act_vs_echo_ok": w["act"]["p50"] <= TARGETS["act_zenoh_vs_echo_p50"] * w["echo"]["p50"],
-        "act_p99_ok": w["act"]["p99"] <= TARGETS["act_zenoh_p99_ms"] * 1e3,
         "inproc_ok": res["inproc"]["merged"]["p50"] <= TARGETS["act_inproc_p50_us"],
         "cached_ok": w["select_cached"]["p99"] <= TARGETS["select_cached_p99_ms"],
         "cached_speedup": sb3_p50 / w["select_cached"]["p50"],
@@ -661,13 +684,15 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
         "cold_speedup_ok": sb3_p50 / res["select_cold"]["p50"] >= TARGETS["speedup_vs_sb3"],
         "mem_ratio": mem_ratio, "mem_ok": mem_ratio <= TARGETS["mem_ratio"],
     }
-    for prefix, key in (("pinned", "wire_pinned"), ("qos", "wire_qos")):  # the same wire targets per variant
-        q = res.get(key) or {}
+    for prefix, key in (("", "wire"), ("pinned", "wire_pinned"), ("qos", "wire_qos")):  # per wire variant
+        q, p = res.get(key) or {}, f"{prefix}_" if prefix else ""
         if "act" in q:
             res["targets"].update({
-                f"{prefix}_act_vs_echo": q["act"]["p50"] / q["echo"]["p50"],
-                f"{prefix}_act_vs_echo_ok": q["act"]["p50"] <= TARGETS["act_zenoh_vs_echo_p50"] * q["echo"]["p50"],
-                f"{prefix}_act_p99_ok": q["act"]["p99"] <= TARGETS["act_zenoh_p99_ms"] * 1e3,
+                f"{p}act_vs_echo": q["act"]["p50"] / q["echo"]["p50"],
+                f"{p}act_vs_echo_ok": q["act"]["p50"] <= TARGETS["act_zenoh_vs_echo_p50"] * q["echo"]["p50"],
+                f"{p}act_p99_ok": q["act"]["p99"] <= TARGETS["act_zenoh_p99_ms"] * 1e3,
+                f"{p}act_vs_echo_poll": q["act"]["p50"] / q["echo_poll"]["p50"],
+                f"{p}block_vs_echo": q["act_block"]["p50"] / q["echo"]["p50"],
             })
     _write_section(out_md, _markdown(res))
     return res
@@ -683,13 +708,15 @@ def main(argv: list[str] | None = None) -> None:
     e.add_argument("--listen", required=True)
     e.add_argument("--reply-size", type=int, required=True)
     e.add_argument("--cpus", default=None)
+    e.add_argument("--poll-us", type=float, default=0.0)
+    e.add_argument("--key", default=ECHO_KEY)
     m = sub.add_parser("mem", help="(internal) one memory probe")
     m.add_argument("--store", type=Path, required=True)
     m.add_argument("--what", choices=["adapters", "sb3"], required=True)
     m.add_argument("--count", type=int, required=True)
     args = p.parse_args(argv)
     if args.cmd == "echo":
-        _echo_server(args.listen, args.reply_size, args.cpus)
+        _echo_server(args.listen, args.reply_size, args.cpus, args.poll_us, args.key)
     elif args.cmd == "mem":
         fn = _mem_adapters if args.what == "adapters" else _mem_sb3
         print(json.dumps(fn(args.store, args.count)))

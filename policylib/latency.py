@@ -26,6 +26,10 @@ from policylib.errors import ConfigError
 logger = logging.getLogger(__name__)
 
 DEVICE = "/dev/cpu_dma_latency"
+#: ``policylib serve``'s busy-poll window of the act thread, µs (see :class:`policylib.service.QueryPoller`)
+SERVE_POLL_US = 1000.0
+#: the largest busy-poll window accepted, µs
+MAX_POLL_US = 100_000.0
 
 
 class LatencyQosError(ConfigError):
@@ -55,6 +59,20 @@ def cpu_latency_request(max_us: int = 0, device: str = DEVICE) -> Iterator[None]
         yield
     finally:
         os.close(fd)  # the request ends with the file
+
+
+def check_poll_us(poll_us: float) -> float:
+    """A busy-poll window (µs) as a float.
+
+    :raises ConfigError: outside ``[0, MAX_POLL_US]``, NaN, or not a number.
+    """
+    try:
+        value = float(poll_us)
+    except (TypeError, ValueError):
+        raise ConfigError(f"the poll window must be a number of µs, got {poll_us!r}") from None
+    if not 0.0 <= value <= MAX_POLL_US:  # NaN fails both comparisons
+        raise ConfigError(f"the poll window must be between 0 and {MAX_POLL_US:g} µs, got {poll_us!r}")
+    return value
 
 
 def parse_cpu_list(spec: str) -> set[int]:

@@ -38,6 +38,7 @@ import numpy as np
 import zenoh
 
 from policylib import __version__, protocol, zconfig
+from policylib.latency import SERVE_POLL_US, check_poll_us
 from policylib.protocol import ACT, ADD, SELECT, STATUS, Keys
 from policylib.runtime import find_base  # noqa: F401  (re-exported for callers of the service edge)
 
@@ -47,6 +48,48 @@ logger = logging.getLogger(__name__)
 QUEUE_SIZE = 256
 #: server-side act times kept for ``status`` (a power of two)
 ACT_TIMES = 4096
+
+
+class QueryPoller:
+    """Adaptive busy-polling of a queryable's FIFO channel: spin, then sleep.
+
+    :meth:`next` polls ``try_recv()`` for up to ``poll_us`` when the previous query came
+    within ``poll_us`` of the previous answer (a fast client: the next query is due soon),
+    and otherwise, or when the window passes, sleeps in ``recv()``. A thread that never
+    sleeps skips the wake-up, and its core keeps its caches. Slow clients never trigger
+    the spin, so it costs CPU only while queries come that fast. ``poll_us=0`` always sleeps.
+    The zenoh call releases the GIL, so other Python threads keep running meanwhile.
+    """
+
+    __slots__ = ("queryable", "window", "_answered", "_hot")
+
+    def __init__(self, queryable, poll_us: float) -> None:
+        self.queryable = queryable
+        self.window = float(poll_us) * 1e-6
+        self._answered = 0.0  # perf_counter when the previous query was answered
+        self._hot = False
+
+    def next(self):
+        """The next query (raises ``zenoh.ZError`` once the session is closed)."""
+        if self._hot:
+            clock, try_recv = time.perf_counter, self.queryable.try_recv
+            end = clock() + self.window
+            while (query := try_recv()) is None and clock() < end:
+                pass
+            if query is not None:
+                return query
+        query = self.queryable.recv()
+        self._hot = time.perf_counter() - self._answered <= self.window
+        return query
+
+    def answered(self) -> None:
+        """Mark the current query answered (starts the window for the next one)."""
+        self._answered = time.perf_counter()
+
+    @property
+    def polling(self) -> bool:
+        """Whether the next :meth:`next` polls before it sleeps."""
+        return self._hot
 
 
 def state_file_for(store_root: Path, robot: str) -> Path:
@@ -72,6 +115,15 @@ class PolicyServer:
     :param merge: fold LoRA into private weights at select (the default: faster act, slower select).
     :param state_file: where the active task is persisted (default :func:`state_file_for`).
     :param queue_size: capacity of each queryable's FIFO channel.
+    :param poll_us: busy-poll window of the act thread, in µs. When an act arrives within
+        this long of the previous one, the thread polls for the next act for up to this long
+        instead of sleeping in ``recv()``: it skips the wake-up and its core keeps the actor
+        weights in cache (a sleeping core loses them; see docs/benchmarks.md). It costs CPU
+        only while acts arrive that fast; slower controllers never trigger it. ``0`` (the
+        default here) never polls: an in-process server shares the GIL with its host's
+        threads. ``policylib serve`` runs alone and defaults to
+        :data:`policylib.latency.SERVE_POLL_US` (1000 µs).
+    :raises policylib.errors.ConfigError: ``poll_us`` outside ``[0, 100000]``.
 
     The server owns its zenoh session: :meth:`stop` closes it, which is what ends the
     serving threads blocked in ``recv()``.
@@ -79,11 +131,13 @@ class PolicyServer:
 
     def __init__(self, store=None, *, robot: str = protocol.DEFAULT_ROBOT, config: zenoh.Config | None = None,
                  task: str | None = None, base: str | None = None, cache_bytes: int | None = None,
-                 merge: bool = True, state_file: Path | None = None, queue_size: int = QUEUE_SIZE) -> None:
+                 merge: bool = True, state_file: Path | None = None, queue_size: int = QUEUE_SIZE,
+                 poll_us: float = 0.0) -> None:
         from adapters_store import Store
 
         from policylib.runtime import DEFAULT_CACHE_BYTES, Runtime
 
+        self.poll_us = check_poll_us(poll_us)
         self.keys = Keys(robot)
         self.robot = robot
         self.store = store if isinstance(store, Store) else Store(store)
@@ -214,7 +268,11 @@ class PolicyServer:
             logger.debug("could not send an error reply on %s: %s", endpoint, e)
 
     def _act_loop(self, queryable) -> None:
-        """The hot path. One thread, FIFO: acts are computed one at a time, in order."""
+        """The hot path. One thread, FIFO: acts are computed one at a time, in order.
+
+        Polls for the next act after one that came within ``poll_us`` of its predecessor
+        (see :class:`PolicyServer`); otherwise sleeps in ``recv()``.
+        """
         np.seterr(invalid="ignore")  # this thread only: a NaN/Inf obs is an error reply, not also a warning
         runtime = self.runtime
         reply_key = zenoh.KeyExpr(self.keys.act)
@@ -223,9 +281,10 @@ class PolicyServer:
         served = self.served
         encode = protocol.ActReplyEncoder("", "")  # replaced on the first act of each adapter
         ring, mask, clock = self._act_times, len(self._act_times) - 1, time.perf_counter
+        poller = QueryPoller(queryable, self.poll_us)
         while True:
             try:
-                query = queryable.recv()
+                query = poller.next()
             except zenoh.ZError:
                 return  # session closed
             t0 = clock()
@@ -245,6 +304,7 @@ class PolicyServer:
                     served[ACT] += 1
                 except Exception as e:
                     self._reply_error(query, e, ACT)
+            poller.answered()
 
     def _control_loop(self, queryable, endpoint: str, handler: Callable[[bytes | None], bytes]) -> None:
         reply_key = zenoh.KeyExpr(protocol.key(self.robot, endpoint))
@@ -357,7 +417,7 @@ def serve(store: Path | str | None = None, *, robot: str = protocol.DEFAULT_ROBO
           base: str | None = None, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
           mode: str | None = None, zenoh_config: Path | str | None = None, cache_bytes: int | None = None,
           merge: bool = True, multicast: bool = False, cpu_latency_us: int | None = None,
-          cpus: str | None = None) -> int:
+          cpus: str | None = None, poll_us: float = SERVE_POLL_US) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
     With no ``listen``/``connect``/``zenoh_config`` this is the embedded default: a peer
@@ -368,28 +428,34 @@ def serve(store: Path | str | None = None, *, robot: str = protocol.DEFAULT_ROBO
         (``0``: idle CPUs poll instead of sleeping; see :mod:`policylib.latency`).
     :param cpus: pin the server process to these CPUs (``taskset -c`` syntax, e.g. ``"1"``)
         before the session opens, so every thread inherits the mask.
+    :param poll_us: busy-poll window of the act thread (see :class:`PolicyServer`).
     :raises policylib.latency.LatencyQosError: the request cannot be made, or the CPUs are
         not a valid, available list.
+    :raises policylib.errors.ConfigError: ``poll_us`` out of range.
     """
     from policylib.latency import cpu_latency_request, parse_cpu_list, pin_cpus
 
     if cpus is not None:
         parse_cpu_list(cpus)  # a bad list is a start error before anything else happens
+    check_poll_us(poll_us)
     with contextlib.ExitStack() as stack:
         if cpus is not None:
             pin_cpus(cpus)
         if cpu_latency_us is not None:  # first: a request that cannot be made is a start error
             stack.enter_context(cpu_latency_request(cpu_latency_us))
         return _serve(store, robot=robot, task=task, base=base, listen=listen, connect=connect, mode=mode,
-                      zenoh_config=zenoh_config, cache_bytes=cache_bytes, merge=merge, multicast=multicast)
+                      zenoh_config=zenoh_config, cache_bytes=cache_bytes, merge=merge, multicast=multicast,
+                      poll_us=poll_us)
 
 
-def _serve(store, *, robot, task, base, listen, connect, mode, zenoh_config, cache_bytes, merge, multicast) -> int:
+def _serve(store, *, robot, task, base, listen, connect, mode, zenoh_config, cache_bytes, merge, multicast,
+           poll_us) -> int:
     conf = zconfig.server_config(listen=listen, connect=connect, mode=mode, config_file=zenoh_config,
                                  multicast=multicast)
     if store is None:
         store = _default_store()
-    server = PolicyServer(store, robot=robot, config=conf, task=task, base=base, cache_bytes=cache_bytes, merge=merge)
+    server = PolicyServer(store, robot=robot, config=conf, task=task, base=base, cache_bytes=cache_bytes, merge=merge,
+                          poll_us=poll_us)
     stop = threading.Event()
     received: list[int] = []
 

@@ -25,6 +25,8 @@ from typing import Any, List, Optional
 
 import typer
 
+from policylib.latency import MAX_POLL_US, SERVE_POLL_US
+
 logger = logging.getLogger("policylib.service")
 
 ROBOT_HELP = "Robot id: the <robot> chunk of the key expressions policylib/<robot>/..."
@@ -79,6 +81,11 @@ def serve_cmd(
                                        "root or write access to the device)."),
     cpus: Optional[str] = typer.Option(None, "--cpus", help="Pin the server to these CPUs (taskset -c syntax, "
                                                             "e.g. 1 or 2-3), away from the controller."),
+    poll_us: float = typer.Option(
+        SERVE_POLL_US, "--poll-us", min=0.0, max=MAX_POLL_US,
+        help="Busy-poll window of the act thread (µs): after an act that came within this long of the previous "
+             "one, poll for the next instead of sleeping (lower latency; costs CPU only while acts come that "
+             "fast). 0: always sleep."),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging."),
 ) -> None:
     """Serve the robot's policy library over Zenoh until SIGTERM/SIGINT."""
@@ -92,7 +99,7 @@ def serve_cmd(
     try:
         code = serve(store, robot=robot, task=task, base=base, listen=listen or None, connect=connect or None,
                      mode=mode, zenoh_config=zenoh_config, cache_bytes=int(cache_mb * 2**20), merge=merge,
-                     cpu_latency_us=cpu_latency_us, cpus=cpus)
+                     cpu_latency_us=cpu_latency_us, cpus=cpus, poll_us=poll_us)
     except _user_errors() as e:
         _fail(str(e))
     raise typer.Exit(code)

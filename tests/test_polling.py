@@ -1,0 +1,173 @@
+"""The act thread's adaptive busy-polling (``QueryPoller``, ``policylib serve --poll-us``)."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from policylib import zconfig
+from policylib.errors import ConfigError
+from policylib.latency import MAX_POLL_US, check_poll_us
+from policylib.service import PolicyServer, QueryPoller
+from tests.conftest import run_cli
+
+KEY = "policylib/test/poll"
+
+
+def test_check_poll_us():
+    assert check_poll_us(0) == 0.0 and check_poll_us("250") == 250.0 and check_poll_us(MAX_POLL_US) == MAX_POLL_US
+    for bad in (-1, math.nan, MAX_POLL_US + 1, math.inf):
+        with pytest.raises(ConfigError, match="the poll window must be between 0 and 100000 µs"):
+            check_poll_us(bad)
+    with pytest.raises(ConfigError, match="the poll window must be a number of µs, got 'fast'"):
+        check_poll_us("fast")
+
+
+def test_server_rejects_a_bad_window_before_touching_the_store(tmp_path):
+    with pytest.raises(ConfigError, match="the poll window must be between 0 and 100000 µs, got -5"):
+        PolicyServer(tmp_path / "store", poll_us=-5)
+    assert not (tmp_path / "store").exists()
+
+
+def test_serve_cli_rejects_a_bad_window(tmp_path):
+    p = run_cli("serve", "--store", str(tmp_path / "store"), "--poll-us", "-1", check=False)
+    assert p.returncode == 2 and "--poll-us" in p.stderr and "greater than or equal to 0" in p.stderr
+    p = run_cli("serve", "--store", str(tmp_path / "store"), "--poll-us", "1e9", check=False)
+    assert p.returncode == 2 and "less than or equal to 100000" in p.stderr
+    assert not (tmp_path / "store").exists()
+
+
+@pytest.fixture()
+def queryable_pair():
+    """A queryable on one real peer session and a client session, over loopback, already routed."""
+    ep = zconfig.tcp_endpoint(zconfig.free_port())
+    srv = zenoh.open(zconfig.build_config("peer", listen=[ep]))
+    cli = zenoh.open(zconfig.build_config("peer", connect=[ep]))
+    q = srv.declare_queryable(KEY, zenoh.handlers.FifoChannel(16))
+    try:
+        deadline = time.monotonic() + 30
+        while True:  # until a query reaches the queryable (the declaration has propagated)
+            asked = _ask(cli, b"ready", timeout=0.5)
+            query = q.try_recv()
+            deadline_q = time.monotonic() + 0.5
+            while query is None and time.monotonic() < deadline_q:
+                time.sleep(0.01)
+                query = q.try_recv()
+            if query is not None:
+                with query:
+                    query.reply(KEY, b"ready")
+                asked.join(5)
+                break
+            asked.join(5)
+            assert time.monotonic() < deadline, "the queryable never became reachable"
+        yield srv, cli, q
+    finally:
+        cli.close()
+        srv.close()
+
+
+class _ask(threading.Thread):
+    """Send one query from a thread after ``delay`` s; its replies end up in ``replies``."""
+
+    def __init__(self, cli, payload: bytes, delay: float = 0.0, timeout: float = 5.0) -> None:
+        super().__init__(daemon=True)
+        self.cli, self.payload, self.delay, self.timeout, self.replies = cli, payload, delay, timeout, []
+        self.start()
+
+    def run(self) -> None:
+        time.sleep(self.delay)
+        for r in self.cli.get(KEY, payload=self.payload, timeout=self.timeout):
+            if r.ok is not None:
+                self.replies.append(r.ok.payload.to_bytes())
+
+
+def _answer(poller: QueryPoller) -> bytes:
+    query = poller.next()
+    with query:
+        data = query.payload.to_bytes()
+        query.reply(KEY, data)
+    poller.answered()
+    return data
+
+
+def test_poller_polls_only_after_a_fast_query(queryable_pair):
+    _srv, cli, q = queryable_pair
+    poller = QueryPoller(q, MAX_POLL_US)  # 100 ms: generous for a loaded CI machine
+    assert not poller.polling  # nothing seen yet: the first query is waited for in recv()
+    t = _ask(cli, b"1")
+    assert _answer(poller) == b"1"
+    t.join(5)
+    assert t.replies == [b"1"]
+    assert not poller.polling  # it came long after "the previous answer" (there was none)
+    t = _ask(cli, b"2")  # within the window of the last answer
+    assert _answer(poller) == b"2"
+    t.join(5)
+    assert poller.polling  # a fast client: the next query is polled for
+    t = _ask(cli, b"3", delay=1.0)
+    assert _answer(poller) == b"3"  # the window passed (1 s > 100 ms): found by recv()
+    t.join(5)
+    assert t.replies == [b"3"]
+    assert not poller.polling  # a slow client: no more polling
+
+
+def test_zero_window_never_polls(queryable_pair):
+    _srv, cli, q = queryable_pair
+    poller = QueryPoller(q, 0)
+    for i in range(3):
+        t = _ask(cli, str(i).encode())
+        assert _answer(poller) == str(i).encode()
+        t.join(5)
+        assert not poller.polling
+
+
+@pytest.mark.parametrize("polling", [True, False])
+def test_poller_raises_when_the_session_closes(queryable_pair, polling):
+    srv, cli, q = queryable_pair
+    poller = QueryPoller(q, MAX_POLL_US)
+    if polling:  # get it polling first
+        for i in range(2):
+            t = _ask(cli, b"x")
+            _answer(poller)
+            t.join(5)
+        assert poller.polling
+    errors = []
+
+    def run() -> None:
+        try:
+            poller.next()
+        except zenoh.ZError as e:
+            errors.append(e)
+
+    th = threading.Thread(target=run)
+    th.start()
+    time.sleep(0.05)
+    srv.close()
+    th.join(5)
+    assert not th.is_alive() and len(errors) == 1
+
+
+def test_a_polling_server_serves_a_fast_and_a_slow_client(tmp_path):
+    """The default ``serve`` polls; acts from a back-to-back client and a slow one are all answered right."""
+    from service_helpers import TASKS, build_library, client_for, start_server, stop_server
+
+    lib = build_library(tmp_path / "lib", TASKS[:1])
+    endpoint = zconfig.tcp_endpoint(zconfig.free_port())
+    proc = start_server(lib.store_dir, endpoint, "poller", "--task", TASKS[0], "--poll-us", "5000")
+    try:
+        with client_for(endpoint, "poller") as c:
+            c.wait_ready(timeout=60)
+            obs = np.random.default_rng(0).normal(size=(50, 39)).astype(np.float32)
+            fast = [c.act(o).action for o in obs]
+            slow = []
+            for o in obs[:5]:
+                time.sleep(0.02)  # longer than the window: the server sleeps in recv() between these
+                slow.append(c.act(o).action)
+            np.testing.assert_array_equal(np.stack(slow), np.stack(fast[:5]))
+            assert c.status().errors == 0
+    finally:
+        assert stop_server(proc) == 0
