@@ -7,7 +7,8 @@ base + adapter cache + the active policy) and answers the queryables of
 - ``act`` runs on a dedicated thread that drains a FIFO channel, so acts are serialized
   and never wait behind a select or an upload. The hot path is: size check, msgpack
   decode, validation, normalization + actor MLP (:meth:`Runtime.act`), encode, reply. No
-  store I/O, no info-level logging.
+  store I/O, no info-level logging. Between fast acts the thread busy-polls the channel
+  instead of sleeping (:class:`QueryPoller`, ``poll_us``).
 - ``select``, ``status`` and ``adapters/add`` each have their own thread (off the hot
   path). A select prepares the new policy completely, then swaps one reference; an act
   in flight finishes with the policy it started with.

@@ -10,6 +10,8 @@ trip splits into: request path (t1 - t0), server (t2 - t1), reply path (t3 - t2)
 Variants (same request and reply sizes as ``act``):
 - ``echo``: reply at once (the floor of ``policylib bench serve``);
 - ``act``: decode + ``Runtime.act`` + encode, as the policy server's act loop;
+- ``... poll``: the same, with the act thread's busy-polling (``QueryPoller``, the
+  ``policylib serve`` default window);
 - ``echo+spinN``: reply after busy-waiting N µs (server work without the act's memory traffic).
 
 Usage: ``python scripts/wire_breakdown.py [--n 3000] [--cpu-latency-us 0]``; prints medians (µs).
@@ -36,10 +38,11 @@ sys.path.insert(0, str(REPO))
 KEY = "exp/breakdown"
 
 
-def server(mode: str, listen: str, store_dir: str, out: str, spin_us: float) -> None:
+def server(mode: str, listen: str, store_dir: str, out: str, spin_us: float, poll_us: float) -> None:
     import zenoh
 
     from policylib import protocol
+    from policylib.service import QueryPoller
     from policylib.zconfig import build_config
 
     rt = None
@@ -61,12 +64,13 @@ def server(mode: str, listen: str, store_dir: str, out: str, spin_us: float) -> 
     with zenoh.open(build_config("peer", listen=[listen])) as session:
         q = session.declare_queryable(KEY, zenoh.handlers.FifoChannel(256))
         key = zenoh.KeyExpr(KEY)
+        poller = QueryPoller(q, poll_us)
 
         def loop() -> None:
             clock, encode = time.perf_counter, None
             while True:
                 try:
-                    query = q.recv()
+                    query = poller.next()
                 except zenoh.ZError:
                     return
                 t1 = clock()
@@ -84,6 +88,7 @@ def server(mode: str, listen: str, store_dir: str, out: str, spin_us: float) -> 
                             pass
                         query.reply(key, reply)
                     t2 = clock()
+                poller.answered()
                 t1s.append(t1)
                 t2s.append(t2)
 
@@ -104,12 +109,16 @@ def client(n: int, reps: int, spins: list[float]) -> None:
     tmp = tempfile.mkdtemp(prefix="policylib-breakdown-")
     store_dir, _ = bs._library_with_mem_tasks(Path(tmp) / "lib", 0)
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONWARNINGS="ignore")
-    variants = [("echo", 0.0), ("act", 0.0), *[("echo", s) for s in spins]]
+    from policylib.latency import SERVE_POLL_US
+
+    variants = [("echo", 0.0, 0.0), ("echo", 0.0, SERVE_POLL_US), ("act", 0.0, SERVE_POLL_US), ("act", 0.0, 0.0),
+                *[("echo", s, 0.0) for s in spins]]
     print("| variant | round trip | request path | server | reply path |\n|---|---:|---:|---:|---:|")
     for rep in range(reps):
-        for mode, spin in variants:
+        for mode, spin, poll in variants:
             ep, out = tcp_endpoint(free_port()), f"{tmp}/srv.json"
-            srv = subprocess.Popen([sys.executable, __file__, "server", mode, ep, str(store_dir), out, str(spin)],
+            srv = subprocess.Popen([sys.executable, __file__, "server", mode, ep, str(store_dir), out, str(spin),
+                                    str(poll)],
                                    env=env, stderr=subprocess.DEVNULL)
             t0s, t3s = [], []
             with zenoh.open(build_config("peer", connect=[ep])) as session:
@@ -135,14 +144,14 @@ def client(n: int, reps: int, spins: list[float]) -> None:
             t1, t2 = np.asarray(d["t1"][-n:]), np.asarray(d["t2"][-n:])
             t0, t3 = np.asarray(t0s), np.asarray(t3s)
             med = lambda a: float(np.median(a) * 1e6)  # noqa: E731
-            name = mode if not spin else f"echo + {spin:g} µs busy-wait"
+            name = (mode if not spin else f"echo + {spin:g} µs busy-wait") + (f" (poll {poll:g} µs)" if poll else "")
             print(f"| {name} (run {rep + 1}) | {med(t3 - t0):.0f} | {med(t1 - t0):.0f} | {med(t2 - t1):.0f} | "
                   f"{med(t3 - t2):.0f} |", flush=True)
 
 
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "server":
-        server(sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5], float(sys.argv[6]))
+        server(sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5], float(sys.argv[6]), float(sys.argv[7]))
         return 0
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=3000, help="queries per variant and run")
