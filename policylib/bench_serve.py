@@ -36,7 +36,6 @@ from typing import Any
 
 import numpy as np
 
-from policylib.latency import SERVE_POLL_US
 
 logger = logging.getLogger(__name__)
 
@@ -66,12 +65,13 @@ def _repo_env() -> dict[str, str]:
 # --------------------------------------------------------------------------- subprocess roles
 
 
-def _echo_server(listen: str, reply_size: int, cpus: str | None = None, poll_us: float = 0.0,
+def _echo_server(listen: str, reply_size: int, cpus: str | None = None, poll_us: str = "0",
                  key_expr: str = ECHO_KEY) -> None:
     """The floor: a queryable answering every query with ``reply_size`` bytes, same threading as ``act``.
 
-    ``poll_us``: the policy server's busy-poll window (:class:`~policylib.service.QueryPoller`);
-    0, the default, is the raw zenoh-python echo.
+    ``poll_us``: a busy-poll window as the policy server's (:class:`~policylib.service.QueryPoller`),
+    in µs or ``auto`` (chosen as ``policylib serve`` chooses it); ``0``, the default, is the
+    raw zenoh-python echo. Prints its own time per query and its window as JSON at the end.
     """
     import zenoh
 
@@ -82,7 +82,9 @@ def _echo_server(listen: str, reply_size: int, cpus: str | None = None, poll_us:
         from policylib.latency import pin_cpus
 
         pin_cpus(cpus)
+    from policylib.latency import auto_poll_us, check_poll_us
 
+    window = auto_poll_us()[0] if poll_us == "auto" else check_poll_us(poll_us)
     reply = b"\x00" * reply_size
     times: list[float] = []  # server-side time per query, as the policy server's status `act_us`
     stop = threading.Event()
@@ -90,7 +92,7 @@ def _echo_server(listen: str, reply_size: int, cpus: str | None = None, poll_us:
     with zenoh.open(build_config("peer", listen=[listen])) as session:
         q = session.declare_queryable(key_expr, zenoh.handlers.FifoChannel(256))
         key = zenoh.KeyExpr(key_expr)
-        poller = QueryPoller(q, poll_us)
+        poller = QueryPoller(q, window)
 
         def loop() -> None:
             while True:
@@ -111,7 +113,7 @@ def _echo_server(listen: str, reply_size: int, cpus: str | None = None, poll_us:
         while not stop.wait(0.25):
             pass
     last = times[-4096:]
-    print(json.dumps(_pct(last) if last else {}), flush=True)
+    print(json.dumps({"times": _pct(last) if last else {}, "poll_us": window}), flush=True)
 
 
 def _rss() -> int:
@@ -313,11 +315,10 @@ def _set_nice(value: int) -> None:
     os.setpriority(os.PRIO_PROCESS, 0, value)
 
 
-#: The wire rows: (row, server, busy-poll window in µs). ``act`` is ``policylib serve`` as
-#: shipped (its default window); ``echo`` is the raw zenoh-python echo, the issue's floor; the
-#: other two swap the poll window, for like-for-like ratios.
-WIRE_ROWS = (("echo", "echo", 0.0), ("echo_poll", "echo", SERVE_POLL_US),
-             ("act", "serve", SERVE_POLL_US), ("act_block", "serve", 0.0))
+#: The wire rows: (row, server, ``--poll-us``). ``act`` is ``policylib serve`` as shipped (its
+#: default window); ``echo`` is the raw zenoh-python echo, the issue's floor; the other two swap
+#: the polling, for like-for-like ratios (``auto``: the echo picks its window as ``serve`` does).
+WIRE_ROWS = (("echo", "echo", "0"), ("echo_poll", "echo", "auto"), ("act", "serve", None), ("act_block", "serve", "0"))
 
 
 def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 1000,
@@ -354,9 +355,9 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
         else:
             cmd = ["-m", "policylib.service", "--store", str(store_dir), "--robot", f"{ROBOT}-{row}", "--task",
                    "reach-v3"]
-        procs[row] = subprocess.Popen([sys.executable, *cmd, "--listen", endpoints[row], "--poll-us", str(poll),
-                                       *srv_pin], env=env, stdout=subprocess.PIPE, text=True,
-                                      stderr=subprocess.DEVNULL, preexec_fn=pre)
+        poll_arg = [] if poll is None else ["--poll-us", poll]
+        procs[row] = subprocess.Popen([sys.executable, *cmd, "--listen", endpoints[row], *poll_arg, *srv_pin], env=env,
+                                      stdout=subprocess.PIPE, text=True, stderr=subprocess.DEVNULL, preexec_fn=pre)
     allowed = os.sched_getaffinity(0)
     lat: dict[str, list[float]] = {row: [] for row, _, _ in WIRE_ROWS}
     clients: dict[str, PolicyClient] = {}
@@ -409,17 +410,19 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
             except subprocess.TimeoutExpired:
                 p.kill()
     res: dict[str, Any] = {row: _pct(v) for row, v in lat.items()}
-    for row, kind, _ in WIRE_ROWS:  # what each server itself spent per request
+    for row, kind, _ in WIRE_ROWS:  # what each server itself spent per request, and its poll window
         if kind == "echo":
             out = procs[row].stdout.read() if procs[row].stdout else ""
             try:
-                res[f"server_{row}_us"] = json.loads(out or "{}")
+                echo = json.loads(out or "{}")
             except ValueError:
-                res[f"server_{row}_us"] = {}
+                echo = {}
+            res[f"server_{row}_us"], res[f"{row}_poll_us"] = echo.get("times", {}), echo.get("poll_us")
         else:
             res[f"server_{row}_us"] = statuses[row].act_us
             res[f"server_{row}_errors"] = statuses[row].errors
-    res.update({"select_cached": _pct(swaps, 1e3), "select_cached_rtt": _pct(rtts, 1e3), "poll_us": SERVE_POLL_US,
+            res[f"{row}_poll_us"] = statuses[row].act_poll_us
+    res.update({"select_cached": _pct(swaps, 1e3), "select_cached_rtt": _pct(rtts, 1e3),
                 "request_bytes": len(sample_req), "reply_bytes": len(sample_rep), **({"pin": list(pin)} if pin else {})})
     return res
 
@@ -460,12 +463,15 @@ def _met(ok: bool) -> str:
 
 def _wire_rows(w: dict[str, Any]) -> list[str]:
     """The table rows of one wire variant (:data:`WIRE_ROWS`), each followed by its server's own time."""
-    poll = f"{w.get('poll_us', SERVE_POLL_US):g}"
+    def window(row: str) -> str:
+        us = w.get(f"{row}_poll_us")
+        return "window unknown" if us is None else f"{us:g} µs window" if us else "no polling here"
+
     names = {
         "echo": "raw zenoh-python query/reply echo, same payload sizes (**the floor**)",
-        "echo_poll": f"... the same echo busy-polling as `serve` does (`QueryPoller`, {poll} µs window)",
+        "echo_poll": f"... the same echo busy-polling as `serve` would here (`QueryPoller`, {window('echo_poll')})",
         "act": f"**act over Zenoh**, `policylib serve` as shipped (PolicyClient.act -> server subprocess -> reply; "
-               f"`--poll-us {poll}`)",
+               f"its default poll window: {window('act')})",
         "act_block": "... act over Zenoh with `--poll-us 0` (the act thread always sleeps in `recv()`)",
     }
     nan = float("nan")
@@ -581,13 +587,16 @@ def _markdown(r: dict[str, Any]) -> str:
         "The act over Zenoh adds the server's decode + `Runtime.act` + encode to the floor; the server-time rows "
         "show what each server spends per request. A server thread that sleeps between requests pays twice: the "
         "wake-up, and an act on cold caches (a halted vCPU loses its cache contents; the idle-gap in-process row "
-        "shows it without Zenoh). `policylib serve` therefore busy-polls its act channel for up to `--poll-us` "
-        "after an act that came within that window of the previous one (`QueryPoller`): with back-to-back "
-        "requests, as here, the act thread never sleeps. That is why the shipped act can beat the raw echo, "
-        "which sleeps. The polling echo row is the like-for-like floor for that design, and the `--poll-us 0` "
-        "row the like-for-like act for the raw echo. The CPU latency request removes the wake-up cost for every "
-        "process alike, so the floor falls several-fold, and the act's fixed Python work (decode, `Runtime.act`, "
-        "encode, client decode) then weighs more against it. "
+        "shows it without Zenoh). So `policylib serve` busy-polls its act channel for up to `--poll-us` after an "
+        "act that came within that window of the previous one (`QueryPoller`): with back-to-back requests, as "
+        "here, its act thread never sleeps, and the shipped act can come close to, or beat, the raw echo, which "
+        "sleeps. The polling echo is the like-for-like floor for that design, and the `--poll-us 0` row the "
+        "like-for-like act for the raw echo. Polling is not free where CPUs are scarce: pinned to one CPU the "
+        "spinning thread competes with its own Zenoh threads, and with the CPU latency request idle CPUs poll "
+        "already; both measured slower with polling, so there `serve` does not poll by default "
+        "(`latency.auto_poll_us`; the tables show the window each server used). The CPU latency request removes "
+        "the wake-up cost for every process alike, so the floor falls several-fold and the act's fixed Python "
+        "work (decode, `Runtime.act`, encode, client decode) weighs more against it. "
         "Select times are measured by the server (`swap_ms` in the reply: everything up to the reference swap). "
         "The memory per SB3 policy counts the whole torch module (actor and critic), which is what loading a "
         "policy per task holds.",
@@ -708,7 +717,7 @@ def main(argv: list[str] | None = None) -> None:
     e.add_argument("--listen", required=True)
     e.add_argument("--reply-size", type=int, required=True)
     e.add_argument("--cpus", default=None)
-    e.add_argument("--poll-us", type=float, default=0.0)
+    e.add_argument("--poll-us", default="0", help="µs, or auto")
     e.add_argument("--key", default=ECHO_KEY)
     m = sub.add_parser("mem", help="(internal) one memory probe")
     m.add_argument("--store", type=Path, required=True)

@@ -61,6 +61,38 @@ def cpu_latency_request(max_us: int = 0, device: str = DEVICE) -> Iterator[None]
         os.close(fd)  # the request ends with the file
 
 
+def current_cpu_latency_us(device: str = DEVICE) -> int | None:
+    """The CPU latency limit in force now (the strictest request held by anyone), in µs.
+
+    ``None`` if it cannot be read (reading the device usually needs root as well).
+    """
+    try:
+        with open(device, "rb") as f:
+            data = f.read(4)
+    except OSError:
+        return None
+    return struct.unpack("i", data)[0] if len(data) == 4 else None
+
+
+def auto_poll_us(cpu_latency_us: int | None = None, device: str = DEVICE) -> tuple[float, str]:
+    """The act thread's poll window when none is given, and why.
+
+    :data:`SERVE_POLL_US`, except 0 where busy-polling measured slower (docs/benchmarks.md):
+
+    - this process may use one CPU only (``--cpus 1``): the spinning thread would compete
+      with the server's own Zenoh threads for that CPU;
+    - idle CPUs already poll: a CPU latency request of 0 µs, held by this server
+      (``cpu_latency_us``) or, when the device is readable, by anyone.
+
+    Call it after pinning and after taking the latency request.
+    """
+    if len(os.sched_getaffinity(0)) < 2:
+        return 0.0, "this process may use one CPU only"
+    if cpu_latency_us == 0 or current_cpu_latency_us(device) == 0:
+        return 0.0, "a CPU latency request of 0 µs keeps idle CPUs polling already"
+    return SERVE_POLL_US, "default"
+
+
 def check_poll_us(poll_us: float) -> float:
     """A busy-poll window (µs) as a float.
 

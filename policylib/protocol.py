@@ -493,6 +493,8 @@ class StatusReply(Message):
     #: server-side time of the recent successful acts (from receipt to reply sent), in µs:
     #: ``{"p50": .., "p99": .., "n": ..}``; empty before the first act
     act_us: dict[str, float] = {}
+    #: the act thread's busy-poll window in µs (``policylib serve --poll-us``; 0: never polls)
+    act_poll_us: float = 0.0
     version: str = __version__
     protocol: int = PROTOCOL_VERSION
 

@@ -39,7 +39,7 @@ import numpy as np
 import zenoh
 
 from policylib import __version__, protocol, zconfig
-from policylib.latency import SERVE_POLL_US, check_poll_us
+from policylib.latency import check_poll_us
 from policylib.protocol import ACT, ADD, SELECT, STATUS, Keys
 from policylib.runtime import find_base  # noqa: F401  (re-exported for callers of the service edge)
 
@@ -123,7 +123,7 @@ class PolicyServer:
         only while acts arrive that fast; slower controllers never trigger it. ``0`` (the
         default here) never polls: an in-process server shares the GIL with its host's
         threads. ``policylib serve`` runs alone and defaults to
-        :data:`policylib.latency.SERVE_POLL_US` (1000 µs).
+        :func:`policylib.latency.auto_poll_us` (1000 µs, or 0 where polling measured slower).
     :raises policylib.errors.ConfigError: ``poll_us`` outside ``[0, 100000]``.
 
     The server owns its zenoh session: :meth:`stop` closes it, which is what ends the
@@ -352,7 +352,7 @@ class PolicyServer:
             base=self.runtime.base_digest, cached_tasks=self.runtime.cached(), tasks=tasks,
             served=sum(self.served.values()), errors=sum(self.errors.values()),
             uptime_s=time.time() - (self._started_at or time.time()), act_us=self.act_times_us(),
-            version=__version__,
+            act_poll_us=self.poll_us, version=__version__,
             protocol=protocol.PROTOCOL_VERSION)
 
     def act_times_us(self) -> dict[str, float]:
@@ -418,7 +418,7 @@ def serve(store: Path | str | None = None, *, robot: str = protocol.DEFAULT_ROBO
           base: str | None = None, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
           mode: str | None = None, zenoh_config: Path | str | None = None, cache_bytes: int | None = None,
           merge: bool = True, multicast: bool = False, cpu_latency_us: int | None = None,
-          cpus: str | None = None, poll_us: float = SERVE_POLL_US) -> int:
+          cpus: str | None = None, poll_us: float | None = None) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
     With no ``listen``/``connect``/``zenoh_config`` this is the embedded default: a peer
@@ -429,21 +429,26 @@ def serve(store: Path | str | None = None, *, robot: str = protocol.DEFAULT_ROBO
         (``0``: idle CPUs poll instead of sleeping; see :mod:`policylib.latency`).
     :param cpus: pin the server process to these CPUs (``taskset -c`` syntax, e.g. ``"1"``)
         before the session opens, so every thread inherits the mask.
-    :param poll_us: busy-poll window of the act thread (see :class:`PolicyServer`).
+    :param poll_us: busy-poll window of the act thread (see :class:`PolicyServer`); ``None``:
+        :func:`policylib.latency.auto_poll_us` (1000 µs, or 0 where polling does not help).
     :raises policylib.latency.LatencyQosError: the request cannot be made, or the CPUs are
         not a valid, available list.
     :raises policylib.errors.ConfigError: ``poll_us`` out of range.
     """
-    from policylib.latency import cpu_latency_request, parse_cpu_list, pin_cpus
+    from policylib.latency import auto_poll_us, cpu_latency_request, parse_cpu_list, pin_cpus
 
     if cpus is not None:
         parse_cpu_list(cpus)  # a bad list is a start error before anything else happens
-    check_poll_us(poll_us)
+    if poll_us is not None:
+        check_poll_us(poll_us)
     with contextlib.ExitStack() as stack:
         if cpus is not None:
             pin_cpus(cpus)
         if cpu_latency_us is not None:  # first: a request that cannot be made is a start error
             stack.enter_context(cpu_latency_request(cpu_latency_us))
+        if poll_us is None:
+            poll_us, why = auto_poll_us(cpu_latency_us)
+            logger.info("act thread poll window %g µs (%s; --poll-us sets it)", poll_us, why)
         return _serve(store, robot=robot, task=task, base=base, listen=listen, connect=connect, mode=mode,
                       zenoh_config=zenoh_config, cache_bytes=cache_bytes, merge=merge, multicast=multicast,
                       poll_us=poll_us)

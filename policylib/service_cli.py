@@ -81,11 +81,12 @@ def serve_cmd(
                                        "root or write access to the device)."),
     cpus: Optional[str] = typer.Option(None, "--cpus", help="Pin the server to these CPUs (taskset -c syntax, "
                                                             "e.g. 1 or 2-3), away from the controller."),
-    poll_us: float = typer.Option(
-        SERVE_POLL_US, "--poll-us", min=0.0, max=MAX_POLL_US,
-        help="Busy-poll window of the act thread (µs): after an act that came within this long of the previous "
-             "one, poll for the next instead of sleeping (lower latency; costs CPU only while acts come that "
-             "fast). 0: always sleep."),
+    poll_us: Optional[float] = typer.Option(
+        None, "--poll-us", min=0.0, max=MAX_POLL_US,
+        help=f"Busy-poll window of the act thread (µs): after an act that came within this long of the previous "
+             f"one, poll for the next instead of sleeping (lower latency; costs CPU only while acts come that "
+             f"fast). 0: always sleep. Default: {SERVE_POLL_US:g}, or 0 when the server may use one CPU only "
+             f"(--cpus) or a CPU latency request of 0 µs is in force (there polling measured slower)."),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging."),
 ) -> None:
     """Serve the robot's policy library over Zenoh until SIGTERM/SIGINT."""

@@ -94,6 +94,7 @@ def status(
                f"uptime       {st.uptime_s:.1f} s\n"
                + (f"act (server) p50 {st.act_us['p50']:.0f} µs, p99 {st.act_us['p99']:.0f} µs "
                   f"(last {st.act_us['n']:.0f})\n" if st.act_us else "")
+               + f"act polling  {f'{st.act_poll_us:g} µs window' if st.act_poll_us else 'off'}\n"
                + f"version      {st.version} (protocol {st.protocol})")
 
 

@@ -15,12 +15,16 @@ def test_bench_serve_small(tmp_path):
     for row in ("echo", "echo_poll", "act", "act_block"):  # every row measured, each server reporting its own time
         assert w[row]["n"] == 200 and w[f"server_{row}_us"]["n"] > 0
     assert w["server_act_errors"] == 0 and w["server_act_block_errors"] == 0
-    assert "busy-polling as `serve` does" in text and "`--poll-us 0`" in text
+    assert "busy-polling as `serve` would here" in text and "`--poll-us 0`" in text
+    # the shipped act and the polling echo picked the same window; the blocking rows never poll
+    assert w["act_poll_us"] == w["echo_poll_poll_us"] and w["act_block_poll_us"] == 0 and w["echo_poll_us"] == 0
     assert set(res["inproc"]) == {"merged", "unmerged", "gaps"}
     q = res["wire_qos"]
     assert ("unavailable" in q) or (q["act"]["n"] == 200 and "CPU latency request of 0 µs" in text)
     pq = res["wire_pinned"]
     assert ("unavailable" in pq) or (pq["act"]["n"] == 200 and pq["server_act_errors"] == 0 and "`serve --cpus`" in text)
+    if "unavailable" not in pq:  # pinned to one CPU: serve's default does not poll there
+        assert pq["act_poll_us"] == 0 and pq["echo_poll_poll_us"] == 0
     for key in ("act_vs_echo", "act_vs_echo_poll", "block_vs_echo", "cached_speedup", "cold_speedup"):
         assert res["targets"][key] > 0
     assert abs(res["targets"]["mem_ratio"]) < 1e3  # an RSS delta of 10 small adapters: may be noise, even < 0

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import math
+import os
+import struct
+import subprocess
+import sys
 import threading
 import time
 
@@ -12,9 +16,9 @@ import zenoh
 
 from policylib import zconfig
 from policylib.errors import ConfigError
-from policylib.latency import MAX_POLL_US, check_poll_us
+from policylib.latency import MAX_POLL_US, SERVE_POLL_US, auto_poll_us, check_poll_us, current_cpu_latency_us
 from policylib.service import PolicyServer, QueryPoller
-from tests.conftest import run_cli
+from tests.conftest import REPO, run_cli
 
 KEY = "policylib/test/poll"
 
@@ -26,6 +30,33 @@ def test_check_poll_us():
             check_poll_us(bad)
     with pytest.raises(ConfigError, match="the poll window must be a number of µs, got 'fast'"):
         check_poll_us("fast")
+
+
+def test_current_cpu_latency(tmp_path):
+    dev = tmp_path / "dev"
+    dev.write_bytes(struct.pack("i", 0))
+    assert current_cpu_latency_us(str(dev)) == 0
+    dev.write_bytes(struct.pack("i", 2_000_000_000))
+    assert current_cpu_latency_us(str(dev)) == 2_000_000_000
+    dev.write_bytes(b"\x01")
+    assert current_cpu_latency_us(str(dev)) is None  # not a 4-byte value
+    assert current_cpu_latency_us(str(tmp_path / "missing")) is None
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs")
+def test_auto_poll_window(tmp_path):
+    none, zero = tmp_path / "none", tmp_path / "zero"
+    none.write_bytes(struct.pack("i", 2_000_000_000))
+    zero.write_bytes(struct.pack("i", 0))
+    assert auto_poll_us(None, str(none)) == (SERVE_POLL_US, "default")
+    assert auto_poll_us(None, str(tmp_path / "unreadable")) == (SERVE_POLL_US, "default")
+    assert auto_poll_us(25, str(none))[0] == SERVE_POLL_US  # a request that still lets CPUs sleep
+    for req, dev in ((0, none), (None, zero)):  # idle CPUs poll already: this server's request, or anyone's
+        assert auto_poll_us(req, str(dev)) == (0.0, "a CPU latency request of 0 µs keeps idle CPUs polling already")
+    code = ("import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
+            "from policylib.latency import auto_poll_us; print(auto_poll_us(None, '/nonexistent'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO).stdout
+    assert out.strip() == "(0.0, 'this process may use one CPU only')"
 
 
 def test_server_rejects_a_bad_window_before_touching_the_store(tmp_path):
@@ -151,6 +182,25 @@ def test_poller_raises_when_the_session_closes(queryable_pair, polling):
     assert not th.is_alive() and len(errors) == 1
 
 
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs")
+def test_serve_picks_its_window(tmp_path):
+    """Without --poll-us, serve polls 1000 µs; pinned to one CPU (--cpus N) it does not poll."""
+    from service_helpers import TASKS, build_library, client_for, start_server, stop_server
+
+    lib = build_library(tmp_path / "lib", TASKS[:1])
+    for robot, args, want in (("auto", [], SERVE_POLL_US), ("one-cpu", ["--cpus", str(max(os.sched_getaffinity(0)))], 0.0)):
+        endpoint = zconfig.tcp_endpoint(zconfig.free_port())
+        proc = start_server(lib.store_dir, endpoint, robot, "--task", TASKS[0], *args)
+        try:
+            with client_for(endpoint, robot) as c:
+                c.wait_ready(timeout=60)
+                if want and current_cpu_latency_us() == 0:  # pragma: no cover (someone holds a 0 µs request)
+                    want = 0.0
+                assert c.status().act_poll_us == want
+        finally:
+            assert stop_server(proc) == 0
+
+
 def test_a_polling_server_serves_a_fast_and_a_slow_client(tmp_path):
     """The default ``serve`` polls; acts from a back-to-back client and a slow one are all answered right."""
     from service_helpers import TASKS, build_library, client_for, start_server, stop_server
@@ -168,6 +218,7 @@ def test_a_polling_server_serves_a_fast_and_a_slow_client(tmp_path):
                 time.sleep(0.02)  # longer than the window: the server sleeps in recv() between these
                 slow.append(c.act(o).action)
             np.testing.assert_array_equal(np.stack(slow), np.stack(fast[:5]))
-            assert c.status().errors == 0
+            st = c.status()
+            assert st.errors == 0 and st.act_poll_us == 5000.0
     finally:
         assert stop_server(proc) == 0
