@@ -465,13 +465,13 @@ def _wire_rows(w: dict[str, Any]) -> list[str]:
     """The table rows of one wire variant (:data:`WIRE_ROWS`), each followed by its server's own time."""
     def window(row: str) -> str:
         us = w.get(f"{row}_poll_us")
-        return "window unknown" if us is None else f"{us:g} µs window" if us else "no polling here"
+        return "window unknown" if us is None else f"{us:g} µs window" if us else "none here"
 
     names = {
         "echo": "raw zenoh-python query/reply echo, same payload sizes (**the floor**)",
-        "echo_poll": f"... the same echo busy-polling as `serve` would here (`QueryPoller`, {window('echo_poll')})",
+        "echo_poll": f"... the same echo busy-polling as `serve` would here (`QueryPoller`, polling: {window('echo_poll')})",
         "act": f"**act over Zenoh**, `policylib serve` as shipped (PolicyClient.act -> server subprocess -> reply; "
-               f"its default poll window: {window('act')})",
+               f"default polling: {window('act')})",
         "act_block": "... act over Zenoh with `--poll-us 0` (the act thread always sleeps in `recv()`)",
     }
     nan = float("nan")
