@@ -74,13 +74,34 @@ def current_cpu_latency_us(device: str = DEVICE) -> int | None:
     return struct.unpack("i", data)[0] if len(data) == 4 else None
 
 
-def auto_poll_us(cpu_latency_us: int | None = None, device: str = DEVICE) -> tuple[float, str]:
+def cgroup_cpu_quota(root: str = "/sys/fs/cgroup") -> float | None:
+    """This process's cgroup CPU quota in CPUs (``docker run --cpus``), or None if unlimited/unknown.
+
+    Reads cgroup v2 ``cpu.max`` or v1 ``cpu/cpu.cfs_quota_us`` + ``cpu.cfs_period_us``.
+    """
+    try:
+        quota, period = open(os.path.join(root, "cpu.max")).read().split()[:2]
+        return None if quota == "max" else int(quota) / int(period)
+    except (OSError, ValueError):
+        pass
+    for sub in ("cpu", "cpu,cpuacct"):
+        try:
+            quota = int(open(os.path.join(root, sub, "cpu.cfs_quota_us")).read())
+            period = int(open(os.path.join(root, sub, "cpu.cfs_period_us")).read())
+        except (OSError, ValueError):
+            continue
+        return None if quota <= 0 or period <= 0 else quota / period
+    return None
+
+
+def auto_poll_us(cpu_latency_us: int | None = None, device: str = DEVICE,
+                 cgroup_root: str = "/sys/fs/cgroup") -> tuple[float, str]:
     """The act thread's poll window when none is given, and why.
 
     :data:`SERVE_POLL_US`, except 0 where busy-polling measured slower (docs/benchmarks.md):
 
-    - this process may use one CPU only (``--cpus 1``): the spinning thread would compete
-      with the server's own Zenoh threads for that CPU;
+    - this process may use one CPU only (``--cpus 1``, or a container CPU quota under 2
+      CPUs): the spinning thread would compete with the server's own Zenoh threads;
     - idle CPUs already poll: a CPU latency request of 0 µs, held by this server
       (``cpu_latency_us``) or, when the device is readable, by anyone.
 
@@ -88,6 +109,9 @@ def auto_poll_us(cpu_latency_us: int | None = None, device: str = DEVICE) -> tup
     """
     if len(os.sched_getaffinity(0)) < 2:
         return 0.0, "this process may use one CPU only"
+    quota = cgroup_cpu_quota(cgroup_root)
+    if quota is not None and quota < 2:
+        return 0.0, f"its cgroup CPU quota is under 2 CPUs ({quota:g})"
     if cpu_latency_us == 0 or current_cpu_latency_us(device) == 0:
         return 0.0, "a CPU latency request of 0 µs keeps idle CPUs polling already"
     return SERVE_POLL_US, "default"

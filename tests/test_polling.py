@@ -48,13 +48,27 @@ def test_auto_poll_window(tmp_path):
     none, zero = tmp_path / "none", tmp_path / "zero"
     none.write_bytes(struct.pack("i", 2_000_000_000))
     zero.write_bytes(struct.pack("i", 0))
-    assert auto_poll_us(None, str(none)) == (SERVE_POLL_US, "default")
-    assert auto_poll_us(None, str(tmp_path / "unreadable")) == (SERVE_POLL_US, "default")
-    assert auto_poll_us(25, str(none))[0] == SERVE_POLL_US  # a request that still lets CPUs sleep
+    nocg = str(tmp_path / "no-cgroup")
+    assert auto_poll_us(None, str(none), nocg) == (SERVE_POLL_US, "default")
+    assert auto_poll_us(None, str(tmp_path / "unreadable"), nocg) == (SERVE_POLL_US, "default")
+    assert auto_poll_us(25, str(none), nocg)[0] == SERVE_POLL_US  # a request that still lets CPUs sleep
     for req, dev in ((0, none), (None, zero)):  # idle CPUs poll already: this server's request, or anyone's
-        assert auto_poll_us(req, str(dev)) == (0.0, "a CPU latency request of 0 µs keeps idle CPUs polling already")
+        assert auto_poll_us(req, str(dev), nocg) == (0.0, "a CPU latency request of 0 µs keeps idle CPUs polling "
+                                                          "already")
+    v2, v1 = tmp_path / "v2", tmp_path / "v1"
+    v2.mkdir()
+    (v1 / "cpu,cpuacct").mkdir(parents=True)
+    (v2 / "cpu.max").write_text("150000 100000\n")  # docker run --cpus 1.5
+    assert auto_poll_us(None, str(none), str(v2)) == (0.0, "its cgroup CPU quota is under 2 CPUs (1.5)")
+    (v2 / "cpu.max").write_text("max 100000\n")
+    assert auto_poll_us(None, str(none), str(v2))[0] == SERVE_POLL_US
+    (v1 / "cpu,cpuacct" / "cpu.cfs_quota_us").write_text("100000\n")
+    (v1 / "cpu,cpuacct" / "cpu.cfs_period_us").write_text("100000\n")
+    assert auto_poll_us(None, str(none), str(v1)) == (0.0, "its cgroup CPU quota is under 2 CPUs (1)")
+    (v1 / "cpu,cpuacct" / "cpu.cfs_quota_us").write_text("-1\n")  # unlimited
+    assert auto_poll_us(None, str(none), str(v1))[0] == SERVE_POLL_US
     code = ("import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
-            "from policylib.latency import auto_poll_us; print(auto_poll_us(None, '/nonexistent'))")
+            "from policylib.latency import auto_poll_us; print(auto_poll_us(None, '/nonexistent', '/nonexistent'))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO).stdout
     assert out.strip() == "(0.0, 'this process may use one CPU only')"
 
@@ -184,18 +198,18 @@ def test_poller_raises_when_the_session_closes(queryable_pair, polling):
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs")
 def test_serve_picks_its_window(tmp_path):
-    """Without --poll-us, serve polls 1000 µs; pinned to one CPU (--cpus N) it does not poll."""
+    """Without --poll-us, serve picks its window as auto_poll_us does (1000 µs on an unconstrained
+    machine); pinned to one CPU (--cpus N) it does not poll."""
     from service_helpers import TASKS, build_library, client_for, start_server, stop_server
 
     lib = build_library(tmp_path / "lib", TASKS[:1])
-    for robot, args, want in (("auto", [], SERVE_POLL_US), ("one-cpu", ["--cpus", str(max(os.sched_getaffinity(0)))], 0.0)):
+    here = auto_poll_us()[0]  # what this machine gives an unpinned server (a quota or a 0 µs request: 0)
+    for robot, args, want in (("auto", [], here), ("one-cpu", ["--cpus", str(max(os.sched_getaffinity(0)))], 0.0)):
         endpoint = zconfig.tcp_endpoint(zconfig.free_port())
         proc = start_server(lib.store_dir, endpoint, robot, "--task", TASKS[0], *args)
         try:
             with client_for(endpoint, robot) as c:
                 c.wait_ready(timeout=60)
-                if want and current_cpu_latency_us() == 0:  # pragma: no cover (someone holds a 0 µs request)
-                    want = 0.0
                 assert c.status().act_poll_us == want
         finally:
             assert stop_server(proc) == 0
