@@ -300,6 +300,34 @@ def _cold_selects(store_dir: Path, n: int) -> dict[str, float]:
     return _pct(swaps, 1e3)
 
 
+def _stalls(seconds: float = 2.0, threshold_s: float = 200e-6) -> dict[str, dict[str, float]]:
+    """How often this machine takes a CPU away: a busy loop on each CPU in turn, counting gaps.
+
+    A gap of more than ``threshold_s`` between two clock reads of a tight loop is time the
+    loop did not run (the host preempting the vCPU, or the guest kernel). Such stalls set a
+    floor under every p99 of the run. Per CPU: stalls per second, share of time lost, longest.
+    """
+    allowed = os.sched_getaffinity(0)
+    out: dict[str, dict[str, float]] = {}
+    clock = time.perf_counter
+    try:
+        for cpu in sorted(allowed):
+            os.sched_setaffinity(0, {cpu})
+            gaps: list[float] = []
+            last = start = clock()
+            end = start + seconds
+            while last < end:
+                now = clock()
+                if now - last > threshold_s:
+                    gaps.append(now - last)
+                last = now
+            span = last - start
+            out[str(cpu)] = {"per_s": len(gaps) / span, "lost": sum(gaps) / span, "max_ms": max(gaps, default=0.0) * 1e3}
+    finally:
+        os.sched_setaffinity(0, allowed)
+    return out
+
+
 def _wait_echo(session, key: str, timeout: float = 60.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -508,6 +536,10 @@ def _markdown(r: dict[str, Any]) -> str:
     lines = [
         f"Run {r['date']} on {r['machine']}. {r['note']}",
         "",
+        *(["CPU stalls during a 2 s busy loop on each CPU (gaps over 200 µs: time the host or kernel took the CPU "
+           "away; they put a floor under every p99 below): " + "; ".join(
+               f"CPU {c}: {v['per_s']:.0f}/s, {v['lost']:.1%} of the time, longest {v['max_ms']:.2f} ms"
+               for c, v in r["stalls"].items()) + ".", ""] if r.get("stalls") else []),
         f"Act latency, {r['n']} requests per row (the Zenoh rows interleaved in blocks of 1000, in rotating order, "
         f"so they see the same load); payloads: request {w['request_bytes']} B (39 x f32 bin), reply "
         f"{w['reply_bytes']} B.",
@@ -672,6 +704,7 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
         else:
             res["wire_pinned"] = {"unavailable": "needs 2 CPUs"}
         logger.info("wire pinned: %s", res["wire_pinned"])
+        res["stalls"] = _stalls()
         res["inproc"] = _inproc_act(store_dir, obs, n)
         res["sb3_predict"] = _sb3_predict(store_dir, obs, n)
         res["select_cold"] = _cold_selects(store_dir, n_cold)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 from policylib.bench_serve import run_serve_bench
 
 
@@ -19,6 +21,8 @@ def test_bench_serve_small(tmp_path):
     # the shipped act and the polling echo picked the same window; the blocking rows never poll
     assert w["act_poll_us"] == w["echo_poll_poll_us"] and w["act_block_poll_us"] == 0 and w["echo_poll_us"] == 0
     assert set(res["inproc"]) == {"merged", "unmerged", "gaps"}
+    assert set(res["stalls"]) == {str(c) for c in os.sched_getaffinity(0)} and "CPU stalls during" in text
+    assert all(0 <= v["lost"] < 1 and v["per_s"] >= 0 for v in res["stalls"].values())
     q = res["wire_qos"]
     assert ("unavailable" in q) or (q["act"]["n"] == 200 and "CPU latency request of 0 µs" in text)
     pq = res["wire_pinned"]
