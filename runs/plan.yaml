@@ -3,7 +3,7 @@
 # skipping runs whose run.json is final. Safe to stop at any time (SIGTERM checkpoints).
 # the pick-place-v3 base (runs/base/pick-place-v3-s0), resolved in the shipped store
 base: sha256:83fea7cda2668779b41006051292d29c4b3e474e8b1fdc82f5d72280dc2c990d
-parallel: 1
+parallel: 2
 runs:
   # the two hard tasks first (2M budget each; they gate the shipped library)
   - {task: basketball-v3, mode: lora, rank: 8, seed: 0}
