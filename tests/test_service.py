@@ -332,7 +332,7 @@ def test_controller_example_with_supervisor_plan(lib, server, client):
     assert results[0].reports[0]["steps"] == 300
 
 
-def test_supervisor_cli(lib, server):
+def test_supervisor_cli(lib, server, client):  # client: waits until the server answers
     def run(*args):
         return subprocess.run([sys.executable, "-m", "supervisor.cli", *args], cwd=REPO, env=subprocess_env(),
                               capture_output=True, text=True, timeout=120)
@@ -342,6 +342,12 @@ def test_supervisor_cli(lib, server):
     assert ok.stdout.startswith(f"{TASKS[2]} {lib.adapters[TASKS[2]]} swap ") and " ms" in ok.stdout
     st = run("status", "--robot", "r1", "--connect", server["endpoint"], "--json")
     assert st.returncode == 0 and json.loads(st.stdout)["active_task"] == TASKS[2]
+    from policylib.latency import auto_poll_us
+
+    assert json.loads(st.stdout)["act_poll_us"] == auto_poll_us()[0]  # serve's default window on this machine
+    text = run("status", "--robot", "r1", "--connect", server["endpoint"])
+    want = f"act polling  {auto_poll_us()[0]:g} µs window" if auto_poll_us()[0] else "act polling  off"
+    assert text.returncode == 0 and f"active task  {TASKS[2]}" in text.stdout and want in text.stdout
     bad = run("select", "no-such-task-v3", "--robot", "r1", "--connect", server["endpoint"])
     assert bad.returncode == 1 and bad.stderr.strip().count("\n") == 0
     assert bad.stderr.startswith("error: unknown_task: unknown task 'no-such-task-v3'")
