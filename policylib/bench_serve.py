@@ -385,7 +385,8 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
                    "reach-v3"]
         poll_arg = [] if poll is None else ["--poll-us", poll]
         procs[row] = subprocess.Popen([sys.executable, *cmd, "--listen", endpoints[row], *poll_arg, *srv_pin], env=env,
-                                      stdout=subprocess.PIPE, text=True, stderr=subprocess.DEVNULL, preexec_fn=pre)
+                                      stdout=subprocess.PIPE if kind == "echo" else subprocess.DEVNULL, text=True,
+                                      stderr=subprocess.DEVNULL, preexec_fn=pre)
     allowed = os.sched_getaffinity(0)
     lat: dict[str, list[float]] = {row: [] for row, _, _ in WIRE_ROWS}
     clients: dict[str, PolicyClient] = {}
@@ -440,9 +441,9 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
     res: dict[str, Any] = {row: _pct(v) for row, v in lat.items()}
     for row, kind, _ in WIRE_ROWS:  # what each server itself spent per request, and its poll window
         if kind == "echo":
-            out = procs[row].stdout.read() if procs[row].stdout else ""
+            text = procs[row].stdout.read() if procs[row].stdout else ""
             try:
-                echo = json.loads(out or "{}")
+                echo = json.loads(text or "{}")
             except ValueError:
                 echo = {}
             res[f"server_{row}_us"], res[f"{row}_poll_us"] = echo.get("times", {}), echo.get("poll_us")
