@@ -59,7 +59,9 @@ class QueryPoller:
     and otherwise, or when the window passes, sleeps in ``recv()``. A thread that never
     sleeps skips the wake-up, and its core keeps its caches. Slow clients never trigger
     the spin, so it costs CPU only while queries come that fast. ``poll_us=0`` always sleeps.
-    The zenoh call releases the GIL, so other Python threads keep running meanwhile.
+    While it spins, the thread holds the GIL and hands it over at the interpreter's switch
+    interval, so the server's other threads run in turns (a select during fast acts measured
+    no slower: docs/benchmarks.md).
     """
 
     __slots__ = ("queryable", "window", "_answered", "_hot")
