@@ -20,6 +20,7 @@ import logging
 import os
 import struct
 from collections.abc import Iterator
+from pathlib import Path
 
 from policylib.errors import ConfigError
 
@@ -79,15 +80,16 @@ def cgroup_cpu_quota(root: str = "/sys/fs/cgroup") -> float | None:
 
     Reads cgroup v2 ``cpu.max`` or v1 ``cpu/cpu.cfs_quota_us`` + ``cpu.cfs_period_us``.
     """
+    base = Path(root)
     try:
-        quota, period = open(os.path.join(root, "cpu.max")).read().split()[:2]
+        quota, period = (base / "cpu.max").read_text().split()[:2]
         return None if quota == "max" else int(quota) / int(period)
     except (OSError, ValueError):
         pass
     for sub in ("cpu", "cpu,cpuacct"):
         try:
-            quota = int(open(os.path.join(root, sub, "cpu.cfs_quota_us")).read())
-            period = int(open(os.path.join(root, sub, "cpu.cfs_period_us")).read())
+            quota = int((base / sub / "cpu.cfs_quota_us").read_text())
+            period = int((base / sub / "cpu.cfs_period_us").read_text())
         except (OSError, ValueError):
             continue
         return None if quota <= 0 or period <= 0 else quota / period
@@ -100,8 +102,9 @@ def auto_poll_us(cpu_latency_us: int | None = None, device: str = DEVICE,
 
     :data:`SERVE_POLL_US`, except 0 where busy-polling measured slower (docs/benchmarks.md):
 
-    - this process may use one CPU only (``--cpus 1``, or a container CPU quota under 2
-      CPUs): the spinning thread would compete with the server's own Zenoh threads;
+    - this process may use one CPU only (``--cpus 1``): the spinning thread would compete
+      with the server's own Zenoh threads (measured). A container CPU quota under 2 CPUs
+      is treated the same way (not measured: no container engine here);
     - idle CPUs already poll: a CPU latency request of 0 µs, held by this server
       (``cpu_latency_us``) or, when the device is readable, by anyone.
 

@@ -86,8 +86,8 @@ def serve_cmd(
         help=f"Busy-poll window of the act thread (µs): after an act that came within this long of the previous "
              f"one, poll for the next instead of sleeping (lower latency; costs CPU only while acts come that "
              f"fast). 0: always sleep. Default: {SERVE_POLL_US:g}, or 0 when the server may use one CPU only "
-             f"(--cpus, or a container CPU quota under 2) or a CPU latency request of 0 µs is in force (there polling "
-             f"measured slower)."),
+             f"(--cpus, or a container CPU quota under 2) or a CPU latency request of 0 µs is in force (where "
+             f"polling is slower)."),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging."),
 ) -> None:
     """Serve the robot's policy library over Zenoh until SIGTERM/SIGINT."""
