@@ -60,8 +60,8 @@ class QueryPoller:
     sleeps skips the wake-up, and its core keeps its caches. Slow clients never trigger
     the spin, so it costs CPU only while queries come that fast. ``poll_us=0`` always sleeps.
     While it spins, the thread holds the GIL and hands it over at the interpreter's switch
-    interval, so the server's other threads run in turns (a select during fast acts measured
-    no slower: docs/benchmarks.md).
+    interval, so the server's other threads run in turns (selects during fast acts were not
+    clearly slower: docs/benchmarks.md).
     """
 
     __slots__ = ("queryable", "window", "_answered", "_hot")
