@@ -251,16 +251,19 @@ def _sb3_predict(store_dir: Path, obs: np.ndarray, n: int) -> dict[str, float]:
 def _inproc_act(store_dir: Path, obs: np.ndarray, n: int, block: int = 1000) -> dict[str, dict[str, float]]:
     """In-process ``Runtime.act``: merged (the default), unmerged, and merged after idle gaps.
 
-    The three rows run interleaved in blocks of ``block`` calls, so they see the same machine.
+    The two hot rows run interleaved in blocks of ``block`` calls, so they see the same
+    machine. The idle-gap row runs on its own afterwards: interleaved, its sleeps (the vCPU
+    idles) slowed the hot block after each of its blocks, by 5-10 µs at the median
+    (docs/benchmarks.md, session 5).
     """
     from adapters_store import Store
     from policylib.runtime import Runtime
     from policylib.service import find_base
 
     store = Store(store_dir)
-    rows = {"merged": (True, 0.0), "unmerged": (False, 0.0), "gaps": (True, GAP_S)}
+    rows = {"merged": True, "unmerged": False, "gaps": True}
     rts = {}
-    for name, (merge, _gap) in rows.items():
+    for name, merge in rows.items():
         rt = Runtime(store, find_base(store), merge=merge)
         rt.select("reach-v3")
         rt.settle()  # with merge: the merged policy is swapped in by then
@@ -269,16 +272,22 @@ def _inproc_act(store_dir: Path, obs: np.ndarray, n: int, block: int = 1000) -> 
         rts[name] = rt
     samples: dict[str, list[float]] = {name: [] for name in rows}
     block = max(1, min(block, n))
+
+    def one_block(name: str, gap_s: float) -> None:
+        rt, out = rts[name], samples[name]
+        for i in range(block):
+            o = obs[i % len(obs)]
+            if gap_s:
+                time.sleep(gap_s)  # idle like a server between requests: caches go cold meanwhile
+            t0 = time.perf_counter()
+            rt.act(o)
+            out.append(time.perf_counter() - t0)
+
     for b in range(max(1, n // block)):
-        for name in (list(rows) if b % 2 == 0 else list(rows)[::-1]):
-            rt, gap_s, out = rts[name], rows[name][1], samples[name]
-            for i in range(block):
-                o = obs[i % len(obs)]
-                if gap_s:
-                    time.sleep(gap_s)  # idle like a server between requests: caches go cold meanwhile
-                t0 = time.perf_counter()
-                rt.act(o)
-                out.append(time.perf_counter() - t0)
+        for name in (("merged", "unmerged") if b % 2 == 0 else ("unmerged", "merged")):
+            one_block(name, 0.0)
+    for _ in range(max(1, n // block)):
+        one_block("gaps", GAP_S)
     for rt in rts.values():
         rt.close()
     return {name: _pct(v) for name, v in samples.items()}
@@ -548,13 +557,13 @@ def _markdown(r: dict[str, Any]) -> str:
         "| path | p50 (µs) | p99 (µs) |",
         "| --- | ---: | ---: |",
         *_wire_rows(w),
-        f"| in-process `Runtime.act` (LoRA merged, the server default; the three in-process rows interleaved in "
+        f"| in-process `Runtime.act` (LoRA merged, the server default; interleaved with the next row in "
         f"blocks of 1000) | {ip['merged']['p50']:.1f} | "
         f"{ip['merged']['p99']:.1f} |",
         f"| in-process `Runtime.act` (LoRA unmerged, `--no-merge`) | {ip['unmerged']['p50']:.1f} | "
         f"{ip['unmerged']['p99']:.1f} |",
         f"| in-process `Runtime.act`, {GAP_S * 1e6:.0f} µs idle before each call (caches cold, as in a sleeping "
-        f"server) | {ip['gaps']['p50']:.1f} | {ip['gaps']['p99']:.1f} |",
+        f"server; run after the hot rows) | {ip['gaps']['p50']:.1f} | {ip['gaps']['p99']:.1f} |",
         f"| SB3 `policy.predict(obs, deterministic=True)` (torch, 1 thread) | {r['sb3_predict']['p50']:.1f} | "
         f"{r['sb3_predict']['p99']:.1f} |",
         "",

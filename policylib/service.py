@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -59,9 +60,13 @@ class QueryPoller:
     and otherwise, or when the window passes, sleeps in ``recv()``. A thread that never
     sleeps skips the wake-up, and its core keeps its caches. Slow clients never trigger
     the spin, so it costs CPU only while queries come that fast. ``poll_us=0`` always sleeps.
-    While it spins, the thread holds the GIL and hands it over at the interpreter's switch
-    interval, so the server's other threads run in turns (selects during fast acts were not
-    clearly slower: docs/benchmarks.md).
+
+    The spin is polite: each empty poll calls ``sched_yield()``, so a thread woken on this
+    core (Zenoh's own I/O threads, which carry the reply out and the next query in) runs at
+    once instead of waiting for the scheduler to preempt the spinner. That cut the act's p99
+    (docs/benchmarks.md, session 5). While it spins, the thread holds the GIL and hands it
+    over at the interpreter's switch interval, so the server's other Python threads run in
+    turns (selects during fast acts were not clearly slower: docs/benchmarks.md).
     """
 
     __slots__ = ("queryable", "window", "_answered", "_hot")
@@ -75,10 +80,10 @@ class QueryPoller:
     def next(self):
         """The next query (raises ``zenoh.ZError`` once the session is closed)."""
         if self._hot:
-            clock, try_recv = time.perf_counter, self.queryable.try_recv
+            clock, try_recv, yield_cpu = time.perf_counter, self.queryable.try_recv, os.sched_yield
             end = clock() + self.window
             while (query := try_recv()) is None and clock() < end:
-                pass
+                yield_cpu()  # let a runnable thread on this core (Zenoh's I/O) go first
             if query is not None:
                 return query
         query = self.queryable.recv()

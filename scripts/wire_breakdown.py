@@ -14,7 +14,8 @@ Variants (same request and reply sizes as ``act``):
   ``policylib serve`` default window);
 - ``echo+spinN``: reply after busy-waiting N µs (server work without the act's memory traffic).
 
-Usage: ``python scripts/wire_breakdown.py [--n 3000] [--cpu-latency-us 0]``; prints medians (µs).
+Usage: ``python scripts/wire_breakdown.py [--n 3000] [--cpu-latency-us 0] [--client-spin-us 2000]``; prints medians (µs), the
+round trip's p99, and each segment's median over the slowest 1% of round trips.
 Run it on an idle machine.
 """
 
@@ -98,7 +99,7 @@ def server(mode: str, listen: str, store_dir: str, out: str, spin_us: float, pol
     Path(out).write_text(json.dumps({"t1": t1s, "t2": t2s}))
 
 
-def client(n: int, reps: int, spins: list[float]) -> None:
+def client(n: int, reps: int, spins: list[float], client_spin_us: float = 0.0) -> None:
     import zenoh
 
     import policylib.bench_serve as bs
@@ -113,7 +114,8 @@ def client(n: int, reps: int, spins: list[float]) -> None:
 
     variants = [("echo", 0.0, 0.0), ("echo", 0.0, SERVE_POLL_US), ("act", 0.0, SERVE_POLL_US), ("act", 0.0, 0.0),
                 *[("echo", s, 0.0) for s in spins]]
-    print("| variant | round trip | request path | server | reply path |\n|---|---:|---:|---:|---:|")
+    print("| variant | round trip | request path | server | reply path | RTT p99 | slowest 1%: request / server / "
+          "reply |\n|---|---:|---:|---:|---:|---:|---:|")
     for rep in range(reps):
         for mode, spin, poll in variants:
             ep, out = tcp_endpoint(free_port()), f"{tmp}/srv.json"
@@ -130,10 +132,20 @@ def client(n: int, reps: int, spins: list[float]) -> None:
                     except Exception:
                         time.sleep(0.1)
                 clock = time.perf_counter
+                cspin = client_spin_us * 1e-6
                 for i in range(n + 300):
                     payload = protocol.encode_act(obs[i % 1000])
                     t0 = clock()
-                    querier.get(payload=payload).recv().ok.payload.to_bytes()
+                    replies = querier.get(payload=payload)
+                    if cspin:
+                        end, r = t0 + cspin, None
+                        while (r := replies.try_recv()) is None and clock() < end:
+                            os.sched_yield()
+                        if r is None:
+                            r = replies.recv()
+                    else:
+                        r = replies.recv()
+                    r.ok.payload.to_bytes()
                     t3 = clock()
                     if i >= 300:  # after a warm-up
                         t0s.append(t0)
@@ -145,8 +157,11 @@ def client(n: int, reps: int, spins: list[float]) -> None:
             t0, t3 = np.asarray(t0s), np.asarray(t3s)
             med = lambda a: float(np.median(a) * 1e6)  # noqa: E731
             name = (mode if not spin else f"echo + {spin:g} µs busy-wait") + (f" (poll {poll:g} µs)" if poll else "")
-            print(f"| {name} (run {rep + 1}) | {med(t3 - t0):.0f} | {med(t1 - t0):.0f} | {med(t2 - t1):.0f} | "
-                  f"{med(t3 - t2):.0f} |", flush=True)
+            rtt = t3 - t0
+            slow = rtt >= np.percentile(rtt, 99)  # where the tail comes from: each segment's median there
+            print(f"| {name} (run {rep + 1}) | {med(rtt):.0f} | {med(t1 - t0):.0f} | {med(t2 - t1):.0f} | "
+                  f"{med(t3 - t2):.0f} | {np.percentile(rtt, 99) * 1e6:.0f} | {med((t1 - t0)[slow]):.0f} / "
+                  f"{med((t2 - t1)[slow]):.0f} / {med((t3 - t2)[slow]):.0f} |", flush=True)
 
 
 def main() -> int:
@@ -158,15 +173,17 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--spin", type=float, action="append", default=None, help="busy-wait variants (µs)")
     ap.add_argument("--cpu-latency-us", type=int, default=None, help="hold a CPU latency request meanwhile")
+    ap.add_argument("--client-spin-us", type=float, default=0.0,
+                    help="the client polls for each reply (try_recv + sched_yield) for up to this long, then sleeps")
     args = ap.parse_args()
     spins = args.spin if args.spin is not None else [60.0, 120.0]
     if args.cpu_latency_us is None:
-        client(args.n, args.reps, spins)
+        client(args.n, args.reps, spins, args.client_spin_us)
     else:
         from policylib.latency import cpu_latency_request
 
         with cpu_latency_request(args.cpu_latency_us):
-            client(args.n, args.reps, spins)
+            client(args.n, args.reps, spins, args.client_spin_us)
     return 0
 
 
