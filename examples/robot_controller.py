@@ -4,7 +4,9 @@ It runs a real Meta-World environment, sends each observation to
 ``policylib/<robot>/act`` (with the task it is executing, so the server refuses to answer
 for another task), applies the returned action, reports each episode on
 ``policylib/<robot>/events`` (``{"event": "episode", "task", "success", "steps", ...}``,
-which ``policylib-supervisor run`` uses) and prints act latency (p50/p99).
+which ``policylib-supervisor run`` uses) and prints act latency (p50/p99). While it waits
+for an action it polls for the reply (``--spin-us``, 2000 µs by default), which saved the
+wake-up: p50 0.56-0.79 ms against 1.21-1.26 ms sleeping (docs/benchmarks.md).
 
 Without ``--task`` it follows whatever task is active: it reads ``status`` before each
 episode; an episode interrupted by a switch (the server answers ``task_mismatch``) is
@@ -28,6 +30,8 @@ import numpy as np
 
 from policylib import protocol, zconfig
 from policylib.client import PolicyClient
+from policylib.errors import ConfigError
+from policylib.latency import CONTROLLER_SPIN_US, check_poll_us
 from policylib.envs import EPISODE_STEPS, make_env
 
 logger = logging.getLogger("robot_controller")
@@ -47,7 +51,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=1000, help="seed of the evaluation envs")
     p.add_argument("--timeout", type=float, default=30.0,
                    help="seconds to wait for the server, or for --task to become active")
+    p.add_argument("--spin-us", type=_spin_us, default=CONTROLLER_SPIN_US, metavar="US",
+                   help="poll for each action's reply for up to this many µs (yielding the CPU between polls) "
+                        f"before sleeping; 0 = always sleep (default {CONTROLLER_SPIN_US:g})")
     return p.parse_args(argv)
+
+
+def _spin_us(text: str) -> float:
+    try:
+        return check_poll_us(text)
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def percentiles_ms(samples: list[float]) -> tuple[float, float]:
@@ -124,7 +138,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     conf = zconfig.client_config(args.connect, mode=args.mode, config_file=args.zenoh_config)
-    with PolicyClient(args.robot, conf) as client:
+    with PolicyClient(args.robot, conf, spin_us=args.spin_us) as client:
         try:
             client.wait_ready(timeout=args.timeout)
         except protocol.ServiceTimeout as e:

@@ -19,6 +19,7 @@ no reply within the timeout raises :class:`~policylib.protocol.ServiceTimeout`.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -28,6 +29,7 @@ import numpy as np
 import zenoh
 
 from policylib import protocol, zconfig
+from policylib.latency import check_poll_us
 from policylib.protocol import ADD, SELECT, STATUS, Keys
 
 logger = logging.getLogger(__name__)
@@ -45,11 +47,19 @@ class PolicyClient:
         connects to ``tcp/127.0.0.1:7447``).
     :param timeout: default seconds to wait for a reply.
     :param session: an open session to share (not closed by :meth:`close`).
+    :param spin_us: :meth:`act` polls for its reply (``try_recv``, with ``sched_yield()``
+        between polls, so anything else runnable on the core goes first) for up to this many
+        µs, then sleeps in ``recv()``. 0 (the default) always sleeps. A controller that waits
+        for each action anyway saves the wake-up this way: ``examples/robot_controller.py``
+        uses :data:`policylib.latency.CONTROLLER_SPIN_US` (docs/benchmarks.md, session 5).
+    :raises ConfigError: ``spin_us`` outside ``[0, MAX_POLL_US]`` or not a number.
     """
 
     def __init__(self, robot: str = protocol.DEFAULT_ROBOT, config: zenoh.Config | None = None, *,
-                 timeout: float = DEFAULT_TIMEOUT, session: zenoh.Session | None = None) -> None:
+                 timeout: float = DEFAULT_TIMEOUT, session: zenoh.Session | None = None,
+                 spin_us: float = 0.0) -> None:
         self.keys = Keys(robot)
+        self.spin_s = check_poll_us(spin_us) * 1e-6  # before the session opens: nothing to clean up
         self.robot = robot
         self.timeout = float(timeout)
         self._own = session is None
@@ -70,9 +80,16 @@ class PolicyClient:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _first_reply(self, replies, key: str, timeout: float) -> bytes:
+    def _first_reply(self, replies, key: str, timeout: float, spin_s: float = 0.0) -> bytes:
         try:
-            reply = replies.recv()  # the first reply; no need to wait for the query's final message
+            reply = None
+            if spin_s:
+                clock, try_recv, yield_cpu = time.perf_counter, replies.try_recv, os.sched_yield
+                end = clock() + spin_s
+                while (reply := try_recv()) is None and clock() < end:
+                    yield_cpu()
+            if reply is None:
+                reply = replies.recv()  # the first reply; no need to wait for the query's final message
         except zenoh.ZError:  # the channel closed without a reply: nobody answered in time
             reply = None
         if reply is not None:
@@ -103,7 +120,7 @@ class PolicyClient:
         """
         payload = protocol.encode_act(np.asarray(obs, dtype=np.float32), seq, task)
         replies = self._act_querier.get(payload=payload)
-        return protocol.decode_act_reply(self._first_reply(replies, self.keys.act, self.timeout))
+        return protocol.decode_act_reply(self._first_reply(replies, self.keys.act, self.timeout, self.spin_s))
 
     def select(self, task: str, timeout: float | None = None) -> protocol.SelectReply:
         """Make ``task`` active; returns once the new adapter serves.

@@ -67,3 +67,6 @@ runs:
   - {task: peg-unplug-side-v3, mode: lora, rank: 8, seed: 2}
   - {task: peg-unplug-side-v3, mode: lora, rank: 4, seed: 0}
   - {task: basketball-v3, mode: lora, rank: 2, seed: 1}
+  # session 5: a second seed for the two drawer-open comparisons the report disagrees on
+  - {task: drawer-open-v3, mode: full, seed: 1}
+  - {task: drawer-open-v3, mode: lora, rank: 1, seed: 1}

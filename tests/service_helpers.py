@@ -130,11 +130,11 @@ def stop_server(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: floa
     return proc.returncode
 
 
-def client_for(endpoint: str, robot: str, timeout: float = 10.0):
+def client_for(endpoint: str, robot: str, timeout: float = 10.0, spin_us: float = 0.0):
     from policylib.client import PolicyClient
     from policylib.zconfig import client_config
 
-    return PolicyClient(robot, client_config([endpoint]), timeout=timeout)
+    return PolicyClient(robot, client_config([endpoint]), timeout=timeout, spin_us=spin_us)
 
 
 # --------------------------------------------------------------------------- the act worker

@@ -1,4 +1,5 @@
-"""The act thread's adaptive busy-polling (``QueryPoller``, ``policylib serve --poll-us``)."""
+"""Busy-polling: the act thread's (``QueryPoller``, ``policylib serve --poll-us``) and the client's
+(``PolicyClient(spin_us=...)``, ``robot_controller.py --spin-us``)."""
 
 from __future__ import annotations
 
@@ -232,7 +233,35 @@ def test_a_polling_server_serves_a_fast_and_a_slow_client(tmp_path):
                 time.sleep(0.02)  # longer than the window: the server sleeps in recv() between these
                 slow.append(c.act(o).action)
             np.testing.assert_array_equal(np.stack(slow), np.stack(fast[:5]))
+            with client_for(endpoint, "poller", spin_us=MAX_POLL_US) as spinning:  # polls for its replies too
+                np.testing.assert_array_equal(np.stack([spinning.act(o).action for o in obs]), np.stack(fast))
             st = c.status()
             assert st.errors == 0 and st.act_poll_us == 5000.0
     finally:
         assert stop_server(proc) == 0
+
+
+def test_client_rejects_a_bad_spin_window():
+    from policylib.client import PolicyClient
+
+    for bad in (-1, math.nan, MAX_POLL_US + 1):
+        with pytest.raises(ConfigError, match="the poll window must be between 0 and 100000 µs"):
+            PolicyClient("r", zconfig.client_config([zconfig.tcp_endpoint(zconfig.free_port())]), spin_us=bad)
+    proc = subprocess.run([sys.executable, "examples/robot_controller.py", "--spin-us", "-3"], cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "argument --spin-us: the poll window must be between 0 and 100000 µs, got '-3'" in proc.stderr
+
+
+@pytest.mark.parametrize("spin_us, timeout", [(50_000.0, 0.3), (MAX_POLL_US, 0.05)])
+def test_a_spinning_client_times_out_cleanly(spin_us, timeout):
+    """Nobody answers: the spin ends (before or after the query's timeout closes the reply
+    channel) and the act raises ServiceTimeout, as a sleeping client does."""
+    from policylib.client import PolicyClient
+    from policylib.protocol import ServiceTimeout
+
+    listen = zconfig.tcp_endpoint(zconfig.free_port())
+    with PolicyClient("nobody", zconfig.build_config("peer", listen=[listen]), timeout=timeout,
+                      spin_us=spin_us) as c:
+        with pytest.raises(ServiceTimeout, match="no reply on policylib/nobody/act within"):
+            c.act(np.zeros(39, np.float32))
