@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from policylib.latency import CONTROLLER_SPIN_US
+
 
 logger = logging.getLogger(__name__)
 
@@ -356,6 +358,18 @@ def _set_nice(value: int) -> None:
 #: default window); ``echo`` is the raw zenoh-python echo, the issue's floor; the other two swap
 #: the polling, for like-for-like ratios (``auto``: the echo picks its window as ``serve`` does).
 WIRE_ROWS = (("echo", "echo", "0"), ("echo_poll", "echo", "auto"), ("act", "serve", None), ("act_block", "serve", "0"))
+#: rows whose client polls for each reply (``try_recv`` + ``sched_yield``, as ``PolicyClient(spin_us=...)`` and
+#: ``examples/robot_controller.py`` do), each sent to the server of an existing row: (row, server row)
+CLIENT_POLL_ROWS = (("echo_cpoll", "echo"), ("act_cpoll", "act"))
+
+
+def _polled_reply(replies, spin_s: float):
+    """The first reply, polled for up to ``spin_s`` (then waited for), as ``PolicyClient`` does."""
+    clock, try_recv, yield_cpu = time.perf_counter, replies.try_recv, os.sched_yield
+    end = clock() + spin_s
+    while (r := try_recv()) is None and clock() < end:
+        yield_cpu()
+    return r if r is not None else replies.recv()
 
 
 def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 1000,
@@ -397,7 +411,7 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
                                       stdout=subprocess.PIPE if kind == "echo" else subprocess.DEVNULL, text=True,
                                       stderr=subprocess.DEVNULL, preexec_fn=pre)
     allowed = os.sched_getaffinity(0)
-    lat: dict[str, list[float]] = {row: [] for row, _, _ in WIRE_ROWS}
+    lat: dict[str, list[float]] = {row: [] for row in [r[0] for r in WIRE_ROWS] + [r[0] for r in CLIENT_POLL_ROWS]}
     clients: dict[str, PolicyClient] = {}
     try:
         if pin:  # the client's session threads inherit this at zenoh.open; restored below
@@ -414,6 +428,14 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
                     c = clients[row] = PolicyClient(f"{ROBOT}-{row}", session=session)
                     c.wait_ready(timeout=60)
                     c.select("reach-v3")
+                    calls[row] = lambda i, act=c.act: act(obs[i])
+            spin_s = CONTROLLER_SPIN_US * 1e-6
+            for row, server in CLIENT_POLL_ROWS:
+                if server == "echo":
+                    querier = session.declare_querier(f"{ECHO_KEY}/{server}", timeout=5.0)
+                    calls[row] = lambda i, q=querier: _polled_reply(q.get(payload=payloads[i]), spin_s).ok.payload.to_bytes()
+                else:
+                    c = PolicyClient(f"{ROBOT}-{server}", session=session, spin_us=CONTROLLER_SPIN_US)
                     calls[row] = lambda i, act=c.act: act(obs[i])
             for i in range(500):  # warm-up
                 for call in calls.values():
@@ -519,6 +541,12 @@ def _wire_rows(w: dict[str, Any]) -> list[str]:
         lines += [f"| {names[row]} | {w[row]['p50']:.1f} | {w[row]['p99']:.1f} |",
                   f"| ... its server's own time per request (receipt -> reply sent, last {srv.get('n', 0):.0f}) | "
                   f"{srv.get('p50', nan):.1f} | {srv.get('p99', nan):.1f} |"]
+    spin = f"up to {CONTROLLER_SPIN_US:g} µs"
+    cnames = {"echo_cpoll": f"raw echo (the floor's server), the client polling for each reply ({spin})",
+              "act_cpoll": f"act, `serve` as shipped, the client polling for each reply (`PolicyClient(spin_us=...)`, "
+                           f"{spin}, as `examples/robot_controller.py` does; same server as the act row, whose "
+                           "server time includes these requests)"}
+    lines += [f"| {cnames[row]} | {w[row]['p50']:.1f} | {w[row]['p99']:.1f} |" for row, _ in CLIENT_POLL_ROWS if row in w]
     return lines
 
 
@@ -538,7 +566,10 @@ def _target_line(t: dict[str, Any], w: dict[str, Any], prefix: str, label: str) 
     return (f"- {label}act over Zenoh p50 <= 1.15x the raw echo p50: {t[p + 'act_vs_echo']:.2f}x -- "
             f"{_met(t[p + 'act_vs_echo_ok'])}; p99 <= 1 ms: {w['act']['p99'] / 1e3:.3f} ms -- "
             f"{_met(t[p + 'act_p99_ok'])}. Like for like: {t[p + 'act_vs_echo_poll']:.2f}x the polling echo; "
-            f"with `--poll-us 0`, {t[p + 'block_vs_echo']:.2f}x the raw echo (p99 {w['act_block']['p99'] / 1e3:.3f} ms)")
+            f"with `--poll-us 0`, {t[p + 'block_vs_echo']:.2f}x the raw echo (p99 {w['act_block']['p99'] / 1e3:.3f} ms). "
+            f"With the client polling for its reply (as the robot controller example): {t[p + 'cpoll_vs_echo']:.2f}x "
+            f"the raw echo, {t[p + 'cpoll_vs_echo_cpoll']:.2f}x the raw echo with a polling client, "
+            f"p99 {w['act_cpoll']['p99'] / 1e3:.3f} ms")
 
 
 def _markdown(r: dict[str, Any]) -> str:
@@ -745,6 +776,8 @@ def run_serve_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 10000, *
                 f"{p}act_p99_ok": q["act"]["p99"] <= TARGETS["act_zenoh_p99_ms"] * 1e3,
                 f"{p}act_vs_echo_poll": q["act"]["p50"] / q["echo_poll"]["p50"],
                 f"{p}block_vs_echo": q["act_block"]["p50"] / q["echo"]["p50"],
+                f"{p}cpoll_vs_echo": q["act_cpoll"]["p50"] / q["echo"]["p50"],
+                f"{p}cpoll_vs_echo_cpoll": q["act_cpoll"]["p50"] / q["echo_cpoll"]["p50"],
             })
     _write_section(out_md, _markdown(res))
     return res
