@@ -363,15 +363,6 @@ WIRE_ROWS = (("echo", "echo", "0"), ("echo_poll", "echo", "auto"), ("act", "serv
 CLIENT_POLL_ROWS = (("echo_cpoll", "echo"), ("act_cpoll", "act"))
 
 
-def _polled_reply(replies, spin_s: float):
-    """The first reply, polled for up to ``spin_s`` (then waited for), as ``PolicyClient`` does."""
-    clock, try_recv, yield_cpu = time.perf_counter, replies.try_recv, os.sched_yield
-    end = clock() + spin_s
-    while (r := try_recv()) is None and clock() < end:
-        yield_cpu()
-    return r if r is not None else replies.recv()
-
-
 def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 1000,
           nice: int | None = None, pin: tuple[int, int] | None = None) -> dict[str, Any]:
     """The Zenoh rows of :data:`WIRE_ROWS`, interleaved in blocks of ``block`` requests.
@@ -384,7 +375,7 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
     import zenoh
 
     from policylib import protocol
-    from policylib.client import PolicyClient
+    from policylib.client import PolicyClient, first_reply
     from policylib.zconfig import build_config, free_port, tcp_endpoint
 
     payloads = [protocol.encode_act(o) for o in obs]
@@ -433,7 +424,8 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
             for row, server in CLIENT_POLL_ROWS:
                 if server == "echo":
                     querier = session.declare_querier(f"{ECHO_KEY}/{server}", timeout=5.0)
-                    calls[row] = lambda i, q=querier: _polled_reply(q.get(payload=payloads[i]), spin_s).ok.payload.to_bytes()
+                    calls[row] = lambda i, q=querier: first_reply(q.get(payload=payloads[i]),
+                                                                  spin_s).ok.payload.to_bytes()
                 else:
                     c = PolicyClient(f"{ROBOT}-{server}", session=session, spin_us=CONTROLLER_SPIN_US)
                     calls[row] = lambda i, act=c.act: act(obs[i])

@@ -39,6 +39,22 @@ DEFAULT_TIMEOUT = 5.0
 ADD_TIMEOUT = 60.0
 
 
+def first_reply(replies, spin_s: float = 0.0):
+    """The first reply on a query's reply channel: polled for (``try_recv``, with
+    ``sched_yield()`` between polls) for up to ``spin_s`` seconds, then waited for in ``recv()``.
+
+    :raises zenoh.ZError: the channel closed without a reply.
+    """
+    if spin_s:
+        clock, try_recv, yield_cpu = time.perf_counter, replies.try_recv, os.sched_yield
+        end = clock() + spin_s
+        while (reply := try_recv()) is None and clock() < end:
+            yield_cpu()
+        if reply is not None:
+            return reply
+    return replies.recv()
+
+
 class PolicyClient:
     """Talks to ``policylib/<robot>/*``.
 
@@ -82,14 +98,7 @@ class PolicyClient:
 
     def _first_reply(self, replies, key: str, timeout: float, spin_s: float = 0.0) -> bytes:
         try:
-            reply = None
-            if spin_s:
-                clock, try_recv, yield_cpu = time.perf_counter, replies.try_recv, os.sched_yield
-                end = clock() + spin_s
-                while (reply := try_recv()) is None and clock() < end:
-                    yield_cpu()
-            if reply is None:
-                reply = replies.recv()  # the first reply; no need to wait for the query's final message
+            reply = first_reply(replies, spin_s)  # no need to wait for the query's final message
         except zenoh.ZError:  # the channel closed without a reply: nobody answered in time
             reply = None
         if reply is not None:
