@@ -29,7 +29,7 @@ logger = logging.getLogger(__name__)
 DEVICE = "/dev/cpu_dma_latency"
 #: ``policylib serve``'s busy-poll window of the act thread, µs (see :class:`policylib.service.QueryPoller`)
 SERVE_POLL_US = 1000.0
-#: the robot controller example's reply-poll window, µs (``PolicyClient(spin_us=...)``)
+#: the reply-poll window of the robot controller example and the demo's controller, µs (``PolicyClient(spin_us=...)``)
 CONTROLLER_SPIN_US = 2000.0
 #: the largest busy-poll window accepted, µs
 MAX_POLL_US = 100_000.0

@@ -327,6 +327,7 @@ def _demo(episodes_per_task: int, max_steps: int, tasks: Optional[List[str]], pl
     from policylib import zconfig
     from policylib.client import PolicyClient
     from policylib.envs import check_task
+    from policylib.latency import CONTROLLER_SPIN_US
     from policylib.service import PolicyServer
     from supervisor.api import Plan, PlanStep, Supervisor
 
@@ -358,7 +359,8 @@ def _demo(episodes_per_task: int, max_steps: int, tasks: Optional[List[str]], pl
         store = Store(Path(tmp.name) / "store")  # a scratch copy: the demo never writes into the library
         seed_store(store, lib_dir)
         server = PolicyServer(store, robot=robot, config=zconfig.server_config(listen=[endpoint]))
-        with server, PolicyClient(robot, zconfig.client_config([endpoint])) as client, \
+        # the controller polls for each action's reply, as examples/robot_controller.py does
+        with server, PolicyClient(robot, zconfig.client_config([endpoint]), spin_us=CONTROLLER_SPIN_US) as client, \
                 Supervisor(robot, zconfig.client_config([endpoint])) as sup:
             client.wait_ready()
             controller = _FollowingController(client, max_steps, seed)
