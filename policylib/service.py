@@ -64,9 +64,10 @@ class QueryPoller:
     The spin is polite: each empty poll calls ``sched_yield()``, so a thread woken on this
     core (Zenoh's own I/O threads, which carry the reply out and the next query in) runs at
     once instead of waiting for the scheduler to preempt the spinner. That cut the act's p99
-    (docs/benchmarks.md, session 5). While it spins, the thread holds the GIL and hands it
-    over at the interpreter's switch interval, so the server's other Python threads run in
-    turns (selects during fast acts were not clearly slower: docs/benchmarks.md).
+    (docs/benchmarks.md, session 5). ``os.sched_yield`` also releases the GIL for the
+    syscall, so the server's other Python threads (select, status, adapters/add) get turns
+    between polls, not only at the interpreter's switch interval: a pure-Python thread beside
+    a yielding spinner ran 2.4x the iterations it ran beside a plain one.
     """
 
     __slots__ = ("queryable", "window", "_answered", "_hot")
