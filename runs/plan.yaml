@@ -70,3 +70,5 @@ runs:
   # session 5: a second seed for the two drawer-open comparisons the report disagrees on
   - {task: drawer-open-v3, mode: full, seed: 1}
   - {task: drawer-open-v3, mode: lora, rank: 1, seed: 1}
+  - {task: drawer-open-v3, mode: full, seed: 2}
+  - {task: drawer-open-v3, mode: lora, rank: 1, seed: 2}
