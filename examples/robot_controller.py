@@ -6,7 +6,7 @@ for another task), applies the returned action, reports each episode on
 ``policylib/<robot>/events`` (``{"event": "episode", "task", "success", "steps", ...}``,
 which ``policylib-supervisor run`` uses) and prints act latency (p50/p99). While it waits
 for an action it polls for the reply (``--spin-us``, 2000 µs by default), which saved the
-wake-up: p50 0.56-0.79 ms against 1.21-1.26 ms sleeping (docs/benchmarks.md).
+wake-up: act p50 0.56-0.92 ms against 1.00-1.26 ms sleeping, five pairs (docs/benchmarks.md).
 
 Without ``--task`` it follows whatever task is active: it reads ``status`` before each
 episode; an episode interrupted by a switch (the server answers ``task_mismatch``) is

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from policylib.latency import CONTROLLER_SPIN_US
+from policylib.latency import CONTROLLER_SPIN_US, poll_recv
 
 
 logger = logging.getLogger(__name__)
@@ -375,7 +375,7 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
     import zenoh
 
     from policylib import protocol
-    from policylib.client import PolicyClient, first_reply
+    from policylib.client import PolicyClient
     from policylib.zconfig import build_config, free_port, tcp_endpoint
 
     payloads = [protocol.encode_act(o) for o in obs]
@@ -402,7 +402,7 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
                                       stdout=subprocess.PIPE if kind == "echo" else subprocess.DEVNULL, text=True,
                                       stderr=subprocess.DEVNULL, preexec_fn=pre)
     allowed = os.sched_getaffinity(0)
-    lat: dict[str, list[float]] = {row: [] for row in [r[0] for r in WIRE_ROWS] + [r[0] for r in CLIENT_POLL_ROWS]}
+    lat: dict[str, list[float]] = {row: [] for row, *_ in (*WIRE_ROWS, *CLIENT_POLL_ROWS)}
     clients: dict[str, PolicyClient] = {}
     try:
         if pin:  # the client's session threads inherit this at zenoh.open; restored below
@@ -424,8 +424,8 @@ def _wire(store_dir: Path, obs: np.ndarray, n: int, n_select: int, block: int = 
             for row, server in CLIENT_POLL_ROWS:
                 if server == "echo":
                     querier = session.declare_querier(f"{ECHO_KEY}/{server}", timeout=5.0)
-                    calls[row] = lambda i, q=querier: first_reply(q.get(payload=payloads[i]),
-                                                                  spin_s).ok.payload.to_bytes()
+                    calls[row] = lambda i, q=querier: poll_recv(q.get(payload=payloads[i]),
+                                                                spin_s).ok.payload.to_bytes()
                 else:
                     c = PolicyClient(f"{ROBOT}-{server}", session=session, spin_us=CONTROLLER_SPIN_US)
                     calls[row] = lambda i, act=c.act: act(obs[i])
@@ -538,7 +538,7 @@ def _wire_rows(w: dict[str, Any]) -> list[str]:
               "act_cpoll": f"act, `serve` as shipped, the client polling for each reply (`PolicyClient(spin_us=...)`, "
                            f"{spin}, as `examples/robot_controller.py` does; same server as the act row, whose "
                            "server time includes these requests)"}
-    lines += [f"| {cnames[row]} | {w[row]['p50']:.1f} | {w[row]['p99']:.1f} |" for row, _ in CLIENT_POLL_ROWS if row in w]
+    lines += [f"| {cnames[row]} | {w[row]['p50']:.1f} | {w[row]['p99']:.1f} |" for row, _ in CLIENT_POLL_ROWS]
     return lines
 
 

@@ -19,7 +19,6 @@ no reply within the timeout raises :class:`~policylib.protocol.ServiceTimeout`.
 from __future__ import annotations
 
 import logging
-import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -29,7 +28,7 @@ import numpy as np
 import zenoh
 
 from policylib import protocol, zconfig
-from policylib.latency import check_poll_us
+from policylib.latency import check_poll_us, poll_recv
 from policylib.protocol import ADD, SELECT, STATUS, Keys
 
 logger = logging.getLogger(__name__)
@@ -37,22 +36,6 @@ logger = logging.getLogger(__name__)
 DEFAULT_TIMEOUT = 5.0
 #: Uploads can take longer (validation + fsync on the robot).
 ADD_TIMEOUT = 60.0
-
-
-def first_reply(replies, spin_s: float = 0.0):
-    """The first reply on a query's reply channel: polled for (``try_recv``, with
-    ``sched_yield()`` between polls) for up to ``spin_s`` seconds, then waited for in ``recv()``.
-
-    :raises zenoh.ZError: the channel closed without a reply.
-    """
-    if spin_s:
-        clock, try_recv, yield_cpu = time.perf_counter, replies.try_recv, os.sched_yield
-        end = clock() + spin_s
-        while (reply := try_recv()) is None and clock() < end:
-            yield_cpu()
-        if reply is not None:
-            return reply
-    return replies.recv()
 
 
 class PolicyClient:
@@ -98,7 +81,7 @@ class PolicyClient:
 
     def _first_reply(self, replies, key: str, timeout: float, spin_s: float = 0.0) -> bytes:
         try:
-            reply = first_reply(replies, spin_s)  # no need to wait for the query's final message
+            reply = poll_recv(replies, spin_s)  # the first reply: no need to wait for the query's final message
         except zenoh.ZError:  # the channel closed without a reply: nobody answered in time
             reply = None
         if reply is not None:

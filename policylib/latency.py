@@ -19,6 +19,7 @@ import contextlib
 import logging
 import os
 import struct
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -33,6 +34,30 @@ SERVE_POLL_US = 1000.0
 CONTROLLER_SPIN_US = 2000.0
 #: the largest busy-poll window accepted, µs
 MAX_POLL_US = 100_000.0
+
+
+def poll(channel, window_s: float):
+    """Poll a zenoh channel handler (a queryable's queries, or a query's replies) with
+    ``try_recv()`` for up to ``window_s`` seconds; the item, or None when none came.
+
+    Between polls it calls ``sched_yield()``: a thread woken on this core (Zenoh's I/O
+    threads) runs at once, and the call releases the GIL for the server's other threads.
+    """
+    clock, try_recv, yield_cpu = time.perf_counter, channel.try_recv, os.sched_yield
+    end = clock() + window_s
+    while (item := try_recv()) is None and clock() < end:
+        yield_cpu()
+    return item
+
+
+def poll_recv(channel, window_s: float):
+    """The next item of a channel handler: :func:`poll` for ``window_s`` (0: not at all),
+    then wait in ``recv()``.
+
+    :raises zenoh.ZError: from ``recv()``, once the channel is closed and empty.
+    """
+    item = poll(channel, window_s) if window_s else None
+    return item if item is not None else channel.recv()
 
 
 class LatencyQosError(ConfigError):

@@ -28,7 +28,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
 import signal
 import threading
 import time
@@ -40,7 +39,7 @@ import numpy as np
 import zenoh
 
 from policylib import __version__, protocol, zconfig
-from policylib.latency import check_poll_us
+from policylib.latency import check_poll_us, poll
 from policylib.protocol import ACT, ADD, SELECT, STATUS, Keys
 from policylib.runtime import find_base  # noqa: F401  (re-exported for callers of the service edge)
 
@@ -80,13 +79,8 @@ class QueryPoller:
 
     def next(self):
         """The next query (raises ``zenoh.ZError`` once the session is closed)."""
-        if self._hot:
-            clock, try_recv, yield_cpu = time.perf_counter, self.queryable.try_recv, os.sched_yield
-            end = clock() + self.window
-            while (query := try_recv()) is None and clock() < end:
-                yield_cpu()  # let a runnable thread on this core (Zenoh's I/O) go first
-            if query is not None:
-                return query
+        if self._hot and (query := poll(self.queryable, self.window)) is not None:
+            return query
         query = self.queryable.recv()
         self._hot = time.perf_counter() - self._answered <= self.window
         return query

@@ -110,7 +110,7 @@ def client(n: int, reps: int, spins: list[float], client_spin_us: float = 0.0) -
     tmp = tempfile.mkdtemp(prefix="policylib-breakdown-")
     store_dir, _ = bs._library_with_mem_tasks(Path(tmp) / "lib", 0)
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONWARNINGS="ignore")
-    from policylib.latency import SERVE_POLL_US
+    from policylib.latency import SERVE_POLL_US, poll_recv
 
     variants = [("echo", 0.0, 0.0), ("echo", 0.0, SERVE_POLL_US), ("act", 0.0, SERVE_POLL_US), ("act", 0.0, 0.0),
                 *[("echo", s, 0.0) for s in spins]]
@@ -136,16 +136,7 @@ def client(n: int, reps: int, spins: list[float], client_spin_us: float = 0.0) -
                 for i in range(n + 300):
                     payload = protocol.encode_act(obs[i % 1000])
                     t0 = clock()
-                    replies = querier.get(payload=payload)
-                    if cspin:
-                        end, r = t0 + cspin, None
-                        while (r := replies.try_recv()) is None and clock() < end:
-                            os.sched_yield()
-                        if r is None:
-                            r = replies.recv()
-                    else:
-                        r = replies.recv()
-                    r.ok.payload.to_bytes()
+                    poll_recv(querier.get(payload=payload), cspin).ok.payload.to_bytes()
                     t3 = clock()
                     if i >= 300:  # after a warm-up
                         t0s.append(t0)
