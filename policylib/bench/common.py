@@ -101,16 +101,17 @@ def machine_info(sample_s: float = 0.5) -> dict[str, Any]:
     """The machine a benchmark runs on and its load at the start of the run.
 
     :param sample_s: how long to watch the other processes (:func:`busy_processes`).
-    :return: ``cpu`` (model), ``arch``, ``cores``, ``cpus`` (this process's affinity),
+    :return: ``cpu`` (model), ``arch``, ``cores``, ``cpus`` and ``cpu_set`` (this process's affinity),
         ``load_avg`` (1, 5 and 15 min) and ``busy`` (the other busy processes).
     """
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    cpu_set = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
     return {
         "cpu": cpu_model(),
         "arch": platform.machine(),
         "cores": os.cpu_count(),
-        "cpus": cpus,
+        "cpus": len(cpu_set),
+        "cpu_set": cpu_set,
         "load_avg": [round(x, 2) for x in load],
         "busy": busy_processes(sample_s),
     }
@@ -128,9 +129,13 @@ def machine_note(info: dict[str, Any] | None = None) -> str:
         others = f"{len(busy)} other process(es) busy at start ({top})"
     else:
         others = f"no other process over {BUSY_CPU_PCT:g}% of a CPU at start"
+    pinned = ""
+    cpu_set = info.get("cpu_set")
+    if cpu_set is not None and len(cpu_set) < (info["cores"] or 0):
+        pinned = f"; the benchmark and its processes ran on CPU {', '.join(map(str, cpu_set))} only (affinity)"
     return (
         f"{info['cpu']} ({info['arch']}), {info['cores']} cores, load average {info['load_avg'][0]:.2f} at start; "
-        f"{others}"
+        f"{others}{pinned}"
     )
 
 
