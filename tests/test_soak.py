@@ -2,22 +2,30 @@
 
 The full soak (``--minutes 60``) is a benchmark; this short one checks that everything runs
 at once (server, fail-safe controller on Meta-World, supervisor, trainer, malformed
-requests) and that the robot executed no late, stale or non-finite action. No timing is
-asserted.
+requests) and that the robot executed no late, stale or non-finite action, and that the
+floor (a raw zenoh echo at the soak's rate) is measured and reported. No timing is asserted.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
+from collections import Counter
 
+import pytest
 from service_helpers import REPO, subprocess_env
+
+from policylib.bench.soak import Bucket, Meter
+from policylib.bench.soak_report import markdown, summarize
+from policylib.errors import ConfigError
 
 
 def test_half_a_minute_soak(tmp_path):
     out = tmp_path / "benchmarks.md"
     args = ["--minutes", "0.5", "--hz", "50", "--bucket", "10", "--switch-every", "4", "--push-every", "10"]
+    args += ["--floor-seconds", "2"]
     proc = subprocess.run(
         [sys.executable, "-m", "policylib", "bench", "soak", *args, "--malformed-every", "0.25", "--out", str(out)],
         cwd=REPO,
@@ -49,3 +57,64 @@ def test_half_a_minute_soak(tmp_path):
     assert "| from (s) | acts | misses | act p50 ms | act p99 ms | server errors by code |" in text
     assert text.count("\n| ") >= 2 + 3  # header, separator, three 10 s buckets
     assert "late 0, stale 0, non-finite 0 -- **met**" in text
+    floor = res["floor"]
+    assert floor["hz"] == 50 and floor["seconds"] == 2 and floor["n"] > 0
+    assert 0 < floor["p50_ms"] <= floor["p99_ms"] <= floor["max_ms"]
+    assert floor["request_bytes"] > 0 and floor["reply_bytes"] > 0
+    assert "Floor, measured before the soak on the same machine: a raw zenoh-python query/reply echo" in text
+    assert f"p99 {floor['p99_ms']:.3f} ms, max {floor['max_ms']:.3f} ms (n {floor['n']})." in text
+    assert f"(the raw echo at the same rate: p99 {floor['p99_ms']:.3f} ms)" in text
+
+
+def _report(floor: dict | None) -> dict:
+    """A report of two buckets from :func:`summarize`, as :func:`policylib.bench.soak.run_soak` builds it."""
+    meter = Meter(10.0)
+    meter.buckets = [Bucket(0.0, acts=3, rtt_s=[0.001, 0.002, 0.003]), Bucket(10.0, acts=2, rtt_s=[0.001, 0.004])]
+    for b in meter.buckets:
+        b.verdicts["ok"] = b.acts
+    meter.rss = [(1.0, 100.0), (12.0, 101.0)]
+    raw = {
+        "meter": meter,
+        "executed": Counter(policy=5, episodes=1),
+        "tally": Counter(selects=2),
+        "malformed_codes": Counter(bad_request=1),
+        "deadline_ms": 20.0,
+        "failsafe": {"miss_limit": 3, "resume_after": 5},
+        "floor": floor,
+    }
+    cfg = {"minutes": 0.5, "hz": 50.0, "duration_s": 30.0, "bucket_s": 10.0, "switch_every_s": 4.0}
+    cfg |= {"push_every_s": 10.0, "malformed_every_s": 0.25, "seed": 0, "cache_mb": 1.0, "warmup_s": 6.0}
+    res = summarize(raw, cfg, ["reach-v3", "push-v3"])
+    res["machine"] = "a test machine"
+    return res
+
+
+def test_markdown_with_and_without_the_floor():
+    floor = {"hz": 50.0, "seconds": 20.0, "p50_ms": 0.912, "p99_ms": 7.884, "max_ms": 9.5, "n": 1000}
+    with_floor = _report(floor)
+    assert with_floor["floor"] == floor
+    lines = markdown(with_floor).splitlines()
+    machine = lines.index("Machine: a test machine.")
+    assert lines[machine + 2] == (
+        "Floor, measured before the soak on the same machine: a raw zenoh-python query/reply echo (same payload "
+        "sizes, no policy) at 50 Hz with the controller's reply polling, 20 s: p50 0.912 ms, p99 7.884 ms, "
+        "max 9.500 ms (n 1000)."
+    )
+    target = next(line for line in lines if line.startswith("- act p99 under 2 ms in every bucket"))
+    assert target == (
+        "- act p99 under 2 ms in every bucket: worst 3.970 ms -- **not met** (the raw echo at the same rate: p99 "
+        "7.884 ms)"
+    )
+    without = _report(None)
+    assert without["floor"] is None
+    text = markdown(without)
+    assert "floor" not in text.lower() and "raw echo" not in text
+    assert text.splitlines()[machine + 2].startswith("| from (s) |")
+    assert "worst 3.970 ms -- **not met**" in text and not math.isnan(without["targets"]["worst_act_p99_ms"])
+
+
+def test_a_negative_floor_is_refused():
+    from policylib.bench.soak import run_soak
+
+    with pytest.raises(ConfigError, match="floor_s must be >= 0 seconds"):
+        run_soak(0.05, 50.0, None, floor_s=-1.0)

@@ -9,7 +9,11 @@ Everything at once, on loopback:
 - a supervisor switching the task every ``switch_every_s`` seconds;
 - a trainer pushing a new adapter (a slightly rescaled copy of one in rotation) every
   ``push_every_s`` seconds;
-- a low-rate stream of malformed requests on every endpoint (``malformed_every_s``).
+- a low-rate stream of malformed requests on every endpoint (``malformed_every_s``);
+- before the clock starts (the server up, the clients ready), for ``floor_s`` seconds, the
+  floor: a raw zenoh-python query/reply echo in its own process, with the act's payload sizes,
+  at the controller's rate and with its client's reply polling (:mod:`policylib.bench.soak_floor`),
+  so the act p99 can be read against what the machine itself costs at that rate.
 
 Per bucket (a minute by default) it reports acts, misses, act p50/p99 (the controller's
 round trip), the server's error replies by code (from its ``error`` events) and the
@@ -33,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from policylib.bench.common import BENCH_MD, machine_info, machine_note, repo_env, write_section
+from policylib.bench.soak_floor import measure_floor
 from policylib.bench.soak_report import markdown, summarize
 from policylib.spec import EPISODE_STEPS
 from policylib.stats import percentiles
@@ -331,6 +336,7 @@ def _soak(endpoint: str, store: Any, tasks: list[str], pid: int, cfg: dict[str, 
         ) as ctl:
             for t in tasks:  # built before the clock starts (a Meta-World env takes a second or two)
                 ctl.envs[t] = audits[t] = AuditEnv(make_env(t, cfg["seed"], evaluation=True))
+            floor = measure_floor(cfg["hz"], cfg["floor_s"], tasks[0]) if cfg["floor_s"] > 0 else None
             meter.t0 = time.monotonic()
             dist.start(cfg["switch_every_s"], cfg["push_every_s"], cfg["malformed_every_s"])
             timer = threading.Timer(cfg["duration_s"], stop.set)
@@ -348,6 +354,7 @@ def _soak(endpoint: str, store: Any, tasks: list[str], pid: int, cfg: dict[str, 
         "tally": dist.tally,
         "malformed_codes": dist.malformed_codes,
         "deadline_ms": deadline_ms,
+        "floor": floor,
         "failsafe": {"miss_limit": failsafe.miss_limit, "resume_after": failsafe.resume_after},
     }
 
@@ -364,6 +371,7 @@ def run_soak(
     malformed_every_s: float = 0.5,
     warmup_s: float | None = None,
     seed: int = 1000,
+    floor_s: float = 20.0,
 ) -> dict[str, Any]:
     """Run the soak (see the module docstring) and write its section of ``out_md``.
 
@@ -375,15 +383,19 @@ def run_soak(
     :param switch_every_s, push_every_s, malformed_every_s: the disturbers' periods.
     :param warmup_s: RSS growth is measured from then (default: 5 minutes, or a fifth of a shorter run).
     :param seed: seed of the Meta-World envs.
+    :param floor_s: seconds of the floor measured before the soak (:mod:`policylib.bench.soak_floor`); 0 skips it.
     :raises ArtifactError: no library, or one with fewer than two Meta-World tasks.
-    :return: the report (``buckets``, ``executed``, ``rss``, ``totals``, ``targets``, ...).
+    :raises ConfigError: a negative ``floor_s``.
+    :return: the report (``buckets``, ``executed``, ``rss``, ``totals``, ``targets``, ``floor``, ...).
     """
-    from policylib.errors import ArtifactError
+    from policylib.errors import ArtifactError, ConfigError
     from policylib.library import LIBRARY_DIR, open_library, read_listing
     from policylib.serve import zconfig
     from policylib.serve.client import PolicyClient
     from policylib.spec import METAWORLD_V3_TASKS
 
+    if not floor_s >= 0:
+        raise ConfigError(f"floor_s must be >= 0 seconds (0 skips the floor), got {floor_s!r}")
     library = Path(library or LIBRARY_DIR)
     tasks = [t for t in sorted(read_listing(library).get("tasks") or {}) if t in METAWORLD_V3_TASKS]
     if len(tasks) < 2:
@@ -398,6 +410,7 @@ def run_soak(
         "malformed_every_s": malformed_every_s,
         "seed": seed,
         "cache_mb": CACHE_MB,
+        "floor_s": floor_s,
     }
     cfg["warmup_s"] = warmup_s if warmup_s is not None else min(WARMUP_S, cfg["duration_s"] / 5)
     info = machine_info()

@@ -40,10 +40,11 @@ def rss_growth(samples: list[tuple[float, float]], warmup_s: float) -> dict[str,
 def summarize(raw: dict[str, Any], cfg: dict[str, Any], tasks: list[str]) -> dict[str, Any]:
     """The soak's report from what it measured.
 
-    :param raw: from :func:`policylib.bench.soak._soak` (``meter``, ``executed``, ``tally``, ...).
+    :param raw: from :func:`policylib.bench.soak._soak` (``meter``, ``executed``, ``tally``, ``floor``, ...).
     :param cfg: the run's settings.
     :param tasks: the tasks switched between.
-    :return: ``config``, ``buckets``, ``executed``, ``rss``, ``totals``, ``targets``.
+    :return: ``config``, ``buckets``, ``executed``, ``rss``, ``totals``, ``targets``, and ``floor`` (from
+        :func:`policylib.bench.soak_floor.measure_floor`; ``None`` when it was skipped).
     """
     meter, executed = raw["meter"], raw["executed"]
     buckets = [b.row(i) for i, b in enumerate(meter.buckets)]
@@ -66,6 +67,7 @@ def summarize(raw: dict[str, Any], cfg: dict[str, Any], tasks: list[str]) -> dic
         "executed": {"policy": int(executed.get("policy", 0)), "fallback": int(executed.get("fallback", 0)), **bad},
         "rss": rss,
         "totals": totals,
+        "floor": raw.get("floor"),
         "targets": {
             "no_bad_action_executed": not any(bad.values()),
             "rss_growth_ok": bool(rss["growth_mb"] < RSS_GROWTH_MB),
@@ -79,9 +81,22 @@ def _codes(d: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(d.items())) or "-"
 
 
+def floor_lines(floor: dict[str, Any] | None) -> tuple[list[str], str]:
+    """The floor's paragraph (with its blank line) and the clause for the act-p99 target; nothing when skipped."""
+    if not floor:
+        return [], ""
+    text = (
+        "Floor, measured before the soak on the same machine: a raw zenoh-python query/reply echo (same payload "
+        f"sizes, no policy) at {floor['hz']:g} Hz with the controller's reply polling, {floor['seconds']:g} s: "
+        f"p50 {floor['p50_ms']:.3f} ms, p99 {floor['p99_ms']:.3f} ms, max {floor['max_ms']:.3f} ms (n {floor['n']})."
+    )
+    return [text, ""], f" (the raw echo at the same rate: p99 {floor['p99_ms']:.3f} ms)"
+
+
 def markdown(res: dict[str, Any]) -> str:
     """The ``soak`` section of ``docs/benchmarks.md``."""
     c, t, rss, ex, tot = res["config"], res["targets"], res["rss"], res["executed"], res["totals"]
+    floor, floor_clause = floor_lines(res.get("floor"))
     rows = [
         (
             f"{b['start_s']:g}",
@@ -117,6 +132,7 @@ def markdown(res: dict[str, Any]) -> str:
         "",
         f"Machine: {res['machine']}.",
         "",
+        *floor,
         *md_table(header, rows, align="lrrrrlrr"),
         "",
         f"- executed: {ex['policy']} policy actions and {ex['fallback']} fallbacks; late {ex['late']}, stale "
@@ -125,7 +141,7 @@ def markdown(res: dict[str, Any]) -> str:
         f"MiB, growth {rss['growth_mb']:+.2f} MiB (target < {RSS_GROWTH_MB:g}) -- {met(t['rss_growth_ok'])}; "
         f"max {rss['max_mb']:.1f} MiB",
         f"- act p99 under {ACT_P99_MS:g} ms in every bucket: worst {t['worst_act_p99_ms']:.3f} ms -- "
-        f"{met(t['act_p99_ok_every_bucket'])}",
+        f"{met(t['act_p99_ok_every_bucket'])}{floor_clause}",
         f"- {tot['acts']} acts, {tot['misses']} misses, {tot['safe_stops']} safe stops; {tot.get('selects', 0)} "
         f"selects, {tot.get('pushes', 0)} pushes, {tot.get('malformed', 0)} malformed requests (replies: "
         f"{_codes(tot['malformed_replies'])}); {tot['episodes']} episodes, {tot['interrupted']} interrupted by a "

@@ -86,10 +86,17 @@ def bench_soak_cmd(
     push_every: float = typer.Option(60.0, min=0.1, help="Seconds between the trainer's adapter pushes."),
     malformed_every: float = typer.Option(0.5, min=0.01, help="Seconds between two malformed requests."),
     bucket: float = typer.Option(60.0, min=1.0, help="Seconds per reported bucket."),
+    floor_seconds: float = typer.Option(
+        20.0,
+        "--floor-seconds",
+        min=0.0,
+        help="Seconds of the floor measured first: a raw zenoh echo at --hz, same payload sizes (0 skips it).",
+    ),
     out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Soak section is replaced."),
 ) -> None:
     """Soak: server, fail-safe controller on Meta-World, supervisor, trainer and malformed requests at once.
 
+    Before the soak it measures the floor: a raw zenoh-python echo at the controller's rate.
     Exits 1 if any executed action was late, stale or non-finite.
     """
     from policylib.bench.soak import run_soak
@@ -104,8 +111,9 @@ def bench_soak_cmd(
         switch_every_s=switch_every,
         push_every_s=push_every,
         malformed_every_s=malformed_every,
+        floor_s=floor_seconds,
     )
-    summary = {k: res[k] for k in ("executed", "rss", "targets", "totals")}
+    summary = {k: res[k] for k in ("executed", "rss", "targets", "totals", "floor")}
     typer.echo(json.dumps(summary, indent=1, default=str))
     typer.echo(f"wrote the Soak section of {out}")
     if not res["targets"]["no_bad_action_executed"]:
