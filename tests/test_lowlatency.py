@@ -1,10 +1,14 @@
 """Zenoh's low-latency unicast transport as an operator option (``--lowlatency``): both ends set
 it and a query gets its reply; a link with only one end set falls back to zenoh's default
-transport without QoS, and still answers."""
+transport without QoS, and still answers. The transport does not fragment: a low-latency client
+refuses a request above ``zconfig.LOWLATENCY_MAX_PAYLOAD``, a push goes over the default
+transport, and a low-latency server warns of a reply above the limit."""
 
 from __future__ import annotations
 
 import json
+import re
+import shutil
 import subprocess
 import sys
 import time
@@ -13,6 +17,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from policylib.errors import TooLarge
 from policylib.serve import zconfig
 from tests.conftest import REPO, run_cli
 
@@ -31,6 +36,9 @@ def test_the_option_sets_both_keys(tmp_path):
     file = tmp_path / "ll.json5"
     file.write_text(json.dumps({"transport": {"unicast": {"lowlatency": True, "qos": {"enabled": False}}}}))
     assert zconfig.is_lowlatency(zconfig.client_config(config_file=file))  # without the option: the file's setting
+    file.write_text(json.dumps({"transport": {"unicast": {"lowlatency": False}}}))
+    assert not zconfig.is_lowlatency(zconfig.client_config(config_file=file))
+    assert not zconfig.is_lowlatency(object())  # not a config
 
 
 def _first_transport(session: zenoh.Session, events: list) -> zenoh.Transport:
@@ -97,8 +105,17 @@ def test_serve_lowlatency_answers_both_kinds_of_client(tmp_path):
     assert "zenoh low-latency unicast transport, QoS off" in log.read_text()
 
 
-def test_push_and_the_controller_take_the_option():
-    assert "--lowlatency" in run_cli("push", "--help", env={"COLUMNS": "200"}).stdout
+def _options(command: str) -> list[str]:
+    """The option names of a CLI command's ``--help`` table."""
+    p = run_cli(command, "--help", env={"COLUMNS": "200"})
+    assert p.returncode == 0, p.stderr
+    return re.findall(r"^│\s+(?:\*\s+)?(--[a-z-]+)", p.stdout, re.MULTILINE)
+
+
+def test_the_controller_takes_the_option_and_push_does_not():
+    push = _options("push")
+    assert "--zenoh-config" in push and "--lowlatency" not in push
+    assert "--lowlatency" in _options("serve")
     p = subprocess.run(
         [sys.executable, "examples/robot_controller.py", "--help"],
         capture_output=True,
@@ -107,3 +124,103 @@ def test_push_and_the_controller_take_the_option():
         cwd=REPO,
     )
     assert p.returncode == 0 and "--lowlatency" in p.stdout
+
+
+# --------------------------------------------------------------------------- message size
+
+
+@pytest.fixture(scope="module")
+def library(tmp_path_factory):
+    """A test library of one task, and an adapter bundle (rank 8) not in its store."""
+    from service_helpers import TASKS, build_library
+
+    return build_library(tmp_path_factory.mktemp("ll-lib") / "lib", TASKS[:1])
+
+
+@pytest.fixture
+def ll_server(library, tmp_path):
+    """An in-process server on the low-latency transport, over a copy of the library's store."""
+    from service_helpers import TASKS
+
+    from policylib.serve.server import PolicyServer
+
+    store_dir = tmp_path / "store"
+    shutil.copytree(library.store_dir, store_dir)
+    endpoint = zconfig.tcp_endpoint(zconfig.free_port())
+    conf = zconfig.server_config([endpoint], lowlatency=True)
+    with PolicyServer(store_dir, robot="ll", config=conf, task=TASKS[0]) as server:
+        yield server, endpoint
+
+
+def test_a_lowlatency_client_refuses_a_bundle_above_the_limit(library, ll_server):
+    from service_helpers import EXTRA_TASK
+
+    from policylib.serve.client import PolicyClient
+    from policylib.serve.protocol import ADD
+
+    server, endpoint = ll_server
+    bundle = library.extra_bundle
+    assert len(bundle) > zconfig.LOWLATENCY_MAX_PAYLOAD
+    refs = server.store.refs()
+    conf = zconfig.client_config([endpoint], lowlatency=True)
+    with PolicyClient("ll", conf, timeout=10) as client:
+        assert client.lowlatency
+        client.wait_ready(timeout=60)  # a small request passes
+        match = (
+            r"request to policylib/ll/adapters/add exceeds the 48,000 byte limit of a session on zenoh's "
+            r"low-latency unicast transport, which does not fragment .*send it over a session without the "
+            r"low-latency transport \(no --lowlatency\).*falls back to zenoh's default transport"
+        )
+        with pytest.raises(TooLarge, match=match):
+            client.add_adapter(EXTRA_TASK, bundle, timeout=10)
+        shared = PolicyClient("ll", session=client.session)  # a shared session: unknown, no check
+        assert not shared.lowlatency
+        with pytest.raises(TooLarge, match=r"byte request to policylib/ll/adapters/add exceeds the 48,000 byte limit"):
+            PolicyClient("ll", session=client.session, lowlatency=True).add_adapter(EXTRA_TASK, bundle)
+    assert server.store.refs() == refs and EXTRA_TASK not in refs
+    assert server.served[ADD] == 0 and server.errors[ADD] == 0  # nothing reached the server
+
+
+def test_a_default_client_pushes_the_bundle_to_a_lowlatency_server(library, ll_server):
+    from service_helpers import EXTRA_TASK
+
+    from policylib.serve.client import PolicyClient
+    from policylib.serve.protocol import bundle_digest
+
+    server, endpoint = ll_server
+    with PolicyClient("ll", zconfig.client_config([endpoint]), timeout=10) as client:
+        assert not client.lowlatency
+        client.wait_ready(timeout=60)
+        reply = client.add_adapter(EXTRA_TASK, library.extra_bundle, timeout=60)
+        assert reply.adapter == bundle_digest(library.extra_bundle)
+        assert client.select(EXTRA_TASK).adapter == reply.adapter
+    assert server.store.refs()[EXTRA_TASK] == reply.adapter
+
+
+def test_a_lowlatency_server_warns_once_of_a_reply_above_the_limit(library, tmp_path):
+    """A ``status`` of a large library is larger than the limit: a default-transport client still
+    gets it, and the server logs one warning."""
+    from service_helpers import TASKS, start_server, stop_server
+
+    from adapters_store import Store
+    from policylib.serve import protocol
+    from policylib.serve.client import PolicyClient
+
+    store_dir = tmp_path / "store"
+    shutil.copytree(library.store_dir, store_dir)
+    store = Store(store_dir)
+    names = [f"{'t' * 100}-{i:03d}" for i in range(200)]  # about 55 KB of status
+    for name in names:
+        store.add_adapter(library.bundles[TASKS[0]], name)
+    endpoint = zconfig.tcp_endpoint(zconfig.free_port())
+    log = tmp_path / "server.log"
+    proc = start_server(store_dir, endpoint, "ll", "--task", TASKS[0], "--lowlatency", log=log)
+    try:
+        with PolicyClient("ll", zconfig.client_config([endpoint]), timeout=10) as client:
+            status = client.wait_ready(timeout=60)
+            assert set(names) <= set(status.tasks)
+            assert len(client.request(protocol.STATUS, protocol.pack({}))) > zconfig.LOWLATENCY_MAX_PAYLOAD
+    finally:
+        assert stop_server(proc) == 0
+    text = log.read_text()
+    assert text.count("exceeds the 48,000 byte limit of zenoh's low-latency unicast transport") == 1, text

@@ -14,6 +14,7 @@ import logging
 import os
 import platform
 import re
+import subprocess
 import time
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
@@ -59,6 +60,25 @@ def write_section(path: Path, name: str, markdown: str, heading: str | None = No
     else:
         text = text.rstrip() + "\n\n" + (f"{heading}\n\n" if heading else "") + block + "\n"
     atomic_write_text(path, text)
+
+
+def stop_processes(procs: Iterable[subprocess.Popen], timeout: float = 30.0) -> None:
+    """Stop subprocesses: SIGTERM to every one still running, then wait for each; SIGKILL (and wait)
+    one that has not ended ``timeout`` seconds after its SIGTERM.
+
+    :param procs: the processes (already ended ones are only reaped).
+    :param timeout: seconds each process gets to end after its SIGTERM.
+    """
+    procs = list(procs)
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
 
 
 # --------------------------------------------------------------------------- the machine

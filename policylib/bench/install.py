@@ -29,7 +29,6 @@ import json
 import logging
 import os
 import shutil
-import signal
 import stat
 import subprocess
 import sys
@@ -39,7 +38,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from policylib.bench.common import BENCH_MD, machine_info, machine_note, write_section
+from policylib.bench.common import BENCH_MD, machine_info, machine_note, stop_processes, write_section
 from policylib.bench.install_report import DEFAULT_NOTE, FULL, ROBOT, print_install_table, render
 from policylib.errors import ConfigError, NotReachable, PolicylibError, ServiceTimeout
 from policylib.stats import percentiles
@@ -294,17 +293,6 @@ def _proc_figures(pid: int) -> tuple[float | None, bool | None]:
     return rss, torch
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    """SIGTERM, then SIGKILL after 30 s."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def _log_tail(path: Path) -> str:
     with contextlib.suppress(OSError):
         return path.read_text(errors="replace").strip()[-2000:]
@@ -359,7 +347,7 @@ def startup(python: Path, store: Path, task: str, workdir: Path, timeout: float 
         seconds = time.perf_counter() - t0
         rss, torch = _proc_figures(proc.pid)
     finally:
-        _stop(proc)
+        stop_processes([proc])
     return {"seconds": seconds, "rss_mib": rss, "torch_loaded": torch, "active_task": status.active_task}
 
 

@@ -27,6 +27,7 @@ import subprocess
 import sys
 import time
 
+from policylib.bench.common import stop_processes
 from policylib.errors import PolicylibError
 
 logger = logging.getLogger(__name__)
@@ -104,15 +105,8 @@ class CpuLoad:
 
     def stop(self) -> None:
         """Terminate the loops and join them (killed if one does not end within 10 s)."""
+        stop_processes(self.procs, timeout=10)
         for p in self.procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in self.procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
             if p.stdout:
                 p.stdout.close()
 

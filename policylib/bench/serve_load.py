@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import repo_env
+from policylib.bench.common import repo_env, stop_processes
 from policylib.bench.load import CpuLoad
 from policylib.bench.serve_roles import ECHO_KEY
 from policylib.bench.serve_wire import ROBOT, Call
@@ -164,15 +164,7 @@ class _Servers:
     unavailable: dict[str, str]
 
     def stop(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.terminate()
-        for p in self.procs.values():
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_processes(self.procs.values(), timeout=20)
 
     def log_tail(self, row: str) -> str:
         with contextlib.suppress(OSError):

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import repo_env
+from policylib.bench.common import repo_env, stop_processes
 from policylib.bench.serve_roles import ECHO_KEY
 from policylib.errors import ServiceTimeout, ServingError
 from policylib.serve.hostqos import CONTROLLER_SPIN_US, poll_recv
@@ -102,17 +102,7 @@ def _start_servers(
     return procs, endpoints
 
 
-def _stop(procs: dict[str, subprocess.Popen]) -> None:
-    for p in procs.values():
-        p.terminate()
-    for p in procs.values():
-        try:
-            p.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            p.kill()
-
-
-def _wait_echo(session: Any, key: str, timeout: float = 60.0) -> None:
+def wait_echo(session: Any, key: str, timeout: float = 60.0) -> None:
     """Block until the echo server on ``key`` answers.
 
     :raises ServiceTimeout: no answer within ``timeout`` seconds.
@@ -158,7 +148,7 @@ def _row_calls(
     clients: dict[str, PolicyClient] = {}
     for row, kind, _ in WIRE_ROWS:
         if kind == "echo":
-            _wait_echo(session, f"{ECHO_KEY}/{row}")
+            wait_echo(session, f"{ECHO_KEY}/{row}")
             querier = session.declare_querier(f"{ECHO_KEY}/{row}", timeout=5.0)
             # the floor sends ready-made payloads: its time is the transport's alone
             calls[row] = lambda i, q=querier: q.get(payload=payloads[i]).recv().ok.payload.to_bytes()
@@ -285,7 +275,7 @@ def wire(
                 statuses = {row: c.status() for row, c in clients.items()}
         finally:
             os.sched_setaffinity(0, allowed)
-            _stop(procs)
+            stop_processes(procs.values(), timeout=20)
     res: dict[str, Any] = {row: percentiles(v, 1e6) for row, v in lat.items()}
     res.update(_server_figures(procs, statuses))
     res.update(

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import BENCH_MD, machine_info, machine_note, repo_env, write_section
+from policylib.bench.common import BENCH_MD, machine_info, machine_note, repo_env, stop_processes, write_section
 from policylib.bench.soak_floor import measure_floor
 from policylib.bench.soak_report import markdown, summarize
 from policylib.spec import EPISODE_STEPS
@@ -269,19 +269,6 @@ def _start_server(store_dir: Path, endpoint: str, task: str, log: Path):
         return subprocess.Popen(cmd, env=repo_env(), stdout=out, stderr=subprocess.STDOUT)
 
 
-def _stop_server(proc) -> None:
-    import signal
-    import subprocess
-
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def _audit(ep: Any, deadline: float, executed: Counter) -> None:
     """Count what an episode executed: policy actions older than the deadline, seqs executed twice or out of order."""
     policy = [(seq, age) for seq, src, age in ep.executed if src == "policy"]
@@ -423,7 +410,7 @@ def run_soak(
                 c.wait_ready(timeout=120)
             raw = _soak(endpoint, store, tasks, proc.pid, cfg)
         finally:
-            _stop_server(proc)
+            stop_processes([proc])
     res = summarize(raw, cfg, tasks)
     res["machine"], res["machine_info"] = machine_note(info), info
     if out_md is not None:

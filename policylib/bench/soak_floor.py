@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import repo_env
+from policylib.bench.common import repo_env, stop_processes
 from policylib.bench.serve_roles import ECHO_KEY
-from policylib.bench.serve_wire import _stop, _wait_echo
+from policylib.bench.serve_wire import wait_echo
 from policylib.errors import ConfigError, ServingError
 from policylib.spec import ACT_DIM, OBS_DIM
 from policylib.stats import percentiles
@@ -119,14 +119,14 @@ def measure_floor(hz: float, seconds: float, task: str) -> dict[str, Any]:
     proc = subprocess.Popen(cmd, env=repo_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         with zconfig.open_session(zconfig.client_config([endpoint])) as session:
-            _wait_echo(session, FLOOR_KEY)
+            wait_echo(session, FLOOR_KEY)
             querier = session.declare_querier(FLOOR_KEY, timeout=REPLY_TIMEOUT_S)
             call = _echo_call(querier, b"\x00" * request_bytes, CONTROLLER_SPIN_US * 1e-6)
             for _ in range(WARMUP):
                 call()
             rtts = fixed_rate(call, hz, seconds)
     finally:
-        _stop({"floor": proc})
+        stop_processes([proc], timeout=20)
     p = percentiles(rtts, 1e3)
     res = {
         "hz": hz,

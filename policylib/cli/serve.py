@@ -190,20 +190,21 @@ def push_cmd(
         None, "--signature", help="Send this detached signature (from `policylib sign`) with the adapter."
     ),
     force: bool = FORCE_OPTION,
-    lowlatency: bool = LOWLATENCY_OPTION,
     json: bool = JSON_OPTION,
 ) -> None:
     """Push an adapter to a running robot (policylib/<robot>/adapters/add); print the acknowledged digest.
 
     A robot with a trust policy (``serve --trust``) accepts only a signed adapter: give
-    ``--sign-key`` or ``--signature``.
+    ``--sign-key`` or ``--signature``. A push has no ``--lowlatency``: zenoh's low-latency
+    transport does not fragment, and a bundle is larger than its message limit; a
+    ``serve --lowlatency`` robot accepts a push over zenoh's default transport.
     """
     from policylib.cli.trust import read_signature, sign_adapter_file
     from policylib.serve.client import push_adapter
 
     if sign_key is not None and signature is not None:
         fail("give --sign-key or --signature, not both")
-    conf = client_config(connect, mode, zenoh_config, mode_flag="--mode", lowlatency=lowlatency)
+    conf = client_config(connect, mode, zenoh_config, mode_flag="--mode")
     run(check_task, task, force=force, forceable=True)
     run(check_adapter_task, run(read_input, file), str(file), task, force=force)
     document = None

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from policylib.errors import BadReply, ProtocolError, ServiceTimeout
+from policylib.errors import BadReply, ProtocolError, ServiceTimeout, TooLarge
 from policylib.serve import protocol, zconfig
 from policylib.serve.hostqos import SpinBackoff, check_poll_us, poll_recv
 from policylib.serve.protocol import ADD, SELECT, STATUS, Keys
@@ -81,6 +81,12 @@ class PolicyClient:
         uses :data:`policylib.serve.hostqos.CONTROLLER_SPIN_US` (measured in docs/benchmarks.md).
         The spin backs off while the CPU is contended, as the server's does
         (:class:`~policylib.serve.hostqos.SpinBackoff`).
+    :param lowlatency: whether the session uses zenoh's low-latency unicast transport, which does
+        not fragment: a request above :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD` then
+        raises :class:`~policylib.errors.TooLarge` before it is sent (:meth:`request`). ``None``
+        (the default): what ``config`` asks for (:func:`~policylib.serve.zconfig.is_lowlatency`)
+        when the client opens its session; for a shared ``session``, whose config zenoh does not
+        expose, unknown and treated as ``False`` (no check).
     :raises ConfigError: ``spin_us`` outside ``[0, MAX_POLL_US]`` or not a number.
     """
 
@@ -92,6 +98,7 @@ class PolicyClient:
         timeout: float = DEFAULT_TIMEOUT,
         session: zenoh.Session | None = None,
         spin_us: float = 0.0,
+        lowlatency: bool | None = None,
     ) -> None:
         self.keys = Keys(robot)
         self.spin_s = check_poll_us(spin_us) * 1e-6  # before the session opens: nothing to clean up
@@ -99,6 +106,10 @@ class PolicyClient:
         self.robot = robot
         self.timeout = float(timeout)
         self._own = session is None
+        if lowlatency is None:
+            lowlatency = self._own and config is not None and zconfig.is_lowlatency(config)
+        #: Whether requests are held to :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD`.
+        self.lowlatency = bool(lowlatency)
         self.session = session if session is not None else zconfig.open_session(config)
         self._act_querier = self.session.declare_querier(self.keys.act, timeout=self.timeout)
         self._publisher: Any = None
@@ -136,9 +147,14 @@ class PolicyClient:
     def request(self, endpoint: str, payload: bytes | None, timeout: float | None = None) -> bytes:
         """Send raw bytes to a queryable endpoint; return the raw reply payload.
 
+        :raises TooLarge: before anything is sent, a payload above
+            :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD` on a low-latency session
+            (:func:`lowlatency_too_large`).
         :raises ServiceError: on an error reply; ServiceTimeout when nobody answers.
         """
         key = protocol.key(self.robot, endpoint)
+        if self.lowlatency and payload is not None and len(payload) > zconfig.LOWLATENCY_MAX_PAYLOAD:
+            raise lowlatency_too_large(key, len(payload))
         t = self.timeout if timeout is None else float(timeout)
         t0 = time.monotonic()
         replies = self.session.get(key, payload=payload, timeout=t)
@@ -183,7 +199,8 @@ class PolicyClient:
 
         :param signature: the adapter's detached signature document (``policylib sign``); a
             robot with a trust policy refuses an adapter without a valid one.
-        :raises TooLarge: locally, above the 16 MiB limit.
+        :raises TooLarge: locally, above the 16 MiB limit, or on a low-latency session above
+            :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD` (a rank-8 adapter already is).
         :raises RemoteIncompatibleAdapter, RemoteCorruptAdapter, RemoteUntrustedAdapter, ServiceTimeout:
         """
         data = Path(bundle).read_bytes() if isinstance(bundle, (str, Path)) else bytes(bundle)
@@ -223,6 +240,23 @@ class PolicyClient:
         :returns: the zenoh subscriber (undeclare it, or close the client, to stop).
         """
         return subscribe_events(self.session, callback, self.robot)
+
+
+def lowlatency_too_large(key: str, size: int) -> TooLarge:
+    """The error of a request too large for zenoh's low-latency unicast transport.
+
+    :param key: the key expression the request was for.
+    :param size: the payload's size in bytes.
+    :return: the :class:`~policylib.errors.TooLarge` to raise (naming the key, the size, the limit,
+        why and what to do).
+    """
+    return TooLarge(
+        f"the {size:,} byte request to {key} exceeds the {zconfig.LOWLATENCY_MAX_PAYLOAD:,} byte limit of a "
+        "session on zenoh's low-latency unicast transport, which does not fragment messages (zenoh would "
+        "drop it without an error); send it over a session without the low-latency transport (no "
+        "--lowlatency): it interoperates with a `policylib serve --lowlatency` server, whose link then "
+        "falls back to zenoh's default transport"
+    )
 
 
 def events_key(robot: str = "*") -> str:
@@ -291,6 +325,9 @@ def push_adapter(
     This is what ``policylib push`` and ``policylib finetune --publish`` call.
 
     :param signature: the adapter's detached signature document, sent along.
+    :raises TooLarge: ``config`` asks for zenoh's low-latency unicast transport and the request
+        exceeds :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD` (push without it: a
+        ``serve --lowlatency`` server accepts a default-transport session).
     :raises ServiceError: the robot refused the adapter (code says why) or did not answer.
     :raises OSError: the file cannot be read.
     """

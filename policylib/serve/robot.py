@@ -13,6 +13,8 @@ request, a flood of acts) reaches the queue, the lock or the state of another.
   No store I/O, no info-level logging. Between fast acts the thread busy-polls the channel
   instead of sleeping (:class:`QueryPoller`, ``poll_us``).
 - ``select``, ``status`` and ``adapters/add`` each have their own thread (off the hot path).
+  On a server whose config asks for zenoh's low-latency transport, the first of their replies
+  above that transport's message limit is logged (:func:`warn_large_reply`).
 """
 
 from __future__ import annotations
@@ -43,6 +45,32 @@ QUEUE_SIZE = 256
 ACT_TIMES = 4096
 #: error replies also logged as warnings: the robot's own state or policy is at fault, not the request
 _WARN_CODES = frozenset({protocol.ErrorCode.BAD_POLICY.value, protocol.ErrorCode.STORAGE_ERROR.value})
+#: held by the first thread that warns of a reply too large for the low-latency transport (never
+#: released: one warning per process)
+_LARGE_REPLY_WARNING = threading.Lock()
+
+
+def warn_large_reply(robot: str, endpoint: str, size: int) -> None:
+    """Log, once per process, that a reply exceeds :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD`
+    while the server's config asks for zenoh's low-latency unicast transport.
+
+    The server cannot tell which transport a link uses (a client without the option makes the
+    link fall back to zenoh's default transport, which fragments), so this is a warning, not an error.
+
+    :param robot: the robot whose queryable replied.
+    :param endpoint: the endpoint (``status``, ...).
+    :param size: the reply's size in bytes.
+    """
+    if _LARGE_REPLY_WARNING.acquire(blocking=False):
+        logger.warning(
+            "the %s byte %s reply of robot %s exceeds the %s byte limit of zenoh's low-latency unicast transport "
+            "(--lowlatency), which does not fragment: a client on that transport does not receive it and its "
+            "request times out; a client on zenoh's default transport does (logged once)",
+            f"{size:,}",
+            endpoint,
+            robot,
+            f"{zconfig.LOWLATENCY_MAX_PAYLOAD:,}",
+        )
 
 
 class QueryPoller:
@@ -246,6 +274,7 @@ class RobotService:
     def _control_loop(self, queryable, endpoint: str, handler: Callable[[bytes | None], bytes]) -> None:
         reply_key = zenoh.KeyExpr(protocol.key(self.robot, endpoint))
         limit = protocol.MAX_PAYLOAD[endpoint]
+        reply_limit = zconfig.LOWLATENCY_MAX_PAYLOAD if zconfig.is_lowlatency(self.server.config) else None
         while True:
             try:
                 query = queryable.recv()
@@ -259,8 +288,11 @@ class RobotService:
                         if len(payload) > limit:
                             protocol.check_size(endpoint, len(payload))
                         data = payload.to_bytes()
-                    query.reply(reply_key, handler(data))
+                    reply = handler(data)
+                    query.reply(reply_key, reply)
                     self.served[endpoint] += 1
+                    if reply_limit is not None and len(reply) > reply_limit:
+                        warn_large_reply(self.robot, endpoint, len(reply))
                 except Exception as e:
                     self._reply_error(query, e, endpoint)
 

@@ -43,6 +43,13 @@ ZENOH_DEFAULT_LISTEN = {"peer": ["tcp/[::]:0"], "router": ["tcp/[::]:7447"], "cl
 #: uses it only when both of its ends ask for it; otherwise it falls back to zenoh's default
 #: transport, without QoS if either end turned QoS off (docs/performance-notes.md).
 LOWLATENCY = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
+#: The largest payload, in bytes, policylib sends over a session that asks for the low-latency
+#: transport. That transport does not fragment: zenoh drops a larger message without an error (a
+#: query or a reply of more than about 49,100 bytes of payload, measured with zenoh 1.10 on loopback),
+#: so the limit stays under it with room for the key expression and the message headers.
+#: A link with one end on zenoh's default transport fragments and carries any size
+#: (docs/performance-notes.md, "Zenoh's low-latency unicast transport").
+LOWLATENCY_MAX_PAYLOAD = 48_000
 
 
 def build_config(
@@ -224,7 +231,17 @@ def _mode_entry(value: Any, mode: str) -> list[str]:
 
 
 def is_lowlatency(config: Any) -> bool:
-    """Whether a ``zenoh.Config`` asks for zenoh's low-latency unicast transport."""
+    """Whether a ``zenoh.Config`` asks for zenoh's low-latency unicast transport
+    (``transport/unicast/lowlatency``), by an option (:data:`LOWLATENCY`) or by its file.
+
+    An open ``zenoh.Session`` does not expose its config (zenoh-python 1.10), so a session
+    cannot be asked: ask the config it was opened with (for a session shared with
+    :class:`~policylib.serve.client.PolicyClient`, pass its ``lowlatency`` flag).
+
+    :param config: a ``zenoh.Config``.
+    :return: ``True`` when the key is set to ``true``; ``False`` otherwise (also for anything
+        that is not a config).
+    """
     return _get(config, "transport/unicast/lowlatency") is True
 
 
