@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from policylib.bench.common import sb3_predict
-from policylib.errors import BadObservation, NoActiveTask, ServingError, TaskMismatch
+from policylib.errors import ServingError
 from policylib.serve.runtime import ActResult, Runtime
 from policylib.stats import percentiles
 
@@ -29,9 +29,8 @@ MIN_CHECK_BLOCKS = 10
 class UncheckedRuntime(Runtime):
     """A :class:`Runtime` whose :meth:`act` skips the finite-action check; for the benchmark only.
 
-    Its :meth:`act` is :meth:`Runtime.act` step for step (the same attribute reads, in the same
-    order) without the final dot-product test of the action, so the difference between the two
-    is the check's cost. Keep the two in step.
+    Its :meth:`act` is :meth:`Runtime.act` without the final dot-product test of the action (the
+    same computation, ``Runtime._compute``), so the difference between the two is the check's cost.
     """
 
     def act(self, obs: np.ndarray, task: str | None = None) -> ActResult:
@@ -39,18 +38,7 @@ class UncheckedRuntime(Runtime):
 
         :raises NoActiveTask, TaskMismatch, BadObservation:
         """
-        p = self._active
-        if p is None:
-            raise NoActiveTask("no task selected")
-        if task is not None and task != p.task:
-            raise TaskMismatch(f"active task is {p.task!r}, request is for {task!r}")
-        if obs.shape != (self.fleet.obs_dim,):
-            raise BadObservation(f"observation must have {self.fleet.obs_dim} values, got shape {obs.shape}")
-        s = float(obs.dot(self._zeros))
-        if s != s:
-            raise BadObservation("observation contains NaN or Inf")
-        with p.lock:
-            action = p.actor.act_into(obs).copy()
+        action, p = self._compute(obs, task)
         return ActResult(action=action, task=p.task, digest=p.digest)
 
 

@@ -260,6 +260,17 @@ class Runtime:
         :raises BadPolicyError: the policy computed a non-finite action (checked on every
             action, independently of the adapter's validation; the action is never returned).
         """
+        action, p = self._compute(obs, task)
+        s = float(action.dot(self._act_zeros))  # NaN/Inf anywhere makes the dot NaN
+        if s != s:
+            raise BadPolicyError(f"the policy of {p.task} ({p.digest}) computed a non-finite action; it is not sent")
+        return ActResult(action=action, task=p.task, digest=p.digest)
+
+    def _compute(self, obs: np.ndarray, task: str | None) -> tuple[np.ndarray, PreparedPolicy]:
+        """The action of the active policy before its finite check, and that policy (:meth:`act` checks it).
+
+        :raises NoActiveTask, TaskMismatch, BadObservation:
+        """
         p = self._active  # read once: the whole action comes from this policy
         if p is None:
             raise NoActiveTask("no task selected")
@@ -272,10 +283,7 @@ class Runtime:
             raise BadObservation("observation contains NaN or Inf")
         with p.lock:
             action = p.actor.act_into(obs).copy()
-        s = float(action.dot(self._act_zeros))  # NaN/Inf anywhere makes the dot NaN
-        if s != s:
-            raise BadPolicyError(f"the policy of {p.task} ({p.digest}) computed a non-finite action; it is not sent")
-        return ActResult(action=action, task=p.task, digest=p.digest)
+        return action, p
 
     # -- persistence ---------------------------------------------------------------------
     def _persist(self, task: str, required: bool) -> bool:
