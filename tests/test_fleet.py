@@ -243,15 +243,50 @@ def test_robots_file_errors(tmp_path, text, match):
 
 
 def test_bench_fleet_quick(tmp_path):
+    import psutil
+
     from policylib.bench.fleet import QUICK, run_fleet_bench
 
     out = tmp_path / "benchmarks.md"
     res = run_fleet_bench(out, quick=True)
     assert sorted(res["results"]) == list(QUICK["counts"])
+    pids = []
     for n, r in res["results"].items():
         for layout, processes in (("one", 1), ("per-robot", n)):
             assert r[layout]["memory"]["processes"] == processes and r[layout]["memory"]["rss"] > 0
             assert len(r[layout]["per_robot"]) == n and r[layout]["pooled"]["n"] > 0
+            assert r[layout]["client_processes"] == n and len(set(r[layout]["client_pids"])) == n
+            pids += r[layout]["client_pids"]
     text = out.read_text()
-    assert "<!-- bench:fleet:start -->" in text and "| 2 | one process per robot | 2 |" in text
+    assert "<!-- bench:fleet:start -->" in text
+    assert "| 2 | one process | 1 | 2 |" in text and "| 2 | one process per robot | 2 | 2 |" in text
+    assert "in its own client process, with its own session (2 client processes at 2 robots)" in text
     assert res["targets"]["memory_ratio"] is None and "not measured in this run" in text
+    assert pids and not [pid for pid in pids if psutil.pid_exists(pid)]  # every client process ended
+
+
+def test_bench_fleet_spreads_robots_over_the_client_processes():
+    from policylib.bench.fleet import controllers_text, run_fleet_bench, spread
+
+    robots = [f"r{i}" for i in range(5)]
+    assert spread(robots, 16) == [[r] for r in robots]
+    assert spread(robots, 2) == [["r0", "r2", "r4"], ["r1", "r3"]]
+    assert "spread over 2 client processes" in controllers_text([1, 5], 2)
+    with pytest.raises(ConfigError, match="client_processes must be at least 1"):
+        run_fleet_bench(None, counts=(1,), client_processes=0)
+
+
+def test_bench_fleet_client_process_reports_its_error(tmp_path):
+    import psutil
+
+    from policylib.bench.fleet_client import ClientProcess, stop_clients
+    from policylib.errors import PolicylibError
+
+    endpoint = zconfig.tcp_endpoint(zconfig.free_port())  # nothing serves there
+    c = ClientProcess(["nobody"], [TASKS[0]], [endpoint], tmp_path / "client.log", timeout=1.0)
+    try:
+        with pytest.raises(PolicylibError, match=r"fleet client process \d+ \(robots nobody\) failed: "):
+            c.wait_ready()
+    finally:
+        stop_clients([c])
+    assert c.proc.returncode == 1 and not psutil.pid_exists(c.pid)

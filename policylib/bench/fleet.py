@@ -8,14 +8,18 @@ For each robot count (1, 4, 16, 64 by default) two layouts run side by side, on 
   ``max_processes``: beyond it the layout is not run, and the report says so).
 
 Both serve the shipped library (its tasks given round-robin to the robots); both stay up while
-the other is measured. Each robot has a controller thread (one client session per layout) acting
-at ``hz`` in a closed loop with think time: it sends an act, waits for the reply, then sleeps
-until its next tick (a late reply moves the next tick, it never bursts). The layouts alternate
-in blocks of ``seconds``. The report gives the act round trip p50/p99 over all robots' acts and
-of the median and the worst robot (:func:`policylib.stats.percentiles`), and the resident memory
-of the layout's server processes (sum of RSS and of PSS). Targets: at 16 robots the one-process
-server uses <= 1.5x the RSS of a one-robot server, and its act p99 is <= 1.5x the p99 of one
-robot served alone at the same rate.
+the other is measured. Each robot's controller runs in its own client process, as a real
+robot's does (:mod:`policylib.bench.fleet_client`, one session per process), up to
+``client_processes`` per layout; beyond it the robots are spread round-robin over that many
+processes, each running its robots' controllers as threads on its one session. The client
+processes start once per layout and robot count and, like the servers, stay up (idle) while the
+other layout is measured. Each controller acts at ``hz`` in a closed loop with think time: it
+sends an act, waits for the reply, then sleeps until its next tick (a late reply moves the next
+tick, it never bursts). The layouts alternate in blocks of ``seconds``. The report gives the act
+round trip p50/p99 over all robots' acts and of the median and the worst robot
+(:func:`policylib.stats.percentiles`), and the resident memory of the layout's server processes
+(sum of RSS and of PSS). Targets: at 16 robots the one-process server uses <= 1.5x the RSS of a
+one-robot server, and its act p99 is <= 1.5x the p99 of one robot served alone at the same rate.
 """
 
 from __future__ import annotations
@@ -25,7 +29,6 @@ import logging
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,8 +36,17 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import BENCH_MD, machine_info, machine_note, md_table, met, print_table, repo_env
-from policylib.spec import OBS_DIM
+from policylib.bench.common import (
+    BENCH_MD,
+    machine_info,
+    machine_note,
+    md_table,
+    met,
+    print_table,
+    repo_env,
+    stop_processes,
+)
+from policylib.bench.fleet_client import READY_TIMEOUT, ClientProcess, stop_clients
 from policylib.stats import percentiles
 
 logger = logging.getLogger(__name__)
@@ -46,20 +58,22 @@ QUICK: dict[str, Any] = {"counts": (1, 2), "seconds": 2.0, "blocks": 1}
 #: Memory and p99 targets at this robot count (one process against a one-robot server).
 TARGET_ROBOTS = 16
 TARGET_RATIO = 1.5
-#: Acts of each robot left out at the start of each block (session and cache warm-up).
-WARMUP_ACTS = 5
+#: The most client processes per layout (more robots: spread round-robin over this many).
+CLIENT_PROCESSES = 16
 LAYOUTS = {"one": "one process", "per-robot": "one process per robot"}
 
 
 @dataclass
 class Layout:
-    """The server processes of one layout at one robot count, and their robots."""
+    """The server and client processes of one layout at one robot count, and their robots."""
 
     name: str
     robots: list[str]
     endpoints: list[str] = field(default_factory=list)
     procs: list[subprocess.Popen] = field(default_factory=list)
     logs: list[Path] = field(default_factory=list)
+    endpoint_of: dict[str, str] = field(default_factory=dict)
+    clients: list[ClientProcess] = field(default_factory=list)
     samples: dict[str, list[float]] = field(default_factory=dict)
     failed: int = 0
 
@@ -89,77 +103,51 @@ def _start(layout: Layout, store_dir: Path, workdir: Path, groups: list[list[str
             layout.procs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err))
         layout.endpoints.append(endpoint)
         layout.logs.append(log)
+        layout.endpoint_of.update(dict.fromkeys(group, endpoint))
+
+
+def spread(robots: list[str], processes: int) -> list[list[str]]:
+    """The robots of each client process: one each up to ``processes``, beyond it round-robin."""
+    return [robots[i::processes] for i in range(min(processes, len(robots)))]
+
+
+def _start_clients(layout: Layout, tasks: list[str], workdir: Path, processes: int) -> None:
+    """The layout's client processes (not waited for); robot ``i`` gets task ``i`` round-robin."""
+    task_of = {r: tasks[i % len(tasks)] for i, r in enumerate(layout.robots)}
+    for group in spread(layout.robots, processes):
+        endpoints = list(dict.fromkeys(layout.endpoint_of[r] for r in group))
+        log = workdir / f"client-{group[0]}.log"
+        layout.clients.append(ClientProcess(group, [task_of[r] for r in group], endpoints, log, READY_TIMEOUT))
+
+
+def _servers_run(layout: Layout) -> None:
+    """Raise if one of the layout's server processes exited."""
+    from policylib.errors import NotReachable
+
+    for p, log in zip(layout.procs, layout.logs, strict=True):
+        if p.poll() is not None:
+            raise NotReachable(f"a server of the {LAYOUTS[layout.name]} layout exited ({p.returncode}); see {log}")
 
 
 def _stop(layouts: list[Layout]) -> None:
-    procs = [p for lay in layouts for p in lay.procs]
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    for p in procs:
-        try:
-            p.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+    """Stop the client processes, then the servers, and wait for all of them."""
+    try:
+        stop_clients([c for lay in layouts for c in lay.clients])
+    finally:
+        stop_processes([p for lay in layouts for p in lay.procs])
 
 
-def _clients(layout: Layout, session: Any, tasks: list[str], timeout: float = 120.0) -> dict[str, Any]:
-    """A client per robot on ``session``, once its server answers; each robot's task selected."""
-    from policylib.errors import NotReachable
-    from policylib.serve.client import PolicyClient
-
-    clients = {}
-    for i, robot in enumerate(layout.robots):
-        c = clients[robot] = PolicyClient(robot, session=session, timeout=10.0)
-        k = min(i, len(layout.procs) - 1)
-        if layout.procs[k].poll() is not None:
-            raise NotReachable(f"the server of {robot} exited ({layout.procs[k].returncode}); see {layout.logs[k]}")
-        c.wait_ready(timeout=timeout)
-        c.select(tasks[i % len(tasks)])
-    return clients
-
-
-def _controller(client: Any, hz: float, seconds: float, phase: float, out: list[float], failed: list[int]) -> None:
-    """Act at ``hz`` for ``seconds``: send, wait for the reply, sleep until the next tick."""
-    from policylib.errors import ServiceError
-
-    period, clock = 1.0 / hz, time.perf_counter
-    obs = np.random.default_rng(int(phase * 1e6)).normal(0.0, 1.0, (64, OBS_DIM)).astype(np.float32)
-    start = clock()
-    tick, end, k = start + phase * period, start + seconds, 0
-    while True:
-        now = clock()
-        if tick > now:
-            time.sleep(tick - now)
-        if clock() >= end:
-            return
-        t0 = clock()
-        try:
-            client.act(obs[k % len(obs)], seq=k)
-        except ServiceError:
-            failed[0] += 1
-        else:
-            if k >= WARMUP_ACTS:
-                out.append(clock() - t0)
-        k += 1
-        tick = max(tick + period, clock())
-
-
-def _block(layout: Layout, clients: dict[str, Any], hz: float, seconds: float) -> None:
+def _block(layout: Layout, hz: float, seconds: float) -> None:
     """One measured block: every robot's controller at once, phases spread over one period."""
-    failed = [0]
-    threads = []
     n = len(layout.robots)
-    for i, robot in enumerate(layout.robots):
-        out = layout.samples.setdefault(robot, [])
-        args = (clients[robot], hz, seconds, i / n, out, failed)
-        threads.append(threading.Thread(target=_controller, args=args, name=f"controller-{robot}", daemon=True))
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    layout.failed += failed[0]
+    phase = {r: i / n for i, r in enumerate(layout.robots)}
+    for c in layout.clients:
+        c.send(seconds, hz, {r: phase[r] for r in c.robots})
+    for c in layout.clients:
+        out = c.result(seconds, check=lambda: _servers_run(layout))
+        for r in c.robots:
+            layout.samples.setdefault(r, []).extend(float(x) for x in out["rtt"][r])
+            layout.failed += int(out["failed"][r])
 
 
 def _memory(layout: Layout) -> dict[str, Any]:
@@ -189,6 +177,8 @@ def _summary(layout: Layout) -> dict[str, Any]:
         "median_robot_p99": float(np.median(p99s)) if p99s else float("nan"),
         "worst_robot_p99": p99s[-1] if p99s else float("nan"),
         "failed": layout.failed,
+        "client_processes": len(layout.clients),
+        "client_pids": [c.pid for c in layout.clients],
     }
 
 
@@ -202,35 +192,29 @@ def _measure_count(
     seconds: float,
     blocks: int,
     max_processes: int,
+    client_processes: int,
 ) -> dict[str, Any]:
     """Both layouts at ``n`` robots: start, select, alternate blocks, memory; the per-layout results."""
-    import zenoh
-
-    from policylib.serve.zconfig import client_config
-
     layouts = [Layout("one", [f"fl-{n}-{i}" for i in range(n)])]
-    _start(layouts[0], store_dir, workdir, [layouts[0].robots])
     skipped = None
     if n <= max_processes:
         layouts.append(Layout("per-robot", [f"sp-{n}-{i}" for i in range(n)]))
-        _start(layouts[1], store_dir, workdir, [[r] for r in layouts[1].robots])
     else:
         skipped = f"{n} one-robot processes not run (capped at {max_processes}: --max-processes)"
-    sessions = []
     try:
-        clients = {}
         for lay in layouts:
-            sessions.append(zenoh.open(client_config(lay.endpoints)))
-            clients[lay.name] = _clients(lay, sessions[-1], tasks)
+            _start(lay, store_dir, workdir, [lay.robots] if lay.name == "one" else [[r] for r in lay.robots])
+        for lay in layouts:
+            _start_clients(lay, tasks, workdir, client_processes)
+        for lay in layouts:
+            for c in lay.clients:
+                c.wait_ready(check=lambda lay=lay: _servers_run(lay))
         for b in range(blocks):
             for lay in layouts if b % 2 == 0 else layouts[::-1]:
                 logger.info("fleet bench: %d robots, %s, block %d", n, LAYOUTS[lay.name], b + 1)
-                _block(lay, clients[lay.name], hz, seconds)
-        res = {lay.name: {**_summary(lay), "memory": _memory(lay)} for lay in layouts}
+                _block(lay, hz, seconds)
+        res: dict[str, Any] = {lay.name: {**_summary(lay), "memory": _memory(lay)} for lay in layouts}
     finally:
-        for s in sessions:
-            with contextlib.suppress(Exception):
-                s.close()
         _stop(layouts)
     if skipped:
         res["skipped"] = skipped
@@ -262,7 +246,7 @@ def _rows(results: dict[int, dict[str, Any]]) -> list[list[str]]:
         for name, label in LAYOUTS.items():
             r = res.get(name)
             if r is None:
-                rows.append([str(n), label, "—", "not run", "", "", "", "", "", ""])
+                rows.append([str(n), label, "—", "—", "not run", "", "", "", "", "", ""])
                 continue
             m, p = r["memory"], r["pooled"]
             rows.append(
@@ -270,6 +254,7 @@ def _rows(results: dict[int, dict[str, Any]]) -> list[list[str]]:
                     str(n),
                     label,
                     str(m["processes"]),
+                    str(r["client_processes"]),
                     f"{p['n']:,}" + (f" ({r['failed']} failed)" if r["failed"] else ""),
                     f"{p['p50']:.0f}",
                     f"{p['p99']:.0f}",
@@ -286,6 +271,7 @@ HEADER = [
     "robots",
     "layout",
     "server processes",
+    "client processes",
     "acts",
     "act p50 (µs)",
     "act p99 (µs)",
@@ -296,16 +282,32 @@ HEADER = [
 ]
 
 
+def controllers_text(counts: list[int], processes: int) -> str:
+    """How the controllers ran: one client process per robot, or spread over ``processes`` of them."""
+    most = max(counts)
+    if most <= processes:
+        return (
+            f"Each robot's controller runs in its own client process, with its own session ({most} client "
+            f"processes at {most} robots)."
+        )
+    return (
+        f"Each robot's controller runs in its own client process up to {processes} robots; at more robots the "
+        f"controllers are spread over {processes} client processes (threads on one session per process)."
+    )
+
+
 def markdown(r: dict[str, Any]) -> str:
     """The Fleet section of docs/benchmarks.md."""
     s, t = r["settings"], r["targets"]
     lines = [
         f"Generated by `policylib bench fleet` on {r['date']}: {r['machine']}. {r.get('note') or ''}".rstrip(),
         "",
-        f"Each robot's controller acts at {s['hz']:g} Hz in a closed loop with think time, on loopback; the two "
-        f"layouts alternate in {s['blocks']} block(s) of {s['seconds']:g} s per robot count. The act round trip is "
-        "the client's (`PolicyClient.act`); RSS and PSS are sums over the layout's server processes. Robots get "
-        f"the shipped library's {s['tasks']} tasks round-robin.",
+        f"Each robot's controller acts at {s['hz']:g} Hz in a closed loop with think time, on loopback. "
+        f"{controllers_text(s['counts'], s['client_processes'])} Both layouts' client and server processes stay "
+        f"up while the other layout is measured; the two layouts alternate in {s['blocks']} block(s) of "
+        f"{s['seconds']:g} s per robot count. The act round trip is the client's (`PolicyClient.act`); RSS and PSS "
+        f"are sums over the layout's server processes. Robots get the shipped library's {s['tasks']} tasks "
+        "round-robin.",
         "",
         *md_table(HEADER, _rows(r["results"]), align="ll" + "r" * (len(HEADER) - 2)),
         "",
@@ -331,6 +333,7 @@ def run_fleet_bench(
     seconds: float = 10.0,
     blocks: int = 3,
     max_processes: int = 16,
+    client_processes: int = CLIENT_PROCESSES,
     quick: bool = False,
     note: str | None = None,
 ) -> dict[str, Any]:
@@ -341,12 +344,18 @@ def run_fleet_bench(
     :param seconds: length of one block.
     :param blocks: blocks per layout and count (the layouts alternate).
     :param max_processes: the most one-robot processes started at once (more: that layout is not run).
+    :param client_processes: the most client processes per layout (one robot's controller each; more robots:
+        spread round-robin over this many, as threads of each process).
     :param quick: :data:`QUICK` settings (for tests).
     :param note: what else ran on the machine.
-    :return: the results, settings and targets.
+    :return: the results, settings and targets (each layout's ``client_pids``: its client processes, all ended).
+    :raises ConfigError: ``client_processes`` below 1.
     """
     from policylib.bench.common import write_section
+    from policylib.errors import ConfigError
 
+    if client_processes < 1:
+        raise ConfigError(f"client_processes must be at least 1, got {client_processes}")
     if quick:
         counts, seconds, blocks = QUICK["counts"], QUICK["seconds"], QUICK["blocks"]
     info = machine_info()
@@ -356,9 +365,10 @@ def run_fleet_bench(
         store_dir, tasks = _store(workdir)
         for n in counts:
             kw = {"hz": hz, "seconds": seconds, "blocks": blocks, "max_processes": max_processes}
+            kw["client_processes"] = client_processes
             results[n] = _measure_count(n, store_dir, tasks, workdir, **kw)
     settings = {"counts": list(counts), "hz": hz, "seconds": seconds, "blocks": blocks, "tasks": len(tasks)}
-    settings["max_processes"] = max_processes
+    settings.update(max_processes=max_processes, client_processes=client_processes)
     r = {
         "date": time.strftime("%Y-%m-%d"),
         "machine": machine_note(info),

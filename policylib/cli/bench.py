@@ -129,6 +129,12 @@ def bench_fleet_cmd(
     max_processes: int = typer.Option(
         16, min=1, help="Most one-robot server processes started at once (a larger count runs one process only)."
     ),
+    client_processes: int = typer.Option(
+        16,
+        "--client-processes",
+        min=1,
+        help="Most client processes per layout, one robot's controller each (more robots: spread round-robin).",
+    ),
     quick: bool = typer.Option(False, "--quick", help="Robot counts 1 and 2, one 2 s block each (a smoke run)."),
     note: str | None = typer.Option(None, help="What else ran on the machine."),
     out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Fleet section is replaced."),
@@ -151,6 +157,7 @@ def bench_fleet_cmd(
         seconds=seconds,
         blocks=blocks,
         max_processes=max_processes,
+        client_processes=client_processes,
         quick=quick,
         note=note,
     )
