@@ -60,6 +60,8 @@ def test_full_finetune_writes_base_format(tiny_base, tiny_hp, tmp_path):
         "window-open-v3",
         "--mode",
         "full",
+        "--rollout",
+        "sb3",
         "--max-timesteps",
         "512",
         "--eval-every",
@@ -72,6 +74,7 @@ def test_full_finetune_writes_base_format(tiny_base, tiny_hp, tmp_path):
         str(out),
     )
     rec = load_record(out)
+    assert rec["config"]["rollout"] == "sb3"  # SB3's own collect_rollouts, chosen on the command line
     assert "policy.safetensors" in rec["artifacts"]
     from policylib.files.artifacts import load_base
 
@@ -240,6 +243,10 @@ def test_resume_without_checkpoint(tmp_path, tiny_hp):
             "--mode lora needs --rank",
         ),
         (["finetune", "--base", "B", "--task", "drawer-open-v3", "--mode", "half", "--out", "X"], "--mode must be"),
+        (
+            ["finetune", "--base", "B", "--task", "drawer-open-v3", "--mode", "full", "--rollout", "jax", "--out", "X"],
+            "rollout backend must be one of numpy, sb3, got 'jax'",
+        ),
         (
             ["finetune", "--base", "/nope.safetensors", "--task", "drawer-open-v3", "--mode", "full", "--out", "X"],
             "not found",

@@ -40,6 +40,9 @@ _RECORD_KEYS = ("status", "task", "mode", "timesteps", "timesteps_to_success", "
 # Options shared by train-base and finetune.
 _SEED: Any = typer.Option(0, help="Seed of the training envs and PPO.")
 _RESUME: Any = typer.Option(False, help="Continue the run in --out from its last checkpoint.")
+_ROLLOUT: Any = typer.Option(
+    "numpy", help="How rollouts run the policy: numpy (the fast NumPy actor) or sb3 (SB3's own collect_rollouts)."
+)
 _EVAL_EVERY: Any = typer.Option(100_000, help="Steps between evaluations/checkpoints (at rollout boundaries).")
 _EVAL_EPISODES: Any = typer.Option(EVAL_EPISODES, help="Episodes per evaluation.")
 _EVAL_SCREEN: Any = typer.Option(
@@ -191,6 +194,7 @@ def finetune_cmd(
     resume: bool = _RESUME,
     hyperparams: Path | None = _HYPERPARAMS,
     threads: int = typer.Option(1, help="torch threads."),
+    rollout: str = _ROLLOUT,
     tensorboard: Path | None = typer.Option(None, help="TensorBoard log dir."),
     progress: bool = _PROGRESS,
     log_format: str | None = _LOG_FORMAT,
@@ -220,7 +224,10 @@ def finetune_cmd(
     _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config)
     run(check_task, task)
     _check_sign_key(sign_key, mode)
+    from policylib.train.config import check_backend
     from policylib.train.loop import TrainConfig
+
+    run(check_backend, rollout)
 
     cfg = TrainConfig(
         task=task,
@@ -237,6 +244,7 @@ def finetune_cmd(
         early_stop=early_stop,
         hyperparams_file=hyperparams,
         threads=threads,
+        rollout=rollout,
         tensorboard_log=tensorboard,
         progress_bar=progress,
         log_formats=log_formats(log_format, verbose),
@@ -245,12 +253,19 @@ def finetune_cmd(
     adapter = out / "adapter.actor.safetensors"
     document = _sign(adapter, sign_key, task) if sign_key is not None else None
     if publish:
-        from policylib.serve.client import push_adapter
-
         conf = client_config(connect, zenoh_mode, zenoh_config)
-        run(check_adapter_task, run(read_input, adapter), str(adapter), task, force=force)
-        digest = run(push_adapter, adapter, task, robot=robot, config=conf, timeout=publish_timeout, signature=document)
-        typer.echo(f"published {task} -> {digest} on robot {robot}")
+        _publish(adapter, task, robot, conf, publish_timeout, document, force)
+
+
+def _publish(
+    adapter: Path, task: str, robot: str, conf: Any, timeout: float, document: bytes | None, force: bool
+) -> None:
+    """Push the fine-tune's actor-only adapter to ``robot`` (``finetune --publish``)."""
+    from policylib.serve.client import push_adapter
+
+    run(check_adapter_task, run(read_input, adapter), str(adapter), task, force=force)
+    digest = run(push_adapter, adapter, task, robot=robot, config=conf, timeout=timeout, signature=document)
+    typer.echo(f"published {task} -> {digest} on robot {robot}")
 
 
 def _check_eval_policy(policy: Path, task: str, force: bool) -> None:
