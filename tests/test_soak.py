@@ -1,4 +1,4 @@
-"""``policylib bench soak`` for half a minute: the report's structure, and no bad action executed.
+"""``policylib bench soak`` for one minute: the report's structure, and no bad action executed.
 
 The full soak (``--minutes 60``) is a benchmark; this short one checks that everything runs
 at once (server, fail-safe controller on Meta-World, supervisor, trainer, malformed
@@ -22,9 +22,9 @@ from policylib.bench.soak_report import markdown, summarize
 from policylib.errors import ConfigError
 
 
-def test_half_a_minute_soak(tmp_path):
+def test_one_minute_soak(tmp_path):
     out = tmp_path / "benchmarks.md"
-    args = ["--minutes", "0.5", "--hz", "50", "--bucket", "10", "--switch-every", "4", "--push-every", "10"]
+    args = ["--minutes", "1", "--hz", "50", "--bucket", "20", "--switch-every", "4", "--push-every", "10"]
     args += ["--floor-seconds", "2"]
     proc = subprocess.run(
         [sys.executable, "-m", "policylib", "bench", "soak", *args, "--malformed-every", "0.25", "--out", str(out)],
@@ -55,7 +55,7 @@ def test_half_a_minute_soak(tmp_path):
     text = out.read_text()
     assert "<!-- bench:soak:start -->" in text and "<!-- bench:soak:end -->" in text and "## Soak" in text
     assert "| from (s) | acts | misses | act p50 ms | act p99 ms | server errors by code |" in text
-    assert text.count("\n| ") >= 2 + 3  # header, separator, three 10 s buckets
+    assert text.count("\n| ") >= 2 + 3  # header, separator, three 20 s buckets
     assert "late 0, stale 0, non-finite 0 -- **met**" in text
     floor = res["floor"]
     assert floor["hz"] == 50 and floor["seconds"] == 2 and floor["n"] > 0
