@@ -248,7 +248,7 @@ def test_bench_fleet_quick(tmp_path):
     from policylib.bench.fleet import QUICK, run_fleet_bench
 
     out = tmp_path / "benchmarks.md"
-    res = run_fleet_bench(out, quick=True)
+    res = run_fleet_bench(out, quick=True, client_processes=2)
     assert sorted(res["results"]) == list(QUICK["counts"])
     pids = []
     for n, r in res["results"].items():

@@ -10,7 +10,7 @@ For each robot count (1, 4, 16, 64 by default) two layouts run side by side, on 
 Both serve the shipped library (its tasks given round-robin to the robots); both stay up while
 the other is measured. Each robot's controller runs in its own client process, as a real
 robot's does (:mod:`policylib.bench.fleet_client`, one session per process), up to
-``client_processes`` per layout; beyond it the robots are spread round-robin over that many
+``client_processes`` per layout (default: one per CPU, :data:`CLIENT_PROCESSES`); beyond it the robots are spread round-robin over that many
 processes, each running its robots' controllers as threads on its one session. The client
 processes start once per layout and robot count and, like the servers, stay up (idle) while the
 other layout is measured. Each controller acts at ``hz`` in a closed loop with think time: it
@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import subprocess
 import sys
 import tempfile
@@ -58,8 +59,11 @@ QUICK: dict[str, Any] = {"counts": (1, 2), "seconds": 2.0, "blocks": 1}
 #: Memory and p99 targets at this robot count (one process against a one-robot server).
 TARGET_ROBOTS = 16
 TARGET_RATIO = 1.5
-#: The most client processes per layout (more robots: spread round-robin over this many).
-CLIENT_PROCESSES = 16
+#: The most client processes per layout (more robots: spread round-robin over this many): one per CPU.
+#: Measured on 2 cores: 16 controllers as threads of one process queue on its one GIL, and 16
+#: client processes (16 zenoh sessions) saturate the cores; either way the clients, not the
+#: server, set the 16-robot p99 (docs/performance-notes.md, "Many robots per process").
+CLIENT_PROCESSES = max(1, os.cpu_count() or 1)
 LAYOUTS = {"one": "one process", "per-robot": "one process per robot"}
 
 

@@ -129,11 +129,12 @@ def bench_fleet_cmd(
     max_processes: int = typer.Option(
         16, min=1, help="Most one-robot server processes started at once (a larger count runs one process only)."
     ),
-    client_processes: int = typer.Option(
-        16,
+    client_processes: int | None = typer.Option(
+        None,
         "--client-processes",
         min=1,
-        help="Most client processes per layout, one robot's controller each (more robots: spread round-robin).",
+        help="Most client processes per layout, one robot's controller each (more robots: spread round-robin); "
+        "default: one per CPU.",
     ),
     quick: bool = typer.Option(False, "--quick", help="Robot counts 1 and 2, one 2 s block each (a smoke run)."),
     note: str | None = typer.Option(None, help="What else ran on the machine."),
@@ -157,7 +158,7 @@ def bench_fleet_cmd(
         seconds=seconds,
         blocks=blocks,
         max_processes=max_processes,
-        client_processes=client_processes,
+        **({} if client_processes is None else {"client_processes": client_processes}),
         quick=quick,
         note=note,
     )
