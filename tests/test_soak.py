@@ -70,6 +70,7 @@ def _report(floor: dict | None) -> dict:
     """A report of two buckets from :func:`summarize`, as :func:`policylib.bench.soak.run_soak` builds it."""
     meter = Meter(10.0)
     meter.buckets = [Bucket(0.0, acts=3, rtt_s=[0.001, 0.002, 0.003]), Bucket(10.0, acts=2, rtt_s=[0.001, 0.004])]
+    meter.buckets.append(Bucket(30.0, acts=1, rtt_s=[0.009]))  # the act in flight when the 30 s run ended
     for b in meter.buckets:
         b.verdicts["ok"] = b.acts
     meter.rss = [(1.0, 100.0), (12.0, 101.0)]
@@ -87,6 +88,12 @@ def _report(floor: dict | None) -> dict:
     res = summarize(raw, cfg, ["reach-v3", "push-v3"])
     res["machine"] = "a test machine"
     return res
+
+
+def test_a_bucket_after_the_end_is_not_reported():
+    res = _report(None)
+    assert [b["start_s"] for b in res["buckets"]] == [0.0, 10.0]
+    assert res["targets"]["worst_act_p99_ms"] < 9.0  # the late act's 9 ms is not a bucket's p99
 
 
 def test_markdown_with_and_without_the_floor():

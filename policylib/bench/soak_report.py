@@ -47,7 +47,8 @@ def summarize(raw: dict[str, Any], cfg: dict[str, Any], tasks: list[str]) -> dic
         :func:`policylib.bench.soak_floor.measure_floor`; ``None`` when it was skipped).
     """
     meter, executed = raw["meter"], raw["executed"]
-    buckets = [b.row(i) for i, b in enumerate(meter.buckets)]
+    # a bucket that starts when the run ends holds only the last act in flight: not a minute of the run
+    buckets = [b.row(i) for i, b in enumerate(meter.buckets) if b.start_s < cfg["duration_s"]]
     rss = rss_growth(meter.rss, cfg["warmup_s"])
     bad = {k: int(executed.get(k, 0)) for k in ("late", "stale", "nonfinite")}
     p99s = [b["act_p99_ms"] for b in buckets if not math.isnan(b["act_p99_ms"])]
