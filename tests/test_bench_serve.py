@@ -45,6 +45,9 @@ def test_bench_serve_small(tmp_path):
     assert len(load["load_pids"]) == len(os.sched_getaffinity(0)) and load["load_running"] == []
     assert all(_gone(pid) for pid in load["load_pids"])  # the busy loops are terminated and joined
     assert {"idle_act_vs_websocket_p50_ok", "loaded_act_vs_echo_p99_ok", "idle_act_p99_ok"} <= set(load["targets"])
+    # the websocket's own floor beside the zenoh echo: ready-made replies, measured under both conditions
+    assert {"idle_echo_vs_websocket_echo_p50", "loaded_echo_vs_websocket_echo_p50"} <= set(load["targets"])
+    assert "(the websocket's floor)" in text and "the raw zenoh echo's p50 against the websocket echo's" in text
     w = res["wire"]
     for row in ("echo", "echo_poll", "act", "act_block"):  # every row measured, each server reporting its own time
         assert w[row]["n"] == 200 and w[f"server_{row}_us"]["n"] > 0

@@ -290,3 +290,34 @@ def test_bench_fleet_client_process_reports_its_error(tmp_path):
     finally:
         stop_clients([c])
     assert c.proc.returncode == 1 and not psutil.pid_exists(c.pid)
+
+
+def test_bench_fleet_target_pools_both_one_robot_rows():
+    """The one-robot baseline is both one-robot rows' acts pooled, not either row alone."""
+    from policylib.bench.fleet import _targets, markdown
+
+    def row(p99, rss, each=None):
+        mem = {"rss": rss, "processes": 1, **({"rss_each": each} if each else {})}
+        return {"pooled": {"p99": p99}, "memory": mem}
+
+    results = {
+        1: {"one": row(900.0, 90e6), "per-robot": row(1700.0, 90e6), "alone": {"p99": 1200.0}},
+        16: {"one": row(1500.0, 95e6), "per-robot": row(1800.0, 1440e6, each=[90e6] * 16)},
+    }
+    t = _targets(results)
+    assert t["alone_p99"] == 1200.0 and t["p99_ratio"] == pytest.approx(1.25) and t["p99_met"]
+    assert t["memory_ratio"] == pytest.approx(95 / 90) and t["memory_met"]
+    del results[1]["alone"]  # a record without the pooled row falls back to the per-robot row
+    assert _targets(results)["p99_ratio"] == pytest.approx(1500 / 1700)
+    text = markdown(
+        {
+            "date": "2026-01-01",
+            "machine": "m",
+            "settings": {"hz": 50, "counts": [1, 16], "client_processes": 2, "blocks": 1, "seconds": 1, "tasks": 6},
+            "results": {},
+            "targets": _targets({**results, 1: {**results[1], "alone": {"p99": 1200.0}}}),
+        }
+    )
+    assert (
+        "1.25x the p99 of one robot served alone at the same rate (1200 µs, both one-robot rows' acts pooled)" in text
+    )

@@ -218,6 +218,8 @@ def _measure_count(
                 logger.info("fleet bench: %d robots, %s, block %d", n, LAYOUTS[lay.name], b + 1)
                 _block(lay, hz, seconds)
         res: dict[str, Any] = {lay.name: {**_summary(lay), "memory": _memory(lay)} for lay in layouts}
+        if n == 1:  # both layouts serve one robot from one process: one configuration, pooled
+            res["alone"] = percentiles([x for lay in layouts for s in lay.samples.values() for x in s], scale=1e6)
     finally:
         _stop(layouts)
     if skipped:
@@ -227,19 +229,24 @@ def _measure_count(
 
 def _targets(results: dict[int, dict[str, Any]]) -> dict[str, Any]:
     """The memory and p99 targets at :data:`TARGET_ROBOTS` robots (``None`` where not measured)."""
-    at, alone = results.get(TARGET_ROBOTS), results.get(1, {}).get("per-robot") or results.get(1, {}).get("one")
+    one = results.get(1, {})
+    alone = one.get("per-robot") or one.get("one")
+    at = results.get(TARGET_ROBOTS)
     if at is None or alone is None:
         return {"robots": TARGET_ROBOTS, "memory_ratio": None, "p99_ratio": None}
     one_robot_rss = float(np.median(at["per-robot"]["memory"]["rss_each"])) if "per-robot" in at else None
     one_robot_rss = one_robot_rss or float(alone["memory"]["rss"])
     mem_ratio = at["one"]["memory"]["rss"] / one_robot_rss
-    p99_ratio = at["one"]["pooled"]["p99"] / alone["pooled"]["p99"]
+    # One robot alone: both one-robot rows pooled (the same configuration measured twice).
+    alone_p99 = (one.get("alone") or alone["pooled"])["p99"]
+    p99_ratio = at["one"]["pooled"]["p99"] / alone_p99
     return {
         "robots": TARGET_ROBOTS,
         "memory_ratio": mem_ratio,
         "memory_met": mem_ratio <= TARGET_RATIO,
         "one_robot_rss": one_robot_rss,
         "p99_ratio": p99_ratio,
+        "alone_p99": alone_p99,
         "p99_met": p99_ratio <= TARGET_RATIO,
     }
 
@@ -324,7 +331,7 @@ def markdown(r: dict[str, Any]) -> str:
             f"- Memory at {TARGET_ROBOTS} robots: the one-process server's RSS is {t['memory_ratio']:.2f}x a one-robot "
             f"server's ({t['one_robot_rss'] / 1e6:.0f} MB); target <= {TARGET_RATIO:g}x: {met(t['memory_met'])}.",
             f"- Act p99 at {TARGET_ROBOTS} robots: {t['p99_ratio']:.2f}x the p99 of one robot served alone at the "
-            f"same rate; target <= {TARGET_RATIO:g}x: {met(t['p99_met'])}.",
+            f"same rate ({t['alone_p99']:.0f} µs, both one-robot rows' acts pooled); target <= {TARGET_RATIO:g}x: {met(t['p99_met'])}.",
         ]
     return "\n".join(lines)
 

@@ -9,6 +9,9 @@
   :data:`GRPC_WORKERS` workers; one generic unary method (:data:`GRPC_METHOD`), bytes in and
   bytes out (identity serializers, no generated stubs), carrying the same msgpack maps
   (:class:`GrpcPeer`).
+- **the websocket floor** (``websocket --echo``): the same server answering every message
+  with a ready-made reply of an act reply's size, no decode, act or encode, the websocket
+  counterpart of the raw zenoh echo.
 - **the same act inside a zenoh callback**: a queryable on ``policylib/<robot>/act`` whose
   callback decodes the request, computes :meth:`~policylib.serve.runtime.Runtime.act` and
   replies on Zenoh's own thread, with no hand-off to an act thread. It speaks the act
@@ -76,6 +79,10 @@ def unpackb(data: bytes) -> Any:
     return msgpack.unpackb(data, object_hook=_unpack_array)
 
 
+#: The websocket echo's reply: an act reply's layout and size (a 4-vector of float32 actions).
+ECHO_REPLY = packb({"actions": np.zeros(4, np.float32)})
+
+
 # --------------------------------------------------------------------------- servers
 
 
@@ -120,24 +127,30 @@ def _wait_sigterm() -> None:
         pass
 
 
-def websocket_server(store_dir: Path, task: str, port: int, host: str = "127.0.0.1") -> None:
+def websocket_server(store_dir: Path, task: str, port: int, host: str = "127.0.0.1", echo: bool = False) -> None:
     """Serve ``task``'s act over a websocket with msgpack until SIGTERM (openpi's server layout).
 
     :param store_dir: the store.
     :param task: the task to serve.
     :param port: the TCP port to listen on.
     :param host: the address to listen on.
+    :param echo: the websocket floor instead: answer every message with a ready-made reply of
+        an act reply's layout and size (:data:`ECHO_REPLY`), with no decode, act or encode.
     """
     import asyncio
 
     from websockets.asyncio.server import serve
 
-    rt, counts = _runtime(store_dir, task), _Counts()
+    rt, counts = (None if echo else _runtime(store_dir, task)), _Counts()
 
     async def handler(ws: Any) -> None:
         await ws.send(packb({"task": task}))  # the server's metadata first, as openpi's server sends it
         async for message in ws:
-            await ws.send(_act_reply(rt, message, counts))
+            if rt is None:
+                counts.served += 1
+                await ws.send(ECHO_REPLY)
+            else:
+                await ws.send(_act_reply(rt, message, counts))
 
     async def run() -> None:
         loop = asyncio.get_running_loop()
@@ -147,7 +160,8 @@ def websocket_server(store_dir: Path, task: str, port: int, host: str = "127.0.0
             await stop
 
     asyncio.run(run())
-    rt.close()
+    if rt is not None:
+        rt.close()
     counts.report()
 
 
@@ -271,6 +285,11 @@ class WebsocketPeer:
         self.ws.send(packb({"obs": obs}))
         return _actions(self.ws.recv(timeout=REPLY_TIMEOUT_S))
 
+    def echo(self, message: bytes) -> bytes:
+        """Send a ready-made message and return the reply's bytes, undecoded (the echo's round trip)."""
+        self.ws.send(message)
+        return self.ws.recv(timeout=REPLY_TIMEOUT_S)
+
     def close(self) -> None:
         self.ws.close()
 
@@ -311,6 +330,8 @@ def main(argv: list[str] | None = None) -> None:
         s = sub.add_parser(name)
         s.add_argument("--store", type=Path, required=True)
         s.add_argument("--task", required=True)
+        if name == "websocket":
+            s.add_argument("--echo", action="store_true", help="the websocket floor: ready-made replies, no act")
         if name == "callback":
             s.add_argument("--robot", required=True)
             s.add_argument("--listen", required=True, help="the Zenoh endpoint")
@@ -319,7 +340,7 @@ def main(argv: list[str] | None = None) -> None:
             s.add_argument("--port", type=int, required=True)
     args = p.parse_args(argv)
     if args.cmd == "websocket":
-        websocket_server(args.store, args.task, args.port)
+        websocket_server(args.store, args.task, args.port, echo=args.echo)
     elif args.cmd == "grpc":
         grpc_server(args.store, args.task, args.port)
     else:

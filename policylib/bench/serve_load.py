@@ -70,7 +70,8 @@ class LoadRow:
     """One path of the section: its server and what it changes against the shipped act.
 
     :param name: the row's key in the figures.
-    :param kind: ``serve`` (``policylib serve``), ``callback``, ``websocket``, ``grpc`` or ``echo``.
+    :param kind: ``serve`` (``policylib serve``), ``callback``, ``websocket``, ``grpc``, ``echo``
+        or ``websocket_echo``.
     :param poll_us: ``policylib serve --poll-us`` (``None``: its default).
     :param backoff: ``False``: the act thread's spin without its back-off under contention
         (:class:`~policylib.serve.hostqos.SpinBackoff`); ``None``: the server's default.
@@ -100,6 +101,7 @@ LOAD_ROWS = (
     LoadRow("websocket", "websocket"),
     LoadRow("grpc", "grpc"),
     LoadRow("echo", "echo"),
+    LoadRow("websocket_echo", "websocket_echo"),
     LoadRow("act_block", "serve", poll_us="0"),
     LoadRow("act_lowlatency", "serve", lowlatency=True),
     LoadRow("act_zenoh_runtime", "serve", zenoh_runtime=ZENOH_RUNTIME),
@@ -112,7 +114,11 @@ LOAD_ROWS = (
     LoadRow("act_backoff", "serve", poll_us=SPIN_US, backoff=True),
     LoadRow("act_backoff_lowlatency", "serve", poll_us=SPIN_US, backoff=True, lowlatency=True),
 )
-PEER_ROWS = ("act", "act_callback", "websocket", "grpc", "echo")
+PEER_ROWS = ("act", "act_callback", "websocket", "grpc", "echo", "websocket_echo")
+#: The floors: ready-made replies of an act reply's size, no act (their replies are not actions).
+ECHO_ROWS = ("echo", "websocket_echo")
+#: Rows whose servers listen on a TCP port of their own (not Zenoh).
+TCP_KINDS = ("websocket", "websocket_echo", "grpc")
 LEVER_ROWS = tuple(r.name for r in LOAD_ROWS if r.name not in PEER_ROWS)
 
 
@@ -140,7 +146,9 @@ def _server_cmd(row: LoadRow, store_dir: Path, address: str, ll_file: Path, repl
     if row.kind == "echo":
         key = ["--key", f"{ECHO_KEY}/load-{row.name}", "--reply-size", str(reply_size)]
         return ["-m", "policylib.bench.serve_roles", "echo", *key, "--listen", address]
-    if row.kind in ("websocket", "grpc"):
+    if row.kind == "websocket_echo":
+        return ["-m", "policylib.bench.peers", "websocket", *common, "--port", address, "--echo"]
+    if row.kind in TCP_KINDS:
         return ["-m", "policylib.bench.peers", row.kind, *common, "--port", address]
     args = [*common, "--robot", _robot(row), "--listen", address]
     ll_args = ["--zenoh-config", str(ll_file)] if row.lowlatency else []
@@ -181,7 +189,7 @@ def _start(servers: _Servers, rows: tuple[LoadRow, ...], store_dir: Path, workdi
     ll_file.write_text(json.dumps(LOWLATENCY))
     for row in rows:
         port = free_port()
-        address = str(port) if row.kind in ("websocket", "grpc") else tcp_endpoint(port)
+        address = str(port) if row.kind in TCP_KINDS else tcp_endpoint(port)
         env = repo_env(OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
         if row.zenoh_runtime:
             env["ZENOH_RUNTIME"] = row.zenoh_runtime
@@ -243,11 +251,12 @@ def _clients(
     """The timed call of every started row (``call(i)`` sends observation ``i``), and the status getters."""
     import zenoh
 
-    from policylib.bench.peers import GrpcPeer, WebsocketPeer
+    from policylib.bench.peers import GrpcPeer, WebsocketPeer, packb
     from policylib.serve import protocol
     from policylib.serve.zconfig import build_config
 
     payloads = [protocol.encode_act(o) for o in obs]
+    ws_payloads = [packb({"obs": o}) for o in obs]
     started = [r for r in rows if r.name in servers.addresses]
     sessions: dict[bool, Any] = {}
     for ll in (False, True):
@@ -260,7 +269,11 @@ def _clients(
     status: dict[str, Callable[[], Any]] = {}
     for row in started:
         address = servers.addresses[row.name]
-        if row.kind in ("websocket", "grpc"):
+        if row.kind == "websocket_echo":
+            ws = WebsocketPeer(int(address))
+            stack.callback(ws.close)
+            calls[row.name], status[row.name] = (lambda i, echo=ws.echo: echo(ws_payloads[i])), lambda: None
+        elif row.kind in TCP_KINDS:
             peer = (WebsocketPeer if row.kind == "websocket" else GrpcPeer)(int(address))
             stack.callback(peer.close)
             calls[row.name], status[row.name] = (lambda i, act=peer.act: act(obs[i])), lambda: None
@@ -275,7 +288,7 @@ def _check_actions(calls: dict[str, Call], reference: np.ndarray) -> None:
     :raises ServingError: a path computed another action.
     """
     for row, call in calls.items():
-        if row.startswith("echo"):
+        if row in ECHO_ROWS:
             continue
         got = np.asarray(call(0), np.float32)
         if got.shape != reference.shape or not np.allclose(got, reference, rtol=1e-5, atol=1e-5):
@@ -434,6 +447,9 @@ def load_targets(res: dict[str, Any]) -> dict[str, Any]:
         t[f"{cond}_act_vs_websocket_p50_ok"] = act["p50"] <= LOAD_TARGETS["act_vs_websocket_p50"] * ws["p50"]
         t[f"{cond}_act_vs_echo_p99"] = act["p99"] / echo["p99"]
         t[f"{cond}_act_vs_echo_p99_ok"] = act["p99"] <= LOAD_TARGETS["act_vs_echo_p99"] * echo["p99"]
+        ws_echo = m.get("websocket_echo") or {}
+        if ws_echo.get("n"):  # the two transports' floors, side by side (no target)
+            t[f"{cond}_echo_vs_websocket_echo_p50"] = echo["p50"] / ws_echo["p50"]
     idle_act = (res.get("idle") or {}).get("act") or {}
     if idle_act.get("n"):
         t["idle_act_p99_ok"] = idle_act["p99"] <= LOAD_TARGETS["idle_act_p99_ms"] * 1e3

@@ -361,6 +361,8 @@ def _load_labels() -> dict[str, str]:
         "websocket": "websocket + msgpack, as openpi serves (`websockets` asyncio server, one connection)",
         "grpc": f"gRPC unary, bytes in and out, as LeRobot's async inference (`grpcio`, {GRPC_WORKERS} workers)",
         "echo": "raw zenoh-python query/reply echo, same payload sizes (**the floor**)",
+        "websocket_echo": "the websocket server answering ready-made replies of the same size, no act (the "
+        "websocket's floor)",
         "act_block": "lever: the shipped act with `--poll-us 0` (the act thread never spins)",
         "act_lowlatency": "lever: the shipped act over zenoh's low-latency unicast transport, QoS off "
         "(`transport/unicast/lowlatency`, both ends)",
@@ -402,6 +404,15 @@ def _load_target_lines(load: dict[str, Any]) -> list[str]:
             if f"{cond}_{key}" in t
         ]
         lines.append(f"- {what}: {'; '.join(parts) or 'not measured'}")
+    floors = [
+        f"{cond} {t[f'{cond}_echo_vs_websocket_echo_p50']:.2f}x"
+        for cond in CONDITIONS
+        if f"{cond}_echo_vs_websocket_echo_p50" in t
+    ]
+    if floors:
+        lines.append(
+            f"- the floors, no target: the raw zenoh echo's p50 against the websocket echo's: {'; '.join(floors)}"
+        )
     if "idle_act_p99_ok" in t:
         p99 = load["idle"]["act"]["p99"] / 1e3
         lines.append(
