@@ -205,7 +205,7 @@ def callback_server(store_dir: Path, task: str, robot: str, listen: str, zenoh_c
     import zenoh
 
     from policylib.serve import protocol
-    from policylib.serve.zconfig import build_config
+    from policylib.serve.zconfig import build_config, open_session
 
     rt, counts = _runtime(store_dir, task), _Counts()
     key = zenoh.KeyExpr(protocol.key(robot, protocol.ACT))
@@ -231,7 +231,7 @@ def callback_server(store_dir: Path, task: str, robot: str, listen: str, zenoh_c
             with contextlib.suppress(Exception):  # the querier may be gone
                 query.reply_err(protocol.error_payload(e)[1])
 
-    with zenoh.open(build_config("peer", listen=[listen], config_file=zenoh_config)) as session:
+    with open_session(build_config("peer", listen=[listen], config_file=zenoh_config)) as session:
         session.declare_queryable(key, on_query)
         _wait_sigterm()
     rt.close()

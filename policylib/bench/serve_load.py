@@ -47,6 +47,9 @@ TASK = "reach-v3"
 CONDITIONS = ("idle", "loaded")
 #: ``ZENOH_RUNTIME`` of the thread-count lever (one worker thread for Zenoh's app and rx pools).
 ZENOH_RUNTIME = "(app: (worker_threads: 1), rx: (worker_threads: 1))"
+#: ``ZENOH_RUNTIME`` of zenoh's own defaults (each role on threads of its own), against policylib's
+#: one runtime thread (:data:`policylib.serve.zconfig.ONE_THREAD_RUNTIME`).
+ZENOH_DEFAULT_RUNTIME = "()"
 #: ``sys.setswitchinterval`` of the switch-interval lever, seconds (Python's default: 5 ms).
 SWITCH_INTERVAL_S = 0.0005
 #: The niceness of the niceness lever (negative: needs root or CAP_SYS_NICE).
@@ -105,6 +108,7 @@ LOAD_ROWS = (
     LoadRow("act_block", "serve", poll_us="0"),
     LoadRow("act_lowlatency", "serve", lowlatency=True),
     LoadRow("act_zenoh_runtime", "serve", zenoh_runtime=ZENOH_RUNTIME),
+    LoadRow("act_zenoh_default_runtime", "serve", zenoh_runtime=ZENOH_DEFAULT_RUNTIME),
     LoadRow("act_switch", "serve", switch_s=SWITCH_INTERVAL_S),
     LoadRow("act_nice", "serve", nice=NICE),
     LoadRow("act_fifo", "serve", fifo=True),
@@ -249,11 +253,10 @@ def _clients(
     stack: contextlib.ExitStack, servers: _Servers, rows: tuple[LoadRow, ...], obs: np.ndarray
 ) -> tuple[dict[str, Call], dict[str, Callable[[], Any]]]:
     """The timed call of every started row (``call(i)`` sends observation ``i``), and the status getters."""
-    import zenoh
 
     from policylib.bench.peers import GrpcPeer, WebsocketPeer, packb
     from policylib.serve import protocol
-    from policylib.serve.zconfig import build_config
+    from policylib.serve.zconfig import build_config, open_session
 
     payloads = [protocol.encode_act(o) for o in obs]
     ws_payloads = [packb({"obs": o}) for o in obs]
@@ -264,7 +267,7 @@ def _clients(
             servers.addresses[r.name] for r in started if r.kind in ("serve", "callback", "echo") and r.lowlatency == ll
         ]
         if eps:
-            sessions[ll] = stack.enter_context(zenoh.open(build_config("peer", connect=eps, lowlatency=ll)))
+            sessions[ll] = stack.enter_context(open_session(build_config("peer", connect=eps, lowlatency=ll)))
     calls: dict[str, Call] = {}
     status: dict[str, Callable[[], Any]] = {}
     for row in started:

@@ -367,6 +367,8 @@ def _load_labels() -> dict[str, str]:
         "act_lowlatency": "lever: the shipped act over zenoh's low-latency unicast transport, QoS off "
         "(`transport/unicast/lowlatency`, both ends)",
         "act_zenoh_runtime": f"lever: the shipped act, the server with `ZENOH_RUNTIME='{ZENOH_RUNTIME}'`",
+        "act_zenoh_default_runtime": "lever: the shipped act, the server on zenoh's default runtimes "
+        "(`ZENOH_RUNTIME='()'`: each role on threads of its own, not policylib's one runtime thread)",
         "act_switch": f"lever: the shipped act, the server with `sys.setswitchinterval({SWITCH_INTERVAL_S:g})`",
         "act_nice": f"lever: the shipped act, the server at niceness {NICE} (client and load at 0)",
         "act_fifo": f"lever: the shipped act, the server under `SCHED_FIFO` priority {FIFO_PRIORITY}",
@@ -433,7 +435,9 @@ def load_markdown(r: dict[str, Any]) -> str:
             "rotating order. Every server holds the project's `Runtime` on the same store and serves the same task; "
             "the first action of every path was checked against the in-process runtime's. *idle*: the machine as "
             f"it was (load above); *loaded*: beside one pure-Python busy loop per CPU (CPUs {cpus}, each pinned), "
-            "started by the benchmark after the idle rows and stopped at the end. The peers come first, then the "
+            "started by the benchmark after the idle rows and stopped at the end. Every zenoh process (the servers, "
+            "the echo, the client) runs zenoh's runtimes on one thread, as policylib's sessions do, unless its row "
+            "says otherwise. The peers come first, then the "
             'levers: the shipped act with one change each, then two combined (docs/performance-notes.md, "The act '
             'path under load").',
             "",

@@ -46,7 +46,7 @@ def echo_server(
 
     from policylib.serve.hostqos import auto_poll_us, check_poll_us, pin_cpus
     from policylib.serve.server import QueryPoller
-    from policylib.serve.zconfig import build_config
+    from policylib.serve.zconfig import build_config, open_session
 
     if cpus is not None:  # before the session, so its threads inherit the affinity
         pin_cpus(cpus)
@@ -55,7 +55,7 @@ def echo_server(
     times: list[float] = []  # server-side time per query, as the policy server's status `act_us`
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with zenoh.open(build_config("peer", listen=[listen])) as session:
+    with open_session(build_config("peer", listen=[listen])) as session:
         q = session.declare_queryable(key_expr, zenoh.handlers.FifoChannel(256))
         key = zenoh.KeyExpr(key_expr)
         poller = QueryPoller(q, window)

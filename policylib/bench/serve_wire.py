@@ -124,11 +124,14 @@ def _open_client(config_path: Path, timeout: float = 60.0) -> Any:
     """
     import zenoh
 
+    from policylib.errors import NetworkError
+    from policylib.serve.zconfig import open_session
+
     deadline = time.monotonic() + timeout
     while True:
         try:
-            return zenoh.open(zenoh.Config.from_file(str(config_path)))
-        except zenoh.ZError as e:
+            return open_session(zenoh.Config.from_file(str(config_path)))
+        except NetworkError as e:
             if time.monotonic() >= deadline:
                 raise ServiceTimeout(f"no server took the connection of {config_path} within {timeout:g} s") from e
             time.sleep(0.1)
@@ -248,11 +251,10 @@ def wire(
         ``server_<row>_errors`` (serve rows and :data:`MTLS_ROW`), ``select_cached`` and ``select_cached_rtt`` (ms),
         ``request_bytes``, ``reply_bytes`` and ``pin``.
     """
-    import zenoh
 
     from policylib.serve import protocol
     from policylib.serve.secure import SERVER, init_secure
-    from policylib.serve.zconfig import build_config, free_port
+    from policylib.serve.zconfig import build_config, free_port, open_session
 
     payloads = [protocol.encode_act(o) for o in obs]
     sample_rep = protocol.encode_act_reply(np.zeros(ACT_DIM, np.float32), "reach-v3", "sha256:" + "0" * 64)
@@ -266,7 +268,7 @@ def wire(
             if pin:  # the client's session threads inherit this at zenoh.open; restored below
                 os.sched_setaffinity(0, {pin[1]})
             with (
-                zenoh.open(build_config("peer", connect=list(endpoints.values()))) as session,
+                open_session(build_config("peer", connect=list(endpoints.values()))) as session,
                 _open_client(pki.configs["controller"]) as mtls_session,
             ):
                 calls, clients = _row_calls(session, mtls_session, obs, payloads)

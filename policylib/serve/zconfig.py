@@ -18,6 +18,7 @@ each endpoint's form first (:func:`check_endpoint`).
 from __future__ import annotations
 
 import json
+import os
 import re
 import socket
 from collections.abc import Sequence
@@ -50,6 +51,17 @@ LOWLATENCY = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabl
 #: A link with one end on zenoh's default transport fragments and carries any size
 #: (docs/performance-notes.md, "Zenoh's low-latency unicast transport").
 LOWLATENCY_MAX_PAYLOAD = 48_000
+#: The environment variable zenoh reads its runtimes' threads from, once per process, when the
+#: process's first session opens (a RON map of the roles ``app``, ``acc``, ``tx``, ``rx``, ``net``).
+RUNTIME_ENV = "ZENOH_RUNTIME"
+#: policylib's zenoh runtimes: every role handed over to one ``app`` worker thread. By default
+#: zenoh runs its roles on threads of their own (two for ``rx``), and a message crosses several
+#: of them: a query/reply round trip wakes about 7 threads in each process, against 3 on one
+#: thread. Each wake-up waits for the scheduler when the cores are busy, so under load the act
+#: is faster on one thread (docs/performance-notes.md, "Zenoh's runtimes on one thread").
+ONE_THREAD_RUNTIME = (
+    "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), rx: (handover: app), net: (handover: app))"
+)
 
 
 def build_config(
@@ -353,16 +365,43 @@ def session_error(exc: BaseException, config: Any, action: str = "open the zenoh
     return NetworkError(f"cannot {action} ({describe_links(config)}): {message}")
 
 
+def use_one_runtime_thread() -> bool:
+    """Run this process's zenoh runtimes on one thread (:data:`ONE_THREAD_RUNTIME`), unless
+    :data:`RUNTIME_ENV` is set already (an operator's choice wins; ``ZENOH_RUNTIME='()'`` gives
+    zenoh's own defaults).
+
+    Zenoh reads the variable once, when the process's first session opens: called later, this
+    changes nothing for the process (it still sets the variable its children inherit).
+    :func:`open_session` calls it.
+
+    :return: whether it set the variable.
+    """
+    if os.environ.get(RUNTIME_ENV) is not None:
+        return False
+    os.environ[RUNTIME_ENV] = ONE_THREAD_RUNTIME
+    return True
+
+
 def open_session(config: zenoh.Config | None = None) -> zenoh.Session:
-    """``zenoh.open(config)``, its errors as one line (:func:`session_error`).
+    """``zenoh.open(config)`` on policylib's runtimes (:func:`use_one_runtime_thread`), its
+    errors as one line (:func:`session_error`).
 
     :param config: the session's config (default: :func:`client_config`).
     :raises NetworkError: the session cannot open (:class:`~policylib.errors.AddressInUse`,
         :class:`~policylib.errors.NotReachable`, :class:`~policylib.errors.BadEndpoint`).
+    :raises ConfigError: zenoh cannot parse :data:`RUNTIME_ENV`.
     :return: the open session.
     """
     config = config if config is not None else client_config()
+    use_one_runtime_thread()
     try:
         return zenoh.open(config)
     except zenoh.ZError as e:
         raise session_error(e, config) from None
+    except BaseException as e:  # zenoh panics (pyo3's PanicException) on a runtime setting it cannot parse
+        if type(e).__name__ != "PanicException" or RUNTIME_ENV not in os.environ:
+            raise
+        raise ConfigError(
+            f"zenoh cannot start its runtimes from {RUNTIME_ENV}={os.environ[RUNTIME_ENV]!r} ({clean_message(str(e))}); "
+            f"unset it for policylib's setting, or give a RON map such as {ONE_THREAD_RUNTIME!r}"
+        ) from None
