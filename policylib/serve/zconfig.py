@@ -12,7 +12,8 @@ clients find the server by connecting to that endpoint (:data:`DEFAULT_ENDPOINT`
 Zenoh's own errors carry nested messages and the source locations of its build; every
 policylib session opens through :func:`open_session`, which turns them into one line
 naming the endpoint and the likely cause (:func:`session_error`), and the builders check
-each endpoint's form first (:func:`check_endpoint`).
+each endpoint's form first (:func:`check_endpoint`). It also runs the process's zenoh runtimes on
+one thread unless the operator set ``ZENOH_RUNTIME`` (:func:`use_one_runtime_thread`).
 """
 
 from __future__ import annotations
