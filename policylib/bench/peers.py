@@ -38,6 +38,7 @@ import msgpack
 import numpy as np
 
 from policylib.errors import BadReply, ServiceError, ServiceTimeout
+from policylib.spec import ACT_DIM
 
 #: The gRPC service and its one method (a generic handler: no .proto, no generated code).
 GRPC_SERVICE = "policylib.bench.Policy"
@@ -79,8 +80,8 @@ def unpackb(data: bytes) -> Any:
     return msgpack.unpackb(data, object_hook=_unpack_array)
 
 
-#: The websocket echo's reply: an act reply's layout and size (a 4-vector of float32 actions).
-ECHO_REPLY = packb({"actions": np.zeros(4, np.float32)})
+#: The websocket echo's reply: an act reply's layout and size (float32 actions).
+ECHO_REPLY = packb({"actions": np.zeros(ACT_DIM, np.float32)})
 
 
 # --------------------------------------------------------------------------- servers
