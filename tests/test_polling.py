@@ -346,7 +346,8 @@ def test_poll_ends_the_spin_at_a_stall_and_skips_it_while_backing_off(queryable_
 
 def test_poller_answers_beside_busy_loops(queryable_pair):
     """One busy-loop process per CPU beside a fast client: the backing-off poller answers every
-    query right, and its spins saw the contention."""
+    query right. Whether a spin loses its CPU here is the scheduler's choice, so the stall logic
+    itself is checked with a fake clock above, not here."""
     from policylib.bench.load import CpuLoad
 
     _srv, cli, q = queryable_pair
@@ -367,7 +368,6 @@ def test_poller_answers_beside_busy_loops(queryable_pair):
         answered = [_answer(poller) for _ in payloads]
         th.join(60)
     assert answered == payloads and got == payloads
-    assert poller.backoff.stalls >= 1  # the spins lost the CPU to the busy loops
 
 
 def test_a_zero_window_or_no_backoff_poller_has_no_backoff(queryable_pair):
