@@ -271,3 +271,48 @@ def test_killed_run_resumes_from_its_checkpoint(tmp_path, tiny_base, tiny_hp, ti
         attempts = [ln for ln in (run.out / "train.log").read_text().splitlines() if ln.startswith("# sweep attempt")]
         assert len(attempts) >= 2 and "--resume" not in attempts[0] and attempts[-1].endswith("--resume")
     assert json.loads((full.out / "run.json").read_text())["artifacts"].keys() == {"policy.safetensors"}
+
+
+def test_progress_lines_for_a_log_file(two_runs, caplog):
+    """Output that is not a terminal: a line when a run starts, a report per period, the summary."""
+    from policylib.cli.sweep import ProgressLines
+    from policylib.sweep.driver import RunView
+    from policylib.sweep.progress import Progress
+
+    _, _, plan, _ = two_runs
+    now = [0.0]
+    lines = ProgressLines(every=100.0, clock=lambda: now[0])
+    a, b = RunView(plan.runs[0]), RunView(plan.runs[1])
+
+    def logged(views) -> list[str]:
+        caplog.clear()
+        with caplog.at_level("INFO", logger="policylib.cli.sweep"):
+            lines(views)
+        return [r.getMessage() for r in caplog.records]
+
+    assert logged([a, b]) == ["2 runs: 2 queued"]  # the first call reports
+    a.state, a.progress, a.fps = "running", Progress(steps=4096, success=0.2, sessions=2), 1234.4
+    now[0] = 10.0
+    assert logged([a, b]) == ["lora2/drawer-open-v3-s0 running: 4,096 steps, 1,234 env-steps/s, success 20%, session 2"]
+    assert logged([a, b]) == []  # still running, within the period: nothing new
+    b.state = "running"
+    now[0] = 100.0  # the period is over: every running run, then the summary
+    assert logged([a, b]) == [
+        "lora2/drawer-open-v3-s0 running: 4,096 steps, 1,234 env-steps/s, success 20%, session 2",
+        "scratch/reach-v3-s1 running: starting",
+        "2 runs: 2 running",
+    ]
+    a.state, a.progress = "finished", Progress(steps=8192, status="solved")
+    now[0] = 150.0
+    assert logged([a, b]) == []  # the driver logs a run's end
+    a.state = "running"  # a retried run that starts again is announced again
+    assert logged([a, b]) == ["lora2/drawer-open-v3-s0 running: 8,192 steps, 1,234 env-steps/s"]
+
+
+def test_cli_to_a_pipe_prints_the_final_table(two_runs):
+    """``policylib sweep`` with its output captured (no terminal): the final table and the summary."""
+    plan_path, runs, _, _ = two_runs
+    p = sweep_cli(str(plan_path), "--runs", str(runs))
+    assert "2 runs: 2 queued" not in p.stdout  # finished runs are skipped before Ray starts
+    assert f"sweep {plan_path}" in p.stdout and "lora2/drawer-open-v3-s0" in p.stdout and "scratch/reach-v3-s1" in p.stdout
+    assert p.stdout.rstrip().endswith("2 runs: 2 skipped")

@@ -1,5 +1,10 @@
 """``policylib sweep PLAN.yaml``: train every run of a plan on Ray, with a live table.
 
+On a terminal the table updates in place. Written to a file or a pipe (``nohup``, a batch
+job, systemd), progress is log lines instead (:class:`ProgressLines`): one when a run
+starts, one when it ends, and every :data:`LINE_EVERY_S` seconds a line per running run and
+the plan's summary; the final table comes at the end.
+
 Mounted by :mod:`policylib.cli.app` as ``app.command("sweep")(sweep_cmd)``. The plan
 format is :mod:`policylib.sweep.plan`; what happens to each run is
 :mod:`policylib.sweep.driver`. On error the command prints one line ``error: ...`` on
@@ -9,9 +14,12 @@ sweep it exits 1 if a run failed, else 0.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import typer
@@ -21,7 +29,12 @@ from rich.table import Table
 
 from policylib.exitcodes import EXIT_UNREACHABLE, fail
 
-__all__ = ["sweep_cmd"]
+__all__ = ["ProgressLines", "sweep_cmd"]
+
+logger = logging.getLogger(__name__)
+
+#: Seconds between two progress reports when the output is not a terminal.
+LINE_EVERY_S = 300.0
 
 #: A plan with more runs shows only the active ones, the latest finished and the next queued.
 _FULL_TABLE_ROWS = 40
@@ -71,6 +84,55 @@ def progress_table(views: list, title: str) -> Table:
             note,
         )
     return table
+
+
+def run_line(view) -> str:
+    """One running run as a log line: steps, env-steps/s, latest success and training session."""
+    p = view.progress
+    parts = [f"{p.steps:,} steps" if p.steps is not None else "starting"]
+    if view.fps is not None:
+        parts.append(f"{view.fps:,.0f} env-steps/s")
+    if p.success is not None:
+        parts.append(f"success {_fmt_pct(p.success)}")
+    if p.sessions is not None:
+        parts.append(f"session {p.sessions}")
+    return f"{view.run.name} running: " + ", ".join(parts)
+
+
+class ProgressLines:
+    """The sweep's progress as log lines, for output that is not a terminal.
+
+    Called with the views after every refresh (``run_sweep``'s ``on_update``), it logs a
+    line when a run starts running, and every ``every`` seconds a line per running run and
+    the summary. A run's end is logged by the driver.
+
+    :param every: seconds between two reports (the first call reports).
+    :param clock: the time source, in seconds.
+    """
+
+    def __init__(self, every: float = LINE_EVERY_S, clock: Callable[[], float] = time.monotonic) -> None:
+        self.every, self.clock = every, clock
+        self._running: set[str] = set()
+        self._last: float | None = None
+
+    def __call__(self, views: list) -> None:
+        from policylib.sweep.driver import SweepResult
+
+        now = self.clock()
+        report = self._last is None or now - self._last >= self.every
+        for v in views:
+            if v.state != "running":
+                self._running.discard(v.run.name)
+            elif v.run.name not in self._running:
+                self._running.add(v.run.name)
+                if not report:
+                    logger.info("%s", run_line(v))
+        if report:
+            self._last = now
+            for v in views:
+                if v.state == "running":
+                    logger.info("%s", run_line(v))
+            logger.info("%s", SweepResult(views).summary())
 
 
 def estimate_lines(plan, runs: Path, cpus: int) -> list[str]:
@@ -171,8 +233,6 @@ def sweep_cmd(
         _print_dry_run(checked, runs, num_cpus or os.cpu_count() or 1)
         return
     result = _run(console, checked, address, num_cpus, max_parallel, refresh)
-    if not console.is_terminal:  # the last render of a non-terminal Live ends without a newline
-        console.line()
     console.print(result.summary(), highlight=False, soft_wrap=True)
     if result.count("failed"):
         raise typer.Exit(1)
@@ -182,13 +242,16 @@ def _run(console: Console, checked, address, num_cpus, max_parallel, refresh):
     from policylib.sweep.driver import run_sweep
 
     title = f"sweep {checked.path}" + (f" on {address}" if address else "")
-    with Live(console=console, refresh_per_second=1, transient=False) as live:
+    with contextlib.ExitStack() as stack:
+        if console.is_terminal:
+            live = stack.enter_context(Live(console=console, refresh_per_second=1, transient=False))
 
-        def update(views) -> None:
-            live.update(progress_table(views, title))
-
+            def update(views) -> None:
+                live.update(progress_table(views, title))
+        else:
+            update = ProgressLines()
         try:
-            return run_sweep(
+            result = run_sweep(
                 checked,
                 address=address,
                 num_cpus=num_cpus,
@@ -198,3 +261,6 @@ def _run(console: Console, checked, address, num_cpus, max_parallel, refresh):
             )
         except ConnectionError as e:
             fail(f"cannot reach Ray at {address}: {e}", EXIT_UNREACHABLE)
+    if not console.is_terminal:
+        console.print(progress_table(result.views, title))
+    return result
