@@ -314,5 +314,7 @@ def test_cli_to_a_pipe_prints_the_final_table(two_runs):
     plan_path, runs, _, _ = two_runs
     p = sweep_cli(str(plan_path), "--runs", str(runs))
     assert "2 runs: 2 queued" not in p.stdout  # finished runs are skipped before Ray starts
-    assert f"sweep {plan_path}" in p.stdout and "lora2/drawer-open-v3-s0" in p.stdout and "scratch/reach-v3-s1" in p.stdout
+    assert (
+        f"sweep {plan_path}" in p.stdout and "lora2/drawer-open-v3-s0" in p.stdout and "scratch/reach-v3-s1" in p.stdout
+    )
     assert p.stdout.rstrip().endswith("2 runs: 2 skipped")
