@@ -89,7 +89,7 @@ def progress_table(views: list, title: str) -> Table:
 def run_line(view) -> str:
     """One running run as a log line: steps, env-steps/s, latest success and training session."""
     p = view.progress
-    parts = [f"{p.steps:,} steps" if p.steps is not None else "starting"]
+    parts = [f"{_fmt_int(p.steps)} steps" if p.steps is not None else "starting"]
     if view.fps is not None:
         parts.append(f"{view.fps:,.0f} env-steps/s")
     if p.success is not None:
@@ -119,20 +119,17 @@ class ProgressLines:
         from policylib.sweep.driver import SweepResult
 
         now = self.clock()
-        report = self._last is None or now - self._last >= self.every
-        for v in views:
-            if v.state != "running":
-                self._running.discard(v.run.name)
-            elif v.run.name not in self._running:
-                self._running.add(v.run.name)
-                if not report:
-                    logger.info("%s", run_line(v))
-        if report:
-            self._last = now
-            for v in views:
-                if v.state == "running":
-                    logger.info("%s", run_line(v))
-            logger.info("%s", SweepResult(views).summary())
+        running = [v for v in views if v.state == "running"]
+        started = [v for v in running if v.run.name not in self._running]
+        self._running = {v.run.name for v in running}
+        if self._last is not None and now - self._last < self.every:
+            for v in started:
+                logger.info("%s", run_line(v))
+            return
+        self._last = now
+        for v in running:
+            logger.info("%s", run_line(v))
+        logger.info("%s", SweepResult(views).summary())
 
 
 def estimate_lines(plan, runs: Path, cpus: int) -> list[str]:
