@@ -293,12 +293,14 @@ def test_progress_lines_for_a_log_file(two_runs, caplog):
     assert logged([a, b]) == ["2 runs: 2 queued"]  # the first call reports
     a.state, a.progress, a.fps = "running", Progress(steps=4096, success=0.2, sessions=2), 1234.4
     now[0] = 10.0
-    assert logged([a, b]) == ["lora2/drawer-open-v3-s0 running: 4,096 steps, 1,234 env-steps/s, success 20%, session 2"]
+    assert logged([a, b]) == [
+        "lora2/drawer-open-v3-s0 running: 4,096 steps, 1,234 env-steps/s, success 20%, 2 training sessions"
+    ]
     assert logged([a, b]) == []  # still running, within the period: nothing new
     b.state = "running"
     now[0] = 100.0  # the period is over: every running run, then the summary
     assert logged([a, b]) == [
-        "lora2/drawer-open-v3-s0 running: 4,096 steps, 1,234 env-steps/s, success 20%, session 2",
+        "lora2/drawer-open-v3-s0 running: 4,096 steps, 1,234 env-steps/s, success 20%, 2 training sessions",
         "scratch/reach-v3-s1 running: starting",
         "2 runs: 2 running",
     ]

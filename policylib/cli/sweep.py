@@ -87,7 +87,7 @@ def progress_table(views: list, title: str) -> Table:
 
 
 def run_line(view) -> str:
-    """One running run as a log line: steps, env-steps/s, latest success and training session."""
+    """One running run as a log line: steps, env-steps/s, latest success and training sessions so far."""
     p = view.progress
     parts = [f"{_fmt_int(p.steps)} steps" if p.steps is not None else "starting"]
     if view.fps is not None:
@@ -95,7 +95,7 @@ def run_line(view) -> str:
     if p.success is not None:
         parts.append(f"success {_fmt_pct(p.success)}")
     if p.sessions is not None:
-        parts.append(f"session {p.sessions}")
+        parts.append(f"{p.sessions} training sessions")
     return f"{view.run.name} running: " + ", ".join(parts)
 
 
