@@ -21,5 +21,8 @@ grid:
   # the two hard tasks: ranks 2 to 8 on basketball, 4, 8 and full on peg-unplug-side, 5 seeds
   - {tasks: [basketball-v3], modes: [lora], r: [2, 4, 8], seeds: [0-4]}
   - {tasks: [peg-unplug-side-v3], modes: [full, lora], r: [4, 8], seeds: [0-4]}
+  # rank 1 on the two hard tasks, 5 seeds: the findings "need a rank of about 2 to 8" and
+  # "rank 1 struggles on basketball" compare against it
+  - {tasks: [basketball-v3, peg-unplug-side-v3], modes: [lora], r: [1], seeds: [0-4]}
   # one seed of the other configurations on basketball
-  - {tasks: [basketball-v3], modes: [full, lora], r: [1, 12], seeds: [0]}
+  - {tasks: [basketball-v3], modes: [full, lora], r: [12], seeds: [0]}

@@ -309,6 +309,10 @@ def test_progress_lines_for_a_log_file(two_runs, caplog):
     assert logged([a, b]) == []  # the driver logs a run's end
     a.state = "running"  # a retried run that starts again is announced again
     assert logged([a, b]) == ["lora2/drawer-open-v3-s0 running: 8,192 steps, 1,234 env-steps/s"]
+    a.state, a.progress = "running", Progress(steps=8192, sessions=1)
+    b.state = "finished"
+    now[0] = 300.0
+    assert logged([a, b])[0] == "lora2/drawer-open-v3-s0 running: 8,192 steps, 1,234 env-steps/s, 1 training session"
 
 
 def test_cli_to_a_pipe_prints_the_final_table(two_runs):

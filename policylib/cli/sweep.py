@@ -95,7 +95,7 @@ def run_line(view) -> str:
     if p.success is not None:
         parts.append(f"success {_fmt_pct(p.success)}")
     if p.sessions is not None:
-        parts.append(f"{p.sessions} training sessions")
+        parts.append(f"{p.sessions} training session" + ("" if p.sessions == 1 else "s"))
     return f"{view.run.name} running: " + ", ".join(parts)
 
 
