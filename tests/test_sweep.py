@@ -324,3 +324,41 @@ def test_cli_to_a_pipe_prints_the_final_table(two_runs):
         f"sweep {plan_path}" in p.stdout and "lora2/drawer-open-v3-s0" in p.stdout and "scratch/reach-v3-s1" in p.stdout
     )
     assert p.stdout.rstrip().endswith("2 runs: 2 skipped")
+
+
+def test_fps_is_measured_between_checkpoints_of_the_current_attempt(tmp_path, tiny_hp):
+    """A resumed run's starting checkpoint is older than the attempt: it is not a measuring point."""
+    import time
+
+    from policylib.sweep.driver import RunView
+    from policylib.train.rundir import LIGHT_STATE, RunDir
+
+    body = "runs:\n  - {task: drawer-open-v3, mode: lora, rank: 2, seed: 0}\n"
+    plan = load_plan(write_plan(tmp_path / "p.yaml", DIGEST, tiny_hp, body), tmp_path / "runs")
+    light = RunDir(plan.runs[0].out).light
+    light.mkdir(parents=True)
+
+    def checkpoint(steps: int, mtime: float) -> None:
+        (light / LIGHT_STATE).write_text(json.dumps({"num_timesteps": steps, "run": {"sessions": 2}}))
+        os.utime(light / LIGHT_STATE, (mtime, mtime))
+
+    now = time.time()
+    checkpoint(958_464, now - 3600.0)  # written when the run was stopped, an hour ago
+    view = RunView(plan.runs[0])
+    view.refresh(running=True)
+    assert view.state == "running" and view.progress.steps == 958_464 and view.fps is None
+    checkpoint(966_656, now + 10.0)  # the attempt's first checkpoint: the first measuring point
+    view.refresh(running=True)
+    assert view.fps is None
+    checkpoint(974_848, now + 20.0)
+    view.refresh(running=True)
+    assert view.fps == pytest.approx(8192 / 10.0)
+    view.refresh(running=False)  # between two attempts: measuring starts again
+    checkpoint(974_848, now - 60.0)  # the next attempt resumes from a checkpoint older than itself
+    view.refresh(running=True)
+    checkpoint(991_232, now + 30.0)
+    view.refresh(running=True)
+    assert view.fps == pytest.approx(8192 / 10.0)  # the last figure stays until a new one is measured
+    checkpoint(1_015_808, now + 40.0)
+    view.refresh(running=True)
+    assert view.fps == pytest.approx(24576 / 10.0)

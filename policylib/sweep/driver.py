@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
@@ -41,7 +42,9 @@ class RunView:
 
     :param state: one of :data:`STATES`.
     :param fps: env-steps/s: the record's for a finished run, else measured between the
-        checkpoints seen while it runs (evaluations included).
+        checkpoints written while it runs (evaluations included). A checkpoint older than
+        the current attempt (a resumed run's starting point) is not a measuring point: the
+        time since it was written includes the time the run was stopped.
     :param detail: why a run is ``busy`` or ``failed``.
     """
 
@@ -51,6 +54,7 @@ class RunView:
     fps: float | None = None
     detail: str = ""
     _first: tuple[float, int] | None = field(default=None, repr=False)
+    _since: float | None = field(default=None, repr=False)
 
     def refresh(self, running: bool | None = None) -> None:
         """Re-read the run directory; ``running`` (if given) is whether a training holds it.
@@ -65,13 +69,16 @@ class RunView:
             return
         p = self.progress
         if not running:  # not yet started, or between two attempts, or writing its record
-            self._first = None
+            self._first = self._since = None
             return
         self.state = "running"
+        if self._since is None:
+            self._since = time.time()  # the same clock as the files' modification times
         if p.mtime is None or p.steps is None:
             return
         if self._first is None:
-            self._first = (p.mtime, p.steps)
+            if p.mtime >= self._since:
+                self._first = (p.mtime, p.steps)
         elif p.mtime > self._first[0] and p.steps > self._first[1]:
             self.fps = (p.steps - self._first[1]) / (p.mtime - self._first[0])
 
