@@ -68,6 +68,10 @@ def test_paper_findings_verdicts_follow_the_intervals():
     rows = paper_findings(decided)
     assert "hammer-v3: lora-1 40/40 [91%, 100%]" in rows[0].ours and "lower bound" in rows[0].decided_by
     assert "failed 18/20 [70%, 97%]" in rows[2].ours
+    assert "basketball-v3: lora-4 10/10" in rows[1].ours  # only the ranks that were run are named
+    two = decided | {("basketball-v3", "lora-8"): _s(5, 1)}
+    assert "basketball-v3: lora-4/8 11/15" in paper_findings(two)[1].ours
+    assert "peg-unplug-side-v3: lora-2/4/8 not run" in paper_findings({})[1].ours
     assert "LoRA (all ranks) 50/50" in rows[3].ours  # 40 + 10 runs of drawer-open LoRA, pooled
 
     reversed_ = dict(decided)

@@ -93,6 +93,12 @@ def combine(verdicts: list[str], any_run: bool) -> str:
     return AGREES if verdicts and all(v == AGREES for v in verdicts) else UNDECIDED
 
 
+def _pooled_name(summary: Summary, task: str, configs: tuple[str, ...]) -> str:
+    """``lora-4/8`` for the configurations of ``configs`` that ``task`` has runs of (all if none)."""
+    run = [c for c in configs if (summary.get((task, c)) or {}).get("runs")] or list(configs)
+    return "lora-" + "/".join(c.removeprefix("lora-") for c in run)
+
+
 def _finding_rank1_easy(summary: Summary) -> Finding:
     """Rank 1 consistently solves the four easier tasks."""
     per = {t: counts(summary, t, ["lora-1"]) for t in EASY_TASKS}
@@ -113,7 +119,7 @@ def _finding_hard_tasks(summary: Summary) -> Finding:
         mid, r1 = counts(summary, t, MID_RANKS), counts(summary, t, ["lora-1"])
         any_run = any_run or bool(mid.runs or r1.runs)
         verdicts.append(greater(mid, r1))
-        parts.append(f"{t}: lora-2/4/8 {mid.text()}, lora-1 {r1.text()}")
+        parts.append(f"{t}: {_pooled_name(summary, t, MID_RANKS)} {mid.text()}, lora-1 {r1.text()}")
     return Finding(
         "basketball and peg-unplug-side are harder and need a rank of about 2 to 8",
         "; ".join(parts),
