@@ -338,18 +338,19 @@ def test_fps_is_measured_between_checkpoints_of_the_current_attempt(tmp_path, ti
     light = RunDir(plan.runs[0].out).light
     light.mkdir(parents=True)
 
-    def checkpoint(steps: int, mtime: float) -> None:
-        (light / LIGHT_STATE).write_text(json.dumps({"num_timesteps": steps, "run": {"sessions": 2}}))
+    def checkpoint(steps: int, mtime: float, sessions: int = 3) -> None:
+        (light / LIGHT_STATE).write_text(json.dumps({"num_timesteps": steps, "run": {"sessions": sessions}}))
         os.utime(light / LIGHT_STATE, (mtime, mtime))
 
     now = time.time()
-    checkpoint(958_464, now - 3600.0)  # written when the run was stopped, an hour ago
+    checkpoint(958_464, now - 3600.0, sessions=2)  # written when the run was stopped, an hour ago
     view = RunView(plan.runs[0])
     view.refresh(running=True)
     assert view.state == "running" and view.progress.steps == 958_464 and view.fps is None
+    assert view.progress.sessions == 3  # the attempt resuming from it is the third training session
     checkpoint(966_656, now + 10.0)  # the attempt's first checkpoint: the first measuring point
     view.refresh(running=True)
-    assert view.fps is None
+    assert view.fps is None and view.progress.sessions == 3
     checkpoint(974_848, now + 20.0)
     view.refresh(running=True)
     assert view.fps == pytest.approx(8192 / 10.0)

@@ -22,7 +22,7 @@ import logging
 import os
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from policylib.sweep.plan import Plan, SweepRun
 from policylib.sweep.progress import Progress, read_progress
@@ -45,6 +45,8 @@ class RunView:
         checkpoints written while it runs (evaluations included). A checkpoint older than
         the current attempt (a resumed run's starting point) is not a measuring point: the
         time since it was written includes the time the run was stopped.
+    :param progress: what the run directory shows; until a resumed run writes its first
+        checkpoint, its training sessions count the current attempt too.
     :param detail: why a run is ``busy`` or ``failed``.
     """
 
@@ -76,6 +78,8 @@ class RunView:
             self._since = time.time()  # the same clock as the files' modification times
         if p.mtime is None or p.steps is None:
             return
+        if p.mtime < self._since and p.sessions is not None:  # the attempt resuming from it is one more
+            self.progress = replace(p, sessions=p.sessions + 1)
         if self._first is None:
             if p.mtime >= self._since:
                 self._first = (p.mtime, p.steps)
