@@ -146,3 +146,15 @@ def test_records_name_the_rank_either_way():
     assert config_name({"mode": "scratch"}) == "scratch"
     assert wilson95({"successes": 49, "episodes": 50}) == wilson_interval(49, 50)
     assert wilson95({"wilson95": [0.1, 0.9]}) == (0.1, 0.9)
+
+
+def test_report_states_where_a_budget_ends():
+    from policylib.report.reproduction import _comparisons
+
+    def rec(budget: int) -> dict:
+        return {"mode": "lora", "rollout_size": 8192, "config": {"eval_every": 100_000, "timesteps": budget}}
+
+    lines = _comparisons([rec(2_000_000), rec(2_000_000)])
+    assert "at rollout boundaries (8,192 steps)" in lines[0]
+    assert "a budget of 2,000,000 steps trains to 2,007,040" in lines[1]  # 245 rollouts of 8,192
+    assert len(_comparisons([rec(8192 * 3)])) == 1  # a budget on a boundary ends there: nothing to state

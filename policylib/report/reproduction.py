@@ -188,4 +188,11 @@ def _comparisons(records: list[dict[str, Any]]) -> list[str]:
             f"boundaries ({', '.join(f'{x:,}' for x in roll)} steps), so timesteps-to-success are multiples of "
             "the evaluation interval (the paper does not state its interval)."
         )
+        ends = sorted({(b, -(-b // x) * x) for b, x in ((r["config"]["timesteps"], r["rollout_size"]) for r in fts)})
+        over = [f"{b:,} steps trains to {e:,}" for b, e in ends if e != b]
+        if over:
+            out.append(
+                "A budget ends at the first rollout boundary at or past it, as SB3's `learn(total_timesteps)` does: "
+                f"a budget of {'; '.join(over)}, where its last evaluation runs."
+            )
     return out
