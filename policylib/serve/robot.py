@@ -224,10 +224,11 @@ class RobotService:
                     logger.warning("%s error reply %s (robot %s): %s", endpoint, code, self.robot, message)
             else:
                 logger.debug("%s error reply %s (robot %s): %s", endpoint, code, self.robot, exc)
-            query.reply_err(payload)
+            # Counted before the reply: a status asked after the querier saw this error counts it.
             self.errors[endpoint] += 1
             with self._codes_lock:
                 self._codes[code] = self._codes.get(code, 0) + 1
+            query.reply_err(payload)
             self.publish("error", endpoint=endpoint, code=code, message=protocol.error_message(exc))
         except Exception as e:  # the querier may be gone; never let this kill the loop
             logger.debug("could not send an error reply on %s: %s", endpoint, e)
@@ -264,9 +265,14 @@ class RobotService:
                     r = runtime.act(obs, task)
                     if r.digest is not encode.adapter or r.task is not encode.task:
                         encode = protocol.ActReplyEncoder(r.task, r.digest)
-                    query.reply(reply_key, encode(r.action, seq))
-                    ring[served[ACT] & mask] = clock() - t0
-                    served[ACT] += 1
+                    n = served[ACT]
+                    served[ACT] = n + 1  # before the reply, so that a status asked after it counts this act
+                    try:
+                        query.reply(reply_key, encode(r.action, seq))
+                    except BaseException:
+                        served[ACT] = n  # not served: the error reply counts it
+                        raise
+                    ring[n & mask] = clock() - t0
                 except Exception as e:
                     self._reply_error(query, e, ACT)
             poller.answered()
@@ -289,8 +295,12 @@ class RobotService:
                             protocol.check_size(endpoint, len(payload))
                         data = payload.to_bytes()
                     reply = handler(data)
-                    query.reply(reply_key, reply)
-                    self.served[endpoint] += 1
+                    self.served[endpoint] += 1  # before the reply, as for acts
+                    try:
+                        query.reply(reply_key, reply)
+                    except BaseException:
+                        self.served[endpoint] -= 1
+                        raise
                     if reply_limit is not None and len(reply) > reply_limit:
                         warn_large_reply(self.robot, endpoint, len(reply))
                 except Exception as e:
