@@ -95,7 +95,7 @@ def combine(verdicts: list[str], any_run: bool) -> str:
 
 def _pooled_name(summary: Summary, task: str, configs: tuple[str, ...]) -> str:
     """``lora-4/8`` for the configurations of ``configs`` that ``task`` has runs of (all if none)."""
-    run = [c for c in configs if (summary.get((task, c)) or {}).get("runs")] or list(configs)
+    run = [c for c in configs if counts(summary, task, [c]).runs] or list(configs)
     return "lora-" + "/".join(c.removeprefix("lora-") for c in run)
 
 
