@@ -568,6 +568,20 @@ def test_build_config():
         zconfig.build_config("mesh")
 
 
+def test_free_ports_are_distinct_bindable_and_outside_the_ephemeral_range():
+    """Outgoing connections take their source ports from the ephemeral range, so a port handed out
+    there could be taken before its server binds it."""
+    import socket
+
+    floor = zconfig._ephemeral_floor()
+    ports = [zconfig.free_port() for _ in range(64)]
+    assert len(set(ports)) == 64
+    assert all(1024 <= p < floor for p in ports)
+    for p in ports[:8]:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind(("127.0.0.1", p))
+
+
 def test_config_file_mode_is_kept_unless_overridden(tmp_path):
     f = tmp_path / "zenoh.json5"
     f.write_text(

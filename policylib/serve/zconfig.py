@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import re
 import socket
 from collections.abc import Sequence
@@ -159,11 +160,45 @@ def client_config(
     )
 
 
+_HANDED_OUT: set[int] = set()
+"""Ports :func:`free_port` has returned in this process: never returned twice."""
+
+
+def _ephemeral_floor() -> int:
+    """The lowest port the kernel gives outgoing connections (Linux's ``ip_local_port_range``; IANA's
+    49152 elsewhere)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 49152
+
+
 def free_port(host: str = "127.0.0.1") -> int:
-    """An unused TCP port on ``host`` (for tests and the demo; racy by nature)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+    """An unused TCP port on ``host``, for tests, benchmarks and the demo.
+
+    The port is drawn at random from the 12,000 ports below the kernel's ephemeral range, so an
+    outgoing connection made meanwhile (whose source port the kernel takes from that range) cannot
+    take it before the caller's server binds it, and it is never one this process returned before.
+    It is still racy against other programs binding ports; ``bind`` decides who wins.
+    """
+    floor = _ephemeral_floor()
+    low = max(1024, floor - 12000)
+    for _ in range(256):
+        port = random.randrange(low, floor)
+        if port in _HANDED_OUT:
+            continue
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+        _HANDED_OUT.add(port)
+        return port
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:  # that range is full: let the kernel pick
         s.bind((host, 0))
-        return s.getsockname()[1]
+        port = s.getsockname()[1]
+    _HANDED_OUT.add(port)
+    return port
 
 
 def port_in_use(endpoint: str) -> bool:
