@@ -363,3 +363,33 @@ def test_fps_is_measured_between_checkpoints_of_the_current_attempt(tmp_path, ti
     checkpoint(1_015_808, now + 40.0)
     view.refresh(running=True)
     assert view.fps == pytest.approx(24576 / 10.0)
+
+
+def test_an_attempt_starts_when_its_training_takes_the_lock(tmp_path, tiny_hp):
+    """A new run writes its step-0 checkpoint at once, often before the driver first sees it running:
+    that checkpoint is the attempt's own (one training session, a measuring point)."""
+    import time
+
+    from policylib.sweep.driver import RunView
+    from policylib.train.rundir import LIGHT_STATE, RunDir
+
+    body = "runs:\n  - {task: drawer-open-v3, mode: lora, rank: 2, seed: 0}\n"
+    plan = load_plan(write_plan(tmp_path / "p.yaml", DIGEST, tiny_hp, body), tmp_path / "runs")
+    run = RunDir(plan.runs[0].out)
+    assert run.locked_at() is None
+    now = time.time()
+    with run.lock():
+        assert run.is_busy()
+        os.utime(run.lock_file, (now - 20.0, now - 20.0))  # the training took the lock 20 s ago ...
+        run.light.mkdir(parents=True)
+        state = run.light / LIGHT_STATE
+        for steps, age in ((0, 19.0), (8192, 9.0)):  # ... and wrote two checkpoints since
+            state.write_text(json.dumps({"num_timesteps": steps, "run": {"sessions": 1}}))
+            os.utime(state, (now - age, now - age))
+            if steps == 0:
+                view = RunView(plan.runs[0])
+                view.refresh(running=run.is_busy())
+                assert view.state == "running" and view.progress.sessions == 1 and view.fps is None
+        view.refresh(running=run.is_busy())
+    assert view.progress.sessions == 1 and view.fps == pytest.approx(8192 / 10.0)
+    assert run.locked_at() == pytest.approx(now - 20.0)

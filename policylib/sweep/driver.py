@@ -74,8 +74,8 @@ class RunView:
             self._first = self._since = None
             return
         self.state = "running"
-        if self._since is None:
-            self._since = time.time()  # the same clock as the files' modification times
+        if self._since is None:  # the attempt's start: when its training took the lock (seen now at the latest)
+            self._since = RunDir(self.run.out).locked_at() or time.time()
         if p.mtime is None or p.steps is None:
             return
         if p.mtime < self._since and p.sessions is not None:  # the attempt resuming from it is one more

@@ -128,6 +128,15 @@ class RunDir:
         finally:
             os.close(fd)  # releases the lock
 
+    def locked_at(self) -> float | None:
+        """When the lock was last taken (the lock file's modification time: taking it rewrites the
+        pid), or ``None`` without a lock file. While :meth:`is_busy`, that is when the current
+        training started."""
+        try:
+            return os.stat(self.lock_file).st_mtime
+        except OSError:
+            return None
+
     def is_busy(self) -> bool:
         """Whether a training holds the lock of the directory right now."""
         if not self.lock_file.is_file():
