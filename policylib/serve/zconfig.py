@@ -18,6 +18,7 @@ one thread unless the operator set ``ZENOH_RUNTIME`` (:func:`use_one_runtime_thr
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import random
@@ -162,8 +163,12 @@ def client_config(
 
 _HANDED_OUT: set[int] = set()
 """Ports :func:`free_port` has returned in this process: never returned twice."""
+_PORTS_RNG = random.SystemRandom()
+"""Its own generator: SB3 seeds the global ``random`` (``set_random_seed``), which would give two
+processes that trained with the same seed the same ports."""
 
 
+@functools.cache
 def _ephemeral_floor() -> int:
     """The lowest port the kernel gives outgoing connections (Linux's ``ip_local_port_range``; IANA's
     49152 elsewhere)."""
@@ -184,7 +189,7 @@ def free_port(host: str = "127.0.0.1") -> int:
     floor = _ephemeral_floor()
     low = max(1024, floor - 12000)
     for _ in range(256):
-        port = random.randrange(low, floor)
+        port = _PORTS_RNG.randrange(low, floor)
         if port in _HANDED_OUT:
             continue
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
