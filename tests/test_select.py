@@ -11,7 +11,7 @@ import sys
 from types import SimpleNamespace
 
 import pytest
-from service_helpers import REPO, client_for, start_server, stop_server, subprocess_env
+from service_helpers import REPO, _variant, client_for, start_server, stop_server, subprocess_env
 
 from policylib.errors import ConfigError
 from policylib.library import read_listing
@@ -22,6 +22,7 @@ ROBOT = "r-select"
 LISTING = read_listing()
 DRAWER = LISTING["tasks"]["drawer-open-v3"]["adapter"]
 HAMMER = LISTING["tasks"]["hammer-v3"]["adapter"]
+UNKNOWN_TASK = "hammer-copy"
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +52,8 @@ def _status(endpoint: str) -> protocol.StatusReply:
 
 
 def test_serve_seeds_an_empty_store(served):
-    assert sorted(_status(served["endpoint"]).tasks) == sorted(LISTING["tasks"])
+    tasks = set(_status(served["endpoint"]).tasks)
+    assert set(LISTING["tasks"]) <= tasks and tasks - set(LISTING["tasks"]) <= {UNKNOWN_TASK}  # pushed below
     assert "held no base: seeded it from the shipped library" in served["log"].read_text()
 
 
@@ -117,9 +119,9 @@ def test_the_controller_waits_out_an_active_task_it_cannot_run(served):
     from policylib.library.seed import read_object
 
     ep = served["endpoint"]
-    with client_for(ep, ROBOT) as client:  # a task name Meta-World does not know
-        client.add_adapter("hammer-copy", read_object(HAMMER))
-    assert _supervisor("select", "hammer-copy", endpoint=ep).returncode == 0
+    with client_for(ep, ROBOT) as client:  # a task name Meta-World does not know, its own digest
+        client.add_adapter(UNKNOWN_TASK, _variant(read_object(HAMMER), UNKNOWN_TASK, 1.5))
+    assert _supervisor("select", UNKNOWN_TASK, endpoint=ep).returncode == 0
     cmd = [sys.executable, "examples/robot_controller.py", "--robot", ROBOT, "--connect", ep, "--episodes", "1"]
     proc = subprocess.run(
         [*cmd, "--retry-for", "2", "--timeout", "5"],

@@ -10,6 +10,7 @@ that each is refused with ``untrusted_adapter`` while the previous task keeps se
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -129,22 +130,20 @@ def _store_select_cases(world) -> dict[str, str]:
     return cases
 
 
+def start_trusting(world, trusted: Path, log: Path, *args: str) -> tuple[subprocess.Popen, str]:
+    """The module's robot with the server config of ``secure init`` and ``--trust TRUSTED``,
+    once it serves; returns the process and its log so far."""
+    zenoh_config = str(world["pki"] / "server.json5")
+    proc = start(world["lib"].store_dir, log, "--zenoh-config", zenoh_config, "--trust", str(trusted), *args)
+    return proc, wait_for_log(log, f"serving robot {ROBOT}", proc)  # a client session needs the listener up
+
+
 @pytest.fixture(scope="module")
 def server(world):
     _sign_reach_with_add_adapter(world)
     world["select_cases"] = _store_select_cases(world)
     log = world["root"] / "rt.log"
-    proc = start(
-        world["lib"].store_dir,
-        log,
-        "--zenoh-config",
-        str(world["pki"] / "server.json5"),
-        "--trust",
-        str(world["keys"].trusted),
-        "--task",
-        TASKS[0],
-    )
-    wait_for_log(log, f"serving robot {ROBOT}", proc)  # a client session needs the listener up
+    proc, _ = start_trusting(world, world["keys"].trusted, log, "--task", TASKS[0])
     handle = {"proc": proc, "log": log}
     yield handle
     stop_server(handle["proc"])  # the restart test replaces the process
@@ -230,13 +229,15 @@ def test_signed_adapter_is_accepted_through_adapters_add(world, operator):
 
 
 def test_push_sign_key_cli_then_select(world, operator):
-    f = world["root"] / "extra.safetensors"
-    f.write_bytes(world["lib"].extra_bundle)
+    task = "door-open-v3"  # its own task, so the refused pushes of EXTRA_TASK hold in any order
+    bundle = _variant(world["lib"].extra_bundle, task, 2.5)
+    f = world["root"] / "pushed.safetensors"
+    f.write_bytes(bundle)
     proc = policylib_cli(
         "push",
         str(f),
         "--task",
-        EXTRA_TASK,
+        task,
         "--robot",
         ROBOT,
         "--zenoh-config",
@@ -245,9 +246,10 @@ def test_push_sign_key_cli_then_select(world, operator):
         str(world["keys"].trusted / "alice.key"),
     )
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == str(digest_of(world["lib"].extra_bundle))
-    assert operator.select(EXTRA_TASK).adapter == proc.stdout.strip()
-    assert operator.act(OBS, task=EXTRA_TASK).task == EXTRA_TASK
+    assert proc.stdout.strip() == str(digest_of(bundle))
+    assert operator.select(task).adapter == proc.stdout.strip()
+    assert operator.act(OBS, task=task).task == task
+    operator.select(TASKS[0])
 
 
 def test_adapters_show_names_the_signers(world, server):
@@ -272,29 +274,38 @@ def test_add_adapter_refuses_a_signature_of_another_digest(world):
 
 
 def test_restart_without_a_key_makes_its_adapters_unselectable(world, server, operator):
-    """Runs last among the server tests: it replaces the module's server."""
-    operator.select(EXTRA_TASK)  # signed by alice through `push --sign-key`
+    """The robot restarts trusting bob only: alice's adapters, the persisted one too, are refused.
+
+    It pushes and selects its own alice-signed adapter, and puts the module's server back as
+    it was at the end, so it holds in any order and on any test worker.
+    """
+    lib, keys = world["lib"], world["keys"]
+    task = "restart-v3"
+    bundle = _variant(lib.bundles[TASKS[0]], task, 3.0)
+    signature = sign_adapter(keys.alice, "alice", str(digest_of(bundle)), task, lib.base)
+    with role_client(world, "trainer") as trainer:
+        trainer.add_adapter(task, bundle, signature=signature)
+    assert operator.select(task).adapter == str(digest_of(bundle))  # persisted as the active task
+    bob_only = world["root"] / "trusted-bob"
+    bob_only.mkdir(exist_ok=True)
+    shutil.copy(keys.trusted / "bob.pub", bob_only / "bob.pub")
     assert stop_server(server["proc"]) == 0
-    (world["keys"].trusted / "alice.pub").unlink()  # bob stays trusted
-    log = world["root"] / "rt-restart.log"
-    proc = start(
-        world["lib"].store_dir,
-        log,
-        "--zenoh-config",
-        str(world["pki"] / "server.json5"),
-        "--trust",
-        str(world["keys"].trusted),
-    )
-    server["proc"] = proc  # stopped by the fixture
-    text = wait_for_log(log, f"serving robot {ROBOT}", proc)
-    with role_client(world, "operator") as client:
-        st = client.wait_ready(timeout=60)
-        assert st.active_task is None and st.trust_policy  # the persisted task was not restored
-        for task in (EXTRA_TASK, TASKS[0]):
-            with pytest.raises(RemoteUntrustedAdapter, match="signed by 'alice' .* not trusted .*bob"):
-                client.select(task)
-    assert "could not restore the last active task" in text
-    assert "signed by 'alice'" in text and "which is not trusted (trusted: bob (ed25519:" in text
+    server["proc"], text = start_trusting(world, bob_only, world["root"] / "rt-restart.log")
+    try:
+        with role_client(world, "operator") as client:
+            st = client.wait_ready(timeout=60)
+            assert st.active_task is None and st.trust_policy  # the persisted task was not restored
+            for name in (task, TASKS[0]):
+                with pytest.raises(RemoteUntrustedAdapter, match="signed by 'alice' .* not trusted .*bob"):
+                    client.select(name)
+        assert "could not restore the last active task" in text
+        assert "signed by 'alice'" in text and "which is not trusted (trusted: bob (ed25519:" in text
+    finally:
+        assert stop_server(server["proc"]) == 0
+        server["proc"], _ = start_trusting(world, keys.trusted, server["log"])
+    assert operator.wait_ready(timeout=60).active_task == task  # alice trusted again: restored
+    operator.select(TASKS[0])
+    assert_still_serving(operator, TASKS[0])
 
 
 # --------------------------------------------------------------------------- protected mode and keys
