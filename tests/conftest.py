@@ -12,6 +12,22 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
+
+def _own_port_slice() -> None:
+    """Give each pytest-xdist worker (and the processes it starts) its own slice of the ports
+    ``zconfig.free_port`` draws from, so two workers never pick the same port before either binds it."""
+    from policylib.serve import zconfig
+
+    worker, count = os.environ.get("PYTEST_XDIST_WORKER", ""), os.environ.get("PYTEST_XDIST_WORKER_COUNT", "")
+    if not (worker.startswith("gw") and count.isdigit()) or os.environ.get(zconfig.PORT_RANGE_ENV):
+        return
+    ports, i, n = zconfig.free_port_range(), int(worker[2:]), int(count)
+    size = len(ports) // n
+    os.environ[zconfig.PORT_RANGE_ENV] = f"{ports[i * size]}-{ports[i * size + size - 1]}"
+
+
+_own_port_slice()
+
 # Small PPO settings for tests: real Meta-World, real SB3, the paper's 3x400 architecture,
 # but 2 envs x 256 steps per rollout so a "training run" takes seconds.
 TINY_HP = """

@@ -8,6 +8,7 @@ their own (robots ``r2``/``r3``, same store).
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -30,6 +31,7 @@ from service_helpers import (
     subprocess_env,
 )
 
+from policylib.errors import ConfigError
 from policylib.serve import protocol as P
 from policylib.serve import zconfig
 
@@ -568,18 +570,42 @@ def test_build_config():
         zconfig.build_config("mesh")
 
 
-def test_free_ports_are_distinct_bindable_and_outside_the_ephemeral_range():
+def test_free_ports_are_distinct_bindable_and_outside_the_ephemeral_range(monkeypatch):
     """Outgoing connections take their source ports from the ephemeral range, so a port handed out
     there could be taken before its server binds it."""
     import socket
 
+    monkeypatch.delenv(zconfig.PORT_RANGE_ENV, raising=False)  # the default range
     floor = zconfig._ephemeral_floor()
+    assert zconfig.free_port_range() == range(max(1024, floor - 12000), floor)
     ports = [zconfig.free_port() for _ in range(64)]
     assert len(set(ports)) == 64
     assert all(1024 <= p < floor for p in ports)
     for p in ports[:8]:
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             s.bind(("127.0.0.1", p))
+
+
+def test_free_ports_come_from_the_configured_range(monkeypatch):
+    monkeypatch.setenv(zconfig.PORT_RANGE_ENV, "23000-23031")
+    assert zconfig.free_port_range() == range(23000, 23032)
+    ports = {zconfig.free_port() for _ in range(8)}
+    assert len(ports) == 8 and all(23000 <= p <= 23031 for p in ports)
+    for bad in ("23000", "23000-", "a-b", "900-2000", "30000-20000", "60000-70000", "1-2-3"):
+        monkeypatch.setenv(zconfig.PORT_RANGE_ENV, bad)
+        with pytest.raises(ConfigError, match=f"POLICYLIB_PORT_RANGE='{bad}' is not a port range LOW-HIGH"):
+            zconfig.free_port()
+
+
+def test_each_test_worker_draws_from_its_own_ports(monkeypatch):
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker is None:
+        pytest.skip("not under pytest-xdist")
+    own = zconfig.free_port_range()  # set by tests/conftest.py for this worker
+    monkeypatch.delenv(zconfig.PORT_RANGE_ENV)
+    whole, i = zconfig.free_port_range(), int(worker[2:])
+    size = len(whole) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])
+    assert own == range(whole.start + i * size, whole.start + (i + 1) * size)
 
 
 def test_config_file_mode_is_kept_unless_overridden(tmp_path):

@@ -178,18 +178,43 @@ def _ephemeral_floor() -> int:
         return 49152
 
 
+#: Environment variable naming the ports :func:`free_port` draws from, ``LOW-HIGH`` (inclusive).
+PORT_RANGE_ENV = "POLICYLIB_PORT_RANGE"
+
+
+def free_port_range() -> range:
+    """The ports :func:`free_port` draws from: ``$POLICYLIB_PORT_RANGE`` (``LOW-HIGH``, inclusive)
+    if set and non-empty, else the 12,000 ports below the kernel's ephemeral range.
+
+    :raises ConfigError: ``$POLICYLIB_PORT_RANGE`` is not ``LOW-HIGH`` with 1024 <= LOW <= HIGH <= 65535.
+    """
+    spec = os.environ.get(PORT_RANGE_ENV, "").strip()
+    if not spec:
+        floor = _ephemeral_floor()
+        return range(max(1024, floor - 12000), floor)
+    lo, _, hi = spec.partition("-")
+    if not (lo.strip().isdigit() and hi.strip().isdigit()) or not 1024 <= int(lo) <= int(hi) <= 65535:
+        raise ConfigError(
+            f"{PORT_RANGE_ENV}={spec!r} is not a port range LOW-HIGH with 1024 <= LOW <= HIGH <= 65535, e.g. 21000-26999"
+        )
+    return range(int(lo), int(hi) + 1)
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """An unused TCP port on ``host``, for tests, benchmarks and the demo.
 
-    The port is drawn at random from the 12,000 ports below the kernel's ephemeral range, so an
-    outgoing connection made meanwhile (whose source port the kernel takes from that range) cannot
-    take it before the caller's server binds it, and it is never one this process returned before.
-    It is still racy against other programs binding ports; ``bind`` decides who wins.
+    The port is drawn at random from :func:`free_port_range`: by default the 12,000 ports below
+    the kernel's ephemeral range, so an outgoing connection made meanwhile (whose source port the
+    kernel takes from that range) cannot take it before the caller's server binds it. It is never
+    one this process returned before. Processes that pick ports at the same time (parallel test
+    workers) stay apart when each has its own ``$POLICYLIB_PORT_RANGE``; otherwise two of them may
+    draw the same port before either binds it, and ``bind`` decides who wins.
+
+    :raises ConfigError: a malformed ``$POLICYLIB_PORT_RANGE``.
     """
-    floor = _ephemeral_floor()
-    low = max(1024, floor - 12000)
+    ports = free_port_range()
     for _ in range(256):
-        port = _PORTS_RNG.randrange(low, floor)
+        port = _PORTS_RNG.choice(ports)
         if port in _HANDED_OUT:
             continue
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
