@@ -16,6 +16,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from service_helpers import subprocess_env
 
 from policylib.errors import TooLarge
 from policylib.serve import zconfig
@@ -28,6 +29,7 @@ def test_the_option_sets_both_keys(tmp_path):
     conf = zconfig.build_config("peer", lowlatency=True)
     assert json.loads(conf.get_json("transport/unicast/lowlatency")) is True
     assert json.loads(conf.get_json("transport/unicast/qos/enabled")) is False
+    assert json.loads(conf.get_json("scouting/gossip/enabled")) is False  # see test_many_lowlatency_peers
     assert zconfig.is_lowlatency(conf)
     assert zconfig.is_lowlatency(zconfig.client_config(lowlatency=True))
     assert zconfig.is_lowlatency(zconfig.server_config(lowlatency=True))
@@ -224,3 +226,53 @@ def test_a_lowlatency_server_warns_once_of_a_reply_above_the_limit(library, tmp_
         assert stop_server(proc) == 0
     text = log.read_text()
     assert text.count("exceeds the 48,000 byte limit of zenoh's low-latency unicast transport") == 1, text
+
+
+_PEER = """
+import sys, time
+from policylib.serve import zconfig
+s = zconfig.open_session(zconfig.build_config("peer", listen=[sys.argv[1]], lowlatency=True))
+key = "policylib/test/mesh/" + sys.argv[1].rsplit(":", 1)[1]
+q = s.declare_queryable(key, lambda query: query.reply(key, b"pong"))
+print("ready", flush=True)
+time.sleep(3600)
+"""
+
+_CLIENT = """
+import sys
+from policylib.serve import zconfig
+endpoints, rounds = sys.argv[1].split(","), int(sys.argv[2])
+for _ in range(rounds):  # every session joins the peers anew: their link states are exchanged
+    with zconfig.open_session(zconfig.build_config("peer", connect=endpoints, lowlatency=True)) as s:
+        for ep in endpoints:
+            key = "policylib/test/mesh/" + ep.rsplit(":", 1)[1]
+            while not [r for r in s.get(key, timeout=1.0) if r.ok]:
+                pass
+print("done", rounds, flush=True)
+"""
+
+
+def test_many_lowlatency_peers_do_not_hang_a_session():
+    """A low-latency session joined to five low-latency peers, 150 times over, on policylib's
+    one-thread runtimes. With zenoh's gossip on, this hung within 150 rounds in each try (the
+    receiving task blocked in a gossip send under the routing tables' lock); gossip is off in
+    ``zconfig.LOWLATENCY``."""
+    endpoints = [zconfig.tcp_endpoint(zconfig.free_port()) for _ in range(5)]
+    env = subprocess_env(**{zconfig.RUNTIME_ENV: zconfig.ONE_THREAD_RUNTIME})
+    peers = [
+        subprocess.Popen([sys.executable, "-c", _PEER, ep], cwd=REPO, env=env, stdout=subprocess.PIPE, text=True)
+        for ep in endpoints
+    ]
+    try:
+        for peer in peers:
+            assert peer.stdout.readline().strip() == "ready"
+        client = [sys.executable, "-c", _CLIENT, ",".join(endpoints), "150"]
+        try:
+            proc = subprocess.run(client, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+        except subprocess.TimeoutExpired:
+            pytest.fail("the low-latency session hung (150 rounds normally take a few seconds)")
+        assert proc.returncode == 0 and proc.stdout.strip() == "done 150", proc.stderr[-2000:]
+    finally:
+        for peer in peers:
+            peer.kill()
+            peer.wait()

@@ -46,7 +46,17 @@ ZENOH_DEFAULT_LISTEN = {"peer": ["tcp/[::]:0"], "router": ["tcp/[::]:7447"], "cl
 #: The keys of zenoh's low-latency unicast transport (``--lowlatency``; it needs QoS off). A link
 #: uses it only when both of its ends ask for it; otherwise it falls back to zenoh's default
 #: transport, without QoS if either end turned QoS off (docs/performance-notes.md).
-LOWLATENCY = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
+#: Zenoh's low-latency unicast transport, QoS off, and gossip off. On that transport zenoh sends
+#: gossip's link-state messages blocking, from the receiving task and under its routing tables'
+#: lock; with the runtimes on one thread (:data:`ONE_THREAD_RUNTIME`) and two or more linked peers,
+#: the send can wait for I/O that only the blocked thread would drive, and the session hangs
+#: (docs/performance-notes.md, "Zenoh's low-latency unicast transport"). policylib sessions reach
+#: each other by explicit endpoints, so gossip adds nothing there.
+LOWLATENCY = {
+    "transport/unicast/lowlatency": True,
+    "transport/unicast/qos/enabled": False,
+    "scouting/gossip/enabled": False,
+}
 #: The largest payload, in bytes, policylib sends over a session that asks for the low-latency
 #: transport. That transport does not fragment: zenoh drops a larger message without an error (a
 #: query or a reply of more than about 49,100 bytes of payload, measured with zenoh 1.10 on loopback),
