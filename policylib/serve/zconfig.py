@@ -45,13 +45,11 @@ EXPECTED_FORM = "tcp/HOST:PORT or tls/HOST:PORT (e.g. tcp/127.0.0.1:7447)"
 ZENOH_DEFAULT_LISTEN = {"peer": ["tcp/[::]:0"], "router": ["tcp/[::]:7447"], "client": []}
 #: The keys of zenoh's low-latency unicast transport (``--lowlatency``; it needs QoS off). A link
 #: uses it only when both of its ends ask for it; otherwise it falls back to zenoh's default
-#: transport, without QoS if either end turned QoS off (docs/performance-notes.md).
-#: Zenoh's low-latency unicast transport, QoS off, and gossip off. On that transport zenoh sends
-#: gossip's link-state messages blocking, from the receiving task and under its routing tables'
-#: lock; with the runtimes on one thread (:data:`ONE_THREAD_RUNTIME`) and two or more linked peers,
-#: the send can wait for I/O that only the blocked thread would drive, and the session hangs
-#: (docs/performance-notes.md, "Zenoh's low-latency unicast transport"). policylib sessions reach
-#: each other by explicit endpoints, so gossip adds nothing there.
+#: transport, without QoS if either end turned QoS off (docs/performance-notes.md). Gossip is off
+#: too: on that transport zenoh sends gossip's link-state messages blocking, from the receiving
+#: task under the routing tables' lock, and on the one-thread runtimes (:data:`ONE_THREAD_RUNTIME`)
+#: a session linked to several such peers could hang there. policylib sessions reach each other
+#: by explicit endpoints, so gossip adds nothing.
 LOWLATENCY = {
     "transport/unicast/lowlatency": True,
     "transport/unicast/qos/enabled": False,
