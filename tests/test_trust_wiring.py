@@ -213,14 +213,20 @@ def test_the_store_refuses_a_signature_about_another_adapter(world):
         store.add_signature(lib.adapters[TASKS[0]], other)
 
 
-def test_signed_adapter_is_accepted_through_adapters_add(world, operator):
-    lib, keys = world["lib"], world["keys"]
-    bundle = _variant(lib.bundles[TASKS[0]], "signed-v3", 2.0)
+def push_signed_by_alice(world, task: str, scale: float) -> tuple[str, str]:
+    """Push a variant of TASKS[0] for ``task``, signed by alice, through ``adapters/add`` as the
+    trainer; returns its digest and the digest the robot's reply names."""
+    lib = world["lib"]
+    bundle = _variant(lib.bundles[TASKS[0]], task, scale)
     digest = str(digest_of(bundle))
-    signature = sign_adapter(keys.alice, "alice", digest, "signed-v3", lib.base)
+    signature = sign_adapter(world["keys"].alice, "alice", digest, task, lib.base)
     with role_client(world, "trainer") as trainer:
-        reply = trainer.add_adapter("signed-v3", bundle, signature=signature)
-    assert reply.adapter == digest
+        return digest, trainer.add_adapter(task, bundle, signature=signature).adapter
+
+
+def test_signed_adapter_is_accepted_through_adapters_add(world, operator):
+    digest, stored = push_signed_by_alice(world, "signed-v3", 2.0)
+    assert stored == digest
     ack = operator.select("signed-v3")
     assert ack.adapter == digest
     assert operator.act(OBS, task="signed-v3").adapter == digest
@@ -279,13 +285,9 @@ def test_restart_without_a_key_makes_its_adapters_unselectable(world, server, op
     It pushes and selects its own alice-signed adapter, and puts the module's server back as
     it was at the end, so it holds in any order and on any test worker.
     """
-    lib, keys = world["lib"], world["keys"]
-    task = "restart-v3"
-    bundle = _variant(lib.bundles[TASKS[0]], task, 3.0)
-    signature = sign_adapter(keys.alice, "alice", str(digest_of(bundle)), task, lib.base)
-    with role_client(world, "trainer") as trainer:
-        trainer.add_adapter(task, bundle, signature=signature)
-    assert operator.select(task).adapter == str(digest_of(bundle))  # persisted as the active task
+    keys, task = world["keys"], "restart-v3"
+    digest, _ = push_signed_by_alice(world, task, 3.0)
+    assert operator.select(task).adapter == digest  # persisted as the active task
     bob_only = world["root"] / "trusted-bob"
     bob_only.mkdir(exist_ok=True)
     shutil.copy(keys.trusted / "bob.pub", bob_only / "bob.pub")
