@@ -21,8 +21,8 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 from .bounds import MAX_LORA_SCALING, MAX_OBS_CLIP, MAX_OBS_EPSILON
-from .errors import BadMetadata
-from .names import DIGEST_PATTERN
+from .errors import BadMetadata, InvalidName
+from .names import DIGEST_PATTERN, validate_task_name
 from .safetensors_header import where
 
 __all__ = [
@@ -111,7 +111,9 @@ def check_base_meta(meta: Mapping[str, Any], *, source: str | None = None) -> No
     ``net_arch`` (``{"pi": [int > 0, ...], "vf": [int > 0, ...]}``, non-empty),
     ``activation`` (str), ``obs_norm`` (``{"count", "clip", "epsilon"}`` finite
     numbers, ``count >= 0``, ``clip`` and ``epsilon`` > 0 and within
-    :mod:`adapters_store.bounds`); optional ``actor_only`` must be a bool.
+    :mod:`adapters_store.bounds`); optional ``actor_only`` must be a bool; optional
+    ``observation_space`` / ``action_space`` (``{"shape": [dim], "low", "high", "dtype"}``, each
+    bound a number or ``null`` for unbounded) and ``family`` (``{"name", "tasks"}``, valid task names).
 
     :param meta: the decoded ``policylib.meta`` object.
     :param source: file name or digest for error messages.
@@ -142,6 +144,66 @@ def check_base_meta(meta: Mapping[str, Any], *, source: str | None = None) -> No
     _check_obs_norm(meta, w, "base")
     if "actor_only" in meta and not isinstance(meta["actor_only"], bool):
         raise BadMetadata(f"{w}metadata key 'actor_only' in base meta must be a boolean, got {meta['actor_only']!r}")
+    _check_space(meta, "observation_space", meta["obs_dim"], w)
+    _check_space(meta, "action_space", meta["act_dim"], w)
+    _check_family(meta, w)
+
+
+def _check_bounds(space: Mapping[str, Any], key: str, side: str, dim: int, w: str) -> None:
+    label = f"{key}.{side}"
+    v = space.get(side)
+    if v is None:
+        return
+    if not isinstance(v, list) or len(v) != dim or not all(x is None or _is_number(x) for x in v):
+        raise BadMetadata(
+            f"{w}metadata key {label!r} in base meta must be a list of {dim} finite numbers or nulls "
+            f"(null: unbounded), got {v!r}"
+        )
+
+
+def _check_space(meta: Mapping[str, Any], key: str, dim: int, w: str) -> None:
+    """Optional ``observation_space`` / ``action_space``: ``{"shape": [dim], "low", "high", "dtype"}``."""
+    if key not in meta:
+        return
+    space = meta[key]
+    if not isinstance(space, dict):
+        raise BadMetadata(f"{w}metadata key {key!r} in base meta must be an object, got {space!r}")
+    if "shape" in space and space["shape"] != [dim]:
+        raise BadMetadata(f"{w}metadata key '{key}.shape' in base meta must be [{dim}], got {space['shape']!r}")
+    if space.get("dtype", "float32") not in ("float32", "float64"):
+        raise BadMetadata(
+            f"{w}metadata key '{key}.dtype' in base meta must be float32 or float64, got {space['dtype']!r}"
+        )
+    for side in ("low", "high"):
+        _check_bounds(space, key, side, dim, w)
+    lo, hi = space.get("low"), space.get("high")
+    if (
+        lo is not None
+        and hi is not None
+        and any(a is not None and b is not None and a > b for a, b in zip(lo, hi, strict=True))
+    ):
+        raise BadMetadata(f"{w}metadata key {key!r} in base meta has a low bound above its high bound")
+
+
+def _check_family(meta: Mapping[str, Any], w: str) -> None:
+    """Optional ``family``: ``{"name": str, "tasks": [task name, ...], "description": str}``."""
+    if "family" not in meta:
+        return
+    fam = meta["family"]
+    if not isinstance(fam, dict) or not isinstance(fam.get("name"), str) or not fam["name"]:
+        raise BadMetadata(
+            f"{w}metadata key 'family' in base meta must be an object with a non-empty 'name', got {fam!r}"
+        )
+    tasks = fam.get("tasks", [])
+    if not isinstance(tasks, list):
+        raise BadMetadata(f"{w}metadata key 'family.tasks' in base meta must be a list of task names, got {tasks!r}")
+    for t in tasks:
+        try:
+            validate_task_name(t)
+        except InvalidName as e:
+            raise BadMetadata(f"{w}metadata key 'family.tasks' in base meta: {e}") from None
+    if len(set(tasks)) != len(tasks):
+        raise BadMetadata(f"{w}metadata key 'family.tasks' in base meta has duplicates")
 
 
 def adapter_meta_version(meta: Mapping[str, Any]) -> str:

@@ -45,7 +45,7 @@ from policylib.exitcodes import (
     run_app,
     user_errors,
 )
-from policylib.spec import METAWORLD_V3_TASKS, closest_tasks
+from policylib.family import METAWORLD_V3, TaskFamily
 
 __all__ = [
     "EXIT_OK",
@@ -152,33 +152,33 @@ def progress(description: str, total: int) -> Iterator[Callable[..., None]]:
 # ----------------------------------------------------------------------------- task names
 
 
-def unknown_task_message(task: str) -> str:
-    """The message for a name that is not a Meta-World v3 task: the closest names, never all 50.
+def unknown_task_message(task: str, family: TaskFamily = METAWORLD_V3) -> str:
+    """The message for a name that is not a task of ``family``: the closest names, never all 50.
 
     :param task: the name given.
+    :param family: the task family (default: Meta-World v3).
     :return: ``unknown task 'x': not a Meta-World v3 task; did you mean a, b?`` (or, with no
         close name, the pointer to ``policylib tasks``).
     """
-    close = closest_tasks(task)
-    hint = f"did you mean {', '.join(close)}?" if close else "`policylib tasks` lists the valid names"
-    return f"unknown task {task!r}: not a Meta-World v3 task; {hint}"
+    return family.unknown_message(task)
 
 
-def check_task(task: str, *, force: bool = False, forceable: bool = False) -> str:
-    """Refuse a task name that is not a Meta-World v3 task, suggesting the closest names.
+def check_task(task: str, *, force: bool = False, forceable: bool = False, family: TaskFamily = METAWORLD_V3) -> str:
+    """Refuse a task name that is not a task of ``family`` (Meta-World v3 by default), suggesting the closest names.
 
     :param task: the ``--task`` value.
     :param force: accept it anyway, with a warning (store and push commands: a training or
         an evaluation needs a task Meta-World knows).
     :param forceable: the command has ``--force`` (the message says so).
+    :param family: the family of the base the task is for (:func:`policylib.family.family_of`).
     :raises UnknownTaskError: an unknown name without ``force`` (exit 2 through :func:`user_errors`).
     :return: ``task``.
     """
-    if task in METAWORLD_V3_TASKS:
+    if family.knows(task):
         return task
     if not force:
-        raise UnknownTaskError(unknown_task_message(task) + (" (--force accepts it)" if forceable else ""))
-    warn(f"task {task!r} is not a Meta-World v3 task (accepted with --force)")
+        raise UnknownTaskError(unknown_task_message(task, family) + (" (--force accepts it)" if forceable else ""))
+    warn(f"task {task!r} is not a {family.label} task (accepted with --force)")
     return task
 
 

@@ -6,6 +6,7 @@ SB3's loaders unpickle parts of their files: import only trusted files.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -17,11 +18,24 @@ def import_base_cmd(
     out: Path = typer.Option(..., help="Base file to write (.safetensors)."),
     vecnormalize: Path | None = typer.Option(None, help="The run's TRUSTED VecNormalize pickle (obs statistics)."),
     task: str | None = typer.Option(None, help="Task the model was trained on (metadata)."),
+    family: Path | None = typer.Option(
+        None,
+        help='Task family file, JSON {"name": ..., "tasks": [...]}: the task names the base serves '
+        "(default: Meta-World v3 for a 39-observation, 4-action policy; otherwise any task name).",
+    ),
 ) -> None:
-    """Turn a trusted SB3 PPO zip into a policylib base (safetensors + JSON metadata)."""
+    """Turn a trusted SB3 PPO zip into a policylib base (safetensors + JSON metadata).
+
+    The base records the policy's observation and action spaces, its network, the
+    ``--vecnormalize`` statistics and its task family.
+    """
+    from policylib.family import read_family
     from policylib.files.sb3 import import_sb3
 
-    digest = run(import_sb3, model_zip, out, vecnormalize, {"task": task} if task else None)
+    extra: dict[str, Any] = {"task": task} if task else {}
+    if family is not None:
+        extra["family"] = run(read_family, family).to_meta()
+    digest = run(import_sb3, model_zip, out, vecnormalize, extra or None)
     typer.echo(digest)
 
 

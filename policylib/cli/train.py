@@ -54,6 +54,21 @@ _EARLY_STOP: Any = typer.Option(True, help="Stop when evaluation success >= --su
 _THRESHOLD: Any = typer.Option(SUCCESS_THRESHOLD, help="Early-stopping success rate.")
 _HYPERPARAMS: Any = typer.Option(None, help="Hyperparameter YAML (default: the paper's).")
 _PROGRESS: Any = typer.Option(False, help="Show a progress bar.")
+_ENV: Any = typer.Option(
+    None,
+    "--env",
+    help="Train/evaluate on this Gymnasium environment instead of Meta-World's --task: a registered id "
+    "(Pendulum-v1) or module:Class; --task then names the adapter (a task of the base's family).",
+)
+_ENV_KWARGS: Any = typer.Option(None, "--env-kwargs", help="Keyword argument of --env, NAME=VALUE (repeat): g=12.")
+_SUCCESS_KEY: Any = typer.Option(
+    None,
+    "--success-key",
+    help='With --env: the info key whose value 1 means success (repeat; default: "success", then "is_success").',
+)
+_SUCCESS_RETURN: Any = typer.Option(
+    None, "--success-return", help="With --env: an episode succeeds when its return is at least this."
+)
 _LOG_FORMAT: Any = typer.Option(
     None,
     "--log-format",
@@ -69,6 +84,34 @@ def log_formats(value: str | None, verbose: bool) -> tuple[str, ...]:
     if verbose and "stdout" not in formats:
         formats.insert(0, "stdout")
     return tuple(dict.fromkeys(formats))
+
+
+def env_spec(
+    env: str | None, env_kwargs: list[str] | None, success_key: list[str] | None, success_return: float | None
+) -> Any:
+    """The :class:`~policylib.train.gymenv.EnvSpec` of ``--env`` and its options (``None`` without ``--env``)."""
+    if env is None:
+        if env_kwargs or success_key or success_return is not None:
+            fail("--env-kwargs, --success-key and --success-return need --env")
+        return None
+    from policylib.train.gymenv import DEFAULT_SUCCESS_KEYS, EnvSpec, SuccessRule, parse_env_kwargs
+
+    rule = run(SuccessRule, tuple(success_key or DEFAULT_SUCCESS_KEYS), success_return)
+    spec = EnvSpec(env, run(parse_env_kwargs, env_kwargs or []), rule)
+    run(lambda: spec.make().close())  # an unknown id or bad kwargs fail before anything is trained
+    return spec
+
+
+def check_env_task(task: str, base: Path | None) -> None:
+    """Check ``task`` against the task family of ``base`` (any valid name without a base)."""
+    from adapters_store import formats
+    from adapters_store.names import validate_task_name
+    from policylib.family import family_of
+
+    run(validate_task_name, task)
+    if base is not None:
+        parsed = run(formats.parse_object, run(read_input, base), source=str(base))
+        run(check_task, task, family=family_of(parsed.meta))
 
 
 def tasks_cmd() -> None:
@@ -163,9 +206,10 @@ def _sign(adapter: Path, sign_key: Path, task: str) -> bytes:
     return document
 
 
-def _lora_config(r: int | None, lora_alpha: float | None, target: list[str] | None) -> Any:
+def _lora_config(r: int | None, lora_alpha: float | None, target: list[str] | None, base: Path | None = None) -> Any:
     """The :class:`~policylib.lora.config.LoraConfig` of ``--rank``/``--lora-alpha``/``--target``
-    (``None`` without ``--rank``; a rank given to another mode is refused by the training config)."""
+    (``None`` without ``--rank``; a rank given to another mode is refused by the training config).
+    Without ``--target`` the targets are the hidden layers of ``base`` (the paper's six for its network)."""
     if r is None:
         return None
     from policylib.lora.config import LoraConfig
@@ -173,7 +217,18 @@ def _lora_config(r: int | None, lora_alpha: float | None, target: list[str] | No
     settings: dict[str, Any] = {"r": r, "lora_alpha": lora_alpha}
     if target:
         settings["target_modules"] = target
+    elif base is not None:
+        settings["target_modules"] = _hidden_layers(base)
     return LoraConfig(**settings)
+
+
+def _hidden_layers(base: Path) -> list[str]:
+    """The hidden Linear layers of a base file's actor and critic (every Linear layer but the heads)."""
+    from adapters_store import formats
+    from policylib.spec import HEAD_TARGETS
+
+    meta = formats.parse_object(read_input(base), source=str(base)).meta
+    return [n for n in formats.linear_layer_shapes(meta) if n not in HEAD_TARGETS]
 
 
 def finetune_cmd(
@@ -213,16 +268,27 @@ def finetune_cmd(
     force: bool = typer.Option(
         False, "--force", help="--publish even if the adapter's metadata names another task (a warning is logged)."
     ),
+    env: str | None = _ENV,
+    env_kwargs: list[str] | None = _ENV_KWARGS,
+    success_key: list[str] | None = _SUCCESS_KEY,
+    success_return: float | None = _SUCCESS_RETURN,
     verbose: bool = VERBOSE_OPTION,
 ) -> None:
     """Fine-tune a base policy on a task with LoRA or fully, stopping early at >= 98% success.
+
+    ``--env`` trains on any Gymnasium environment (``--env-kwargs``, ``--success-key``,
+    ``--success-return``); give ``--hyperparams`` for its PPO settings (the network is the base's).
 
     With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards (over
     ``--connect``, ``--zenoh-mode``, ``--zenoh-config``); with ``--sign-key`` it is signed first.
     """
     setup_logging(verbose)
     _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config)
-    run(check_task, task)
+    gym_env = env_spec(env, env_kwargs, success_key, success_return)
+    if gym_env is None:
+        run(check_task, task)
+    else:
+        check_env_task(task, base if mode != "scratch" else None)
     _check_sign_key(sign_key, mode)
     from policylib.train.config import check_backend
     from policylib.train.loop import TrainConfig
@@ -235,7 +301,7 @@ def finetune_cmd(
         out=out,
         timesteps=max_timesteps,
         base_path=base if mode != "scratch" else None,
-        lora_config=run(_lora_config, rank, lora_alpha, target),
+        lora_config=run(_lora_config, rank, lora_alpha, target, base if mode == "lora" else None),
         seed=seed,
         eval_every=eval_every,
         eval_episodes=eval_episodes,
@@ -248,6 +314,7 @@ def finetune_cmd(
         tensorboard_log=tensorboard,
         progress_bar=progress,
         log_formats=log_formats(log_format, verbose),
+        env=gym_env,
     )
     _train(cfg, resume)
     adapter = out / "adapter.actor.safetensors"
@@ -287,13 +354,21 @@ def eval_cmd(
     force: bool = typer.Option(
         False, "--force", help="Evaluate an adapter whose metadata names another task (a warning is logged)."
     ),
+    env: str | None = _ENV,
+    env_kwargs: list[str] | None = _ENV_KWARGS,
+    success_key: list[str] | None = _SUCCESS_KEY,
+    success_return: float | None = _SUCCESS_RETURN,
 ) -> None:
     """Evaluate a policy deterministically; print success rate with a 95% Wilson interval.
 
     An adapter whose metadata names another task than ``--task`` is refused (``--force``
     evaluates it anyway).
     """
-    run(check_task, task)
+    gym_env = env_spec(env, env_kwargs, success_key, success_return)
+    if gym_env is None:
+        run(check_task, task)
+    else:
+        check_env_task(task, base or policy)
     if episodes <= 0:
         fail("--episodes must be > 0")
     run(_check_eval_policy, policy, task, force)
@@ -308,6 +383,7 @@ def eval_cmd(
             episodes=episodes,
             seed=seed,
             on_episode=lambda _: advance(),
+            gym_env=gym_env,
         )
     lo, hi = res.wilson_interval()
     if json_out:
@@ -319,10 +395,11 @@ def eval_cmd(
             "success_rate": res.success_rate,
             "wilson95": [lo, hi],
             "success_vector": [int(s) for s in res.successes],
+            "mean_return": res.mean_return,
         }
         typer.echo(json.dumps(out))
         return
     typer.echo(
         f"{task}: success {res.success_rate:.2%} ({sum(res.successes)}/{res.episodes}), "
-        f"95% Wilson [{lo:.2%}, {hi:.2%}]  ({loaded.description})"
+        f"95% Wilson [{lo:.2%}, {hi:.2%}], mean return {res.mean_return:.1f}  ({loaded.description})"
     )

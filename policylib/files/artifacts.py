@@ -29,6 +29,7 @@ from adapters_store.errors import StoreError
 from adapters_store.fsio import atomic_write_bytes
 from adapters_store.names import digest_of
 from policylib.errors import ArtifactError, IncompatibleAdapterError
+from policylib.family import space_meta
 from policylib.lora.config import LoraConfig
 from policylib.lora.policy import LoRAActorCriticPolicy, activation_class
 from policylib.spec import is_critic
@@ -180,12 +181,20 @@ def _net_arch(policy: ActorCriticPolicy) -> dict[str, list[int]]:
     return {"pi": [int(x) for x in arch["pi"]], "vf": [int(x) for x in arch["vf"]]}
 
 
+def _space_meta(space: spaces.Box) -> dict[str, Any]:
+    """A Box space as base metadata: shape, bounds (``null`` where unbounded) and dtype."""
+    dtype = "float64" if np.dtype(space.dtype) == np.float64 else "float32"
+    return space_meta(np.ravel(space.low), np.ravel(space.high), dtype)
+
+
 def base_meta(
     policy: ActorCriticPolicy, obs_norm: ObsNorm, extra: Mapping[str, Any] | None = None, actor_only: bool = False
 ) -> dict[str, Any]:
     """Metadata for a base file built from an SB3 policy.
 
     :param policy: the policy (its spaces, ``net_arch`` and activation are recorded).
+        ``extra`` may add a ``family`` (:meth:`policylib.family.TaskFamily.to_meta`); without
+        one the base serves Meta-World v3's tasks.
     :param obs_norm: the observation statistics stored with it.
     :param extra: more keys (``task``, ``timesteps``, ...), added last.
     :param actor_only: the file holds the actor alone.
@@ -196,10 +205,8 @@ def base_meta(
         "act_dim": int(policy.action_space.shape[0]),
         "net_arch": _net_arch(policy),
         "activation": policy.activation_fn.__name__.lower(),
-        "action_space": {
-            "low": [float(x) for x in policy.action_space.low],
-            "high": [float(x) for x in policy.action_space.high],
-        },
+        "observation_space": _space_meta(policy.observation_space),
+        "action_space": _space_meta(policy.action_space),
         "obs_norm": obs_norm.meta(),
         "actor_only": bool(actor_only),
     }

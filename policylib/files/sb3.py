@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from adapters_store.bounds import MAX_OBS_CLIP
 from policylib.errors import ArtifactError
 from policylib.files.artifacts import (
     AdapterArtifact,
@@ -78,8 +79,10 @@ def import_sb3(
         norm = _load_vecnormalize(Path(vecnormalize), policy.observation_space)
     else:
         dim = policy.observation_space.shape[0]
-        # identity (1/sqrt(1+1e-8) rounds to 1 in float32), clipped far outside any Meta-World value
-        norm = ObsNorm(mean=np.zeros(dim, np.float32), var=np.ones(dim, np.float32), count=0.0, clip=1e6, epsilon=1e-8)
+        # identity (1/sqrt(1+1e-8) rounds to 1 in float32), clipped at the store's largest clip
+        norm = ObsNorm(
+            mean=np.zeros(dim, np.float32), var=np.ones(dim, np.float32), count=0.0, clip=MAX_OBS_CLIP, epsilon=1e-8
+        )
         logger.warning("no --vecnormalize given: the base will use identity normalization")
     meta = {"imported_from": model_zip.name, "timesteps": int(model.num_timesteps)}
     meta.update(extra or {})

@@ -36,6 +36,7 @@ import numpy as np
 from adapters_store import formats
 from adapters_store.errors import IncompatibleAdapter, StoreError
 from policylib.errors import ArtifactError, IncompatibleAdapterError
+from policylib.family import BaseSpec
 from policylib.serve.actor import Actor
 
 logger = logging.getLogger(__name__)
@@ -130,9 +131,10 @@ class Fleet:
         t = _np_tensors(data)
         self.obs_dim = int(self.base_meta["obs_dim"])
         self.act_dim = int(self.base_meta["act_dim"])
-        space = self.base_meta.get("action_space") or {}
-        self.low = np.asarray(space.get("low", [-1.0] * self.act_dim), np.float32)
-        self.high = np.asarray(space.get("high", [1.0] * self.act_dim), np.float32)
+        self.spec = BaseSpec.from_meta(self.base_meta)  # spaces and task family
+        inf = float("inf")
+        self.low = np.asarray([-inf if x is None else x for x in self.spec.action.low], np.float32)
+        self.high = np.asarray([inf if x is None else x for x in self.spec.action.high], np.float32)
         # Weights kept in Fortran order (W^T contiguous): both the fold and the unmerged act then
         # run BLAS on contiguous memory in its faster layout.
         self.base_actor = {

@@ -242,7 +242,7 @@ class RobotService:
         np.seterr(invalid="ignore")  # this thread only: a NaN/Inf obs is an error reply, not also a warning
         runtime = self.runtime
         reply_key = zenoh.KeyExpr(self.keys.act)
-        decode = protocol.decode_act
+        decode, obs_dim = protocol.decode_act, runtime.obs_dim
         limit = protocol.MAX_PAYLOAD[ACT]
         served = self.served
         encode = protocol.ActReplyEncoder("", "")  # replaced on the first act of each adapter
@@ -258,10 +258,10 @@ class RobotService:
                 try:
                     payload = query.payload
                     if payload is None:
-                        raise BadRequest('act needs a payload: {"obs": <39 x float32>}')
+                        raise BadRequest(f'act needs a payload: {{"obs": <{obs_dim} x float32>}}')
                     if len(payload) > limit:
                         protocol.check_size(ACT, len(payload))
-                    obs, seq, task = decode(payload.to_bytes())
+                    obs, seq, task = decode(payload.to_bytes(), obs_dim)
                     r = runtime.act(obs, task)
                     if r.digest is not encode.adapter or r.task is not encode.task:
                         encode = protocol.ActReplyEncoder(r.task, r.digest)
@@ -364,6 +364,7 @@ class RobotService:
             signer=server.trust.signer_of(active.task, active.digest) if active else None,
             robots=list(server.robots),
             memory=self.memory(),
+            **self.runtime.fleet.spec.status_fields(),
             version=__version__,
             protocol=protocol.PROTOCOL_VERSION,
         )

@@ -11,6 +11,17 @@ from policylib.errors import ConfigError
 from policylib.lora.config import LoraConfig
 from policylib.spec import EVAL_EPISODES, SUCCESS_THRESHOLD
 from policylib.train.envs import check_task
+from policylib.train.gymenv import EnvSpec
+
+
+def _check_task_name(task: str) -> None:
+    from adapters_store.names import validate_task_name
+
+    try:
+        validate_task_name(task)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
 
 Mode = Literal["base", "lora", "full", "scratch"]
 MODES: tuple[str, ...] = ("base", "lora", "full", "scratch")
@@ -62,6 +73,8 @@ class TrainConfig:
     :param rollout: how rollouts run the policy (:data:`ROLLOUT_BACKENDS`).
     :param tensorboard_log: a TensorBoard log directory, or ``None``.
     :param progress_bar: show SB3's progress bar.
+    :param env: a Gymnasium environment to train and evaluate on (``finetune --env``); ``task`` is
+        then any valid task name, the adapter's name in the store. ``None``: Meta-World's ``task``.
     :param log_formats: SB3 logger formats (of :data:`LOG_FORMATS`) written into the run
         directory's ``logs/`` (``stdout``: the table on the terminal); empty: SB3's own logger
         (TensorBoard only with ``tensorboard_log``).
@@ -86,15 +99,19 @@ class TrainConfig:
     tensorboard_log: Path | None = None
     progress_bar: bool = False
     log_formats: tuple[str, ...] = ()
+    env: EnvSpec | None = None
 
     def validate(self) -> TrainConfig:
         """Check the configuration before anything is built.
 
-        :raises UnknownTaskError: if Meta-World does not know the task.
+        :raises UnknownTaskError: if Meta-World does not know the task (without ``env``).
         :raises ConfigError: on any other invalid value.
         :return: ``self``.
         """
-        check_task(self.task)
+        if self.env is None:
+            check_task(self.task)
+        else:
+            _check_task_name(self.task)
         if self.mode not in MODES:
             raise ConfigError(f"mode must be base, lora, full or scratch, got {self.mode!r}")
         if self.timesteps <= 0:
@@ -135,6 +152,7 @@ class TrainConfig:
             d[k] = None if d[k] is None else str(d[k])
         d["lora_config"] = None if self.lora_config is None else self.lora_config.to_meta()
         d["log_formats"] = list(self.log_formats)
+        d["env"] = None if self.env is None else self.env.to_json()
         return d
 
 

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 import gymnasium as gym
 
 from policylib.errors import UnknownTaskError
+from policylib.train.gymenv import EnvSpec
 from policylib.train.hyperparams import PPOHyperparams
 
 if TYPE_CHECKING:  # SB3 (and torch) load when an env is built, not when task names are checked
@@ -65,28 +66,35 @@ def make_env(task: str, seed: int, *, evaluation: bool = False) -> gym.Env:
     return env
 
 
-def make_train_vec_env(task: str, n_envs: int, seed: int) -> DummyVecEnv:
+def make_train_vec_env(task: str, n_envs: int, seed: int, env: EnvSpec | None = None) -> DummyVecEnv:
     """``n_envs`` training envs in a ``DummyVecEnv`` (stepped in the trainer's own thread).
 
     Env ``i`` is seeded with ``seed + i``. Episode statistics come from the
-    ``RecordEpisodeStatistics`` wrapper Meta-World already applies.
+    ``RecordEpisodeStatistics`` wrapper Meta-World already applies (SB3's ``Monitor`` for ``env``).
 
-    :raises UnknownTaskError: if Meta-World does not know ``task``.
+    :param env: a Gymnasium environment to build instead of Meta-World's ``task``.
+    :raises UnknownTaskError: if Meta-World does not know ``task`` (without ``env``).
     """
+    from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
+    if env is not None:
+        return DummyVecEnv([lambda i=i: Monitor(env.make(seed + i)) for i in range(n_envs)])
     check_task(task)
     return DummyVecEnv([lambda i=i: make_env(task, seed + i) for i in range(n_envs)])
 
 
-def make_vec_normalize(task: str, hp: PPOHyperparams, seed: int, *, lean: bool = True) -> VecNormalize:
-    """The training envs: ``hp.n_envs`` Meta-World envs under ``VecNormalize`` (obs and reward).
+def make_vec_normalize(
+    task: str, hp: PPOHyperparams, seed: int, *, lean: bool = True, env: EnvSpec | None = None
+) -> VecNormalize:
+    """The training envs: ``hp.n_envs`` Meta-World envs (or ``env``) under ``VecNormalize`` (obs and reward).
 
     :param task: Meta-World task name.
     :param hp: the hyperparameters (``n_envs``, normalization settings, ``gamma``).
     :param seed: seed of the first env.
     :param lean: use :class:`~policylib.train.vecnorm.LeanVecNormalize` (SB3's results, fewer
         NumPy calls per step) instead of SB3's ``VecNormalize``.
+    :param env: a Gymnasium environment to train on instead of Meta-World's ``task``.
     """
     from stable_baselines3.common.vec_env import VecNormalize
 
@@ -94,7 +102,7 @@ def make_vec_normalize(task: str, hp: PPOHyperparams, seed: int, *, lean: bool =
 
     cls = LeanVecNormalize if lean else VecNormalize
     return cls(
-        make_train_vec_env(task, hp.n_envs, seed),
+        make_train_vec_env(task, hp.n_envs, seed, env),
         norm_obs=hp.norm_obs,
         norm_reward=hp.norm_reward,
         clip_obs=hp.clip_obs,

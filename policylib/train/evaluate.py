@@ -3,7 +3,8 @@
 An evaluation runs a task's evaluation env (each of its 50 goals once per 50 episodes, in
 an order fixed by the seed) with a deterministic actor: the policy's mean action after
 frozen observation normalization (:func:`make_actor`). An episode succeeds if
-``info["success"]`` is 1 at any step.
+``info["success"]`` is 1 at any step. Any other Gymnasium environment (an
+:class:`~policylib.train.gymenv.EnvSpec`) is evaluated with its own success rule.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from policylib.serve.actor import Actor
 from policylib.spec import EPISODE_STEPS, EVAL_EPISODES
 from policylib.stats import Z95, wilson_interval
 from policylib.train.envs import make_env
+from policylib.train.gymenv import EnvSpec, SuccessRule
 
 #: Evaluations end no earlier than this many episodes when screened (``abort_below``).
 MIN_SCREEN_EPISODES = 10
@@ -36,6 +38,13 @@ class EvalResult:
     episode_steps: list[int] = field(default_factory=list)
     #: ended before all requested episodes because the success bar was out of reach
     aborted: bool = False
+    #: the return of each episode
+    episode_returns: list[float] = field(default_factory=list)
+
+    @property
+    def mean_return(self) -> float:
+        """Mean episode return (0 if none ran)."""
+        return float(np.mean(self.episode_returns)) if self.episode_returns else 0.0
 
     @property
     def episodes(self) -> int:
@@ -71,16 +80,24 @@ def make_actor(policy: ActorCriticPolicy, obs_norm: ObsNorm) -> Actor:
     )
 
 
-def _run_episode(env: gym.Env, act: Callable[[np.ndarray], np.ndarray], stop_on_success: bool) -> tuple[bool, int]:
-    """One episode: (success at any step, steps taken)."""
+#: Meta-World's success rule: ``info["success"]`` reaches 1 at any step.
+METAWORLD_SUCCESS = SuccessRule(("success",))
+
+
+def _run_episode(
+    env: gym.Env, act: Callable[[np.ndarray], np.ndarray], stop_on_success: bool, rule: SuccessRule, max_steps: int
+) -> tuple[bool, int, float]:
+    """One episode: (success, steps taken, return)."""
     obs, _ = env.reset()
-    success = False
-    for t in range(1, EPISODE_STEPS + 1):
-        obs, _, terminated, truncated, info = env.step(act(obs))
-        success = success or info.get("success", 0.0) >= 1.0
-        if (success and stop_on_success) or terminated or truncated:
-            return success, t
-    return success, EPISODE_STEPS
+    hit, ret = False, 0.0
+    stop_on_success = stop_on_success and not rule.by_return
+    for t in range(1, max_steps + 1):
+        obs, reward, terminated, truncated, info = env.step(act(obs))
+        ret += float(reward)
+        hit = hit or rule.step_success(info)
+        if (hit and stop_on_success) or terminated or truncated:
+            return rule.episode_success(hit, ret), t, ret
+    return rule.episode_success(hit, ret), max_steps, ret
 
 
 def evaluate(
@@ -93,6 +110,7 @@ def evaluate(
     abort_below: float | None = None,
     min_episodes: int = MIN_SCREEN_EPISODES,
     on_episode: Callable[[bool], None] | None = None,
+    gym_env: EnvSpec | None = None,
 ) -> EvalResult:
     """Run ``episodes`` deterministic episodes and record success per episode.
 
@@ -115,19 +133,25 @@ def evaluate(
         below the bar is coarser (and comes from the first goals of the fixed goal order).
     :param min_episodes: the fewest episodes of an aborted evaluation.
     :param on_episode: called with each episode's success as it ends (a progress bar).
+    :param gym_env: a Gymnasium environment to evaluate on instead of Meta-World's ``task``
+        (its first reset seeded with ``seed``), with its own success rule.
     :raises UnknownTaskError: if Meta-World does not know ``task``.
     :return: the per-episode outcomes.
     """
     max_failures = episodes if abort_below is None else episodes - math.ceil(abort_below * episodes - 1e-9)
-    env = make_env(task, seed, evaluation=True)
+    env = make_env(task, seed, evaluation=True) if gym_env is None else gym_env.make(seed)
+    rule = METAWORLD_SUCCESS if gym_env is None else gym_env.success
+    max_steps = EPISODE_STEPS if gym_env is None else gym_env.max_steps(env)
     successes: list[bool] = []
     steps: list[int] = []
+    returns: list[float] = []
     aborted = False
     try:
         for _ in range(episodes):
-            success, t = _run_episode(env, act, stop_on_success)
+            success, t, ret = _run_episode(env, act, stop_on_success, rule, max_steps)
             successes.append(success)
             steps.append(t)
+            returns.append(ret)
             if on_episode is not None:
                 on_episode(success)
             failures = len(successes) - sum(successes)
@@ -136,4 +160,6 @@ def evaluate(
                 break
     finally:
         env.close()
-    return EvalResult(task=task, seed=seed, successes=successes, episode_steps=steps, aborted=aborted)
+    return EvalResult(
+        task=task, seed=seed, successes=successes, episode_steps=steps, aborted=aborted, episode_returns=returns
+    )

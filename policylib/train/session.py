@@ -38,7 +38,7 @@ from policylib.train.checkpoint import (
 from policylib.train.config import RunState, TrainConfig
 from policylib.train.envs import make_vec_normalize
 from policylib.train.evaluate import evaluate, make_actor
-from policylib.train.hyperparams import PPOHyperparams, load_hyperparams
+from policylib.train.hyperparams import NetArch, PPOHyperparams, load_hyperparams
 from policylib.train.model import build_ppo, load_base_weights
 from policylib.train.rundir import CHECKPOINT_DIR, LIGHT_DIR, SB3_LOG_DIR, RunDir
 
@@ -141,7 +141,11 @@ class TrainingSession:
         torch.set_num_threads(cfg.threads)
         hp = load_hyperparams(cfg.task, cfg.hyperparams_file)
         base = _load_fine_tune_base(cfg)
-        venv = make_vec_normalize(cfg.task, hp, cfg.seed, lean=cfg.rollout == "numpy")
+        if base is not None and cfg.env is not None:  # any env: the network is the base's
+            hp = hp.model_copy(
+                update={"net_arch": NetArch(**base.meta["net_arch"]), "activation": base.meta["activation"]}
+            )
+        venv = make_vec_normalize(cfg.task, hp, cfg.seed, lean=cfg.rollout == "numpy", env=cfg.env)
         model = build_ppo(
             hp,
             venv,
@@ -252,6 +256,7 @@ class TrainingSession:
             episodes=cfg.eval_episodes,
             seed=cfg.resolved_eval_seed,
             abort_below=cfg.success_threshold if screen else None,
+            gym_env=cfg.env,
         )
         dt = time.perf_counter() - t0
         state.eval_seconds += dt
@@ -261,6 +266,7 @@ class TrainingSession:
             "successes": int(sum(result.successes)),
             "episodes": result.episodes,
             "eval_seconds": round(dt, 2),
+            "mean_return": round(result.mean_return, 3),
         }
         if result.aborted:
             point["aborted"] = True  # the bar was out of reach after these episodes

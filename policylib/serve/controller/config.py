@@ -33,6 +33,8 @@ __all__ = [
 ]
 
 #: The hold fallback: a zero action (Meta-World's arm takes a delta position, so it stays put).
+#: As a :class:`FailSafe`'s fallback it means the hold action of the served base's action space
+#: (:meth:`policylib.family.Box.hold`: zero, moved into the bounds), of whatever size that space has.
 HOLD: tuple[float, ...] = (0.0,) * ACT_DIM
 #: Step deadline of a loop without a rate (``hz=None``), seconds.
 FREE_RUN_DEADLINE_S = 0.1
@@ -84,8 +86,8 @@ class FailSafe:
     :param resume_after: consecutive good replies that leave SAFE_STOP (M), with ``reset="auto"``.
     :param reset: ``auto`` (leave SAFE_STOP once replies resume) or ``operator`` (only on
         :meth:`ControlLoop.reset`).
-    :param fallback: the action executed on a miss: :data:`HOLD`, another fixed action, or a
-        callable ``fallback(obs) -> action``.
+    :param fallback: the action executed on a miss: :data:`HOLD` (the hold action of the
+        served base's action space), another fixed action, or a callable ``fallback(obs) -> action``.
     :param abort_after_s: end the episode (``aborted``) after this long in one SAFE_STOP;
         ``None``: wait (for the replies, or the operator, or the caller's ``stop``).
     :raises ConfigError: a value out of range.
@@ -114,8 +116,8 @@ class FailSafe:
             raise ConfigError(f"abort_after_s must be > 0, got {self.abort_after_s}")
         if not callable(self.fallback):
             a = np.asarray(self.fallback, np.float64)
-            if a.shape != (ACT_DIM,) or not np.isfinite(a).all():
-                raise ConfigError(f"the fallback action must be {ACT_DIM} finite numbers, got {self.fallback!r}")
+            if a.ndim != 1 or not a.size or not np.isfinite(a).all():
+                raise ConfigError(f"the fallback action must be finite numbers, got {self.fallback!r}")
 
     @property
     def period_s(self) -> float:
@@ -129,14 +131,20 @@ class FailSafe:
             return float(self.deadline_s)
         return self.period_s or FREE_RUN_DEADLINE_S
 
-    def fallback_action(self, obs: Any) -> np.ndarray:
-        """The fallback for ``obs`` (float32, :data:`~policylib.spec.ACT_DIM` values).
+    def fallback_action(self, obs: Any, hold: Sequence[float] | None = None) -> np.ndarray:
+        """The fallback for ``obs`` (float32, as many values as the action space has).
 
-        :raises ConfigError: a callable fallback returned something else, or a non-finite value.
+        :param hold: the hold action of the served base's action space (what :data:`HOLD`
+            stands for; default: Meta-World's, :data:`~policylib.spec.ACT_DIM` zeros). A fixed
+            or callable fallback must have its size.
+        :raises ConfigError: the fallback has another size, or a non-finite value.
         """
+        if self.fallback is HOLD:
+            return np.asarray(HOLD if hold is None else hold, np.float32)
+        n = ACT_DIM if hold is None else len(hold)
         a = np.asarray(self.fallback(obs) if callable(self.fallback) else self.fallback, np.float32)
-        if a.shape != (ACT_DIM,) or not np.isfinite(a).all():
-            raise ConfigError(f"the fallback must give {ACT_DIM} finite values, got {a!r}")
+        if a.shape != (n,) or not np.isfinite(a).all():
+            raise ConfigError(f"the fallback must give {n} finite values (the action size), got {a!r}")
         return a
 
 
@@ -146,7 +154,9 @@ class Episode:
 
     :ivar task: the task executed.
     :ivar adapter: the adapter acknowledged for the episode (by ``status`` or the first reply).
-    :ivar success: ``info["success"]`` reached 1 (the episode stops there).
+    :ivar success: ``info["success"]`` (or ``info["is_success"]``) reached 1 (the episode stops
+        there), or, with a return threshold, the episode's return reached it.
+    :ivar episode_return: the sum of the environment's rewards.
     :ivar steps: actions executed (the policy's and fallbacks).
     :ivar interrupted: a task switch ended it; it does not count.
     :ivar aborted: it stayed in SAFE_STOP longer than ``abort_after_s``; it does not count.
@@ -166,6 +176,7 @@ class Episode:
     task: str
     adapter: str | None = None
     success: bool = False
+    episode_return: float = 0.0
     steps: int = 0
     interrupted: bool = False
     aborted: bool = False

@@ -68,6 +68,9 @@ class ControlLoop:
         self._stopped_at = 0.0  # perf_counter when SAFE_STOP was entered, or last accounted
         self._stop_began = 0.0  # perf_counter when the current SAFE_STOP was entered
         self._reset = threading.Event()
+        #: the hold action of the served base's action space (what the ``HOLD`` fallback executes):
+        #: set by :meth:`run_episode`'s ``hold``; else zeros the size of the last executed action
+        self.hold: np.ndarray | None = None
 
     def reset(self) -> None:
         """The operator's reset: leave SAFE_STOP at the next period (any thread may call it)."""
@@ -117,6 +120,8 @@ class ControlLoop:
             return Verdict.LATE, None, age
         if ep.adapter is None:
             ep.adapter = r.adapter  # acknowledged by the first reply
+        if self.hold is None or self.hold.shape != a.shape:
+            self.hold = np.zeros(a.shape, np.float32)  # a base that did not say its action space
         return Verdict.OK, a, age
 
     def _count(self, ep: Episode, verdict: Verdict) -> None:
@@ -201,7 +206,7 @@ class ControlLoop:
         ep.fallbacks += 1
         ep.executed.append((self._seq, "fallback", 0.0))
         self._streak += 1
-        action = self.failsafe.fallback_action(obs)
+        action = self.failsafe.fallback_action(obs, self.hold)
         if self._streak >= self.failsafe.miss_limit:
             self._enter_safe_stop(ep, verdict)
         return verdict, action
@@ -215,19 +220,28 @@ class ControlLoop:
         adapter: str | None = None,
         max_steps: int = EPISODE_STEPS,
         stop: threading.Event | None = None,
+        hold: Any = None,
+        success_return: float | None = None,
     ) -> Episode:
         """Run one episode of ``task`` on ``env`` (reset here), at the loop's rate.
 
-        It ends at success, at ``terminated``/``truncated``, after ``max_steps`` executed
-        actions, when ``stop`` is set (after the current period), when a task switch
-        interrupts it, or after ``abort_after_s`` in one SAFE_STOP.
+        It ends at success (``info["success"]`` or ``info["is_success"]`` reaching 1), at
+        ``terminated``/``truncated``, after ``max_steps`` executed actions, when ``stop`` is set
+        (after the current period), when a task switch interrupts it, or after ``abort_after_s``
+        in one SAFE_STOP.
 
         :param adapter: the adapter acknowledged for the episode (``status``); default: the
             first reply's.
+        :param hold: the hold action of the base's action space (from ``status``: what the
+            ``HOLD`` fallback executes); default: the loop's last one, or Meta-World's zeros.
+        :param success_return: success is the episode's return reaching this (the episode then
+            runs to its end), instead of an ``info`` key.
         :raises ConfigError: a callable fallback returned an unusable action.
         :return: the episode and its counters.
         """
         ep = Episode(task, adapter=adapter)
+        if hold is not None:
+            self.hold = np.asarray(hold, np.float32)
         obs, _ = env.reset()
         fs, clock = self.failsafe, time.perf_counter
         period, deadline = fs.period_s, self.deadline
@@ -256,18 +270,27 @@ class ControlLoop:
             if action is None:
                 ep.interrupted = True
                 break
-            obs, _, terminated, truncated, info = env.step(action)
+            obs, reward, terminated, truncated, info = env.step(action)
             ep.steps += 1
+            ep.episode_return += float(reward)
             # at a rate: one period; free-running: at once, or after the deadline on a miss
             next_t = start + (period or (0.0 if verdict is Verdict.OK else deadline))
-            if info.get("success", 0.0) >= 1.0:
+            if success_return is None and _info_success(info):
                 ep.success = True
                 break
             if terminated or truncated:
                 break
+        if success_return is not None:
+            ep.success = ep.episode_return >= success_return
         if self.state is State.SAFE_STOP:
             self._account_safe_stop(ep)
         return ep
+
+
+def _info_success(info: dict[str, Any]) -> bool:
+    """``info["success"]`` (Meta-World) or ``info["is_success"]`` (Gymnasium-Robotics) reached 1."""
+    v = info.get("success", info.get("is_success", 0.0))
+    return float(v) >= 1.0
 
 
 def run_episode(

@@ -9,6 +9,7 @@ from collections.abc import Callable
 from typing import Any
 
 from policylib.errors import ServiceTimeout
+from policylib.family import Box
 from policylib.serve import protocol
 from policylib.serve.controller.config import Env, Episode, FailSafe, State, Verdict
 from policylib.serve.controller.loop import ControlLoop
@@ -32,6 +33,8 @@ class Controller:
     :param interval: seconds between two ``status`` reads while waiting.
     :param failsafe: the loop's rate and fail-safe settings (default: free-running, see :class:`FailSafe`).
     :param on_tick: passed to the :class:`ControlLoop`.
+    :param success_return: an episode succeeds when its return reaches this (a family whose
+        environments report no ``info["success"]``); default: ``info["success"]``/``info["is_success"]``.
     :ivar loop: the control loop (its ``state``, :meth:`ControlLoop.reset`).
     :ivar latency: act round trips (seconds) per task, interrupted episodes included.
     :ivar acts: act requests sent per task, interrupted episodes included.
@@ -53,8 +56,10 @@ class Controller:
         interval: float = 0.05,
         failsafe: FailSafe | None = None,
         on_tick: Callable[[Verdict, float | None, State], None] | None = None,
+        success_return: float | None = None,
     ) -> None:
         self.client, self.make_env, self.task = client, make_env, task
+        self.success_return = success_return
         self.max_steps, self.wait_timeout, self.interval = max_steps, wait_timeout, interval
         self.loop = ControlLoop(client, failsafe, on_tick=on_tick)
         self.envs: dict[str, Env] = {}
@@ -105,7 +110,15 @@ class Controller:
         task = st.active_task
         if task not in self.envs:
             self.envs[task] = self.make_env(task)
-        ep = self.loop.run_episode(self.envs[task], task, adapter=st.adapter, max_steps=self.max_steps, stop=stop)
+        ep = self.loop.run_episode(
+            self.envs[task],
+            task,
+            adapter=st.adapter,
+            max_steps=self.max_steps,
+            stop=stop,
+            hold=_hold(st),
+            success_return=self.success_return,
+        )
         self.latency.setdefault(task, []).extend(ep.latency_s)
         self.acts[task] = self.acts.get(task, 0) + ep.acts
         counters = ep.counters()
@@ -126,6 +139,7 @@ class Controller:
             task=task,
             success=ep.success,
             steps=ep.steps,
+            episode_return=round(ep.episode_return, 4),
             episode=self.episodes,
             adapter=ep.adapter,
             **counters,
@@ -156,3 +170,13 @@ class Controller:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _hold(st: protocol.StatusReply) -> tuple[float, ...] | None:
+    """The hold action of the action space a ``status`` reply names (``None`` from a server that names none)."""
+    n = getattr(st, "act_dim", None)
+    if n is None:
+        return None
+    low = getattr(st, "action_low", None) or [None] * n
+    high = getattr(st, "action_high", None) or [None] * n
+    return Box(n, tuple(low), tuple(high)).hold()

@@ -10,7 +10,7 @@ Each act message has one encoder and one decoder, which the server and the clien
 directly (no pydantic per request):
 
 - request: :func:`encode_act` writes the canonical msgpack map; :func:`decode_act` reads
-  the canonical ``{"obs": <39 x f32 bin>}`` straight from its fixed layout and anything
+  the canonical ``{"obs": <n x f32 bin>}`` straight from its fixed layout and anything
   else through msgpack, with the same rules as :class:`~.messages.ActRequest`;
 - reply: :class:`ActReplyEncoder` writes the canonical map with the constant parts packed
   once per adapter; :func:`decode_act_reply` reads it with the rules of :class:`~.messages.ActReply`.
@@ -21,6 +21,7 @@ act messages, so there is one wire form of each message.
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Any
 
@@ -149,10 +150,19 @@ def pack(obj: dict[str, Any]) -> bytes:
 
 # --------------------------------------------------------------------------- act request
 
-#: The canonical encoding of ``{"obs": <39 x f32 bin>}`` (what :func:`encode_act` writes
-#: without seq and task): fixmap(1), fixstr "obs", bin8 of 156 bytes, then the floats.
-ACT_FAST_PREFIX = b"\x81\xa3obs\xc4" + bytes([4 * OBS_DIM])
-_ACT_FAST_LEN = len(ACT_FAST_PREFIX) + 4 * OBS_DIM
+
+@functools.lru_cache(maxsize=64)
+def act_fast_prefix(obs_dim: int) -> bytes:
+    """The bytes before the floats in the canonical ``{"obs": <obs_dim x f32 bin>}`` (what
+    :func:`encode_act` writes without seq and task): fixmap(1), fixstr "obs", the bin header.
+
+    :param obs_dim: the observation size of the base served.
+    """
+    return msgpack.packb({"obs": bytes(4 * obs_dim)}, use_bin_type=True)[: -4 * obs_dim]
+
+
+#: :func:`act_fast_prefix` of Meta-World's 39 observations: fixmap(1), fixstr "obs", bin8 of 156 bytes.
+ACT_FAST_PREFIX = act_fast_prefix(OBS_DIM)
 
 
 def encode_act(obs: np.ndarray, seq: int | None = None, task: str | None = None) -> bytes:
@@ -171,19 +181,23 @@ def encode_act(obs: np.ndarray, seq: int | None = None, task: str | None = None)
     return pack(m)
 
 
-def decode_act(data: bytes | bytearray | memoryview) -> tuple[np.ndarray, int | None, str | None]:
+def decode_act(
+    data: bytes | bytearray | memoryview, obs_dim: int = OBS_DIM
+) -> tuple[np.ndarray, int | None, str | None]:
     """Decode an ``act`` request into ``(obs, seq, task)`` (the rules of :class:`ActRequest`).
 
-    The canonical request (exactly ``{"obs": <39 x f32 bin>}``) is read straight from its
+    The canonical request (exactly ``{"obs": <obs_dim x f32 bin>}``) is read straight from its
     fixed layout (a read-only view of ``data``); anything else goes through msgpack. Both
-    give the same result.
+    give the same result. The observation's length is checked against the base by the runtime.
 
     :param data: the payload.
+    :param obs_dim: the observation size of the base served (39: Meta-World's).
     :raises TooLarge, BadRequest, BadObs: only protocol errors.
     :return: the observation, ``seq`` and ``task`` (``None`` when absent).
     """
-    if len(data) == _ACT_FAST_LEN and data[: len(ACT_FAST_PREFIX)] == ACT_FAST_PREFIX:
-        return np.frombuffer(data, F32LE, OBS_DIM, len(ACT_FAST_PREFIX)), None, None
+    prefix = ACT_FAST_PREFIX if obs_dim == OBS_DIM else act_fast_prefix(obs_dim)
+    if len(data) == len(prefix) + 4 * obs_dim and data[: len(prefix)] == prefix:
+        return np.frombuffer(data, F32LE, obs_dim, len(prefix)), None, None
     m = unpack(data, ACT)
     try:
         obs = m["obs"]
@@ -213,8 +227,8 @@ class ActReplyEncoder:
     ``encoder(action, seq)`` returns the canonical msgpack encoding of ``{"action":
     <float32 bin>, "task": task, "adapter": adapter, "seq": seq}`` (``seq`` omitted when
     ``None``): the bytes ``msgpack.packb`` writes for that map. The constant parts are
-    packed once, here; a float32 action of :data:`~policylib.spec.ACT_DIM` values is then
-    joined in without packing.
+    packed once, here; a float32 action of :data:`~policylib.spec.ACT_DIM` values (Meta-World's)
+    is then joined in without packing, and an action of another size with its own bin header.
 
     :param task: the task that computes the actions.
     :param adapter: its adapter digest.
@@ -256,10 +270,11 @@ def encode_act_reply(action: np.ndarray, task: str, adapter: str, seq: int | Non
     return ActReplyEncoder(task, adapter)(action, seq)
 
 
-def decode_act_reply(data: bytes | bytearray | memoryview) -> Action:
+def decode_act_reply(data: bytes | bytearray | memoryview, act_dim: int | None = None) -> Action:
     """Decode an ``act`` reply (the rules of :class:`ActReply`, without pydantic).
 
     :param data: the payload.
+    :param act_dim: the number of float32 the action must have (``None``: any number, at least one).
     :raises BadReply: anything that is not a well-formed act reply.
     :return: the action (a writable float32 copy), task, adapter and ``seq``.
     """
@@ -268,8 +283,11 @@ def decode_act_reply(data: bytes | bytearray | memoryview) -> Action:
     except ProtocolError as e:
         raise BadReply(f"malformed act reply: {e}") from None
     action, task, adapter, seq = m.get("action"), m.get("task"), m.get("adapter"), m.get("seq")
-    if type(action) is not bytes or len(action) != 4 * ACT_DIM:
-        raise BadReply(f"malformed act reply: action must be {ACT_DIM} float32 ({4 * ACT_DIM} bytes of bin)")
+    if type(action) is not bytes or (
+        len(action) != 4 * act_dim if act_dim is not None else not action or len(action) % 4
+    ):
+        n = f"{act_dim} float32 ({4 * act_dim} bytes of bin)" if act_dim is not None else "float32 bin"
+        raise BadReply(f"malformed act reply: action must be {n}")
     if type(task) is not str:
         raise BadReply("malformed act reply: task must be a string")
     if type(adapter) is not str or not DIGEST_RE.fullmatch(adapter):

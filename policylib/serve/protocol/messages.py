@@ -28,7 +28,6 @@ from policylib.serve.protocol.keys import (
     SELECT,
     STATUS,
 )
-from policylib.spec import ACT_DIM, OBS_DIM
 
 #: The wire dtype of float arrays.
 F32LE = np.dtype("<f4")
@@ -100,13 +99,11 @@ def decode_obs(value: Any) -> np.ndarray:
         return np.frombuffer(value, F32LE)  # a read-only view: no copy on the hot path
     if isinstance(value, list):
         return _list_obs(value)
-    raise BadObs(
-        f"obs must be float32 bin ({4 * OBS_DIM} bytes) or an array of {OBS_DIM} numbers, got {type(value).__name__}"
-    )
+    raise BadObs(f"obs must be float32 bin or an array of numbers, got {type(value).__name__}")
 
 
 def _action(value: Any) -> Any:
-    return f32_array(value, ACT_DIM, "action") if isinstance(value, bytes) else value
+    return f32_array(value, None, "action") if isinstance(value, bytes) else value
 
 
 # --------------------------------------------------------------------------- messages
@@ -132,7 +129,8 @@ class ActRequest(Message):
 
 
 class ActReply(Message):
-    """``act`` reply: the action (4 float32), the task and adapter digest that computed it."""
+    """``act`` reply: the action (float32, as many as the base's action space has: 4 for Meta-World),
+    the task and adapter digest that computed it."""
 
     action: Annotated[np.ndarray, BeforeValidator(_action)]
     task: str
@@ -208,6 +206,13 @@ class StatusReply(Message):
     #: weights), ``adapters`` (the shared cache), ``folded`` (folded copies), ``rss`` (resident set),
     #: and ``robots`` (how many it serves)
     memory: dict[str, int] = {}
+    #: the base's task family (``metaworld-v3``, ...) and spaces: observation and action sizes, and
+    #: the action bounds (``None`` for an unbounded side); ``None`` from a server that does not say
+    family: str | None = None
+    obs_dim: int | None = None
+    act_dim: int | None = None
+    action_low: list[float | None] | None = None
+    action_high: list[float | None] | None = None
     version: str = __version__
     protocol: int = PROTOCOL_VERSION
 
