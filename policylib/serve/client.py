@@ -87,6 +87,8 @@ class PolicyClient:
         (the default): what ``config`` asks for (:func:`~policylib.serve.zconfig.is_lowlatency`)
         when the client opens its session; for a shared ``session``, whose config zenoh does not
         expose, unknown and treated as ``False`` (no check).
+    :param act_dim: the number of float32 an act reply must hold (``None``: any; a base's
+        ``status`` names its ``act_dim``).
     :raises ConfigError: ``spin_us`` outside ``[0, MAX_POLL_US]`` or not a number.
     """
 
@@ -99,8 +101,11 @@ class PolicyClient:
         session: zenoh.Session | None = None,
         spin_us: float = 0.0,
         lowlatency: bool | None = None,
+        act_dim: int | None = None,
     ) -> None:
         self.keys = Keys(robot)
+        #: the action size a reply must have (``None``: any; ``status`` names the base's, ``act_dim``)
+        self.act_dim = act_dim
         self.spin_s = check_poll_us(spin_us) * 1e-6  # before the session opens: nothing to clean up
         self._backoff = SpinBackoff() if self.spin_s else None
         self.robot = robot
@@ -171,7 +176,8 @@ class PolicyClient:
         payload = protocol.encode_act(np.asarray(obs, dtype=np.float32), seq, task)
         t0 = time.monotonic()
         replies = self._act_querier.get(payload=payload)
-        return protocol.decode_act_reply(self._first_reply(replies, self.keys.act, self.timeout, t0, self.spin_s))
+        data = self._first_reply(replies, self.keys.act, self.timeout, t0, self.spin_s)
+        return protocol.decode_act_reply(data, self.act_dim)
 
     def select(self, task: str, timeout: float | None = None) -> protocol.SelectReply:
         """Make ``task`` active; returns once the new adapter serves.

@@ -90,6 +90,8 @@ class FailSafe:
         served base's action space), another fixed action, or a callable ``fallback(obs) -> action``.
     :param abort_after_s: end the episode (``aborted``) after this long in one SAFE_STOP;
         ``None``: wait (for the replies, or the operator, or the caller's ``stop``).
+    :param act_dim: the size of a fixed ``fallback`` (the action size of the base served; default
+        Meta-World's). :data:`HOLD` takes the size of the base's action space whatever this is.
     :raises ConfigError: a value out of range.
     """
 
@@ -100,6 +102,7 @@ class FailSafe:
     reset: str = "auto"
     fallback: Sequence[float] | Callable[[Any], Any] = HOLD
     abort_after_s: float | None = None
+    act_dim: int = ACT_DIM
 
     def __post_init__(self) -> None:
         if self.hz is not None and not (math.isfinite(self.hz) and self.hz > 0):
@@ -116,8 +119,8 @@ class FailSafe:
             raise ConfigError(f"abort_after_s must be > 0, got {self.abort_after_s}")
         if not callable(self.fallback):
             a = np.asarray(self.fallback, np.float64)
-            if a.ndim != 1 or not a.size or not np.isfinite(a).all():
-                raise ConfigError(f"the fallback action must be finite numbers, got {self.fallback!r}")
+            if a.shape != (self.act_dim,) or not np.isfinite(a).all():
+                raise ConfigError(f"the fallback action must be {self.act_dim} finite numbers, got {self.fallback!r}")
 
     @property
     def period_s(self) -> float:
@@ -141,7 +144,7 @@ class FailSafe:
         """
         if self.fallback is HOLD:
             return np.asarray(HOLD if hold is None else hold, np.float32)
-        n = ACT_DIM if hold is None else len(hold)
+        n = self.act_dim if hold is None else len(hold)
         a = np.asarray(self.fallback(obs) if callable(self.fallback) else self.fallback, np.float32)
         if a.shape != (n,) or not np.isfinite(a).all():
             raise ConfigError(f"the fallback must give {n} finite values (the action size), got {a!r}")

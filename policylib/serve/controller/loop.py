@@ -35,7 +35,13 @@ def _deadline_client(client: Any, deadline: float) -> Any:
         return client  # not a PolicyClient: its own timeout applies, late replies are still discarded
     from policylib.serve.client import PolicyClient
 
-    return PolicyClient(client.robot, session=client.session, timeout=deadline, spin_us=client.spin_s * 1e6)
+    return PolicyClient(
+        client.robot,
+        session=client.session,
+        timeout=deadline,
+        spin_us=client.spin_s * 1e6,
+        act_dim=getattr(client, "act_dim", None),
+    )
 
 
 class ControlLoop:
@@ -71,6 +77,7 @@ class ControlLoop:
         #: the hold action of the served base's action space (what the ``HOLD`` fallback executes):
         #: set by :meth:`run_episode`'s ``hold``; else zeros the size of the last executed action
         self.hold: np.ndarray | None = None
+        self._hold_given = False  # the hold came from the base's action space: replies must have its size
 
     def reset(self) -> None:
         """The operator's reset: leave SAFE_STOP at the next period (any thread may call it)."""
@@ -113,6 +120,9 @@ class ControlLoop:
         if r.seq != seq:
             return Verdict.STALE, None, 0.0
         a = r.action
+        if self.hold is not None and self._hold_given and a.shape != self.hold.shape:
+            logger.debug("act %d: an action of shape %s, the action space has %s", seq, a.shape, self.hold.shape)
+            return Verdict.ERROR, None, 0.0
         if not np.isfinite(a).all():
             return Verdict.NONFINITE, None, 0.0
         age = clock() - t0
@@ -120,7 +130,7 @@ class ControlLoop:
             return Verdict.LATE, None, age
         if ep.adapter is None:
             ep.adapter = r.adapter  # acknowledged by the first reply
-        if self.hold is None or self.hold.shape != a.shape:
+        if self.hold is None or (not self._hold_given and self.hold.shape != a.shape):
             self.hold = np.zeros(a.shape, np.float32)  # a base that did not say its action space
         return Verdict.OK, a, age
 
@@ -241,7 +251,7 @@ class ControlLoop:
         """
         ep = Episode(task, adapter=adapter)
         if hold is not None:
-            self.hold = np.asarray(hold, np.float32)
+            self.hold, self._hold_given = np.asarray(hold, np.float32), True
         obs, _ = env.reset()
         fs, clock = self.failsafe, time.perf_counter
         period, deadline = fs.period_s, self.deadline

@@ -270,11 +270,12 @@ def encode_act_reply(action: np.ndarray, task: str, adapter: str, seq: int | Non
     return ActReplyEncoder(task, adapter)(action, seq)
 
 
-def decode_act_reply(data: bytes | bytearray | memoryview, act_dim: int | None = None) -> Action:
+def decode_act_reply(data: bytes | bytearray | memoryview, act_dim: int | None = ACT_DIM) -> Action:
     """Decode an ``act`` reply (the rules of :class:`ActReply`, without pydantic).
 
     :param data: the payload.
-    :param act_dim: the number of float32 the action must have (``None``: any number, at least one).
+    :param act_dim: the number of float32 the action must have (default: Meta-World's 4;
+        ``None``: any number, at least one).
     :raises BadReply: anything that is not a well-formed act reply.
     :return: the action (a writable float32 copy), task, adapter and ``seq``.
     """
