@@ -76,6 +76,7 @@ __all__ = [
     "progress",
     "warn",
     "unknown_task_message",
+    "adapter_family",
     "check_task",
     "read_input",
     "adapter_task",
@@ -180,6 +181,26 @@ def check_task(task: str, *, force: bool = False, forceable: bool = False, famil
         raise UnknownTaskError(unknown_task_message(task, family) + (" (--force accepts it)" if forceable else ""))
     warn(f"task {task!r} is not a {family.label} task (accepted with --force)")
     return task
+
+
+def adapter_family(data: bytes, source: str, base_meta: dict | None = None) -> TaskFamily:
+    """The task family an adapter file's task must belong to: its base's (``base_meta``), else
+    Meta-World v3 for an adapter of Meta-World's sizes and any name otherwise (the robot checks the base).
+
+    :param data: the adapter file's bytes.
+    :param source: its name, for messages.
+    :param base_meta: the metadata of its base, when known.
+    :raises adapters_store.InvalidObject: not a safetensors object of policylib.
+    """
+    from adapters_store import formats
+    from policylib.family import family_of
+
+    if base_meta is not None:
+        return family_of(base_meta)
+    parsed = formats.parse_object(data, source=source)
+    mean, log_std = parsed.tensors.get("obs_rms.mean"), parsed.tensors.get("log_std")
+    dims = {"obs_dim": mean.shape[0] if mean else 0, "act_dim": log_std.shape[0] if log_std else 0}
+    return family_of(dims)
 
 
 def read_input(path: Path) -> bytes:

@@ -24,6 +24,7 @@ from policylib.cli.common import (
     VERBOSE_OPTION,
     ZENOH_CONFIG_OPTION,
     ZENOH_MODE_OPTION,
+    adapter_family,
     check_adapter_task,
     check_task,
     check_zenoh_options,
@@ -205,8 +206,9 @@ def push_cmd(
     if sign_key is not None and signature is not None:
         fail("give --sign-key or --signature, not both")
     conf = client_config(connect, mode, zenoh_config, mode_flag="--mode")
-    run(check_task, task, force=force, forceable=True)
-    run(check_adapter_task, run(read_input, file), str(file), task, force=force)
+    data = run(read_input, file)
+    run(check_task, task, force=force, forceable=True, family=run(adapter_family, data, str(file)))
+    run(check_adapter_task, data, str(file), task, force=force)
     document = None
     if sign_key is not None:
         document = run(sign_adapter_file, file, sign_key, task=task)[0]

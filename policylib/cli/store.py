@@ -29,6 +29,7 @@ from policylib.cli.common import (
     EXIT_FAILURE,
     FORCE_OPTION,
     JSON_OPTION,
+    adapter_family,
     check_adapter_task,
     check_task,
     emit_json,
@@ -141,14 +142,15 @@ def add_adapter_cmd(
 ) -> None:
     """Validate an adapter, store it, and point TASK at it (atomically).
 
-    Refuses a task that is not a Meta-World v3 task and an adapter whose metadata names
-    another task (``--force`` accepts both, with a warning).
+    Refuses a task that is not a task of the adapter's family (Meta-World v3 for an adapter of
+    Meta-World's sizes, the task list of a ``--base`` that declares one) and an adapter whose
+    metadata names another task (``--force`` accepts both, with a warning).
     """
     from adapters_store.names import validate_task_name
     from policylib.cli.trust import adapter_facts, check_covers, read_signature
 
     with user_errors(catch_all=True):
-        check_task(validate_task_name(task), force=force, forceable=True)
+        _check_adapter_family(validate_task_name(task), file, base, force)
         data = read_input(file)
         check_adapter_task(data, str(file), task, force=force)
         base_bytes = read_input(base) if base is not None else None
@@ -433,3 +435,19 @@ def gc_cmd(
             f"{len(rep.removed)} object(s) {'to remove' if dry_run else 'removed'} "
             f"({rep.freed_bytes / 1e6:.1f} MB), {rep.kept} kept, {rep.swept_temp} temp file(s) swept"
         )
+
+
+def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool) -> None:
+    """Refuse ``task`` if it is not a task of the adapter's family (a Meta-World name needs no file read)."""
+    from policylib.family import METAWORLD_V3
+
+    family = METAWORLD_V3
+    if not METAWORLD_V3.knows(task):
+        try:
+            from adapters_store import formats
+
+            meta = formats.parse_object(read_input(base), source=str(base)).meta if base is not None else None
+            family = adapter_family(read_input(file), str(file), meta)
+        except Exception:  # an unreadable file: refused by name here, by its own error otherwise
+            family = METAWORLD_V3
+    check_task(task, force=force, forceable=True, family=family)
