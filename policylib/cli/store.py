@@ -121,8 +121,8 @@ def add_adapter_cmd(
         ...,
         "--task",
         "-t",
-        help="Meta-World v3 task to point at the adapter (another name needs --force; any name follows the "
-        "pattern ^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$, no '..').",
+        help="Task to point at the adapter: a Meta-World v3 task, or a task of the adapter's base's family "
+        "(another name needs --force; any name follows the pattern ^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$, no '..').",
     ),
     store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
     dry_run: bool = typer.Option(False, "--dry-run", help="Validate only; write nothing."),

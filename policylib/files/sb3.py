@@ -75,6 +75,10 @@ def import_sb3(
     policy = model.policy
     if type(policy) is not ActorCriticPolicy or len(policy.observation_space.shape) != 1:
         raise ArtifactError(f"{model_zip}: only MlpPolicy on flat Box observations can be imported")
+    if not isinstance(policy.action_space, spaces.Box) or len(policy.action_space.shape) != 1:
+        raise ArtifactError(f"{model_zip}: only flat Box action spaces can be imported, got {policy.action_space}")
+    if policy.use_sde or policy.squash_output:
+        raise ArtifactError(f"{model_zip}: gSDE policies (use_sde=True) cannot be imported: train with use_sde=False")
     if vecnormalize is not None:
         norm = _load_vecnormalize(Path(vecnormalize), policy.observation_space)
     else:
