@@ -175,7 +175,26 @@ def train_base_cmd(
     _train(cfg, resume)
 
 
-def _check_finetune(mode: str, rank: int | None, publish: bool, zenoh_mode: str | None, zenoh_config: Path | None):
+def _checked_env(
+    task: str,
+    base: Path | None,
+    env: str | None,
+    env_kwargs: list[str] | None,
+    success_key: list[str] | None,
+    success_return: float | None,
+) -> Any:
+    """Check ``--task`` (against Meta-World, or with ``--env`` against the base's family); return the env spec."""
+    gym_env = env_spec(env, env_kwargs, success_key, success_return)
+    if gym_env is None:
+        run(check_task, task)
+    else:
+        check_env_task(task, base)
+    return gym_env
+
+
+def _check_finetune(
+    mode: str, rank: int | None, publish: bool, zenoh_mode: str | None, zenoh_config: Path | None
+) -> None:
     check_zenoh_options(zenoh_mode, zenoh_config)
     if mode not in ("lora", "full", "scratch"):
         fail(f"--mode must be lora, full or scratch, got {mode!r}")
@@ -185,15 +204,17 @@ def _check_finetune(mode: str, rank: int | None, publish: bool, zenoh_mode: str 
         fail("--publish pushes a LoRA adapter: it needs --mode lora")
 
 
-def _check_sign_key(sign_key: Path | None, mode: str) -> None:
-    """Refuse ``--sign-key`` outside LoRA mode, and an unusable key before the training starts."""
-    if sign_key is None:
-        return
-    from policylib.trust import load_private_key
+def _check_sign_key(sign_key: Path | None, mode: str, rollout: str) -> None:
+    """Refuse ``--sign-key`` outside LoRA mode, an unusable key, and an unknown ``--rollout``, before the training starts."""
+    from policylib.train.config import check_backend
 
-    if mode != "lora":
-        fail("--sign-key signs a LoRA adapter: it needs --mode lora")
-    run(load_private_key, sign_key)
+    if sign_key is not None:
+        from policylib.trust import load_private_key
+
+        if mode != "lora":
+            fail("--sign-key signs a LoRA adapter: it needs --mode lora")
+        run(load_private_key, sign_key)
+    run(check_backend, rollout)
 
 
 def _sign(adapter: Path, sign_key: Path, task: str) -> bytes:
@@ -276,24 +297,15 @@ def finetune_cmd(
 ) -> None:
     """Fine-tune a base policy on a task with LoRA or fully, stopping early at >= 98% success.
 
-    ``--env`` trains on any Gymnasium environment (``--env-kwargs``, ``--success-key``,
-    ``--success-return``); give ``--hyperparams`` for its PPO settings (the network is the base's).
 
-    With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards (over
-    ``--connect``, ``--zenoh-mode``, ``--zenoh-config``); with ``--sign-key`` it is signed first.
+    With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards (``--connect``,
+    ``--zenoh-mode``, ``--zenoh-config``); with ``--sign-key`` it is signed first.
     """
     setup_logging(verbose)
     _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config)
-    gym_env = env_spec(env, env_kwargs, success_key, success_return)
-    if gym_env is None:
-        run(check_task, task)
-    else:
-        check_env_task(task, base if mode != "scratch" else None)
-    _check_sign_key(sign_key, mode)
-    from policylib.train.config import check_backend
+    gym_env = _checked_env(task, base if mode != "scratch" else None, env, env_kwargs, success_key, success_return)
+    _check_sign_key(sign_key, mode, rollout)
     from policylib.train.loop import TrainConfig
-
-    run(check_backend, rollout)
 
     cfg = TrainConfig(
         task=task,
@@ -317,11 +329,17 @@ def finetune_cmd(
         env=gym_env,
     )
     _train(cfg, resume)
+    _sign_and_publish(out, task, sign_key, publish, robot, (connect, zenoh_mode, zenoh_config), publish_timeout, force)
+
+
+def _sign_and_publish(
+    out: Path, task: str, sign_key: Path | None, publish: bool, robot: str, zenoh: tuple, timeout: float, force: bool
+) -> None:
+    """After a fine-tune: sign its actor-only adapter (``--sign-key``) and push it (``--publish``)."""
     adapter = out / "adapter.actor.safetensors"
     document = _sign(adapter, sign_key, task) if sign_key is not None else None
     if publish:
-        conf = client_config(connect, zenoh_mode, zenoh_config)
-        _publish(adapter, task, robot, conf, publish_timeout, document, force)
+        _publish(adapter, task, robot, client_config(*zenoh), timeout, document, force)
 
 
 def _publish(
@@ -364,11 +382,7 @@ def eval_cmd(
     An adapter whose metadata names another task than ``--task`` is refused (``--force``
     evaluates it anyway).
     """
-    gym_env = env_spec(env, env_kwargs, success_key, success_return)
-    if gym_env is None:
-        run(check_task, task)
-    else:
-        check_env_task(task, base or policy)
+    gym_env = _checked_env(task, base or policy, env, env_kwargs, success_key, success_return)
     if episodes <= 0:
         fail("--episodes must be > 0")
     run(_check_eval_policy, policy, task, force)
