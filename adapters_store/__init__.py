@@ -24,6 +24,7 @@ import logging
 from . import bounds, formats, names
 from .errors import (
     BadInputFile,
+    BadRef,
     BadMetadata,
     BadSignatureDocument,
     BadTensor,
@@ -87,6 +88,7 @@ __all__ = [
     "BadMetadata",
     "BadSignatureDocument",
     "BadInputFile",
+    "BadRef",
     "IncompatibleAdapter",
     "UnknownTask",
     "ObjectNotFound",

@@ -20,6 +20,7 @@ wrong and *where* (object digest, file path, task name or tensor name).
     │   └── BadInputFile       a file that is not a regular file, is too large, or cannot be read
     ├── IncompatibleAdapter    adapter's base not found, or dims do not match the base
     ├── UnknownTask            no ref for that task name
+    ├── BadRef                 a ref or history entry that is not a regular file, unreadable or malformed
     ├── ObjectNotFound         no object with that digest
     └── LockTimeout            could not take the store lock in time
 """
@@ -43,6 +44,7 @@ __all__ = [
     "BadInputFile",
     "IncompatibleAdapter",
     "UnknownTask",
+    "BadRef",
     "ObjectNotFound",
     "LockTimeout",
 ]
@@ -136,6 +138,12 @@ class IncompatibleAdapter(StoreError):
 
 class UnknownTask(StoreError, LookupError):
     """No ref exists for the given task name."""
+
+
+class BadRef(StoreError):
+    """A ref (or history) entry cannot be used: a FIFO, a link or another non-regular file,
+    unreadable, or malformed (not JSON, or naming an invalid digest). The store is damaged
+    there: ``policylib adapters verify`` reports it, ``rollback`` or ``remove`` mends it."""
 
 
 class ObjectNotFound(StoreError, LookupError):

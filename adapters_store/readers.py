@@ -128,8 +128,9 @@ def read_regular(
     return b"".join(chunks), st
 
 
-def read_input_file(path: Path | str, limit: int = MAX_OBJECT_BYTES) -> bytes:
-    """Read an input file given by a caller (an object to add, a signature document).
+def read_input_file(path: Path | str, limit: int = MAX_OBJECT_BYTES, *, what: str = "the input file") -> bytes:
+    """Read an input file given by a caller (an object to add, a signature document, a key,
+    a certificate or a config file: the one bounded reader of every such file).
 
     A symbolic link is followed; the file it reaches must be a regular file of at most
     ``limit`` bytes.  A FIFO, a directory, a device or an oversized (even sparse) file is
@@ -137,12 +138,13 @@ def read_input_file(path: Path | str, limit: int = MAX_OBJECT_BYTES) -> bytes:
 
     :param path: the file.
     :param limit: the largest acceptable size (default :data:`MAX_OBJECT_BYTES`).
+    :param what: how to call the file in a refusal.
     :return: its bytes.
     :raises BadInputFile: the file is missing, unreadable, not a regular file, or too large.
     """
     p = Path(path)
     try:
-        return read_regular(p, limit, follow_symlinks=True, what="the input file")[0]
+        return read_regular(p, limit, follow_symlinks=True, what=what)[0]
     except BadInputFile:
         raise
     except OSError as e:

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .errors import BadInputFile, IncompatibleAdapter, InvalidName, ObjectNotFound, StoreError, UnknownTask
+from .errors import BadInputFile, BadRef, IncompatibleAdapter, InvalidName, ObjectNotFound, StoreError, UnknownTask
 from .formats import KIND_ADAPTER
 from .history import MAX_HISTORY_BYTES, UNKNOWN_REF, append_line, confirmed_flags, parse_history
 from .layout import Layout, sync_dir
@@ -77,9 +77,9 @@ class TaskRefs:
         except FileNotFoundError:
             return None
         except BadInputFile as e:
-            raise StoreError(f"{what} at {p} cannot be used: {e.reason}") from None
+            raise BadRef(f"{what} at {p} cannot be used: {e.reason}") from None
         except OSError as e:
-            raise StoreError(f"cannot read {what} at {p}: {e.strerror or e}") from None
+            raise BadRef(f"cannot read {what} at {p}: {e.strerror or e}") from None
 
     def record(self, task: str) -> dict[str, Any] | None:
         """Return the ref record of ``task`` (its ``digest`` a :class:`Digest`), or ``None``.
@@ -95,7 +95,7 @@ class TaskRefs:
             obj = json.loads(raw)
             return {**obj, "digest": Digest(obj["digest"])}
         except (ValueError, KeyError, TypeError, RecursionError, InvalidName) as e:
-            raise StoreError(f"ref of task {task!r} at {p} is malformed: {e}") from None
+            raise BadRef(f"ref of task {task!r} at {p} is malformed: {e}") from None
 
     def ref(self, task: str) -> Digest | None:
         """Return the digest ``task`` points at, or ``None``.

@@ -47,6 +47,8 @@ from supervisor.targets import looks_like_digest, resolve_target, suggest_tasks
 
 logger = logging.getLogger(__name__)
 
+#: Largest plan file read.
+MAX_PLAN_BYTES = 1 << 20
 #: Default bound of an ``until``/``episodes`` step, in seconds.
 DEFAULT_STEP_TIMEOUT = 300.0
 
@@ -98,11 +100,14 @@ def load_plan(path: Path | str) -> Plan:
     """
     import yaml
 
+    from adapters_store.errors import BadInputFile
+    from adapters_store.readers import read_input_file
+
     p = Path(path)
     try:
-        raw = yaml.safe_load(p.read_text())
-    except OSError as e:
-        raise PlanError(f"cannot read plan {p}: {e.strerror or e}") from None
+        raw = yaml.safe_load(read_input_file(p, MAX_PLAN_BYTES, what="the plan").decode("utf-8", "replace"))
+    except BadInputFile as e:
+        raise PlanError(f"cannot read plan {p}: {e.reason}") from None
     except yaml.YAMLError as e:
         raise PlanError(f"plan {p} is not valid YAML: {e}") from None
     try:

@@ -280,13 +280,16 @@ def save_adapter(
 def _read_bytes(source: Path | bytes, what: str) -> tuple[bytes, str]:
     if isinstance(source, (bytes, bytearray, memoryview)):
         return bytes(source), f"<{what} bytes>"
+    from adapters_store.errors import BadInputFile
+    from adapters_store.readers import read_input_file
+
     path = Path(source)
     try:
-        return path.read_bytes(), str(path)
-    except FileNotFoundError:
-        raise ArtifactError(f"{what} file not found: {path}") from None
-    except OSError as e:
-        raise ArtifactError(f"cannot read {what} file {path}: {e.strerror}") from None
+        return read_input_file(path, what=f"the {what} file"), str(path)
+    except BadInputFile as e:
+        if not path.exists():
+            raise ArtifactError(f"{what} file not found: {path}") from None
+        raise ArtifactError(f"cannot read {what} file {path}: {e.reason}") from None
 
 
 def _tensors(data: bytes) -> dict[str, torch.Tensor]:

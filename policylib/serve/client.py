@@ -51,6 +51,17 @@ DISCOVERY_TIMEOUT = 2.0
 ALIVE_ANY = f"{protocol.KEY_PREFIX}/*/{protocol.ALIVE}"
 
 
+def read_adapter_file(path: str | Path) -> bytes:
+    """An adapter file to push, read with the store's one bounded reader (a regular file of at
+    most :data:`adapters_store.MAX_OBJECT_BYTES`; a FIFO or a device is refused, never read).
+
+    :raises adapters_store.BadInputFile: missing, not a regular file, too large or unreadable.
+    """
+    from adapters_store.readers import read_input_file
+
+    return read_input_file(path, what="the adapter file")
+
+
 def waited_phrase(t0: float, timeout: float) -> str:
     """``"within 3 s"``: the time waited since ``t0`` (``time.monotonic()``), as a message says it.
 
@@ -203,7 +214,7 @@ class PolicyClient:
             :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD` (a rank-8 adapter already is).
         :raises RemoteIncompatibleAdapter, RemoteCorruptAdapter, RemoteUntrustedAdapter, ServiceTimeout:
         """
-        data = Path(bundle).read_bytes() if isinstance(bundle, (str, Path)) else bytes(bundle)
+        data = read_adapter_file(bundle) if isinstance(bundle, (str, Path)) else bytes(bundle)
         digest = protocol.bundle_digest(data)
         req = protocol.encode(protocol.AddRequest(task=task, bundle=data, digest=digest, signature=signature or None))
         protocol.check_size(ADD, len(req))
@@ -329,9 +340,9 @@ def push_adapter(
         exceeds :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD` (push without it: a
         ``serve --lowlatency`` server accepts a default-transport session).
     :raises ServiceError: the robot refused the adapter (code says why) or did not answer.
-    :raises OSError: the file cannot be read.
+    :raises adapters_store.BadInputFile: the file is missing, not a regular file, too large or unreadable.
     """
-    data = Path(path).read_bytes()
+    data = read_adapter_file(path)
     with PolicyClient(robot, config, timeout=timeout) as client:
         client.wait_ready(timeout=min(timeout, 10.0))
         reply = client.add_adapter(task, data, timeout=timeout, signature=signature)

@@ -27,6 +27,9 @@ from policylib.trust import TrustSet
 
 logger = logging.getLogger(__name__)
 
+#: Largest ``--robots`` file read.
+MAX_ROBOTS_FILE = 1 << 20
+
 
 def _default_store():
     """The default store; on a fresh robot (no base yet) seeded from the shipped library, if any."""
@@ -133,10 +136,12 @@ def read_robots_file(path: Path | str) -> list[str]:
     """
     import yaml
 
+    from policylib.trust.keys import read_bounded
+
     try:
-        text = Path(path).read_text("utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"cannot read the robots file {path}: {getattr(e, 'strerror', None) or e}") from None
+        text = read_bounded(path, MAX_ROBOTS_FILE, "robots file").decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"cannot read the robots file {path}: {e}") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError:
@@ -154,12 +159,24 @@ def read_robots_file(path: Path | str) -> list[str]:
 
 
 def _trust_set(paths: Sequence[Path | str]) -> TrustSet:
-    """The trust policy of ``--trust`` (logs a warning when there is none)."""
+    """The trust policy of ``--trust`` (logs a warning when there is none, or when it trusts the DEMO key)."""
+    from policylib.library.signing import DEMO_PUBLIC_KEY
+    from policylib.trust import key_id, load_public_key
+
     trust = TrustSet.from_paths(paths)
     if not trust.enabled:
         logger.warning(
             "no trust policy: adapters are not verified (any adapter in the store or pushed is served); "
             "sign adapters with `policylib sign` and serve with --trust KEY.pub"
+        )
+        return trust
+    demo = key_id(load_public_key(DEMO_PUBLIC_KEY)) if DEMO_PUBLIC_KEY.is_file() else None
+    if demo in trust:
+        logger.warning(
+            "--trust includes the DEMO public key %s (%s): its private half is public, so anyone can sign an "
+            "adapter this robot accepts; trust only your own keys in production",
+            trust.name_of(demo),
+            demo,
         )
     return trust
 

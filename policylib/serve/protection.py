@@ -15,17 +15,19 @@ An endpoint is protected when it stays on this machine (a loopback address in
   is presented to the router, which authenticates it).
 
 A peer or router without listen endpoints listens on Zenoh's defaults (every interface),
-which are not protected; a client listens on nothing.
+which are not protected; a client listens on nothing by default, but the listen endpoints it
+is given (``--listen`` or a config file) accept sessions like a peer's and are checked the
+same way in every mode.
 """
 
 from __future__ import annotations
 
 import ipaddress
-import json
 import logging
 from typing import Any
 
 from policylib.errors import ConfigError
+from policylib.serve import zconfig
 
 logger = logging.getLogger(__name__)
 
@@ -35,8 +37,6 @@ __all__ = ["check_protected", "is_loopback_host", "unprotected_endpoints"]
 TLS_PROTOCOLS = frozenset({"tls", "quic"})
 #: Protocols whose links are IP (TCP, UDP, WebSocket, TLS, QUIC): protected only on loopback or with TLS.
 IP_PROTOCOLS = frozenset({"tcp", "udp", "ws", "tls", "quic"})
-#: Zenoh's default listen endpoints by mode (what a peer or router listens on when told nothing).
-DEFAULT_LISTEN = {"peer": ["tcp/[::]:0"], "router": ["tcp/[::]:7447"], "client": []}
 
 
 def is_loopback_host(host: str) -> bool:
@@ -63,33 +63,15 @@ def _host(endpoint: str) -> tuple[str, str]:
     return proto.lower(), address.rsplit(":", 1)[0] if ":" in address else address
 
 
-def _get(config: Any, key: str) -> Any:
-    try:
-        return json.loads(config.get_json(key))
-    except Exception:
-        return None
-
-
-def _endpoints(value: Any, mode: str) -> list[str] | None:
-    if isinstance(value, dict):  # the per-mode form {"peer": [...], "router": [...]}
-        value = value.get(mode)
-    return None if value is None else [str(e) for e in value]
-
-
 def unprotected_endpoints(config: Any) -> list[str]:
     """The endpoints of a Zenoh config that reach beyond this machine without TLS.
 
     :param config: a ``zenoh.Config`` (anything with ``get_json(key)``).
     :return: the unprotected listen and connect endpoints (empty: the session is protected).
     """
-    mode = _get(config, "mode") or "peer"
-    mtls = _get(config, "transport/link/tls/enable_mtls") is True
-    listen = _endpoints(_get(config, "listen/endpoints"), mode)
-    if mode == "client":
-        listen = []
-    elif not listen:
-        listen = DEFAULT_LISTEN.get(mode, [])
-    connect = _endpoints(_get(config, "connect/endpoints"), mode) or []
+    mtls = zconfig.mtls_enabled(config)
+    listen = zconfig.listen_endpoints(config)  # a client's too: given listen endpoints, it listens
+    connect = zconfig.connect_endpoints(config)
     found = []
     for endpoint, listening in [(e, True) for e in listen] + [(e, False) for e in connect]:
         proto, host = _host(endpoint)

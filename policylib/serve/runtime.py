@@ -36,6 +36,9 @@ from policylib.serve.fleet import DEFAULT_CACHE_BYTES, CachedAdapter, Fleet, Pre
 
 logger = logging.getLogger(__name__)
 
+#: Largest runtime state file read (one JSON line).
+MAX_STATE_BYTES = 64 * 1024
+
 __all__ = [
     "DEFAULT_CACHE_BYTES",
     "ActResult",
@@ -80,9 +83,12 @@ class Runtime:
         in the background, where the fold rule says it pays (:data:`~policylib.serve.fleet.FOLD_MAX_ADAPTERS`;
         alone in its fleet, a runtime always folds: the fastest act, ~1.35 MB);
         ``False`` keeps applying the low-rank terms at act time over the shared base weights.
-    :param verify: called as ``verify(task, adapter_digest, base_digest)`` before a select
-        builds the policy; it raises to refuse the adapter (the trust policy:
-        :meth:`policylib.serve.trustcheck.AdapterTrust.verify`). ``None``: no check.
+    :param verify: called as ``verify(task, adapter_digest, base_digest, prefer)`` before a
+        select builds the policy; it raises to refuse the adapter (the trust policy:
+        :meth:`policylib.serve.trustcheck.AdapterTrust.verify`), or returns the verified
+        statement (``.statement.task``). A select by digest then serves the adapter as the
+        statement's task (``prefer``, the task whose ref names it, when a statement covers
+        it), never as a task no verified statement names. ``None``: no check.
     :param fleet: the base and cache shared with the process's other robots; default: a fleet of
         this runtime's own (closed by :meth:`close`).
     """
@@ -183,7 +189,9 @@ class Runtime:
                 digest = self._pending = str(self.store.resolve(task))
                 name = self._ref_task(task, digest)
                 if self.verify is not None:
-                    self.verify(task, digest, self.base_digest)
+                    signed = self.verify(task, digest, self.base_digest, name)
+                    if signed is not None:
+                        name = signed.statement.task  # a digest select serves the task a trusted statement names
                 was_cached = self.fleet.is_cached(digest)
                 name = name or self.fleet.load(digest).task  # an adapter no ref names: its metadata's task
                 prepared = self.fleet.build(name, digest, merge=False)
@@ -313,9 +321,11 @@ class Runtime:
         """Re-select the task persisted in ``state_file`` (after a restart); None if none."""
         if self.state_file is None or not self.state_file.is_file():
             return None
-        try:
-            task = json.loads(self.state_file.read_text())["active_task"]
-        except (OSError, ValueError, KeyError) as e:
+        from adapters_store.readers import read_input_file
+
+        try:  # the one bounded reader: a FIFO or a device swapped in is refused, never read
+            task = json.loads(read_input_file(self.state_file, MAX_STATE_BYTES, what="the state file"))["active_task"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
             logger.warning("ignoring unreadable runtime state %s: %s", self.state_file, e)
             return None
         return self._select(task, "skip")  # the state already names it: nothing to write

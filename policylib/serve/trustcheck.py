@@ -6,7 +6,9 @@
 - a ``select`` makes an adapter active only if one of its signatures (stored in the store,
   linked to the adapter's digest) is a valid signature by a trusted key over that adapter,
   the task selected and the base served (:meth:`AdapterTrust.verify`); selecting by digest
-  accepts a trusted statement about that adapter for any task;
+  makes the adapter active as a task a trusted statement names for it and that base (the
+  task its ref names if a statement covers that one, else the statement's), never as a task
+  no trusted statement names, so no ref can launder a signature onto another task;
 - an ``adapters/add`` is accepted only with such a signature, sent along or already stored
   (:meth:`AdapterTrust.accept_push`);
 - otherwise :class:`~policylib.errors.UntrustedAdapterError` (wire code ``untrusted_adapter``)
@@ -57,9 +59,9 @@ class AdapterTrust:
         return ", ".join(self.trust.describe()) or "none"
 
     def signer_of(self, task: str, digest: str) -> str | None:
-        """The signer whose signature let ``digest`` serve ``task`` (``None`` if not verified)."""
+        """The signer (its trusted key's name) whose signature let ``digest`` serve ``task`` (``None`` if not verified)."""
         with self._lock:
-            return self._signers.get((task, digest)) or self._signers.get((digest, digest))  # or selected by digest
+            return self._signers.get((task, digest))
 
     def _stored(self, digest: str) -> tuple[list[bytes], list[str]]:
         from adapters_store.errors import StoreError
@@ -70,17 +72,30 @@ class AdapterTrust:
             return [], [f"its stored signatures cannot be read: {e}"]
 
     def _first_valid(
-        self, task: str, digest: str, base_digest: str, candidates: list[bytes], reasons: list[str]
+        self,
+        task: str,
+        digest: str,
+        base_digest: str,
+        candidates: list[bytes],
+        reasons: list[str],
+        prefer: str | None = None,
     ) -> tuple[SignedStatement, bytes]:
+        """The first candidate that verifies for ``task`` (for a digest: for any task, ``prefer``'s first)."""
+        valid: list[tuple[SignedStatement, bytes]] = []
         for document in candidates:
             try:
-                for_task = parse_signature(document).statement.task if _is_digest(task) else task
+                for_task = None if _is_digest(task) else task  # a digest: the task the statement names
                 signed = self.trust.verify(document, adapter_digest=digest, task=for_task, base_digest=base_digest)
             except UntrustedAdapterError as e:
                 reasons.append(str(e))
                 continue
+            valid.append((signed, document))
+            if for_task is not None or signed.statement.task == prefer:
+                break
+        if valid:
+            signed, document = next((v for v in valid if v[0].statement.task == prefer), valid[0])
             with self._lock:
-                self._signers[(task, digest)] = signed.statement.signer
+                self._signers[(signed.statement.task, digest)] = self.trust.name_of(signed.statement.key_id) or ""
             return signed, document
         if not candidates and not reasons:
             reasons.append(f"adapter {digest} for task {task!r} has no signature")
@@ -90,21 +105,25 @@ class AdapterTrust:
             "sign it with `policylib sign ADAPTER --key KEY` and store or push the signature with it"
         )
 
-    def verify(self, task: str, digest: str, base_digest: str) -> SignedStatement | None:
+    def verify(self, task: str, digest: str, base_digest: str, prefer: str | None = None) -> SignedStatement | None:
         """Check that a stored signature lets ``digest`` serve ``task`` on ``base_digest``.
 
-        What :class:`~policylib.serve.runtime.Runtime` calls before a select builds a policy.
+        What :class:`~policylib.serve.runtime.Runtime` calls before a select builds a policy
+        (at a select, at start and at a restore after a restart).
 
         :param task: the task selected (or the adapter digest, when selected by digest).
         :param digest: the adapter the task resolves to.
         :param base_digest: the base the robot serves.
+        :param prefer: for a select by digest, the task to serve it as if a trusted statement
+            names it (the task whose ref points at the adapter).
         :raises UntrustedAdapterError: a trust policy is on and no stored signature is valid.
-        :return: the verified statement, or ``None`` without a trust policy.
+        :return: the verified statement, whose task is the one to serve (for a select by digest,
+            ``prefer`` or another task a trusted statement names), or ``None`` without a trust policy.
         """
         if not self.enabled:
             return None
         candidates, reasons = self._stored(digest)
-        return self._first_valid(task, digest, base_digest, candidates, reasons)[0]
+        return self._first_valid(task, digest, base_digest, candidates, reasons, prefer)[0]
 
     def accept_push(self, task: str, digest: str, base_digest: str, signature: bytes | None) -> bytes | None:
         """Check a pushed adapter and the signature sent with it; return the signature to store.
@@ -132,7 +151,7 @@ class AdapterTrust:
             "adapter %s for task %s is signed by %s (%s)",
             digest,
             task,
-            signed.statement.signer,
+            self.trust.name_of(signed.statement.key_id),
             signed.statement.key_id,
         )
         return document if signature is not None and document is signature else None

@@ -111,19 +111,33 @@ def generate_key(name: str, out_dir: str | Path = ".") -> tuple[Path, Path]:
     return private_path, public_path
 
 
-def _read_key_file(path: str | Path, what: str) -> bytes:
-    p = Path(path)
+def read_bounded(path: str | Path, limit: int, what: str) -> bytes:
+    """Read a key, certificate, config or signature file with the store's one bounded reader.
+
+    :func:`adapters_store.readers.read_input_file`: a regular file only (a symbolic link is
+    followed once), opened non-blocking, at most ``limit`` plus one byte read; a FIFO, a
+    device such as ``/dev/zero``, a directory or an oversized file is refused before
+    anything is read, so the call neither blocks nor reads without bound.
+
+    :param path: the file.
+    :param limit: the largest acceptable size in bytes.
+    :param what: how to call the file in the error (``"public key file"``).
+    :raises ConfigError: the file is missing, unreadable, not a regular file, or too large.
+    :return: its bytes.
+    """
+    from adapters_store.errors import BadInputFile
+    from adapters_store.readers import read_input_file
+
     try:
-        size = p.stat().st_size
-        if size > MAX_KEY_FILE:
-            raise ConfigError(f"{what} {p} is {size} bytes, larger than a key file can be ({MAX_KEY_FILE})")
-        return p.read_bytes()
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{what} {p} does not exist") from exc
-    except IsADirectoryError as exc:
-        raise ConfigError(f"{what} {p} is a directory, not a key file") from exc
-    except OSError as exc:
-        raise ConfigError(f"cannot read {what} {p}: {exc}") from exc
+        return read_input_file(path, limit, what=what)
+    except BadInputFile as exc:
+        if not os.path.lexists(path):
+            raise ConfigError(f"{what} {path} does not exist") from None
+        raise ConfigError(f"cannot read {what} {path}: {exc.reason}") from None
+
+
+def _read_key_file(path: str | Path, what: str) -> bytes:
+    return read_bounded(path, MAX_KEY_FILE, what)
 
 
 def load_private_key(path: str | Path) -> Ed25519PrivateKey:

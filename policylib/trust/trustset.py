@@ -7,12 +7,16 @@ An empty set means that no trust policy is configured (:attr:`TrustSet.enabled` 
 ``False``); the caller then accepts adapters without signatures.
 
 :meth:`TrustSet.verify` checks a signature document against the adapter it is offered
-with and raises :class:`~policylib.errors.UntrustedAdapterError` with the reason.
+with and raises :class:`~policylib.errors.UntrustedAdapterError` with the reason. The
+signer's name is the trust set's, never the statement's word alone: a key is trusted under
+its file's stem, and a statement whose ``signer`` differs from that name is refused. A
+statement dated later than :data:`MAX_CLOCK_SKEW_S` past this machine's clock is refused too.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -23,6 +27,9 @@ from policylib.trust.keys import PUBLIC_SUFFIX, key_id, load_public_key
 from policylib.trust.statement import SignedStatement, parse_signature
 
 logger = logging.getLogger(__name__)
+
+#: How far in the future (seconds, by this machine's clock) a statement's signing time may be.
+MAX_CLOCK_SKEW_S = 300
 
 
 class TrustSet:
@@ -93,16 +100,20 @@ class TrustSet:
         """``"<name> (<key id>)"`` for every trusted key, sorted by name."""
         return sorted(f"{name} ({kid})" for kid, (name, _) in self._keys.items())
 
-    def verify(self, signature: bytes | None, *, adapter_digest: str, task: str, base_digest: str) -> SignedStatement:
+    def verify(
+        self, signature: bytes | None, *, adapter_digest: str, task: str | None, base_digest: str
+    ) -> SignedStatement:
         """Check that ``signature`` is a valid signature by a trusted key over this adapter.
 
         :param signature: the detached signature document, or ``None`` if the adapter has none.
         :param adapter_digest: the digest of the adapter offered.
-        :param task: the task it is offered for.
+        :param task: the task it is offered for; ``None``: the task the statement names
+            (the caller then serves the adapter as that task, and no other).
         :param base_digest: the digest of the base policy it is served on.
         :raises UntrustedAdapterError: no signature, a malformed document, a key that is not
-            trusted, a signature that does not verify, or a statement about another adapter,
-            task or base.
+            trusted, a signature that does not verify, a declared signer other than the key's
+            trusted name, a signing time in the future beyond :data:`MAX_CLOCK_SKEW_S`, or a
+            statement about another adapter, task or base.
         :return: the verified statement.
         """
         if not signature:
@@ -126,7 +137,19 @@ class TrustSet:
             raise UntrustedAdapterError(
                 f"the signature of adapter {adapter_digest} covers base {st.base}, not {base_digest}"
             )
-        if st.task != task:
+        if st.signer != entry[0]:
+            raise UntrustedAdapterError(
+                f"the signature of adapter {adapter_digest} declares signer {st.signer!r}, but its key "
+                f"{st.key_id} is trusted as {entry[0]!r}: a statement must name its key's signer"
+            )
+        now = time.time()
+        if st.signed_at.timestamp() > now + MAX_CLOCK_SKEW_S:
+            raise UntrustedAdapterError(
+                f"the signature of adapter {adapter_digest} is dated {st.time}, in the future: more than the "
+                f"allowed clock skew of {MAX_CLOCK_SKEW_S} s past this machine's clock "
+                f"({time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime(now))})"
+            )
+        if task is not None and st.task != task:
             raise UntrustedAdapterError(
                 f"the signature of adapter {adapter_digest} covers task {st.task!r}, not {task!r}"
             )

@@ -100,6 +100,8 @@ def foreign_codes() -> dict[type[BaseException], str]:
         se.IncompatibleAdapter: e.INCOMPATIBLE_ADAPTER.value,
         se.CorruptObject: e.CORRUPT_ADAPTER.value,
         se.InvalidObject: e.CORRUPT_ADAPTER.value,
+        se.StoreError: e.STORAGE_ERROR.value,  # a damaged entry (a bad ref), a lock timeout
+        OSError: e.STORAGE_ERROR.value,  # ENOSPC, EROFS, EDQUOT, EIO on a write: never internal
         ValidationError: e.BAD_REQUEST.value,
     }
 
