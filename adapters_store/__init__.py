@@ -24,8 +24,8 @@ import logging
 from . import bounds, formats, names
 from .errors import (
     BadInputFile,
-    BadRef,
     BadMetadata,
+    BadRef,
     BadSignatureDocument,
     BadTensor,
     CorruptObject,

@@ -111,7 +111,7 @@ class Layout:
             return str(p)
 
 
-def open_layout(layout: Layout, *, create: bool, fsync: bool) -> None:
+def open_layout(layout: Layout, *, create: bool, fsync: bool, read_only: bool = False) -> None:
     """Check the layout marker and create the directories (and the marker) as needed.
 
     A store that exists but is not writable is opened read-only.
@@ -119,6 +119,7 @@ def open_layout(layout: Layout, *, create: bool, fsync: bool) -> None:
     :param layout: the store's paths.
     :param create: create a missing store.
     :param fsync: fsync the marker when creating it.
+    :param read_only: only check the marker: create nothing (and never a missing store).
     :raises StoreError: unreadable marker, unsupported layout, missing store without
         ``create``, or a store that cannot be created.
     """
@@ -130,10 +131,12 @@ def open_layout(layout: Layout, *, create: bool, fsync: bool) -> None:
             raise StoreError(f"cannot read store marker {marker}: {e}") from None
         if version != LAYOUT_VERSION:
             raise StoreError(f"store at {layout.root} has layout {version!r}; this version supports {LAYOUT_VERSION}")
-    elif not create:
+    elif not create or read_only:
         raise StoreError(f"no store at {layout.root} (missing store.json)")
     if layout.root.exists() and not layout.root.is_dir():
         raise StoreError(f"store root {layout.root} exists and is not a directory")
+    if read_only:
+        return
     try:
         for d in (layout.objects, layout.tmp, layout.quarantine, layout.refs, layout.history, layout.locks):
             d.mkdir(parents=True, exist_ok=True)

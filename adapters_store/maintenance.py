@@ -85,6 +85,10 @@ class VerifyReport:
     """Outcome of :meth:`Store.verify_report <adapters_store.Store.verify_report>`."""
 
     problems: list[Problem] = field(default_factory=list)
+    #: What is harmless but worth saying: ``unconfirmed-history`` lines (a writer killed between
+    #: a history line and its ref update; history and rollback ignore them, and
+    #: :meth:`Store.repair_history <adapters_store.Store.repair_history>` settles them).
+    warnings: list[Problem] = field(default_factory=list)
     objects: int = 0
     bytes: int = 0
     refs: int = 0
@@ -104,6 +108,7 @@ class VerifyReport:
             "refs": self.refs,
             "seconds": self.seconds,
             "problems": [p.to_json() for p in self.problems],
+            "warnings": [p.to_json() for p in self.warnings],
         }
 
 
@@ -367,9 +372,10 @@ def _verify_history(refs: TaskRefs, rep: VerifyReport) -> None:
             if not ok:
                 msg = (
                     f"the {e.get('action')} of {e.get('digest')} never took effect (the writer stopped between "
-                    "the history write and the ref update); history and rollback ignore this line"
+                    "the history write and the ref update); history and rollback ignore this line, and "
+                    "`policylib adapters verify --repair` drops it"
                 )
-                rep.problems.append(Problem("unconfirmed-history", f"{where}:{i}", msg, e.get("digest")))
+                rep.warnings.append(Problem("unconfirmed-history", f"{where}:{i}", msg, e.get("digest")))
 
 
 def _verify_signatures(

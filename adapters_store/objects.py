@@ -125,6 +125,8 @@ class ObjectFiles:
         self.lock = lock
         self.fsync = fsync
         self.tmp_max_age = tmp_max_age
+        #: Opened read-only (:class:`~adapters_store.store.Store` ``read_only``): nothing is quarantined.
+        self.read_only = False
         self._meta_cache: dict[str, dict[str, Any]] = {}
 
     # ------------------------------------------------------------------ temp files
@@ -319,7 +321,9 @@ class ObjectFiles:
             problem = _check_bytes(data, digest, st.st_size)
             if problem is None:
                 return data, st
-        moved = self.quarantine(p, digest, st, str(problem)) if quarantine and st is not None else None
+        moved = None
+        if quarantine and not self.read_only and st is not None:
+            moved = self.quarantine(p, digest, st, str(problem))
         msg = f"corrupt object {digest} at {p}: {problem}"
         msg += f"; moved to {moved}" if moved else ""
         raise CorruptObject(msg, digest=digest, path=str(p), quarantined_to=str(moved) if moved else None)

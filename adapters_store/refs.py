@@ -23,6 +23,7 @@ from typing import Any
 
 from .errors import BadInputFile, BadRef, IncompatibleAdapter, InvalidName, ObjectNotFound, StoreError, UnknownTask
 from .formats import KIND_ADAPTER
+from .fsio import atomic_write_bytes
 from .history import MAX_HISTORY_BYTES, UNKNOWN_REF, append_line, confirmed_flags, parse_history
 from .layout import Layout, sync_dir
 from .names import DIGEST_PREFIX, Digest, validate_task_name
@@ -199,6 +200,22 @@ class TaskRefs:
             return []
         return [e for _i, e, ok in lines if ok]
 
+    def history_tasks(self) -> list[str]:
+        """The tasks that have a history file (well-named ones), sorted."""
+        try:
+            names = os.listdir(self.layout.history)
+        except FileNotFoundError:
+            return []
+        out = []
+        for name in names:
+            if not name.endswith(".jsonl"):
+                continue
+            try:
+                out.append(validate_task_name(name[:-6]))
+            except InvalidName:
+                continue
+        return sorted(out)
+
     def history_digests(self) -> tuple[set[str], str | None]:
         """Return every digest named (as new or previous value) in any line of any history.
 
@@ -374,3 +391,26 @@ class TaskRefs:
         """
         if append_line(self.hist_path(task), entry, current, fsync=self.fsync):
             sync_dir(self.layout.history, self.fsync)
+
+    def settle_history_locked(self, task: str) -> int:
+        """Drop the history lines of ``task`` whose change never took effect, as its ref's durable
+        state judges them (:func:`adapters_store.history.confirmed_flags`): what a writer killed
+        between a history line and its ref update left. The file is replaced atomically.
+
+        :return: how many lines were dropped (0: nothing to settle, or the ref cannot be read).
+        :raises StoreError: the history file cannot be read.
+        :raises OSError: the new file cannot be written (the old one is then unchanged).
+        """
+        lines = self.entries(task)
+        drop = {i for i, _e, ok in lines or () if not ok}
+        if not drop:
+            return 0
+        p = self.hist_path(task)
+        raw = self._read(p, MAX_HISTORY_BYTES, f"the history of task {task!r}") or b""
+        text = raw.decode("utf-8", errors="replace").splitlines(keepends=True)  # numbered as parse_history does
+        kept = "".join(line for n, line in enumerate(text, 1) if n not in drop)
+        atomic_write_bytes(p, kept.encode("utf-8"), fsync=self.fsync)
+        log.warning(
+            "settled the history of task %s: dropped %d line(s) whose change never took effect", task, len(drop)
+        )
+        return len(drop)

@@ -79,9 +79,13 @@ class Store:
         ``False`` a killed process still leaves no partial object (rename is
         atomic), but a power loss may; use it only for throwaway stores
         (tests, benchmarks).
+    :param read_only: open the store without changing it: no directory is created,
+        no temp file swept, no corrupt object quarantined on read (what read-only
+        commands and dry runs use).  Writes are still possible through the methods that
+        write; a read-only caller does not call them.
 
-    Opening a store sweeps stale temp files: those whose writer PID (on the same
-    host) is dead, and those older than ``tmp_max_age``.
+    Opening a store (not ``read_only``) sweeps stale temp files: those whose writer PID
+    (on the same host) is dead, and those older than ``tmp_max_age``.
     """
 
     def __init__(
@@ -92,19 +96,22 @@ class Store:
         lock_timeout: float = 60.0,
         tmp_max_age: float = TMP_MAX_AGE_SECONDS,
         fsync: bool = True,
+        read_only: bool = False,
     ) -> None:
         self.root = Path(root).expanduser() if root is not None else default_root()
         self.lock_timeout = lock_timeout
         self.tmp_max_age = tmp_max_age
         self.fsync = fsync
         layout = Layout(self.root)
-        open_layout(layout, create=create, fsync=fsync)
+        open_layout(layout, create=create, fsync=fsync, read_only=read_only)
         self._lock = StoreLock(layout, lock_timeout)
         self._files = ObjectFiles(layout, self._lock, fsync=fsync, tmp_max_age=tmp_max_age)
         self._refs = TaskRefs(layout, self._files, fsync=fsync)
         self._sigs = SignatureLinks(layout, self._files, self._lock, fsync=fsync)
         self._pub = Publisher(self._files, self._refs, self._lock)
-        self.sweep_temp()
+        self._files.read_only = self.read_only = read_only
+        if not read_only:
+            self.sweep_temp()
 
     def __repr__(self) -> str:
         return f"Store({str(self.root)!r})"
@@ -453,6 +460,16 @@ class Store:
                 prune_history=prune_history,
                 dry_run=dry_run,
             )
+
+    def repair_history(self) -> dict[str, int]:
+        """Settle every task's unconfirmed history lines by its ref's durable state (they are
+        dropped: their change never took effect), under the store lock.
+
+        :return: task -> lines dropped, for the tasks that had any.
+        """
+        with self._locked():
+            settled = {t: self._refs.settle_history_locked(t) for t in self._refs.history_tasks()}
+        return {t: n for t, n in settled.items() if n}
 
     def verify(self, *, quarantine: bool = False) -> list[Problem]:
         """Check the whole store (fsck) and return every problem found.

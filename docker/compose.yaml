@@ -196,7 +196,7 @@ services:
 
   controller:
     <<: *full-image
-    # follows whatever task is active; reports each episode on policylib/<robot>/events
+    # follows whatever task is active; reports each episode on policylib/<robot>/events/controller
     entrypoint: ["python", "/app/examples/robot_controller.py"]
     command: ["--zenoh-config", "/certs/controller.json5", "--robot", "${ROBOT:-robot0}",
               "--episodes", "${EPISODES:-1000}", "--timeout", "120"]

@@ -10,7 +10,7 @@ adapter, and is finite. Otherwise the arm holds (a zero action, ``--fallback``);
 ``--resume-after`` good replies in a row (with ``--reset operator``, never by itself). The
 state machine is in docs/controller.md.
 
-Each episode is reported on ``policylib/<robot>/events`` (which ``policylib-supervisor run``
+Each episode is reported on ``policylib/<robot>/events/controller`` (which ``policylib-supervisor run``
 uses); act latency (p50/p99) and the fail-safe's counters are printed. While it waits for an action it polls for the reply
 (``--spin-us``, 2000 µs by default), which saves the wake-up (figures in docs/benchmarks.md).
 

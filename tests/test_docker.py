@@ -349,7 +349,9 @@ def test_router_bundle_enforces_each_roles_acl(bundles):
         events: list[bytes] = []
         roles = {role: _session(bundles, role, endpoint) for role in ("controller", "supervisor", "trainer")}
         sessions += list(roles.values())
-        keep.append(roles["supervisor"].declare_subscriber(keys.events, lambda s: events.append(s.payload.to_bytes())))
+        keep.append(
+            roles["supervisor"].declare_subscriber(f"{keys.events}/**", lambda s: events.append(s.payload.to_bytes()))
+        )
         assert _wait_for(lambda: _replies(roles["controller"], keys.status) == [b"ok"])
         assert _replies(roles["controller"], keys.act) == [b"ok"]
         assert _replies(roles["supervisor"], keys.select) == [b"ok"]
@@ -360,7 +362,8 @@ def test_router_bundle_enforces_each_roles_acl(bundles):
 
         def delivered() -> bool:
             roles["trainer"].put(keys.events, b"forged")
-            roles["controller"].put(keys.events, b"episode")
+            roles["controller"].put(keys.events, b"forged")  # the server's key: not the controller's
+            roles["controller"].put(keys.controller_events, b"episode")
             return b"episode" in events
 
         assert _wait_for(delivered)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import subprocess
 import sys
 from pathlib import Path
@@ -399,7 +400,12 @@ def test_error_code_mapping():
         P.BadObs("x"): "bad_obs",
         P.TooLarge("x"): "too_large",
         P.DigestMismatch("x"): "corrupt_adapter",
-        se.LockTimeout("x"): "internal",
+        se.LockTimeout("x"): "storage_error",
+        se.BadRef("x"): "storage_error",  # a FIFO, link or malformed ref: the store is damaged there
+        se.StoreError("x"): "storage_error",
+        OSError(errno.ENOSPC, "No space left on device"): "storage_error",
+        OSError(errno.EROFS, "Read-only file system"): "storage_error",
+        OSError(errno.EDQUOT, "Disk quota exceeded"): "storage_error",
         KeyError("x"): "internal",
         ZeroDivisionError(): "internal",
     }

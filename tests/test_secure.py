@@ -48,7 +48,7 @@ class Server:
         self.token = self.session.liveliness().declare_token(KEYS.alive)
         self.events: list[bytes] = []
         self.subscriber = self.session.declare_subscriber(
-            KEYS.events, lambda s: self.events.append(s.payload.to_bytes())
+            f"{KEYS.events}/**", lambda s: self.events.append(s.payload.to_bytes())
         )
 
     def close(self) -> None:
@@ -192,25 +192,28 @@ def test_events_only_from_roles_allowed_to_publish(pki, server):
 
     with _open(pki.configs["supervisor"]) as sup, _open(pki.configs["trainer"]) as trainer:
         with _open(pki.configs["controller"]) as ctl:
-            sub = sup.declare_subscriber(KEYS.events, on_event)
+            sub = sup.declare_subscriber(f"{KEYS.events}/**", on_event)
             assert _replies(sup, KEYS.status) == [b"ok"]  # the declaration has reached the server
             trainer.put(KEYS.events, b"from-trainer")
+            trainer.put(KEYS.controller_events, b"from-trainer")
             assert _replies(trainer, KEYS.status) == [b"ok"]  # the put was processed before this reply
             assert b"from-trainer" not in server.events
             assert _wait_for(lambda: _replies(ctl, KEYS.status) == [b"ok"])
-            ctl.put(KEYS.events, b"from-controller")
+            ctl.put(KEYS.events, b"forged-by-controller")  # the server's key: denied
+            ctl.put(KEYS.controller_events, b"from-controller")
             assert got.wait(10.0), "the supervisor did not receive the controller's event"
             assert _wait_for(lambda: b"from-controller" in server.events)
             sub.undeclare()
     assert b"from-trainer" not in supervised
+    assert b"forged-by-controller" not in supervised and b"forged-by-controller" not in server.events
 
 
 def test_controller_cannot_subscribe_to_events(pki, server):
     heard: list[bytes] = []
     with _open(pki.configs["controller"]) as ctl, _open(pki.configs["supervisor"]) as sup:
-        ctl.declare_subscriber(KEYS.events, lambda s: heard.append(s.payload.to_bytes()))
+        ctl.declare_subscriber(f"{KEYS.events}/**", lambda s: heard.append(s.payload.to_bytes()))
         sup_heard = threading.Event()
-        sup.declare_subscriber(KEYS.events, lambda s: sup_heard.set())
+        sup.declare_subscriber(f"{KEYS.events}/**", lambda s: sup_heard.set())
         assert _replies(ctl, KEYS.status) == [b"ok"] and _replies(sup, KEYS.status) == [b"ok"]
         server.session.put(KEYS.events, b"from-server")
         assert sup_heard.wait(10.0), "the supervisor did not receive the server's event"

@@ -256,7 +256,7 @@ def _kill_mid(tmp_path: Path, op: str, digest: str = "") -> Store:
 
 
 def _unconfirmed(s: Store) -> list[str]:
-    return [p.where for p in s.verify() if p.what == "unconfirmed-history"]
+    return [p.where for p in s.verify_report().warnings if p.what == "unconfirmed-history"]
 
 
 def test_kill_mid_ref_update_keeps_refs_consistent(tmp_path: Path) -> None:

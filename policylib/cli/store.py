@@ -54,11 +54,13 @@ _TARGET_HELP = (
 )
 
 
-def _open(store: Path | None, *, create: bool = False) -> Store:
+def _open(store: Path | None, *, create: bool = False, read_only: bool = False) -> Store:
     """The store at ``store`` (default: :func:`adapters_store.layout.default_root`).
 
     :param create: create a missing store (the commands that add objects); otherwise a
         missing store is refused and nothing is created.
+    :param read_only: open it without changing it (no temp sweep, no quarantine): the
+        read-only commands and dry runs.
     :raises typer.Exit: no store there and not ``create`` (exit 2).
     """
     from adapters_store.layout import default_root
@@ -69,7 +71,7 @@ def _open(store: Path | None, *, create: bool = False) -> Store:
             f"no store at {root}: `policylib library seed --store {root}` copies the shipped library into it, "
             "add-base and add-adapter create it"
         )
-    return Store(root)
+    return Store(root, read_only=read_only)
 
 
 def _target(st: Store, target: str) -> str:
@@ -194,7 +196,7 @@ def list_cmd(
 ) -> None:
     """List tasks and the objects they point at (or every object with --all)."""
     with user_errors(catch_all=True):
-        st = _open(store)
+        st = _open(store, read_only=True)
         refs = st.refs()
         if all_objects:
             by_digest: dict[str, list[str]] = {}
@@ -245,7 +247,7 @@ def show_cmd(
 ) -> None:
     """Show one object: kind, size, metadata, tensors, base and tasks (verified read)."""
     with user_errors(catch_all=True):
-        st = _open(store)
+        st = _open(store, read_only=True)
         inf = st.info(_target(st, target))
         tasks = st.tasks_for(inf.digest)
         signatures = _signatures(st, inf.digest) if inf.kind == "adapter" else []
@@ -288,7 +290,7 @@ def export_cmd(
     from adapters_store.fsio import atomic_write_bytes
 
     with user_errors(catch_all=True):
-        st = _open(store)
+        st = _open(store, read_only=True)
         if not out.parent.is_dir() or out.is_dir():
             fail(f"--out {out}: {'is a directory' if out.is_dir() else f'no such directory {out.parent}'}")
         digest = _export_digest(st, target, base)
@@ -325,7 +327,7 @@ def history_cmd(
 ) -> None:
     """Show the history of a task's ref, oldest first."""
     with user_errors(catch_all=True):
-        st = _open(store)
+        st = _open(store, read_only=True)
         entries = st.history(task)
         current = st.ref(task)
         if json:
@@ -388,20 +390,34 @@ def rm_cmd(
 def verify_cmd(
     store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
     quarantine: bool = typer.Option(False, "--quarantine", help="Move corrupt objects to quarantine/."),
+    repair: bool = typer.Option(
+        False, "--repair", help="First drop history lines whose change never took effect (as each ref's state says)."
+    ),
     json: bool = JSON_OPTION,
 ) -> None:
-    """Check every object, ref and history file; exit 1 if any problem is found."""
+    """Check every object, ref and history file; exit 1 if any problem is found.
+
+    Without ``--quarantine`` or ``--repair`` the store is not changed. Unconfirmed history
+    lines (a writer killed between a history line and its ref update) are warnings: the
+    exit code stays 0, and ``--repair`` settles them.
+    """
     with user_errors(catch_all=True):
-        rep = _open(store).verify_report(quarantine=quarantine)
+        st = _open(store, read_only=not (quarantine or repair))
+        settled = st.repair_history() if repair else {}
+        rep = st.verify_report(quarantine=quarantine)
         if json:
-            emit_json(rep.to_json())
+            emit_json({**rep.to_json(), "repaired": settled})
         else:
+            for task, n in settled.items():
+                typer.echo(f"repaired: dropped {n} unconfirmed history line(s) of task {task}")
             for p in rep.problems:
                 typer.echo(str(p))
+            for p in rep.warnings:
+                typer.echo(f"warning: {p}")
             mb = rep.bytes / 1e6
             typer.echo(
                 f"{'ok' if rep.ok else 'FAILED'}: {rep.objects} objects ({mb:.1f} MB), {rep.refs} refs, "
-                f"{len(rep.problems)} problem(s)"
+                f"{len(rep.problems)} problem(s), {len(rep.warnings)} warning(s)"
             )
         if not rep.ok:
             fail(f"store verification found {len(rep.problems)} problem(s)", EXIT_FAILURE)
@@ -421,7 +437,7 @@ def gc_cmd(
 ) -> None:
     """Remove unreferenced objects older than the grace period."""
     with user_errors(catch_all=True):
-        rep = _open(store).gc(grace, prune_history=prune_history, dry_run=dry_run)
+        rep = _open(store, read_only=dry_run).gc(grace, prune_history=prune_history, dry_run=dry_run)
         if json:
             emit_json(rep.to_json())
             return

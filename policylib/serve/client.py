@@ -240,9 +240,10 @@ class PolicyClient:
 
     # -- events --------------------------------------------------------------------------
     def publish_event(self, event: str, **fields: Any) -> None:
-        """Publish on ``policylib/<robot>/events`` (e.g. the controller's ``episode`` reports)."""
+        """Publish on ``policylib/<robot>/events/controller`` (the controller's ``episode`` reports,
+        ``safe_stop``, ``resumed``); subscribers ignore server event kinds published there."""
         if self._publisher is None:
-            self._publisher = self.session.declare_publisher(self.keys.events)
+            self._publisher = self.session.declare_publisher(self.keys.controller_events)
         self._publisher.put(protocol.encode_event(event, robot=self.robot, **fields))
 
     def subscribe_events(self, callback: Callable[[protocol.Event], None]):
@@ -271,11 +272,18 @@ def lowlatency_too_large(key: str, size: int) -> TooLarge:
 
 
 def events_key(robot: str = "*") -> str:
-    """The events key expression of ``robot``, or of every robot for ``*``.
+    """The events key expression of ``robot``, or of every robot for ``*``: the server's
+    ``events`` and the controller's ``events/controller`` (``events/**`` matches both).
 
     :raises BadRequest: an invalid robot id.
     """
-    return f"{protocol.KEY_PREFIX}/*/{protocol.EVENTS}" if robot == "*" else protocol.key(robot, protocol.EVENTS)
+    where = "*" if robot == "*" else protocol.validate_robot(robot)
+    return f"{protocol.KEY_PREFIX}/{where}/{protocol.EVENTS}/**"
+
+
+def _forged(sample: zenoh.Sample, ev: protocol.Event) -> bool:
+    """A server event kind published on a controller's key: a controller may not speak for the server."""
+    return str(sample.key_expr).endswith("/" + protocol.CONTROLLER_EVENTS) and ev.event in protocol.SERVER_EVENTS
 
 
 def subscribe_events(session: zenoh.Session, callback: Callable[[protocol.Event], None], robot: str = "*"):
@@ -296,6 +304,9 @@ def subscribe_events(session: zenoh.Session, callback: Callable[[protocol.Event]
             ev = protocol.decode_event(sample.payload.to_bytes())
         except ProtocolError as e:
             logger.debug("ignoring malformed event: %s", e)
+            return
+        if _forged(sample, ev):
+            logger.warning("ignoring a %r event published on %s: only the server emits it", ev.event, sample.key_expr)
             return
         try:
             callback(ev)

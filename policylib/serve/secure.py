@@ -39,6 +39,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from policylib.errors import ConfigError, PolicylibError
 from policylib.serve.protocol import KEY_PREFIX, Keys, validate_robot
+from policylib.trust.keys import make_private_dir
 
 logger = logging.getLogger(__name__)
 
@@ -91,8 +92,10 @@ def role_rules(robot: str, role: str) -> list[Grant]:
 
     Every role may read ``status`` (clients wait for the server with it). Besides:
 
-    - controller: query ``act``; publish on ``events`` (its episode reports);
-    - supervisor: query ``select``; subscribe to ``events``; query the server's liveliness
+    - controller: query ``act``; publish on ``events/controller`` (its episode reports), never
+      on the server's ``events``;
+    - supervisor: query ``select``; subscribe to ``events/**`` (the server's and the
+      controller's events); query the server's liveliness
       token ``alive`` (``policylib robots``, ``status --watch``);
     - trainer: query ``adapters/add``;
     - operator and the server itself: everything under ``policylib/<robot>/**``.
@@ -109,10 +112,14 @@ def role_rules(robot: str, role: str) -> list[Grant]:
     grants = _query([k.status])
     if role == "controller":
         grants += _query([k.act])
-        grants += [Grant(("put",), "ingress", (k.events,)), Grant(("declare_subscriber",), "egress", (k.events,))]
+        grants += [
+            Grant(("put",), "ingress", (k.controller_events,)),
+            Grant(("declare_subscriber",), "egress", (f"{k.events}/**",)),  # who listens: declarations only
+        ]
     elif role == "supervisor":
         grants += _query([k.select])
-        grants += [Grant(("declare_subscriber",), "ingress", (k.events,)), Grant(("put",), "egress", (k.events,))]
+        events = (f"{k.events}/**",)
+        grants += [Grant(("declare_subscriber",), "ingress", events), Grant(("put",), "egress", events)]
         grants += [
             Grant(("liveliness_query", "declare_liveliness_subscriber"), "ingress", (k.alive,)),
             Grant(("liveliness_token", "reply"), "egress", (k.alive,)),
@@ -419,8 +426,7 @@ def init_secure(
     :return: the paths written.
     """
     roles = _check_args(robot, roles, hosts, port)
-    out = Path(dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_private_dir(dir)
     names = (*roles, SERVER)
     targets = [out / "ca.pem", out / "ca.key"] + [
         out / f"{n}{ext}" for n in names for ext in (".pem", ".key", ".json5")

@@ -65,6 +65,28 @@ def key_id(public_key: Ed25519PublicKey | Ed25519PrivateKey) -> str:
     return KEY_ID_PREFIX + hashlib.sha256(raw).hexdigest()[:16]
 
 
+def make_private_dir(path: str | Path) -> Path:
+    """Create ``path`` and its missing parents with mode 0700, whatever the umask (an existing
+    directory is left as it is): where private keys and certificates are written.
+
+    :param path: the directory.
+    :raises OSError: it cannot be created.
+    :return: the directory.
+    """
+    p = Path(path)
+    missing = []
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    for d in reversed(missing):
+        try:
+            os.mkdir(d, 0o700)
+        except FileExistsError:
+            continue  # made meanwhile by someone else: theirs
+        os.chmod(d, 0o700)  # the umask may have masked bits off mkdir's mode, never added them: exact
+    return Path(path)
+
+
 def _write_new(path: Path, data: bytes, mode: int) -> None:
     """Write ``data`` to a file that must not exist yet, with permission bits ``mode``."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
@@ -85,8 +107,7 @@ def generate_key(name: str, out_dir: str | Path = ".") -> tuple[Path, Path]:
     :return: ``(private_path, public_path)``.
     """
     validate_signer(name)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_private_dir(out_dir)
     private_path, public_path = out / f"{name}{PRIVATE_SUFFIX}", out / f"{name}{PUBLIC_SUFFIX}"
     for path in (private_path, public_path):
         if path.exists() or path.is_symlink():

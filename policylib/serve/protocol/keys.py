@@ -6,7 +6,8 @@ Key expressions (``<robot>`` is a robot id, see :func:`validate_robot`)::
     policylib/<robot>/select         queryable     {"task"} -> {"task", "adapter", "swap_ms", "cached"}
     policylib/<robot>/status         queryable     {} -> status reply
     policylib/<robot>/adapters/add   queryable     {"task", "bundle", "digest"?} -> {"task", "adapter", "existed"}
-    policylib/<robot>/events         publication   event maps ({"event": ..., ...})
+    policylib/<robot>/events         publication   the server's event maps ({"event": ..., ...})
+    policylib/<robot>/events/controller  publication   the controller's event maps (episode reports)
     policylib/<robot>/alive          liveliness token of a serving robot (see :func:`liveliness_key`)
 
 Every request payload is checked against its endpoint's size limit (:data:`MAX_PAYLOAD`)
@@ -35,6 +36,11 @@ SELECT = "select"
 STATUS = "status"
 ADD = "adapters/add"
 EVENTS = "events"
+#: Where the controller publishes its events (the access control gives it this key only, so a
+#: controller cannot publish on the server's ``events``).
+CONTROLLER_EVENTS = "events/controller"
+#: The event kinds only the server emits; a subscriber ignores them on :data:`CONTROLLER_EVENTS`.
+SERVER_EVENTS = frozenset({"started", "stopped", "task_switched", "adapter_added", "error"})
 #: The key suffix of a serving robot's liveliness token.
 ALIVE = "alive"
 #: The queryable endpoints (key suffixes), in documentation order.
@@ -45,7 +51,14 @@ QUERYABLES = (ACT, SELECT, STATUS, ADD)
 KiB = 1024
 MiB = 1024 * KiB
 #: Largest accepted request payload per endpoint (and for event publications), checked before unpacking.
-MAX_PAYLOAD: dict[str, int] = {ACT: 64 * KiB, SELECT: 64 * KiB, STATUS: 64 * KiB, ADD: 16 * MiB, EVENTS: 64 * KiB}
+MAX_PAYLOAD: dict[str, int] = {
+    ACT: 64 * KiB,
+    SELECT: 64 * KiB,
+    STATUS: 64 * KiB,
+    ADD: 16 * MiB,
+    EVENTS: 64 * KiB,
+    CONTROLLER_EVENTS: 64 * KiB,
+}
 #: Longest observation accepted by the decoder (the runtime then checks the exact size).
 MAX_OBS_VALUES = 1024
 #: Longest string field (error messages are truncated to it).
@@ -104,10 +117,11 @@ class Keys:
     :param robot: the robot id.
     :raises BadRequest: an invalid robot id.
     :ivar act, select, status, add, events: the endpoints' key expressions.
+    :ivar controller_events: where the controller publishes its events.
     :ivar alive: the liveliness token's key expression.
     """
 
-    __slots__ = ("robot", "act", "select", "status", "add", "events", "alive")
+    __slots__ = ("robot", "act", "select", "status", "add", "events", "controller_events", "alive")
 
     def __init__(self, robot: str = DEFAULT_ROBOT) -> None:
         self.robot = validate_robot(robot)
@@ -116,6 +130,7 @@ class Keys:
         self.status = key(robot, STATUS)
         self.add = key(robot, ADD)
         self.events = key(robot, EVENTS)
+        self.controller_events = key(robot, CONTROLLER_EVENTS)
         self.alive = liveliness_key(robot)
 
     def __repr__(self) -> str:
