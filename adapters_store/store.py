@@ -110,8 +110,8 @@ class Store:
         self._sigs = SignatureLinks(layout, self._files, self._lock, fsync=fsync)
         self._pub = Publisher(self._files, self._refs, self._lock)
         self._files.read_only = self.read_only = read_only
-        if not read_only:
-            self.sweep_temp()
+        #: How many stale temp files opening the store swept (0 when ``read_only``).
+        self.swept_on_open = 0 if read_only else self.sweep_temp()
 
     def __repr__(self) -> str:
         return f"Store({str(self.root)!r})"

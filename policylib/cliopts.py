@@ -86,7 +86,7 @@ def check_zenoh_options(mode: str | None, config_file: Path | None, *, mode_flag
     """
     if mode not in (None, *ZENOH_MODES):
         fail(f"{mode_flag} must be peer or client, got {mode!r}")
-    if config_file is not None and not Path(config_file).is_file():
+    if config_file is not None and not Path(config_file).exists():
         fail(f"--zenoh-config {config_file}: no such file")
 
 

@@ -136,3 +136,44 @@ def test_a_non_finite_action_is_never_returned(lib):
             rt.act(obs)
     rt.select(TASKS[0])
     assert np.array_equal(rt.act(obs).action, good)
+
+
+def _remount(path: Path, mode: str) -> None:
+    res = subprocess.run(["mount", "-o", f"remount,{mode}", str(path)], capture_output=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot remount the tmpfs {mode}: {res.stderr.decode(errors='replace').strip()}")
+
+
+def test_a_push_on_a_full_or_read_only_disk_replies_storage_error(lib, tmp_path):
+    """ENOSPC and EROFS on the store's write path (adapters/add) reply storage_error, never internal."""
+    import shutil
+
+    from service_helpers import EXTRA_TASK
+
+    from policylib.serve.server import PolicyServer
+
+    endpoint = zconfig.tcp_endpoint(zconfig.free_port())
+    with small_tmpfs(tmp_path / "disk", size="16m") as disk:
+        shutil.copytree(lib.store_dir, disk / "store")
+        config = zconfig.server_config(listen=[endpoint])
+        with (
+            PolicyServer(disk / "store", robot="fp", config=config, task=TASKS[0], merge=False) as server,
+            client_for(endpoint, "fp") as client,
+        ):
+            client.wait_ready(timeout=60)
+            filler = fill(disk)
+            with pytest.raises(P.RemoteStorageError, match="storage_error: .*No space left on device"):
+                client.add_adapter(EXTRA_TASK, lib.extra_bundle)
+            filler.unlink()
+            _remount(disk, "ro")
+            try:
+                with pytest.raises(P.RemoteStorageError, match="storage_error: .*Read-only file system"):
+                    client.add_adapter(EXTRA_TASK, lib.extra_bundle)
+            finally:
+                _remount(disk, "rw")
+            st = client.status()
+            assert EXTRA_TASK not in st.tasks and st.active_task == TASKS[0]
+            assert set(st.errors_by_code) == {"storage_error"}
+            assert client.add_adapter(EXTRA_TASK, lib.extra_bundle).task == EXTRA_TASK  # room again: it lands
+            assert server.store.ref(EXTRA_TASK) is not None
+        assert not list((disk / "store" / "tmp").iterdir())  # nothing partial left

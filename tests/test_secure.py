@@ -208,6 +208,33 @@ def test_events_only_from_roles_allowed_to_publish(pki, server):
     assert b"forged-by-controller" not in supervised and b"forged-by-controller" not in server.events
 
 
+def test_a_controller_cannot_publish_server_events(pki, server):
+    """The ACL keeps a controller off the server's ``events``; on its own key, server kinds are ignored."""
+    from policylib.serve import protocol
+    from policylib.serve.client import PolicyClient, subscribe_events
+
+    heard: list[str] = []
+    done = threading.Event()
+
+    def on_event(ev) -> None:
+        heard.append(ev.event)
+        if ev.event == "episode":
+            done.set()
+
+    with _open(pki.configs["supervisor"]) as sup, _open(pki.configs["controller"]) as ctl_session:
+        subscribe_events(sup, on_event, ROBOT)
+        assert _replies(sup, KEYS.status) == [b"ok"]  # the declaration has reached the server
+        ctl = PolicyClient(ROBOT, session=ctl_session)
+        assert _wait_for(lambda: _replies(ctl_session, KEYS.status) == [b"ok"])
+        ctl_session.put(KEYS.events, protocol.encode_event("task_switched", robot=ROBOT, task="forged-v3"))
+        ctl.publish_event("task_switched", task="forged-v3")  # on events/controller: a server kind, ignored
+        ctl.publish_event("episode", task="reach-v3", success=True, steps=10)
+        assert done.wait(10.0), "the supervisor did not receive the controller's episode"
+        server.session.put(KEYS.events, protocol.encode_event("task_switched", robot=ROBOT, task="real-v3"))
+        assert _wait_for(lambda: heard.count("task_switched") == 1)
+    assert heard == ["episode", "task_switched"]  # the server's own task_switched only
+
+
 def test_controller_cannot_subscribe_to_events(pki, server):
     heard: list[bytes] = []
     with _open(pki.configs["controller"]) as ctl, _open(pki.configs["supervisor"]) as sup:

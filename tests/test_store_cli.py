@@ -7,6 +7,7 @@ import os
 import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -227,7 +228,10 @@ def test_corruption_is_reported(env: dict[str, Path]) -> None:
     assert ver.exit_code == 1
     assert sorted(p["what"] for p in json.loads(ver.stdout)["problems"]) == ["corrupt", "dangling-ref"]
     assert_error(run("adapters", "show", "reach-v3", *S), 1, "corrupt object")
-    # quarantined by the read: now the ref dangles and verify says so
+    assert p.exists()  # a read-only command quarantines nothing
+    res = run("adapters", "verify", "--quarantine", *S)
+    assert res.exit_code == 1 and not p.exists()
+    # quarantined: now the ref dangles and verify says so
     res = run("adapters", "verify", "--json", *S)
     assert res.exit_code == 1 and [p["what"] for p in json.loads(res.stdout)["problems"]] == ["dangling-ref"]
     # re-adding repairs it
@@ -237,6 +241,7 @@ def test_corruption_is_reported(env: dict[str, Path]) -> None:
 
 _SUBPROCESS_APP = r"""
 import sys
+import time
 sys.path.insert(0, sys.argv[1])
 import typer
 from policylib.cli.store import adapters_app, add_adapter_cmd, add_base_cmd
@@ -354,3 +359,33 @@ def test_a_closed_output_pipe_ends_quietly(tmp_path: Path) -> None:
     proc.stdout.close()  # before the command writes: its first write meets a closed pipe
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=120) == 1 and err == ""
+
+
+def _tree(root: Path) -> dict[str, tuple[int, int, int]]:
+    """Every entry under ``root`` but the lock files: path -> (mode, size, mtime in ns)."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if "locks" not in p.relative_to(root).parts:
+            st = p.lstat()
+            out[str(p.relative_to(root))] = (st.st_mode, st.st_size, st.st_mtime_ns)
+    return out
+
+
+def test_read_only_commands_and_dry_runs_change_nothing(env: dict[str, Path]) -> None:
+    S = ("--store", env["store"])
+    assert run("add-base", env["base"], *S).exit_code == 0
+    assert run("add-adapter", env["a1"], "--task", "reach-v3", *S).exit_code == 0
+    stale = env["store"] / "tmp" / "obj_1_0123456789ab_elsewhere.tmp"  # a dead writer's, an hour old
+    stale.write_bytes(b"partial")
+    os.utime(stale, (time.time() - 7200, time.time() - 7200))
+    (env["store"] / "quarantine").rmdir()  # a directory an open may create
+    before = _tree(env["store"])
+    for cmd in (["list"], ["list", "--all"], ["show", "reach-v3"], ["history", "reach-v3"], ["verify"]):
+        res = run("adapters", *cmd, *S)
+        assert res.exit_code == 0, (cmd, res.stdout, res.stderr)
+        assert _tree(env["store"]) == before, cmd
+    res = run("adapters", "gc", "--dry-run", "--grace", "0", *S)
+    assert res.exit_code == 0 and "0 temp file(s) swept" in res.stdout
+    assert _tree(env["store"]) == before and stale.exists()
+    res = run("adapters", "gc", *S)  # a real gc sweeps it
+    assert res.exit_code == 0 and "1 temp file(s) swept" in res.stdout and not stale.exists()

@@ -297,3 +297,29 @@ def test_kill_mid_rollback_and_mid_remove(tmp_path: Path) -> None:
     assert [e["action"] for e in s.history("crash")] == ["set", "set", "rollback"] and s.verify() == []
     assert s.remove_ref("crash") == d1 and s.ref("crash") is None
     assert s.rollback("crash") == d1 and s.verify() == []
+
+
+def test_unconfirmed_history_is_a_warning_and_verify_repair_settles_it(tmp_path: Path) -> None:
+    s = Store(tmp_path / "s")
+    d1 = s.put(TEMPLATE)
+    s.set_ref("crash", d1)
+    d2 = s.put(_variant(bytearray(TEMPLATE), 4.2))
+    s = _kill_mid(tmp_path, "set", d2)  # a kill between the history line and the ref update
+    hist_file = s.root / "refs" / "history" / "crash.jsonl"
+    assert len(hist_file.read_text().splitlines()) == 2 and s.verify() == []
+    cli = [sys.executable, "-m", "policylib", "adapters", "verify", "--store", str(s.root)]
+    for _ in range(2):  # a health check that runs verify does not alarm, and verify changes nothing
+        res = subprocess.run(cli, capture_output=True, text=True, cwd=ROOT, timeout=120)
+        assert res.returncode == 0, res.stderr
+        assert "warning: unconfirmed-history: refs/history/crash.jsonl:2:" in res.stdout
+        assert res.stdout.strip().endswith("0 problem(s), 1 warning(s)")
+        assert len(hist_file.read_text().splitlines()) == 2
+    res = subprocess.run([*cli, "--repair"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "repaired: dropped 1 unconfirmed history line(s) of task crash" in res.stdout
+    assert res.stdout.strip().endswith("0 problem(s), 0 warning(s)")
+    assert len(hist_file.read_text().splitlines()) == 1 and _unconfirmed(s) == []
+    assert s.ref("crash") == d1 and [e["digest"] for e in s.history("crash")] == [d1]
+    assert s.repair_history() == {}  # settled: nothing left to drop
+    s.set_ref("crash", d2)
+    assert [e["digest"] for e in s.history("crash")] == [d1, d2] and s.rollback("crash") == d1

@@ -15,6 +15,7 @@ finds problems.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import json as _json
 import logging
@@ -437,7 +438,9 @@ def gc_cmd(
 ) -> None:
     """Remove unreferenced objects older than the grace period."""
     with user_errors(catch_all=True):
-        rep = _open(store, read_only=dry_run).gc(grace, prune_history=prune_history, dry_run=dry_run)
+        st = _open(store, read_only=dry_run)
+        rep = st.gc(grace, prune_history=prune_history, dry_run=dry_run)
+        rep = dataclasses.replace(rep, swept_temp=rep.swept_temp + st.swept_on_open)  # the open's sweep counts too
         if json:
             emit_json(rep.to_json())
             return

@@ -150,7 +150,7 @@ def read_bounded(path: str | Path, limit: int, what: str) -> bytes:
     from adapters_store.readers import read_input_file
 
     try:
-        return read_input_file(path, limit, what=what)
+        return read_input_file(path, limit, what="it")
     except BadInputFile as exc:
         if not os.path.lexists(path):
             raise ConfigError(f"{what} {path} does not exist") from None
