@@ -143,6 +143,14 @@ def test_a_statement_must_name_its_keys_signer(world, operator):
     world["store"].add_signature(digest, sign_adapter(bob, "bob", digest, task, lib.base))
     operator.select(task)
     assert operator.status().signer == "bob"
+    show = ("adapters", "show", task, "--store", str(lib.store_dir))
+    signers = next(ln for ln in policylib_cli(*show).stdout.splitlines() if ln.startswith("signers:"))
+    assert signers.count("declared, not verified") == 2  # without a trust set, only what statements say
+    proc = policylib_cli(*show, "--trust", str(world["keys"].trusted), "--json")
+    assert proc.returncode == 0, proc.stderr
+    sigs = {(s["signer"], s["verified"]): s.get("refused", "") for s in json.loads(proc.stdout)["signatures"]}
+    assert sigs[("bob", "bob")] == ""
+    assert "declares signer 'alice', but its key" in sigs[("alice", None)]
 
 
 def test_a_statement_dated_in_the_future_is_refused(world, operator):

@@ -101,17 +101,37 @@ def _table(rows: list[list[str]], header: list[str]) -> None:
         typer.echo("  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=False)).rstrip())
 
 
-def _signatures(st: Store, digest: str) -> list[dict[str, str]]:
-    """The statements of an adapter's stored signatures (not verified: that needs a trust set)."""
+def _signatures(st: Store, digest: str, trust: Any = None, base: str | None = None) -> list[dict[str, Any]]:
+    """The statements of an adapter's stored signatures. Without ``trust`` they are what each
+    statement declares (``verified`` is ``None``); with a :class:`~policylib.trust.TrustSet`
+    each is verified for the adapter and ``base``: ``verified`` is the trusted key's name (the
+    trust set's, not the statement's), or ``refused`` says why."""
     from policylib.cli.trust import describe_signature
+    from policylib.errors import UntrustedAdapterError
 
-    return [describe_signature(doc) for doc in st.signatures(digest)]
+    out = []
+    for doc in st.signatures(digest):
+        sig: dict[str, Any] = {**describe_signature(doc), "verified": None}
+        if trust is not None and "error" not in sig:
+            try:
+                signed = trust.verify(doc, adapter_digest=digest, task=None, base_digest=base or "")
+                sig["verified"] = trust.name_of(signed.statement.key_id)
+            except UntrustedAdapterError as e:
+                sig["refused"] = str(e)
+        out.append(sig)
+    return out
 
 
-def _signer_line(sig: dict[str, str]) -> str:
+def _signer_line(sig: dict[str, Any]) -> str:
     if "error" in sig:
         return f"unreadable signature ({sig['error']})"
-    return f"{sig['signer']} ({sig['key_id']}, task {sig['task']}, {sig['time']})"
+    if sig.get("verified"):
+        how = f"verified: trusted key {sig['verified']}"
+    elif "refused" in sig:
+        how = f"NOT trusted: {sig['refused']}"
+    else:
+        how = "declared, not verified (--trust verifies)"
+    return f"{sig['signer']} ({sig['key_id']}, task {sig['task']}, {sig['time']}; {how})"
 
 
 # ---------------------------------------------------------------------------- top-level commands
@@ -244,14 +264,24 @@ def list_cmd(
 def show_cmd(
     target: str = typer.Argument(..., metavar="TASK-or-DIGEST", help=_TARGET_HELP),
     store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
+    trust: list[Path] | None = typer.Option(
+        None, "--trust", help="Verify the signatures against these public keys (NAME.pub files or directories)."
+    ),
     json: bool = JSON_OPTION,
 ) -> None:
-    """Show one object: kind, size, metadata, tensors, base and tasks (verified read)."""
+    """Show one object: kind, size, metadata, tensors, base and tasks (verified read).
+
+    A signature's signer is what its statement declares unless ``--trust`` verifies it:
+    then a verified one is named by its trusted key (the key file's name).
+    """
+    from policylib.trust import TrustSet
+
     with user_errors(catch_all=True):
+        trust_set = TrustSet.from_paths(trust) if trust else None
         st = _open(store, read_only=True)
         inf = st.info(_target(st, target))
         tasks = st.tasks_for(inf.digest)
-        signatures = _signatures(st, inf.digest) if inf.kind == "adapter" else []
+        signatures = _signatures(st, inf.digest, trust_set, inf.base_digest) if inf.kind == "adapter" else []
         if json:
             d = inf.to_json()
             d["tasks"] = tasks
