@@ -119,53 +119,21 @@ def build_config(
     return conf
 
 
-#: Largest zenoh config file read (a generated one is about 2 KiB).
-MAX_CONFIG_BYTES = 1 << 20
-#: Largest certificate or private key file a config may name.
-MAX_PEM_BYTES = 1 << 20
-#: The TLS keys of a zenoh config that name certificate and private key files.
-TLS_FILE_KEYS = (
-    "root_ca_certificate",
-    "listen_certificate",
-    "listen_private_key",
-    "connect_certificate",
-    "connect_private_key",
-)
-
-
 def _read_config_file(path: str | Path) -> zenoh.Config:
-    """A zenoh config file read with the one bounded reader, its errors as one line (a malformed
-    endpoint names the expected form).
+    """A zenoh config file, read bounded with its TLS files checked (:mod:`policylib.serve.zconfigfile`),
+    its errors as one line (a malformed endpoint names the expected form)."""
+    from policylib.serve.zconfigfile import check_tls_files, read_config_text
 
-    The file, and every certificate and private key file it names, must be a regular file of
-    bounded size (:func:`policylib.trust.keys.read_bounded`): a FIFO or a device there is a
-    :class:`ConfigError` before zenoh opens anything, never a hang or an endless read.
-    """
-    from policylib.trust.keys import read_bounded
-
-    data = read_bounded(path, MAX_CONFIG_BYTES, "zenoh config file")
+    text = read_config_text(path)
     try:
-        text = data.decode("utf-8")
-        if Path(path).suffix.lower() in (".yaml", ".yml"):
-            import yaml
-
-            try:
-                text = json.dumps(yaml.safe_load(text))
-            except yaml.YAMLError as e:
-                raise ValueError(f"not YAML: {e}") from None
         conf = zenoh.Config.from_json5(text)
-    except (UnicodeDecodeError, ValueError) as e:
-        raise ConfigError(f"cannot read the zenoh config {path}: {e}") from None
     except zenoh.ZError as e:
         message = clean_message(str(e))
         bad = re.search(r"Endpoints must be of the form \S+: (\S+)", message)
         if bad:
             raise BadEndpoint(f"malformed endpoint {bad.group(1)!r} in {path}: expected {EXPECTED_FORM}") from None
         raise ConfigError(f"cannot read the zenoh config {path}: {message}") from None
-    for key in TLS_FILE_KEYS:
-        named = _get(conf, f"transport/link/tls/{key}")
-        if isinstance(named, str) and named:
-            read_bounded(named, MAX_PEM_BYTES, f"{key} file (named by {path})")
+    check_tls_files(conf, path)
     return conf
 
 
