@@ -10,8 +10,9 @@ any adapter without a valid signature by one of them.
 - :mod:`policylib.trust.statement`: the canonical statement, signing and strict parsing.
 - :mod:`policylib.trust.trustset`: the set of trusted public keys and verification.
 
-This room imports only the standard library, ``cryptography`` and the bottom rooms of
-policylib, so every layer above may use it.
+This room imports only the standard library, ``cryptography``, the bottom rooms of
+policylib and the store's one bounded file reader (:mod:`adapters_store.readers`, standard
+library only: :func:`policylib.trust.keys.read_bounded`), so every layer above may use it.
 """
 
 from __future__ import annotations
