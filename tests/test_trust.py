@@ -219,3 +219,60 @@ def test_empty_trust_set_is_disabled_and_bad_paths_fail(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ConfigError, match="holds no"):
         TrustSet.from_paths([tmp_path / "empty"])
+
+
+# --------------------------------------------------------------------------- the signer's name, the time, bounded reads
+
+
+def test_a_statement_naming_another_signer_than_its_key_is_refused(tmp_path, alice):
+    bob_priv, bob_pub = generate_key("bob", tmp_path / "bob")
+    trust = TrustSet.from_paths([alice[1], bob_pub])
+    as_alice = sign_adapter(load_private_key(bob_priv), "alice", ADAPTER, TASK, BASE, time=WHEN)
+    with pytest.raises(
+        UntrustedAdapterError, match=r"declares signer 'alice', but its key ed25519:\w+ is trusted as 'bob'"
+    ):
+        _verify(trust, as_alice)
+    assert (
+        _verify(trust, sign_adapter(load_private_key(bob_priv), "bob", ADAPTER, TASK, BASE)).statement.signer == "bob"
+    )
+
+
+def test_a_statement_dated_in_the_future_is_refused(alice):
+    from datetime import timedelta
+
+    from policylib.trust.trustset import MAX_CLOCK_SKEW_S
+
+    trust = TrustSet.from_paths([alice[1]])
+    now = datetime.now(timezone.utc)
+    late = sign_adapter(alice[0], "alice", ADAPTER, TASK, BASE, time=now + timedelta(seconds=MAX_CLOCK_SKEW_S + 60))
+    with pytest.raises(UntrustedAdapterError, match=r"is dated \S+Z, in the future: more than the allowed clock skew"):
+        _verify(trust, late)
+    within = sign_adapter(alice[0], "alice", ADAPTER, TASK, BASE, time=now + timedelta(seconds=MAX_CLOCK_SKEW_S // 2))
+    assert _verify(trust, within).statement.task == TASK
+
+
+def test_verify_for_any_task_names_the_statements_task(alice, signed):
+    assert _verify(TrustSet.from_paths([alice[1]]), signed, task=None).statement.task == TASK
+
+
+def test_key_files_are_read_bounded(tmp_path, alice):
+    import os
+
+    from policylib.trust.keys import MAX_KEY_FILE, read_bounded
+
+    fifo, zero, big = tmp_path / "fifo.pub", tmp_path / "zero.pub", tmp_path / "big.pub"
+    os.mkfifo(fifo)
+    zero.symlink_to("/dev/zero")
+    with open(big, "wb") as f:
+        f.truncate(10 << 30)  # sparse: 10 GiB that read nothing
+    for path, why in ((fifo, "a FIFO"), (zero, "a character device"), (tmp_path, "a directory")):
+        with pytest.raises(ConfigError, match=f"cannot read public key file {path}: it is {why}, not a regular file"):
+            load_public_key(path)
+    with pytest.raises(ConfigError, match=f"it is {10 << 30} bytes, larger than the {MAX_KEY_FILE}-byte limit"):
+        load_private_key(big)
+    with pytest.raises(ConfigError, match=r"public key file .*missing.pub does not exist"):
+        load_public_key(tmp_path / "missing.pub")
+    (tmp_path / "keys" / "evil.pub").symlink_to("/dev/zero")
+    with pytest.raises(ConfigError, match="evil.pub: it is a character device"):
+        TrustSet.from_paths([tmp_path / "keys"])
+    assert read_bounded(alice[1], MAX_KEY_FILE, "public key file").startswith(b"-----BEGIN PUBLIC KEY")

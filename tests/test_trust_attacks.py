@@ -101,8 +101,9 @@ def test_a_digest_select_serves_only_a_task_a_trusted_statement_names(world, ser
     assert store.tasks_for(digest) == [OTHER_TASK]
     with pytest.raises(RemoteUntrustedAdapter, match=f"covers task '{SIGNED_TASK}', not '{OTHER_TASK}'"):
         operator.select(OTHER_TASK)
-    ack = operator.select(digest)
-    assert (ack.task, ack.adapter) == (SIGNED_TASK, digest)  # the signed task, never the ref's
+    for spelled in (digest.upper(), digest[:20], digest):  # any spelling of the digest
+        ack = operator.select(spelled)
+        assert (ack.task, ack.adapter) == (SIGNED_TASK, digest)  # the signed task, never the ref's
     st = operator.status()
     assert (st.active_task, st.adapter, st.signer) == (SIGNED_TASK, digest, "alice")
     assert operator.act(OBS, task=SIGNED_TASK).adapter == digest
@@ -317,3 +318,20 @@ def test_secure_init_and_keys_generate_make_private_directories_under_umask_000(
         assert stat.S_IMODE(d.stat().st_mode) == 0o700, d
     assert stat.S_IMODE((tmp_path / "k" / "nested" / "carol.key").stat().st_mode) == 0o600
     assert stat.S_IMODE((tmp_path / "p" / "nested" / "ca.key").stat().st_mode) == 0o600
+
+
+def test_zenoh_config_file_errors_are_typed(tmp_path):
+    from policylib.errors import ConfigError
+
+    bad_yaml, good_yaml, latin, no_ca = (tmp_path / n for n in ("b.yaml", "g.yaml", "l.json5", "n.json5"))
+    bad_yaml.write_text("mode: [client,\n")
+    good_yaml.write_text("mode: client\nconnect:\n  endpoints: ['tcp/127.0.0.1:7447']\n")
+    latin.write_bytes(b'{"mode": "\xff"}')
+    no_ca.write_text(json.dumps({"transport": {"link": {"tls": {"root_ca_certificate": str(tmp_path / "ca.pem")}}}}))
+    with pytest.raises(ConfigError, match=f"cannot read the zenoh config {bad_yaml}: not YAML"):
+        zconfig.server_config(config_file=bad_yaml)
+    with pytest.raises(ConfigError, match=f"cannot read the zenoh config {latin}: 'utf-8' codec"):
+        zconfig.server_config(config_file=latin)
+    with pytest.raises(ConfigError, match=r"root_ca_certificate file \(named by .*n.json5\) .*ca.pem does not exist"):
+        zconfig.server_config(config_file=no_ca)
+    assert zconfig.config_mode(zconfig.server_config(config_file=good_yaml)) == "client"

@@ -33,7 +33,7 @@ __all__ = ["AdapterTrust"]
 
 
 def _is_digest(name: str) -> bool:
-    return name.startswith("sha256:")
+    return name.lower().startswith("sha256:")
 
 
 class AdapterTrust:
