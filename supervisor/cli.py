@@ -81,6 +81,8 @@ def select(
         _emit_json(ack.model_dump())
         return
     typer.echo(f"{ack.task} {ack.adapter} swap {ack.swap_ms:.3f} ms{' (cached)' if ack.cached else ''}")
+    if ack.warning:
+        typer.echo(f"warning: selected {ack.warning}", err=True)
 
 
 def _by_code(codes: dict[str, int]) -> str:
@@ -154,6 +156,7 @@ def status(
         + f"act polling  {f'{st.act_poll_us:g} µs window' if st.act_poll_us else 'off'}\n"
         + f"network      {', '.join(st.listeners) or 'no listeners'}; {st.routers} router(s), {st.peers} peer(s)\n"
         + f"trust        {_trust_line(st)}\n"
+        + "".join(f"below bar    {t}: {text}\n" for t, text in sorted(st.below_bar.items()))
         + f"version      {st.version} (protocol {st.protocol})"
     )
 

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import typer
 
-from policylib.cli.common import JSON_OPTION, run, setup_logging, user_errors
-from policylib.report.heldout import HELDOUT_EPISODES
+from policylib.cli.common import JSON_OPTION, fail, run, setup_logging, user_errors
+from policylib.report.heldout import HELDOUT_EPISODES, HELDOUT_SECOND_SEED, HELDOUT_SEED
+from policylib.spec import SUCCESS_THRESHOLD
 
 library_app = typer.Typer(no_args_is_help=True, help="The shipped policy library (policylib/library/).")
 
@@ -18,13 +19,35 @@ def library_build(
     base_run: Path = typer.Option(..., help="Run directory of the base (holds base.safetensors, run.json)."),
     runs: list[Path] = typer.Argument(..., help="LoRA run directories (the best run per task is shipped)."),
     out: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
+    records: Path | None = typer.Option(
+        None, help="Directory of run records the selection is recounted from (default: ./runs if present)."
+    ),
 ) -> None:
     """Build the shipped library: store with base + actor-only adapters, and library.json."""
     from policylib.library import LIBRARY_DIR
     from policylib.library.build import build_library
 
-    listing = run(build_library, base_run, runs, out or LIBRARY_DIR)
+    if records is None and Path("runs").is_dir():
+        records = Path("runs")
+    listing = run(build_library, base_run, runs, out or LIBRARY_DIR, records)
     typer.echo(json.dumps(listing, indent=1))
+
+
+@library_app.command("recount")
+def library_recount(
+    records: Path = typer.Option(Path("runs"), help="Directory of run records (runs/**/run.json)."),
+    library: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
+) -> None:
+    """Restate each task's selection (runs considered, runs that reached the bar, rule) and mark from the records."""
+    from policylib.library import LIBRARY_DIR
+    from policylib.library.selection import recount_listing
+
+    if not records.is_dir():
+        fail(f"--records {records}: no such directory")
+    setup_logging()
+    listing = run(recount_listing, library or LIBRARY_DIR, records)
+    for task, e in listing["tasks"].items():
+        typer.echo(f"{task:32s} {(e.get('selection') or {}).get('statement', 'no run record')}")
 
 
 @library_app.command("seed")
@@ -56,21 +79,48 @@ def library_list(
     json_out: bool = JSON_OPTION,
     library: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
 ) -> None:
-    """Policies of the library: early-stopping success, held-out success, and whether they reached the bar."""
+    """Policies of the library: held-out success and its mark against the bar, early-stopping success, selection."""
     from policylib.library import LIBRARY_DIR, read_listing
+    from policylib.library.marks import BELOW_BAR, mark_of
 
     listing = run(read_listing, library or LIBRARY_DIR)
     if json_out:
         typer.echo(json.dumps(listing, indent=1))
         return
+    bar = float(listing.get("success_bar", SUCCESS_THRESHOLD))
     b = listing["base"]
-    typer.echo(f"base {b['digest']} ({b['task']}, eval success {_pct(b.get('eval_success'))}, {_heldout(b)})")
+    bm = mark_of(b, bar).verdict
+    typer.echo(
+        f"base {b['digest']} ({b['task']}, eval success {_pct(b.get('eval_success'))}, {_heldout(b)}, "
+        f"{_MARKS.get(bm, bm).format(bar=bar)})"
+    )
+    below = []
     for task, e in listing["tasks"].items():
-        mark = "ok" if e["reached_bar"] else f"BELOW {listing['success_bar']:.0%} BAR"
+        m = mark_of(e, bar)
+        if m.verdict == BELOW_BAR:
+            below.append((task, m))
         typer.echo(
-            f"{task:32s} r{e['rank']:<2d} success {_pct(e.get('eval_success'))}  {_heldout(e)}  {mark}  {e['adapter']}"
+            f"{task:32s} r{e['rank']:<2d} success {_pct(e.get('eval_success'))}  {_heldout(e)}  "
+            f"{_MARKS.get(m.verdict, m.verdict).format(bar=bar)}  {e['adapter']}"
         )
-    typer.echo("success: the early-stopping evaluation of training; held-out: `policylib library evaluate`.")
+        sel = e.get("selection") or {}
+        if sel.get("statement"):
+            typer.echo(f"{'':32s} chosen: {sel['statement']}")
+    for task, m in below:
+        typer.echo(f"warning: {task} is {m.text()}; selecting it still works", err=True)
+    typer.echo(
+        "success: the early-stopping evaluation of training; held-out: `policylib library evaluate` (the mark "
+        "against the bar comes from its 95% interval)."
+    )
+
+
+#: How ``list`` prints each mark.
+_MARKS = {
+    "at bar": "ok",
+    "below bar": "BELOW {bar:.0%} BAR",
+    "undecided": "undecided at {bar:.0%}",
+    "not measured": "not measured",
+}
 
 
 @library_app.command("evaluate")
@@ -80,6 +130,15 @@ def library_evaluate(
         None, "--task", help="Evaluate only this policy (a library task, or the base's task; repeatable)."
     ),
     library: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
+    second: bool = typer.Option(
+        False,
+        "--second",
+        help=f"Evaluate on the second, independent seed range (from {HELDOUT_SECOND_SEED:,}; recorded as "
+        "heldout_second; the mark pools both ranges).",
+    ),
+    first_seed: int | None = typer.Option(
+        None, help=f"First seed of the range (default {HELDOUT_SEED:,}, or {HELDOUT_SECOND_SEED:,} with --second)."
+    ),
     json_out: bool = JSON_OPTION,
 ) -> None:
     """Held-out evaluation of every policy of the library on seeds no training used; writes library.json."""
@@ -87,7 +146,7 @@ def library_evaluate(
     from policylib.report.heldout import evaluate_library
 
     setup_logging()
-    results = run(evaluate_library, library or LIBRARY_DIR, episodes, task or None)
+    results = run(evaluate_library, library or LIBRARY_DIR, episodes, task or None, first_seed, second)
     if json_out:
         typer.echo(json.dumps(results, indent=1))
         return
@@ -100,9 +159,15 @@ def _pct(v: float | None) -> str:
 
 
 def _heldout(entry: dict) -> str:
-    """``held-out 96.5% [93.0, 98.3] (193/200)``, or ``held-out -`` when not measured."""
-    h = entry.get("heldout")
-    if not h:
-        return "held-out -"
-    lo, hi = h["wilson95"]
-    return f"held-out {100 * h['success']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] ({h['successes']}/{h['episodes']})"
+    """``held-out 96.5% [93.0, 98.3] (193/200)`` per held-out set, or ``held-out -`` when not measured."""
+    from policylib.library.marks import HELDOUT_KEYS
+
+    parts = []
+    for key in HELDOUT_KEYS:
+        h = entry.get(key)
+        if h:
+            lo, hi = h["wilson95"]
+            parts.append(
+                f"{100 * h['success']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] ({h['successes']}/{h['episodes']})"
+            )
+    return "held-out " + (" + ".join(parts) if parts else "-")

@@ -249,10 +249,12 @@ def show_cmd(
         inf = st.info(_target(st, target))
         tasks = st.tasks_for(inf.digest)
         signatures = _signatures(st, inf.digest) if inf.kind == "adapter" else []
+        mark = _library_mark(str(inf.digest)) if inf.kind == "adapter" else None
         if json:
             d = inf.to_json()
             d["tasks"] = tasks
             d["signatures"] = signatures
+            d["library_mark"] = mark
             emit_json(d)
             return
         typer.echo(f"digest:  {inf.digest}")
@@ -264,12 +266,37 @@ def show_cmd(
         typer.echo(f"tasks:   {', '.join(tasks) or '-'}")
         if inf.kind == "adapter":
             typer.echo(f"signers: {', '.join(map(_signer_line, signatures)) or '- (unsigned)'}")
+            typer.echo(f"library: {mark['text'] if mark else '- (not an adapter of the shipped library)'}")
         typer.echo("meta:")
         for line in _json.dumps(inf.meta, indent=2, sort_keys=True).splitlines():
             typer.echo(f"  {line}")
         typer.echo(f"tensors: {len(inf.tensors)}")
         for name, shape in sorted(inf.tensors.items()):
             typer.echo(f"  {name} {list(shape)}")
+
+
+def _library_mark(digest: str) -> dict[str, Any] | None:
+    """The shipped library's mark of an adapter (``None`` if the library does not list it); a warning
+    on stderr names the figure of one below the bar."""
+    from policylib.library.marks import BELOW_BAR, adapter_marks
+
+    found = adapter_marks().get(digest)
+    if found is None:
+        return None
+    task, m = found
+    text = f"{task}: {m.text()}"
+    if m.verdict == BELOW_BAR:
+        typer.echo(f"warning: the shipped library's {text}; selecting it still works", err=True)
+    lo, hi = m.interval
+    return {
+        "task": task,
+        "verdict": m.verdict,
+        "successes": m.successes,
+        "episodes": m.episodes,
+        "wilson95": [lo, hi],
+        "bar": m.bar,
+        "text": text,
+    }
 
 
 @adapters_app.command("export")

@@ -184,7 +184,13 @@ def finetune_cmd(
     lora_alpha: float | None = typer.Option(None, help="LoRA alpha (scaling = lora_alpha / r); default = r."),
     target: list[str] | None = typer.Option(None, help="LoRA target layer (repeat); default: the six hidden layers."),
     max_timesteps: int = typer.Option(2_000_000, help="Step budget."),
-    eval_every: int = _EVAL_EVERY,
+    preset: str | None = typer.Option(
+        None,
+        help="A named recipe of policylib/train/presets.yml (e.g. lora-hi-lr); default: the paper's configuration.",
+    ),
+    eval_every: int | None = typer.Option(
+        None, help="Steps between evaluations/checkpoints (at rollout boundaries); default 100,000 or the preset's."
+    ),
     eval_episodes: int = _EVAL_EPISODES,
     eval_screen: bool = _EVAL_SCREEN,
     success_threshold: float = _THRESHOLD,
@@ -224,7 +230,7 @@ def finetune_cmd(
     _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config)
     run(check_task, task)
     _check_sign_key(sign_key, mode)
-    from policylib.train.config import check_backend
+    from policylib.train.config import check_backend, with_preset
     from policylib.train.loop import TrainConfig
 
     run(check_backend, rollout)
@@ -237,7 +243,7 @@ def finetune_cmd(
         base_path=base if mode != "scratch" else None,
         lora_config=run(_lora_config, rank, lora_alpha, target),
         seed=seed,
-        eval_every=eval_every,
+        eval_every=100_000 if eval_every is None else eval_every,
         eval_episodes=eval_episodes,
         eval_screen=eval_screen,
         success_threshold=success_threshold,
@@ -248,8 +254,9 @@ def finetune_cmd(
         tensorboard_log=tensorboard,
         progress_bar=progress,
         log_formats=log_formats(log_format, verbose),
+        preset=preset,
     )
-    _train(cfg, resume)
+    _train(run(with_preset, cfg, eval_every is not None), resume)
     adapter = out / "adapter.actor.safetensors"
     document = _sign(adapter, sign_key, task) if sign_key is not None else None
     if publish:

@@ -1,9 +1,13 @@
 """Build a policy library from training run directories (``policylib library build``).
 
-Per task the best LoRA run is chosen; its actor-only adapter goes into the library's store
-and the task ref points at it. The listing (``library.json``) records every task's measured
-success and whether it reached the success bar. Everything is validated before anything
-is written.
+Per task the best LoRA run is chosen (:data:`policylib.library.selection.RULE`); its
+actor-only adapter goes into the library's store and the task ref points at it. The listing
+(``library.json``) records every task's early-stopping success, how its run was chosen
+(``selection``, recounted from the run records) and its mark against the success bar
+(:mod:`policylib.library.marks`: from the held-out evaluations, which a rebuild keeps for an
+unchanged adapter). Paths in the listing are portable
+(:func:`policylib.library.paths.portable_path`). Everything is validated before anything is
+written.
 """
 
 from __future__ import annotations
@@ -17,7 +21,10 @@ from typing import Any
 from adapters_store import formats
 from adapters_store.names import digest_of
 from policylib.errors import ArtifactError
-from policylib.library import LIBRARY_DIR, listing_path
+from policylib.library import LIBRARY_DIR, listing_path, read_listing
+from policylib.library.marks import HELDOUT_KEYS, apply_mark
+from policylib.library.paths import portable_path
+from policylib.library.selection import load_run_records, selection_of
 from policylib.spec import SUCCESS_THRESHOLD
 
 __all__ = ["SUCCESS_BAR", "build_library"]
@@ -50,6 +57,11 @@ def _read_bytes(path: Path, what: str) -> bytes:
         return path.read_bytes()
     except OSError as e:
         raise ArtifactError(f"cannot read {what}{path}: {e.strerror or e}") from None
+
+
+def _all(plan: _Plan) -> list[tuple[Path, dict]]:
+    """Every (run directory, record) a build was given, over all tasks."""
+    return [item for runs in plan.by_task.values() for item in runs]
 
 
 def _best_run(records: list[tuple[Path, dict]]) -> tuple[Path, dict]:
@@ -100,7 +112,7 @@ def _plan(base_run: Path, adapter_runs: list[Path]) -> _Plan:
     return _Plan(base_file, base_rec, by_task, best, adapters)
 
 
-def _task_entry(run: Path, rec: dict[str, Any], data: bytes, considered: int) -> dict[str, Any]:
+def _task_entry(run: Path, rec: dict[str, Any], data: bytes, selection: dict[str, Any]) -> dict[str, Any]:
     fe = rec.get("final_eval") or {}
     return {
         "adapter": str(digest_of(data)),
@@ -109,26 +121,50 @@ def _task_entry(run: Path, rec: dict[str, Any], data: bytes, considered: int) ->
         "eval_success": fe.get("success_rate"),
         "eval_episodes": fe.get("episodes"),
         "wilson95": fe.get("wilson95"),
-        "reached_bar": rec.get("timesteps_to_success") is not None,
+        "reached_bar": None,
+        "early_stop_reached_bar": rec.get("timesteps_to_success") is not None,
         "timesteps_to_success": rec.get("timesteps_to_success"),
         "timesteps": rec["timesteps"],
         "seed": rec["seed"],
-        "run": str(run),
-        "runs_considered": considered,
+        "run": portable_path(run),
+        "runs_considered": selection["runs_considered"],
+        "runs_reached_bar": selection["runs_reached_bar"],
+        "selection": selection,
     }
 
 
-def build_library(base_run: Path, adapter_runs: list[Path], out: Path = LIBRARY_DIR) -> dict[str, Any]:
+def _kept_heldout(old: dict[str, Any] | None, digest: str) -> dict[str, Any]:
+    """The held-out sets of an earlier listing's entry, if it lists the same object."""
+    if not isinstance(old, dict) or old.get("adapter", old.get("digest")) != digest:
+        return {}
+    return {k: old[k] for k in HELDOUT_KEYS if isinstance(old.get(k), dict)}
+
+
+def _previous(out: Path) -> dict[str, Any]:
+    """The listing a build replaces (empty when there is none or it is unreadable)."""
+    try:
+        return read_listing(out)
+    except ArtifactError:
+        return {}
+
+
+def build_library(
+    base_run: Path, adapter_runs: list[Path], out: Path = LIBRARY_DIR, records: Path | None = None
+) -> dict[str, Any]:
     """Build a library from a base run directory and LoRA run directories.
 
-    Per task the best run is chosen (reached the bar first, then highest final success,
-    then fewest steps). Its actor-only adapter goes into ``out/store`` and the task ref
-    points at it; every task is listed with its measured success and ``reached_bar``. A
-    rebuild that changes nothing adds no history line.
+    Per task the best run is chosen (:data:`~policylib.library.selection.RULE`). Its
+    actor-only adapter goes into ``out/store`` and the task ref points at it; every task is
+    listed with its early-stopping success, its ``selection`` (recounted from the run records
+    under ``records``) and its mark (``reached_bar``, ``bar_verdict``: from held-out
+    evaluations, kept from the previous listing for an unchanged adapter, else not measured
+    until ``policylib library evaluate``). A rebuild that changes nothing adds no history line.
 
     :param base_run: run directory of the base (``base.safetensors``, ``run.json``).
     :param adapter_runs: LoRA run directories (``adapter.actor.safetensors``, ``run.json``).
     :param out: library directory to write (default: the shipped one).
+    :param records: the directory of run records the selection is recounted from (default:
+        the records of ``adapter_runs`` alone).
     :raises ArtifactError: a missing or unreadable record or file, or an adapter of another base.
     :return: the listing written to ``out/library.json``.
     """
@@ -137,28 +173,37 @@ def build_library(base_run: Path, adapter_runs: list[Path], out: Path = LIBRARY_
     base_run = Path(base_run)
     plan = _plan(base_run, adapter_runs)
     out = Path(out)
+    previous = _previous(out)
+    recs = (
+        load_run_records(records)
+        if records is not None
+        else [dict(r, _path=str(p / "run.json")) for p, r in _all(plan)]
+    )
     store = Store(out / "store")
     base = store.add_base(plan.base_file)
     tasks: dict[str, Any] = {}
     for task, runs in sorted(plan.by_task.items()):
         run, rec = plan.best[task]
         data = plan.adapters[task]
-        if store.ref(task) != str(digest_of(data)):
+        digest = str(digest_of(data))
+        if store.ref(task) != digest:
             store.add_adapter(data, task, source=str(run / "adapter.actor.safetensors"))
-        tasks[task] = _task_entry(run, rec, data, len(runs))
+        selection = selection_of(task, rec, recs, len(runs), records, SUCCESS_BAR)
+        tasks[task] = _task_entry(run, rec, data, selection)
+        tasks[task].update(_kept_heldout((previous.get("tasks") or {}).get(task), digest))
+        apply_mark(tasks[task], SUCCESS_BAR)
     fe = plan.base_rec.get("final_eval") or {}
-    listing = {
-        "base": {
-            "digest": base.digest,
-            "task": plan.base_rec["task"],
-            "size_bytes": base.size,
-            "eval_success": fe.get("success_rate"),
-            "wilson95": fe.get("wilson95"),
-            "timesteps": plan.base_rec["timesteps"],
-            "run": str(base_run),
-        },
-        "success_bar": SUCCESS_BAR,
-        "tasks": tasks,
+    base_entry = {
+        "digest": base.digest,
+        "task": plan.base_rec["task"],
+        "size_bytes": base.size,
+        "eval_success": fe.get("success_rate"),
+        "wilson95": fe.get("wilson95"),
+        "timesteps": plan.base_rec["timesteps"],
+        "run": portable_path(base_run),
+        **_kept_heldout(previous.get("base"), base.digest),
     }
+    apply_mark(base_entry, SUCCESS_BAR)
+    listing = {"base": base_entry, "success_bar": SUCCESS_BAR, "tasks": tasks}
     listing_path(out).write_text(json.dumps(listing, indent=1) + "\n")
     return listing

@@ -10,7 +10,10 @@ Seeds
     (:attr:`policylib.train.config.TrainConfig.resolved_eval_seed`, recorded as ``eval_seed``
     in ``run.json``); ``policylib eval`` and the demo default to seed 1000. The held-out
     evaluation uses the seeds from :data:`HELDOUT_SEED` (20,000) on, which none of these
-    reach for run seeds below 10,000.
+    reach for run seeds below 10,000. A second, independent range starts at
+    :data:`HELDOUT_SECOND_SEED` (30,000; ``policylib library evaluate --second``) and is
+    recorded as ``heldout_second``; the two ranges may not overlap. The library's mark of a
+    policy pools both (:mod:`policylib.library.marks`).
 
 Goals
     A Meta-World MT1 env draws its 50 goals from its seed, and an evaluation env visits
@@ -43,12 +46,14 @@ import numpy as np
 from policylib import __version__
 from policylib.errors import ArtifactError, ConfigError, UnknownTaskError
 from policylib.library import LIBRARY_DIR, listing_path, read_listing
+from policylib.library.marks import HELDOUT_KEYS
 from policylib.spec import EVAL_EPISODES, SUCCESS_THRESHOLD
 from policylib.stats import wilson_interval
 
 __all__ = [
     "HELDOUT_EPISODES",
     "HELDOUT_SEED",
+    "HELDOUT_SECOND_SEED",
     "BASE",
     "heldout_passes",
     "heldout_record",
@@ -61,6 +66,8 @@ logger = logging.getLogger(__name__)
 
 #: First seed of the held-out evaluation envs (pass ``k`` uses ``HELDOUT_SEED + k``).
 HELDOUT_SEED = 20_000
+#: First seed of the second, independent held-out range (recorded as ``heldout_second``).
+HELDOUT_SECOND_SEED = 30_000
 #: Episodes of a held-out evaluation: 4 seeds x the 50 goals of each.
 HELDOUT_EPISODES = 4 * EVAL_EPISODES
 #: Key of the base in the result of :func:`evaluate_library` (tasks are keyed by name).
@@ -109,7 +116,8 @@ def heldout_record(
     :param first_seed: seed of the first pass.
     :raises ConfigError: ``episodes`` below 1.
     :raises UnknownTaskError: Meta-World does not know ``task``.
-    :return: ``{episodes, successes, success, wilson95: [lo, hi], seeds, policylib_version}``.
+    :return: ``{episodes, successes, success, wilson95: [lo, hi], seeds, first_seed, last_seed,
+        policylib_version}``.
     """
     from policylib.train.evaluate import evaluate
 
@@ -124,6 +132,8 @@ def heldout_record(
         "success": successes / episodes,
         "wilson95": [lo, hi],
         "seeds": _seeds_text(passes),
+        "first_seed": passes[0][0],
+        "last_seed": passes[-1][0],
         "policylib_version": __version__,
     }
 
@@ -177,55 +187,98 @@ def _base_actor(runtime: Any) -> Any:
     )
 
 
+def _seed_span(rec: dict[str, Any]) -> tuple[int, int]:
+    """First and last seed of a held-out record (older records: the first range, 50 episodes a seed)."""
+    first = int(rec.get("first_seed", HELDOUT_SEED))
+    last = rec.get("last_seed")
+    return first, int(last) if last is not None else first + (max(1, int(rec["episodes"])) - 1) // EVAL_EPISODES
+
+
+def _check_range(listing: dict[str, Any], chosen: list[tuple[str, str]], key: str, span: tuple[int, int]) -> None:
+    """Refuse seeds that training may have used, or that overlap the policies' other held-out range.
+
+    :raises ConfigError: the first seed is below :data:`HELDOUT_SEED`, or the range overlaps.
+    """
+    if span[0] < HELDOUT_SEED:
+        raise ConfigError(f"held-out seeds start at {HELDOUT_SEED} or above (training uses seeds below), got {span[0]}")
+    for k, task in chosen:
+        entry = listing["base"] if k == BASE else listing["tasks"][task]
+        for other in HELDOUT_KEYS:
+            rec = entry.get(other)
+            if other == key or not isinstance(rec, dict) or not rec.get("episodes"):
+                continue
+            lo, hi = _seed_span(rec)
+            if span[0] <= hi and lo <= span[1]:
+                raise ConfigError(
+                    f"seeds {span[0]}-{span[1]} overlap the {other} seeds {lo}-{hi} of {task}: the two held-out "
+                    "ranges must be independent"
+                )
+
+
 def evaluate_library(
     library: Path = LIBRARY_DIR,
     episodes: int = HELDOUT_EPISODES,
     tasks: list[str] | None = None,
-    first_seed: int = HELDOUT_SEED,
+    first_seed: int | None = None,
+    second: bool = False,
 ) -> dict[str, dict[str, Any]]:
     """Held-out evaluation of a library's policies, recorded in its ``library.json``.
 
-    Each policy's record goes into the listing (``base.heldout``, ``tasks.<task>.heldout``)
-    as soon as it is measured; the listing is replaced atomically
+    Each policy's record goes into the listing (``base.heldout``, ``tasks.<task>.heldout``;
+    with ``second``, ``heldout_second``) as soon as it is measured, together with the mark it
+    gives (:func:`policylib.library.marks.apply_mark`); the listing is replaced atomically
     (:func:`adapters_store.fsio.atomic_write_text`), so an interrupted evaluation keeps the
     policies it finished. The library's store is only read (through a scratch copy).
 
     :param library: library directory (default: the shipped one).
     :param episodes: episodes per policy (at least 1; 200 cover 4 seeds x 50 goals).
     :param tasks: evaluate only these policies (see :func:`library_policies`).
-    :param first_seed: first seed of the held-out envs (:data:`HELDOUT_SEED`).
-    :raises ConfigError: ``episodes`` below 1.
+    :param first_seed: first seed of the held-out envs (default :data:`HELDOUT_SEED`, or
+        :data:`HELDOUT_SECOND_SEED` with ``second``).
+    :param second: evaluate the second, independent range and record it as ``heldout_second``.
+    :raises ConfigError: ``episodes`` below 1, a first seed below :data:`HELDOUT_SEED`, or a
+        range that overlaps the policies' other held-out range.
     :raises UnknownTaskError: a task that names no policy of the library.
     :raises ArtifactError: no library there, or an object of it fails verification.
     :return: the new records, ``{"base" or task: heldout record}``.
     """
     from adapters_store.fsio import atomic_write_text
     from policylib.library import open_library
+    from policylib.library.marks import apply_mark
     from policylib.serve.runtime import Runtime
 
-    heldout_passes(episodes, first_seed)  # the episode count is checked before anything runs
+    key = HELDOUT_KEYS[1] if second else HELDOUT_KEYS[0]
+    if first_seed is None:
+        first_seed = HELDOUT_SECOND_SEED if second else HELDOUT_SEED
+    passes = heldout_passes(episodes, first_seed)  # the episode count is checked before anything runs
     listing = read_listing(library)
+    bar = float(listing.get("success_bar", SUCCESS_THRESHOLD))
     chosen = library_policies(listing, tasks)
+    _check_range(listing, chosen, key, (passes[0][0], passes[-1][0]))
     runtime = Runtime(open_library(library=library))
     results: dict[str, dict[str, Any]] = {}
     try:
-        for key, task in chosen:
+        for k, task in chosen:
             t0 = time.perf_counter()
-            act = _base_actor(runtime) if key == BASE else runtime.prepare(task, merge=True).actor
+            act = _base_actor(runtime) if k == BASE else runtime.prepare(task, merge=True).actor
             rec = heldout_record(act, task, episodes, first_seed)
-            results[key] = rec
-            (listing["base"] if key == BASE else listing["tasks"][task])["heldout"] = rec
+            results[k] = rec
+            entry = listing["base"] if k == BASE else listing["tasks"][task]
+            entry[key] = rec
+            mark = apply_mark(entry, bar)
             atomic_write_text(listing_path(library), json.dumps(listing, indent=1) + "\n")
             logger.info(
-                "%s %s: held-out success %d/%d = %.1f%% (Wilson 95%% [%.1f, %.1f]) in %.0fs",
-                "base" if key == BASE else "adapter",
+                "%s %s: %s success %d/%d = %.1f%% (Wilson 95%% [%.1f, %.1f]) in %.0fs; %s",
+                "base" if k == BASE else "adapter",
                 task,
+                key,
                 rec["successes"],
                 rec["episodes"],
                 100 * rec["success"],
                 100 * rec["wilson95"][0],
                 100 * rec["wilson95"][1],
                 time.perf_counter() - t0,
+                mark.text(),
             )
     finally:
         runtime.close()

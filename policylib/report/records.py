@@ -6,7 +6,6 @@ A record names its LoRA rank either as ``lora_config: {"r": ...}`` (at the top l
 
 from __future__ import annotations
 
-import json
 import logging
 from collections import defaultdict
 from pathlib import Path
@@ -14,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from policylib.library.selection import config_name as selection_config_name
+from policylib.library.selection import load_run_records
 from policylib.stats import wilson_interval
 
 logger = logging.getLogger(__name__)
@@ -40,18 +41,9 @@ Summary = dict[tuple[str, str], dict[str, Any]]
 def load_records(root: Path = Path("runs")) -> list[dict[str, Any]]:
     """Every readable ``run.json`` under ``root`` (sorted by path), each with its path under ``_path``.
 
-    Unreadable records are skipped with a warning.
+    Unreadable records are skipped with a warning (:func:`policylib.library.selection.load_run_records`).
     """
-    recs = []
-    for p in sorted(Path(root).rglob("run.json")):
-        try:
-            r = json.loads(p.read_text())
-        except (OSError, ValueError) as e:
-            logger.warning("skipping unreadable run record %s: %s", p, e)
-            continue
-        r["_path"] = str(p)
-        recs.append(r)
-    return recs
+    return load_run_records(root)
 
 
 def lora_r(record: dict[str, Any]) -> int | None:
@@ -69,8 +61,9 @@ def lora_r(record: dict[str, Any]) -> int | None:
 
 
 def config_name(r: dict[str, Any]) -> str:
-    """The configuration of a run record: ``lora-<r>``, ``full``, ``scratch`` or ``base``."""
-    return f"lora-{lora_r(r)}" if r["mode"] == "lora" else r["mode"]
+    """The configuration of a run record: ``lora-<r>``, ``full``, ``scratch`` or ``base``, with
+    ``+<preset>`` for a named recipe (:func:`policylib.library.selection.config_name`)."""
+    return selection_config_name(r)
 
 
 def wilson95(final_eval: dict[str, Any]) -> tuple[float | None, float | None]:

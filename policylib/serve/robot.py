@@ -312,6 +312,9 @@ class RobotService:
         req = protocol.decode_request(SELECT, data)
         prev = self.runtime.active
         r = self.runtime.select(req.task)
+        warning = self.server.bar_warning(r.task, r.digest)
+        if warning is not None:
+            logger.warning("robot %s selected %s", self.robot, warning)
         self.publish(
             "task_switched",
             task=r.task,
@@ -320,7 +323,9 @@ class RobotService:
             cached=r.cached,
             previous=prev.task if prev else None,
         )
-        return protocol.encode(protocol.SelectReply(task=r.task, adapter=r.digest, swap_ms=r.swap_ms, cached=r.cached))
+        return protocol.encode(
+            protocol.SelectReply(task=r.task, adapter=r.digest, swap_ms=r.swap_ms, cached=r.cached, warning=warning)
+        )
 
     # -- status ------------------------------------------------------------------------
     def memory(self) -> dict[str, int]:
@@ -364,6 +369,7 @@ class RobotService:
             signer=server.trust.signer_of(active.task, active.digest) if active else None,
             robots=list(server.robots),
             memory=self.memory(),
+            below_bar=self.server.below_bar(refs or {}),
             version=__version__,
             protocol=protocol.PROTOCOL_VERSION,
         )

@@ -45,6 +45,7 @@ import zenoh
 
 from policylib import __version__
 from policylib.errors import BadRequest, ConfigError
+from policylib.library.marks import below_bar_adapters
 from policylib.serve import protocol, zconfig
 from policylib.serve.hostqos import check_poll_us
 from policylib.serve.presence import Presence
@@ -154,6 +155,7 @@ class PolicyServer:
             rt = Runtime(fleet=self.fleet, state_file=sf, merge=merge, verify=verify)
             self._services[r] = RobotService(self, r, rt)
         self.config = config if config is not None else zconfig.server_config()
+        self.library_marks = below_bar_adapters()
         self.initial_task = task
         self.queue_size = int(queue_size)
         self._session: zenoh.Session | None = None
@@ -192,6 +194,19 @@ class PolicyServer:
         """The (first) robot's status (what its ``status`` queryable replies)."""
         return self._first.status()
 
+    def bar_warning(self, task: str, digest: str) -> str | None:
+        """``<task> (adapter <digest>), which the shipped library marks below the 98% bar: held-out ...``,
+        or ``None`` for an adapter the library does not mark below its bar."""
+        found = self.library_marks.get(str(digest))
+        if found is None:
+            return None
+        return f"{task} (adapter {digest}), which the shipped library marks {found[1].text()}"
+
+    def below_bar(self, refs: dict[str, str]) -> dict[str, str]:
+        """The tasks of ``refs`` (task -> digest) whose adapter the shipped library marks below its bar,
+        task -> the mark's text."""
+        return {t: self.library_marks[d][1].text() for t, d in refs.items() if d in self.library_marks}
+
     def act_times_us(self) -> dict[str, float]:
         """p50/p99 (µs) of the (first) robot's recent server-side act times (:meth:`RobotService.act_times_us`)."""
         return self._first.act_times_us()
@@ -229,6 +244,7 @@ class PolicyServer:
         for svc in self._services.values():
             for t in svc.threads:
                 t.start()
+        self._log_below_bar()
         links = zconfig.describe_links(self.config)
         for svc in self._services.values():
             active = svc.runtime.active
@@ -247,6 +263,16 @@ class PolicyServer:
                 links,
             )
         return self
+
+    def _log_below_bar(self) -> None:
+        """Warn once at start-up about each stored task whose adapter the shipped library marks below its bar."""
+        try:
+            refs = {t: str(d) for t, d in self.store.refs().items()}
+        except Exception as e:  # the status path reports a store that cannot list its tasks
+            logger.warning("cannot list the store's tasks: %s", e)
+            return
+        for task, text in sorted(self.below_bar(refs).items()):
+            logger.warning("task %s is %s; selecting it still works", task, text)
 
     def locators(self) -> list[str]:
         """The endpoints this server listens on (none in client mode: :func:`.zconfig.listen_endpoints`)."""

@@ -13,6 +13,7 @@ listed one by one (``runs:``) or as grids (``grid:``) that expand to every combi
       cpus: 1                       # CPUs a run requests from Ray
       retries: 3                    # restarts (from the last checkpoint) after a worker dies
       hyperparams: ppo-small.yml    # optional hyperparameter file
+      preset: lora-hi-lr            # optional named recipe (policylib/train/presets.yml)
     grid:                           # one grid or a list of grids
       - {tasks: [drawer-open-v3], modes: [full, scratch, lora], r: [1, 8], seeds: [0-4]}
     runs:
@@ -22,12 +23,13 @@ listed one by one (``runs:``) or as grids (``grid:``) that expand to every combi
 (PPO from scratch, no base). In a grid, ``full`` and ``scratch`` ignore ``r``, and a seed
 entry may be a range ``A-B`` (inclusive). Grids expand seed by seed, so a plan cut short
 holds the same number of seeds for each configuration. Relative paths are relative to the
-plan file. Each run trains into ``<runs>/<mode>[<r>]/<task>-s<seed>`` (``runs/lora8/drawer-open-v3-s0``,
-``runs/full/...``, ``runs/scratch/...``).
+plan file. Each run trains into ``<runs>/<mode>[<r>][-<preset>]/<task>-s<seed>``
+(``runs/lora8/drawer-open-v3-s0``, ``runs/lora8-lora-hi-lr/...``, ``runs/full/...``, ``runs/scratch/...``).
 
 :func:`load_plan` reads and checks a plan; every error (unknown task, with the closest
 names; ``r`` not a positive integer; ``lora`` without ``r``; a missing base or
-hyperparameter file; two entries naming the same run) is a
+hyperparameter file; an unknown preset, or a LoRA preset on another mode; two entries
+naming the same run) is a
 :class:`~policylib.errors.ConfigError` raised before any run starts.
 """
 
@@ -67,6 +69,7 @@ class RunOptions(_Strict):
     cpus: float | None = Field(None, gt=0)
     retries: int | None = Field(None, ge=0)
     hyperparams: str | None = None
+    preset: str | None = None
 
 
 class RunEntry(RunOptions):
@@ -127,6 +130,7 @@ class SweepRun:
     :param eval_episodes: episodes per evaluation (``None``: the training's default, 50).
     :param cpus: CPUs the run requests from Ray.
     :param retries: how many times Ray restarts the run after its worker or training dies.
+    :param preset: the named recipe of the run (``None``: the paper's configuration).
     """
 
     task: str
@@ -142,11 +146,12 @@ class SweepRun:
     threads: int
     cpus: float
     retries: int
+    preset: str | None = None
 
     @property
     def config(self) -> str:
-        """The configuration: ``lora8``, ``full`` or ``scratch``."""
-        return f"lora{self.r}" if self.mode == "lora" else self.mode
+        """The configuration: ``lora8``, ``full`` or ``scratch``, with ``-<preset>`` for a recipe."""
+        return config_dir(self.mode, self.r, self.preset)
 
     @property
     def name(self) -> str:
@@ -168,6 +173,8 @@ class SweepRun:
             cmd += ["--eval-episodes", str(self.eval_episodes)]
         if self.hyperparams is not None:
             cmd += ["--hyperparams", str(self.hyperparams)]
+        if self.preset is not None:
+            cmd += ["--preset", self.preset]
         return cmd + (["--resume"] if resume else [])
 
 
@@ -180,9 +187,15 @@ class Plan:
     max_parallel: int | None = None
 
 
-def run_dir(runs_root: Path, mode: str, r: int | None, task: str, seed: int) -> Path:
-    """The directory of a run: ``<runs_root>/<mode>[<r>]/<task>-s<seed>``."""
-    return Path(runs_root) / (f"lora{r}" if mode == "lora" else mode) / f"{task}-s{seed}"
+def config_dir(mode: str, r: int | None, preset: str | None = None) -> str:
+    """The directory of a configuration's runs: ``lora8``, ``full``, ``scratch``, ``lora8-lora-hi-lr``."""
+    name = f"lora{r}" if mode == "lora" else mode
+    return f"{name}-{preset}" if preset else name
+
+
+def run_dir(runs_root: Path, mode: str, r: int | None, task: str, seed: int, preset: str | None = None) -> Path:
+    """The directory of a run: ``<runs_root>/<mode>[<r>][-<preset>]/<task>-s<seed>``."""
+    return Path(runs_root) / config_dir(mode, r, preset) / f"{task}-s{seed}"
 
 
 def resolve_base(ref: str, plan_dir: Path) -> Path:
@@ -310,12 +323,14 @@ def _resolve_run(
         hp_files[hp] = _resolve_path(hp, plan_dir)
         if not hp_files[hp].is_file():
             raise ConfigError(f"{where}: hyperparameter file {hp_files[hp]} not found")
+    preset = f.get("preset")
+    _check_preset(preset, mode, where, f["task"])
     return SweepRun(
         task=f["task"],
         mode=mode,
         r=r,
         seed=f["seed"],
-        out=run_dir(root, mode, r, f["task"], f["seed"]),
+        out=run_dir(root, mode, r, f["task"], f["seed"], preset),
         base=None if mode == "scratch" else base,
         max_timesteps=f.get("max_timesteps", DEFAULT_MAX_TIMESTEPS),
         eval_every=f.get("eval_every"),
@@ -324,4 +339,19 @@ def _resolve_run(
         threads=f.get("threads", 1),
         cpus=f.get("cpus", 1),
         retries=f.get("retries", 3),
+        preset=preset,
     )
+
+
+def _check_preset(preset: str | None, mode: str, where: str, task: str) -> None:
+    """:raises ConfigError: an unknown preset, a preset on ``scratch``, or a LoRA preset on ``full``."""
+    if preset is None:
+        return
+    from policylib.train.presets import get_preset
+
+    try:
+        p = get_preset(preset)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {task}: {e}") from None
+    if mode == "scratch" or (p.changes_lora and mode != "lora"):
+        raise ConfigError(f"{where}: {task}: preset {preset} does not apply to mode {mode}")

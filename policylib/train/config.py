@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from policylib.errors import ConfigError
+from policylib.library.paths import portable_path
 from policylib.lora.config import LoraConfig
 from policylib.spec import EVAL_EPISODES, SUCCESS_THRESHOLD
 from policylib.train.envs import check_task
@@ -34,6 +35,16 @@ def check_backend(backend: str) -> RolloutBackend:
 
 #: The output formats of SB3's logger (``stdout``: the rollout/train table on the terminal).
 LOG_FORMATS: tuple[str, ...] = ("stdout", "csv", "tensorboard", "json", "log")
+
+
+def _file_digest(path: Path | None) -> str | None:
+    """``sha256:<hex>`` of a file, or ``None`` (no path, or unreadable)."""
+    from adapters_store.names import digest_of
+
+    try:
+        return None if path is None else str(digest_of(Path(path).read_bytes()))
+    except OSError:
+        return None
 
 
 @dataclass
@@ -65,6 +76,9 @@ class TrainConfig:
     :param log_formats: SB3 logger formats (of :data:`LOG_FORMATS`) written into the run
         directory's ``logs/`` (``stdout``: the table on the terminal); empty: SB3's own logger
         (TensorBoard only with ``tensorboard_log``).
+    :param preset: a named recipe of :mod:`policylib.train.presets` (``None``: the paper's
+        configuration). Its LoRA settings and evaluation interval are already in
+        ``lora_config`` and ``eval_every`` (:func:`with_preset`); the session applies the rest.
     """
 
     task: str
@@ -86,6 +100,7 @@ class TrainConfig:
     tensorboard_log: Path | None = None
     progress_bar: bool = False
     log_formats: tuple[str, ...] = ()
+    preset: str | None = None
 
     def validate(self) -> TrainConfig:
         """Check the configuration before anything is built.
@@ -112,6 +127,13 @@ class TrainConfig:
         if self.threads <= 0:
             raise ConfigError("threads must be > 0")
         check_backend(self.rollout)
+        if self.preset is not None:
+            from policylib.train.presets import get_preset
+
+            if self.mode in ("base", "scratch"):
+                raise ConfigError(f"--preset applies to fine-tunes (lora, full); mode is {self.mode}")
+            if get_preset(self.preset).changes_lora and self.mode != "lora":
+                raise ConfigError(f"preset {self.preset} changes the LoRA settings: it needs --mode lora")
         bad = [f for f in self.log_formats if f not in LOG_FORMATS]
         if bad:
             raise ConfigError(f"unknown log format(s) {', '.join(bad)}; expected some of {', '.join(LOG_FORMATS)}")
@@ -129,13 +151,44 @@ class TrainConfig:
         return self.eval_seed if self.eval_seed is not None else 10_000 + self.seed
 
     def to_json(self) -> dict[str, Any]:
-        """The configuration as JSON (paths as strings, the LoRA settings as ``lora_config``)."""
+        """The configuration as JSON (the LoRA settings as ``lora_config``).
+
+        Paths are portable (:func:`policylib.library.paths.portable_path`): relative to the
+        repository that holds them, so a committed record names no directory of the machine
+        that wrote it; a base file outside any repository is named by its digest.
+        """
         d = dict(self.__dict__)
-        for k in ("out", "base_path", "hyperparams_file", "tensorboard_log"):
-            d[k] = None if d[k] is None else str(d[k])
+        for k in ("out", "hyperparams_file", "tensorboard_log"):
+            d[k] = portable_path(d[k])
+        d["base_path"] = portable_path(self.base_path, fallback="") or _file_digest(self.base_path)
         d["lora_config"] = None if self.lora_config is None else self.lora_config.to_meta()
         d["log_formats"] = list(self.log_formats)
         return d
+
+
+def with_preset(cfg: TrainConfig, eval_every_given: bool = False) -> TrainConfig:
+    """``cfg`` with its preset's LoRA settings and evaluation interval (unchanged without a preset).
+
+    :param cfg: the run, with ``preset`` set.
+    :param eval_every_given: the command line set ``eval_every`` (it wins over the preset's).
+    :raises ConfigError: an unknown preset, or a LoRA preset for a run without LoRA settings.
+    :return: a new configuration.
+    """
+    import dataclasses
+
+    from policylib.train.presets import get_preset
+
+    if cfg.preset is None:
+        return cfg
+    p = get_preset(cfg.preset)
+    changes: dict[str, Any] = {}
+    if p.changes_lora:
+        if cfg.lora_config is None:
+            raise ConfigError(f"preset {cfg.preset} changes the LoRA settings: it needs --mode lora and --rank")
+        changes["lora_config"] = p.apply_lora(cfg.lora_config)
+    if p.eval_every is not None and not eval_every_given:
+        changes["eval_every"] = p.eval_every
+    return dataclasses.replace(cfg, **changes)
 
 
 @dataclass

@@ -100,11 +100,11 @@ class PPOHyperparams(BaseModel):
         )
 
 
-def _deep_merge(base: dict, over: dict) -> dict:
+def deep_merge(base: dict, over: dict) -> dict:
     out = copy.deepcopy(base)
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _deep_merge(out[k], v)
+            out[k] = deep_merge(out[k], v)
         else:
             out[k] = v
     return out
@@ -128,7 +128,7 @@ def load_hyperparams(task: str, path: Path | None = None) -> PPOHyperparams:
     entry = raw.get(task) or {}
     if not isinstance(entry, dict):
         raise ConfigError(f"{path}: entry {task!r} must be a mapping")
-    merged = _deep_merge(raw["default"], entry)
+    merged = deep_merge(raw["default"], entry)
     try:
         return PPOHyperparams.model_validate(merged)
     except ValidationError as e:

@@ -9,6 +9,7 @@ from typing import Any
 from policylib import __version__
 from policylib.files.artifacts import ObsNorm, save_adapter, save_base
 from policylib.stats import wilson_interval
+from policylib.train.presets import get_preset
 from policylib.train.rundir import ACTOR_ADAPTER_FILE, ADAPTER_FILE, BASE_FILE, POLICY_FILE
 from policylib.train.session import TrainingSession
 
@@ -76,6 +77,8 @@ def run_record(session: TrainingSession, status: str, artifacts: dict[str, str])
         "rank": None if lora is None else lora.r,
         "lora_config": None if lora is None else lora.to_meta(),
         "seed": cfg.seed,
+        "preset": cfg.preset,
+        "recipe": None if cfg.preset is None else get_preset(cfg.preset).model_dump(mode="json"),
         "config": cfg.to_json(),
         "hyperparameters": hp.model_dump(),
         "timesteps": int(model.num_timesteps),

@@ -40,6 +40,7 @@ from policylib.train.envs import make_vec_normalize
 from policylib.train.evaluate import evaluate, make_actor
 from policylib.train.hyperparams import PPOHyperparams, load_hyperparams
 from policylib.train.model import build_ppo, load_base_weights
+from policylib.train.presets import Preset, get_preset
 from policylib.train.rundir import CHECKPOINT_DIR, LIGHT_DIR, SB3_LOG_DIR, RunDir
 
 logger = logging.getLogger(__name__)
@@ -69,6 +70,21 @@ def _load_trainable(model: PPO, trainable: Mapping[str, torch.Tensor], run: RunD
     with torch.no_grad():
         for n, t in trainable.items():
             own[n].copy_(t)
+
+
+def _start_from_base(session: TrainingSession, preset: Preset | None) -> None:
+    """The first session of a fine-tune: observation statistics (and, with a preset, ``log_std``) from the base.
+
+    The base's inputs look familiar at step 0, and with the paper's warm start the task's own
+    statistics take over within a few rollouts (the base's count of millions would barely
+    move in 2M steps; preset ``obs_norm_count: base`` keeps it).
+    """
+    norm, hp = session.base.obs_norm, session.hp  # type: ignore[union-attr]
+    keep = preset is not None and preset.obs_norm_count == "base"
+    norm.to_vecnormalize(session.venv, count=norm.count if keep else min(norm.count, hp.rollout_size))
+    if preset is not None and preset.reset_log_std:
+        with torch.no_grad():
+            session.model.policy.log_std.fill_(hp.log_std_init)
 
 
 class _CurrentStdout:
@@ -139,7 +155,10 @@ class TrainingSession:
         run = RunDir(cfg.out)
         _check_resumable(run, resume)
         torch.set_num_threads(cfg.threads)
+        preset = get_preset(cfg.preset) if cfg.preset is not None else None
         hp = load_hyperparams(cfg.task, cfg.hyperparams_file)
+        if preset is not None:
+            hp = preset.apply_hyperparams(hp)
         base = _load_fine_tune_base(cfg)
         venv = make_vec_normalize(cfg.task, hp, cfg.seed, lean=cfg.rollout == "numpy")
         model = build_ppo(
@@ -156,10 +175,7 @@ class TrainingSession:
         if resume:
             session.restore()
         elif base is not None:
-            # the base's inputs look familiar at step 0, and the task's own statistics take
-            # over within a few rollouts (a count of millions would barely move in 2M steps)
-            norm = base.obs_norm
-            norm.to_vecnormalize(venv, count=min(norm.count, hp.rollout_size))
+            _start_from_base(session, preset)
         session.state.sessions += 1
         logger_ = sb3_logger(cfg, run, session.state.sessions, resume=resume)
         if logger_ is not None:

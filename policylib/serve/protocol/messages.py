@@ -162,6 +162,8 @@ class SelectReply(Message):
     adapter: _Digest
     swap_ms: float
     cached: bool = False
+    #: set when the shipped library marks the selected adapter below its success bar (names the figure)
+    warning: str | None = None
 
 
 class StatusRequest(Message):
@@ -208,6 +210,8 @@ class StatusReply(Message):
     #: weights), ``adapters`` (the shared cache), ``folded`` (folded copies), ``rss`` (resident set),
     #: and ``robots`` (how many it serves)
     memory: dict[str, int] = {}
+    #: the store's tasks whose adapter the shipped library marks below its success bar, task -> the figure
+    below_bar: dict[str, str] = {}
     version: str = __version__
     protocol: int = PROTOCOL_VERSION
 
