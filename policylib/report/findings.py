@@ -202,11 +202,39 @@ def paper_findings(summary: Summary) -> list[Finding]:
     return [check(summary) for check in checks]
 
 
-def render_findings(rows: list[Finding], summary: Summary | None = None) -> list[str]:
+def previous_verdicts(markdown: str) -> dict[str, str]:
+    """The verdicts of a findings table in an earlier report: claim -> verdict.
+
+    :param markdown: the text of the earlier ``docs/reproduction.md`` (may be empty).
+    :return: the claims of its findings table and their verdicts (empty without a table).
+    """
+    out: dict[str, str] = {}
+    for line in markdown.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 4 and cells[-1].startswith("**") and cells[-1].endswith("**"):
+            verdict = cells[-1].strip("*")
+            if verdict in (AGREES, DISAGREES, UNDECIDED, NOT_RUN):
+                out[cells[0]] = verdict
+    return out
+
+
+def _change(claim: str, verdict: str, previous: dict[str, str] | None) -> str:
+    """``unchanged``, ``**changed** (was undecided)`` or ``new``, against the previous report."""
+    if previous is None or claim not in previous:
+        return "new"
+    was = previous[claim]
+    return "unchanged" if was == verdict else f"**changed** (was {was})"
+
+
+def render_findings(
+    rows: list[Finding], summary: Summary | None = None, previous: dict[str, str] | None = None
+) -> list[str]:
     """The markdown lines of the findings table.
 
     :param rows: from :func:`paper_findings`.
     :param summary: the summary they come from (for the range of runs per configuration).
+    :param previous: the verdicts of the previous report (:func:`previous_verdicts`), for the
+        column that says which verdicts changed.
     """
     runs = sorted({s["runs"] for s in (summary or {}).values() if s["runs"]})
     span = f" Our configurations have {runs[0]} to {runs[-1]} finished runs (the paper's: 100)." if runs else ""
@@ -218,10 +246,15 @@ def render_findings(rows: list[Finding], summary: Summary | None = None) -> list
         "follows from the intervals: agrees, disagrees, or undecided when an interval overlaps the paper's claim."
         + span,
         "",
-        "| paper | ours: solved/runs [95% interval] | decided by | verdict |",
-        "|---|---|---|---|",
+        "The column `since the last report` compares each verdict with the one in the report this one replaced.",
+        "",
+        "| paper | ours: solved/runs [95% interval] | decided by | since the last report | verdict |",
+        "|---|---|---|---|---|",
     ]
-    out += [f"| {f.claim} | {f.ours} | {f.decided_by} | **{f.verdict}** |" for f in rows]
+    out += [
+        f"| {f.claim} | {f.ours} | {f.decided_by} | {_change(f.claim, f.verdict, previous)} | **{f.verdict}** |"
+        for f in rows
+    ]
     return out
 
 

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from policylib import __version__
-from policylib.errors import ArtifactError, ConfigError, UnknownTaskError
+from policylib.errors import ConfigError, UnknownTaskError
 from policylib.library import LIBRARY_DIR, listing_path, read_listing
 from policylib.library.marks import HELDOUT_KEYS
 from policylib.spec import EVAL_EPISODES, SUCCESS_THRESHOLD
@@ -285,54 +285,8 @@ def evaluate_library(
     return results
 
 
-def _early_stopping_text(entry: dict[str, Any]) -> str:
-    """``50/50 [93%, 100%]``: the early-stopping evaluation recorded when the library was built."""
-    s = entry.get("eval_success")
-    if s is None:
-        return "—"
-    n = entry.get("eval_episodes") or EVAL_EPISODES
-    lo, hi = entry.get("wilson95") or wilson_interval(round(s * n), n)
-    return f"{round(s * n)}/{n} [{lo:.1%}, {hi:.1%}]"
-
-
-def _heldout_text(entry: dict[str, Any]) -> str:
-    """``193/200 = 96.5% [93.0%, 98.3%]``, or ``not measured``."""
-    h = entry.get("heldout")
-    if not h:
-        return "not measured"
-    lo, hi = h["wilson95"]
-    return f"{h['successes']}/{h['episodes']} = {h['success']:.1%} [{lo:.1%}, {hi:.1%}]"
-
-
 def heldout_lines(library: Path = LIBRARY_DIR) -> list[str]:
-    """The markdown section of a library's held-out figures, next to its early-stopping ones.
+    """The markdown section of a library's held-out figures (:func:`policylib.report.library_section.library_lines`)."""
+    from policylib.report.library_section import library_lines
 
-    :param library: library directory (default: the shipped one).
-    :return: the section's lines (a note instead of the table when there is no listing).
-    """
-    lines = ["## Shipped library: held-out evaluation", ""]
-    try:
-        listing = read_listing(library)
-    except ArtifactError as e:
-        return [*lines, f"No library listing: {e}."]
-    lines += [
-        "The early-stopping figure is the evaluation at which training stopped (for a run that reached the bar, "
-        f"the first of its evaluations to reach {listing.get('success_bar', SUCCESS_THRESHOLD):.0%}), on the "
-        "training run's evaluation seed, so it is selected for being high. The held-out figure comes from `policylib library evaluate`: the policy "
-        f"as the server runs it (NumPy actor, deterministic actions) on seeds from {HELDOUT_SEED:,} on, which no "
-        f"training or evaluation during training uses, {EVAL_EPISODES} episodes per seed (each of the seed's "
-        f'{EVAL_EPISODES} goals once), success = `info["success"]` at any step. Intervals: 95% Wilson.',
-        "",
-        "| policy | task | early stopping: successes/episodes [95%] | held-out: successes/episodes [95%] "
-        "| held-out seeds | policylib |",
-        "|---|---|---|---|---|---|",
-    ]
-    rows = [("base", listing["base"]["task"], listing["base"])]
-    rows += [(f"adapter r{e.get('rank')}", task, e) for task, e in listing.get("tasks", {}).items()]
-    for kind, task, e in rows:
-        h = e.get("heldout") or {}
-        lines.append(
-            f"| {kind} | {task} | {_early_stopping_text(e)} | {_heldout_text(e)} | {h.get('seeds', '—')} "
-            f"| {h.get('policylib_version', '—')} |"
-        )
-    return lines
+    return library_lines(library)

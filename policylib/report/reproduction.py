@@ -15,12 +15,15 @@ from typing import Any
 
 import numpy as np
 
+from policylib.errors import ArtifactError
 from policylib.library import LIBRARY_DIR
 from policylib.report import figures
-from policylib.report.findings import paper_findings, render_findings
+from policylib.report.findings import paper_findings, previous_verdicts, render_findings
 from policylib.report.flops import flops_discussion
 from policylib.report.heldout import heldout_lines
+from policylib.report.recipes import recipe_lines
 from policylib.report.records import BUDGET, PAPER_RUNS_PER_CONFIG, Summary, load_records, summarize, wilson95
+from policylib.report.versions import version_lines, version_text, versions_by_config
 from policylib.spec import EVAL_EPISODES, SUCCESS_THRESHOLD
 from policylib.stats import wilson_interval
 
@@ -36,7 +39,32 @@ def _load_tables(rep: Path) -> dict[str, Any]:
     return tables
 
 
-def _base_lines(records: list[dict[str, Any]]) -> list[str]:
+def _base_heldout(record: dict[str, Any], library: Path) -> str:
+    """`` Held-out: ...`` for the base run whose file the library ships (empty otherwise)."""
+    from policylib.library import read_listing
+    from policylib.library.marks import HELDOUT_KEYS, mark_of
+
+    try:
+        base = read_listing(library)["base"]
+    except (ArtifactError, KeyError):
+        return ""
+    if base.get("digest") not in (record.get("artifacts") or {}).values():
+        return ""
+    sets = [
+        f"{h['successes']}/{h['episodes']} = {h['success']:.1%} [{h['wilson95'][0]:.1%}, {h['wilson95'][1]:.1%}] "
+        f"(seeds {str(h.get('seeds', '')).split(',')[0]})"
+        for h in (base.get(k) for k in HELDOUT_KEYS)
+        if h
+    ]
+    if not sets:
+        return ""
+    return (
+        f" The shipped base on held-out seeds: {'; '.join(sets)}; mark **{mark_of(base).verdict}**. The final eval "
+        "above is its early-stopping figure, selected for being high."
+    )
+
+
+def _base_lines(records: list[dict[str, Any]], library: Path = LIBRARY_DIR) -> list[str]:
     """The ``Base policy`` section: one line per base run record."""
     lines = ["## Base policy", ""]
     bases = [r for r in records if r["mode"] == "base"]
@@ -50,13 +78,14 @@ def _base_lines(records: list[dict[str, Any]]) -> list[str]:
             f"- `{r['task']}` seed {r['seed']}: status **{r['status']}**, {r['timesteps']:,} steps, "
             f"final eval {fe.get('success_rate', float('nan')):.0%} ({fe.get('successes')}/{fe.get('episodes')}; "
             f"95% Wilson [{(lo or 0):.0%}, {(hi or 0):.0%}]), wall {r['wall_seconds'] / 3600:.2f} h, "
-            f"{r['env_steps_per_second']} env-steps/s (training only). Curve: {curve}"
+            f"{r['env_steps_per_second']} env-steps/s (training only). Curve: {curve}.{_base_heldout(r, library)}"
         )
     return lines
 
 
-def _finetune_lines(summary: Summary) -> list[str]:
-    """The fine-tune table: per task and configuration, runs, outcomes and timesteps to success."""
+def _finetune_lines(summary: Summary, versions: dict[tuple[str, str], Any] | None = None) -> list[str]:
+    """The fine-tune table: per task and configuration, runs, outcomes, timesteps to success, versions."""
+    versions = versions or {}
     lines = [
         f"## Fine-tunes: timesteps to >= {SUCCESS_THRESHOLD:.0%} success (paper Fig. 4)",
         "",
@@ -65,8 +94,8 @@ def _finetune_lines(summary: Summary) -> list[str]:
         "before they finished (they resume with `--resume`).",
         "",
         f"| task | config | runs | solved | solved [95%] | failed (budget {BUDGET / 1e6:g}M) | in progress "
-        "| median timesteps to success | final eval success (mean) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| median timesteps to success | final eval success (mean) | policylib |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for (t, c), s in sorted(summary.items()):
         med = f"{int(np.median(s['tts'])):,}" if s["tts"] else "—"
@@ -74,10 +103,11 @@ def _finetune_lines(summary: Summary) -> list[str]:
         lo, hi = wilson_interval(s["solved"], s["runs"])
         ci = f"[{lo:.0%}, {hi:.0%}]" if s["runs"] else "—"
         lines.append(
-            f"| {t} | {c} | {s['runs']} | {s['solved']} | {ci} | {s['failed']} | {s['in_progress']} | {med} | {fin} |"
+            f"| {t} | {c} | {s['runs']} | {s['solved']} | {ci} | {s['failed']} | {s['in_progress']} | {med} | {fin} "
+            f"| {version_text(versions[(t, c)]) if (t, c) in versions else '—'} |"
         )
     if not summary:
-        lines.append("| (no fine-tune records yet) | | | | | | | | |")
+        lines.append("| (no fine-tune records yet) | | | | | | | | | |")
     return lines
 
 
@@ -123,6 +153,8 @@ def build(
     """
     records = load_records(runs)
     summary = summarize(records)
+    md = docs / "reproduction.md"
+    previous = previous_verdicts(md.read_text()) if md.is_file() else None
     figs = docs / "figures"
     figs.mkdir(parents=True, exist_ok=True)
     figures.timesteps_boxplot(summary, figs / "timesteps_to_success.png")
@@ -137,16 +169,19 @@ def build(
         "`policylib report params|storage|flops` (`docs/report/`), and the shipped library's `library.json`. Re-run it"
         " after new runs land.",
         "",
-        *_base_lines(records),
+        *_base_lines(records, library),
         "",
         *heldout_lines(library),
         "",
-        *_finetune_lines(summary),
+        *_finetune_lines(summary, versions_by_config(records)),
         "",
         *_comparisons(records),
         "",
-        *render_findings(paper_findings(summary), summary),
+        *render_findings(paper_findings(summary), summary, previous),
         "",
+        *version_lines(records),
+        "",
+        *_optional(recipe_lines(records)),
         *_study_lines(study),
         "![timesteps to success](figures/timesteps_to_success.png)",
         "",
@@ -156,9 +191,13 @@ def build(
         "",
         *_table_lines(tables),
     ]
-    md = docs / "reproduction.md"
     md.write_text("\n".join(lines) + "\n")
     return md
+
+
+def _optional(section: list[str]) -> list[str]:
+    """A section followed by a blank line, or nothing for an empty one."""
+    return [*section, ""] if section else []
 
 
 def _study_lines(study: list[str] | None) -> list[str]:
