@@ -11,7 +11,14 @@ from conftest import run_cli
 
 import policylib
 from policylib.errors import ConfigError, UnknownTaskError
-from policylib.report.heldout import HELDOUT_EPISODES, HELDOUT_SEED, evaluate_library, heldout_lines, heldout_passes
+from policylib.report.heldout import (
+    HELDOUT_EPISODES,
+    HELDOUT_SECOND_SEED,
+    HELDOUT_SEED,
+    evaluate_library,
+    heldout_passes,
+)
+from policylib.report.library_section import heldout_lines
 from policylib.spec import EVAL_EPISODES
 from policylib.stats import wilson_interval
 
@@ -69,7 +76,16 @@ def test_library_evaluate_records_heldout_figures(tiny_library):
     listing = json.loads((tiny_library / "library.json").read_text())
     for entry in (listing["base"], listing["tasks"]["drawer-open-v3"]):
         h = entry["heldout"]
-        assert set(h) == {"episodes", "successes", "success", "wilson95", "seeds", "policylib_version"}
+        assert set(h) == {
+            "episodes",
+            "successes",
+            "success",
+            "wilson95",
+            "seeds",
+            "first_seed",
+            "last_seed",
+            "policylib_version",
+        }
         assert h["episodes"] == 4 and 0 <= h["successes"] <= 4 and h["success"] == h["successes"] / 4
         assert tuple(h["wilson95"]) == wilson_interval(h["successes"], 4)
         assert h["seeds"] == f"{HELDOUT_SEED}, 4 episodes"
@@ -78,7 +94,37 @@ def test_library_evaluate_records_heldout_figures(tiny_library):
     out = run_cli("library", "list", "--library", str(tiny_library)).stdout
     assert out.count("held-out ") == 2 and "/4)" in out
     md = "\n".join(heldout_lines(tiny_library))
-    assert "| base | pick-place-v3 |" in md and f"{HELDOUT_SEED}, 4 episodes" in md
+    assert "| base | pick-place-v3 |" in md and f"seeds {HELDOUT_SEED}, policylib" in md
+
+
+def test_a_second_independent_range_is_recorded_and_pooled(tiny_library):
+    from policylib.library.marks import mark_of
+
+    run_cli("library", "evaluate", "--library", str(tiny_library), "--episodes", "3", "--task", "drawer-open-v3")
+    run_cli(
+        "library", "evaluate", "--library", str(tiny_library), "--episodes", "2", "--second", "--task", "drawer-open-v3"
+    )
+    entry = json.loads((tiny_library / "library.json").read_text())["tasks"]["drawer-open-v3"]
+    first, second = entry["heldout"], entry["heldout_second"]
+    assert (first["first_seed"], second["first_seed"], second["episodes"]) == (HELDOUT_SEED, HELDOUT_SECOND_SEED, 2)
+    m = mark_of(entry, 0.98)
+    assert (m.successes, m.episodes, m.sets) == (first["successes"] + second["successes"], 5, 2)
+    assert entry["bar_verdict"] == m.verdict and entry["reached_bar"] == m.reached_bar
+    out = run_cli("library", "list", "--library", str(tiny_library)).stdout
+    assert "/3) + " in out and "/2)" in out
+    md = "\n".join(heldout_lines(tiny_library))
+    assert f"seeds {HELDOUT_SECOND_SEED}, policylib" in md and "pooled over 2 seed ranges" in md
+
+
+def test_held_out_ranges_stay_unseen_and_independent(tiny_library):
+    with pytest.raises(ConfigError, match="held-out seeds start at 20000 or above"):
+        evaluate_library(tiny_library, episodes=2, first_seed=10_001)
+    evaluate_library(tiny_library, episodes=2, tasks=["drawer-open-v3"])  # set 1: seed 20000
+    with pytest.raises(ConfigError, match="overlap the heldout seeds 20000-20000 of drawer-open-v3"):
+        evaluate_library(tiny_library, episodes=2, tasks=["drawer-open-v3"], first_seed=HELDOUT_SEED, second=True)
+    assert (
+        json.loads((tiny_library / "library.json").read_text())["tasks"]["drawer-open-v3"]["heldout"]["episodes"] == 2
+    )
 
 
 def test_one_task_only_and_its_record_is_deterministic(tiny_library):

@@ -34,9 +34,43 @@ def test_listing_matches_store(listing):
         meta = formats.validate_adapter(read_object(entry["adapter"]), base_meta).meta
         assert meta["task"] == task and meta["actor_only"] is True
         assert meta["base_digest"] == listing["base"]["digest"]
-        assert entry["reached_bar"] == (entry["timesteps_to_success"] is not None)
-        if entry["reached_bar"]:
+        assert entry["early_stop_reached_bar"] == (entry["timesteps_to_success"] is not None)
+        if entry["early_stop_reached_bar"]:
             assert entry["eval_success"] >= listing["success_bar"]
+
+
+def test_marks_follow_the_heldout_intervals(listing):
+    """``reached_bar`` is the held-out verdict, not the early-stopping one: basketball is below the bar."""
+    from policylib.library.marks import BELOW_BAR, mark_of
+
+    bar = listing["success_bar"]
+    for entry in [listing["base"], *listing["tasks"].values()]:
+        m = mark_of(entry, bar)
+        assert (entry["bar_verdict"], entry["reached_bar"]) == (m.verdict, m.reached_bar)
+        lo, hi = m.interval
+        assert (m.verdict == BELOW_BAR) == (hi < bar)
+    basketball = listing["tasks"]["basketball-v3"]
+    assert basketball["reached_bar"] is False and basketball["early_stop_reached_bar"] is True
+    assert (
+        mark_of(basketball, bar).successes
+        == basketball["heldout"]["successes"] + basketball["heldout_second"]["successes"]
+    )
+
+
+def test_selection_matches_a_recount_of_the_committed_records(listing):
+    """Every task states the runs it was chosen among, as the records in runs/ count them."""
+    from policylib.report.records import REPO_RUNS, config_name, load_records
+
+    records = load_records(REPO_RUNS)
+    for task, entry in listing["tasks"].items():
+        sel = entry["selection"]
+        same = [r for r in records if r["task"] == task and config_name(r) == sel["config"]]
+        finished = [r for r in same if r["status"] != "interrupted"]
+        solved = [r for r in finished if r["timesteps_to_success"] is not None]
+        stale = "run `policylib library recount --records runs` after new records land"
+        assert (sel["runs_considered"], sel["runs_reached_bar"]) == (len(finished), len(solved)), (task, stale)
+        assert entry["runs_considered"] == len(finished) and sel["rule"] and sel["statement"]
+        assert sel["policylib_versions"] == sorted({r["policylib_version"] for r in finished})
 
 
 def test_shipped_artifacts_stay_small(listing):
@@ -122,9 +156,14 @@ def test_library_build_picks_the_best_run_and_marks_the_bar(tmp_path, tiny_base,
     ok = _copy_run(tiny_adapter, tmp_path / "ok", status="solved", timesteps_to_success=512, final_eval=fe_ok, seed=1)
     running = _copy_run(tiny_adapter, tmp_path / "running", status="interrupted", seed=2)
     lib = tmp_path / "lib"
-    run_cli("library", "build", "--base-run", str(tiny_base), str(low), str(ok), str(running), "--out", str(lib))
+    args = ("--base-run", str(tiny_base), str(low), str(ok), str(running), "--out", str(lib))
+    run_cli("library", "build", *args, "--records", str(tmp_path))
     entry = read_listing(lib)["tasks"]["drawer-open-v3"]
-    assert entry["run"] == str(ok) and entry["reached_bar"] and entry["seed"] == 1 and entry["runs_considered"] == 2
+    assert entry["run"] == "ok" and entry["seed"] == 1  # outside a repository a run is named, not located
+    assert entry["early_stop_reached_bar"] and entry["reached_bar"] is None and entry["bar_verdict"] == "not measured"
+    sel = entry["selection"]
+    assert (sel["runs_considered"], sel["runs_reached_bar"], sel["runs_in_progress"], sel["candidates"]) == (2, 1, 1, 2)
+    assert sel["statement"].startswith("best of 2: 1 of the 2 finished lora-4 runs") and entry["runs_considered"] == 2
     store = Store(lib / "store")
     history = store.history("drawer-open-v3")
     # a rebuild that picks the same adapter changes nothing, not even the history
@@ -133,7 +172,7 @@ def test_library_build_picks_the_best_run_and_marks_the_bar(tmp_path, tiny_base,
     # only the below-bar run: listed, and marked
     lib2 = tmp_path / "lib2"
     run_cli("library", "build", "--base-run", str(tiny_base), str(low), "--out", str(lib2))
-    assert read_listing(lib2)["tasks"]["drawer-open-v3"]["reached_bar"] is False
+    assert read_listing(lib2)["tasks"]["drawer-open-v3"]["early_stop_reached_bar"] is False
     # a run trained on another base is refused, and nothing is written
     other = _copy_run(tiny_adapter, tmp_path / "other", base_digest="sha256:" + "1" * 64)
     p = run_cli(

@@ -163,3 +163,30 @@ def test_the_supervisor_has_its_three_commands():
     assert p.returncode == 0
     for command in ("select", "status", "run"):
         assert f" {command} " in p.stdout
+
+
+def test_a_policy_below_the_bar_is_named_at_start_on_select_in_status_and_show(served):
+    """Selecting a task the shipped library marks below its bar works, and every view names the figure."""
+    from conftest import run_cli
+
+    from policylib.library.marks import below_bar_adapters
+
+    task, mark = below_bar_adapters()[LISTING["tasks"]["basketball-v3"]["adapter"]]
+    assert task == "basketball-v3" and mark.interval[1] < LISTING["success_bar"]
+    assert f"task basketball-v3 is {mark.text()}; selecting it still works" in served["log"].read_text()
+    ep = served["endpoint"]
+    before = _status(ep)
+    assert before.below_bar == {"basketball-v3": mark.text()}
+    p = _supervisor("select", "basketball-v3", endpoint=ep)
+    assert p.returncode == 0 and p.stdout.startswith("basketball-v3 ")
+    assert "warning: selected basketball-v3" in p.stderr and mark.figure() in p.stderr
+    assert f"below bar    basketball-v3: {mark.text()}" in _supervisor("status", endpoint=ep).stdout
+    assert _status(ep).active_task == "basketball-v3"
+    shown = run_cli("adapters", "show", "basketball-v3", "--store", str(served["store"]))
+    assert f"library: basketball-v3: {mark.text()}" in shown.stdout and "warning: the shipped library's" in shown.stderr
+    shown = run_cli("adapters", "show", "hammer-v3", "--store", str(served["store"]), "--json")
+    assert json.loads(shown.stdout)["library_mark"]["verdict"] == "at bar" and not shown.stderr.strip()
+    listed = run_cli("library", "list")
+    assert "BELOW 98% BAR" in listed.stdout and f"warning: basketball-v3 is {mark.text()}" in listed.stderr
+    if before.active_task:
+        assert _supervisor("select", before.active_task, endpoint=ep).returncode == 0

@@ -20,15 +20,15 @@ def library_build(
     runs: list[Path] = typer.Argument(..., help="LoRA run directories (the best run per task is shipped)."),
     out: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
     records: Path | None = typer.Option(
-        None, help="Directory of run records the selection is recounted from (default: ./runs if present)."
+        None, help="Directory of run records the selection is recounted from, e.g. runs (default: the given runs)."
     ),
 ) -> None:
     """Build the shipped library: store with base + actor-only adapters, and library.json."""
     from policylib.library import LIBRARY_DIR
     from policylib.library.build import build_library
 
-    if records is None and Path("runs").is_dir():
-        records = Path("runs")
+    if records is not None and not records.is_dir():
+        fail(f"--records {records}: no such directory")
     listing = run(build_library, base_run, runs, out or LIBRARY_DIR, records)
     typer.echo(json.dumps(listing, indent=1))
 

@@ -44,6 +44,12 @@ _ROLLOUT: Any = typer.Option(
     "numpy", help="How rollouts run the policy: numpy (the fast NumPy actor) or sb3 (SB3's own collect_rollouts)."
 )
 _EVAL_EVERY: Any = typer.Option(100_000, help="Steps between evaluations/checkpoints (at rollout boundaries).")
+_PRESET: Any = typer.Option(
+    None, help="A named recipe of policylib/train/presets.yml (e.g. lora-hi-lr); default: the paper's configuration."
+)
+_EVAL_EVERY_FT: Any = typer.Option(
+    None, help="Steps between evaluations/checkpoints (at rollout boundaries); default 100,000 or the preset's."
+)
 _EVAL_EPISODES: Any = typer.Option(EVAL_EPISODES, help="Episodes per evaluation.")
 _EVAL_SCREEN: Any = typer.Option(
     True,
@@ -184,13 +190,8 @@ def finetune_cmd(
     lora_alpha: float | None = typer.Option(None, help="LoRA alpha (scaling = lora_alpha / r); default = r."),
     target: list[str] | None = typer.Option(None, help="LoRA target layer (repeat); default: the six hidden layers."),
     max_timesteps: int = typer.Option(2_000_000, help="Step budget."),
-    preset: str | None = typer.Option(
-        None,
-        help="A named recipe of policylib/train/presets.yml (e.g. lora-hi-lr); default: the paper's configuration.",
-    ),
-    eval_every: int | None = typer.Option(
-        None, help="Steps between evaluations/checkpoints (at rollout boundaries); default 100,000 or the preset's."
-    ),
+    preset: str | None = _PRESET,
+    eval_every: int | None = _EVAL_EVERY_FT,
     eval_episodes: int = _EVAL_EPISODES,
     eval_screen: bool = _EVAL_SCREEN,
     success_threshold: float = _THRESHOLD,
@@ -230,11 +231,9 @@ def finetune_cmd(
     _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config)
     run(check_task, task)
     _check_sign_key(sign_key, mode)
-    from policylib.train.config import check_backend, with_preset
-    from policylib.train.loop import TrainConfig
+    from policylib.train.config import TrainConfig, check_backend, with_preset
 
     run(check_backend, rollout)
-
     cfg = TrainConfig(
         task=task,
         mode=mode,
@@ -260,8 +259,9 @@ def finetune_cmd(
     adapter = out / "adapter.actor.safetensors"
     document = _sign(adapter, sign_key, task) if sign_key is not None else None
     if publish:
-        conf = client_config(connect, zenoh_mode, zenoh_config)
-        _publish(adapter, task, robot, conf, publish_timeout, document, force)
+        _publish(
+            adapter, task, robot, client_config(connect, zenoh_mode, zenoh_config), publish_timeout, document, force
+        )
 
 
 def _publish(

@@ -59,7 +59,6 @@ __all__ = [
     "heldout_record",
     "library_policies",
     "evaluate_library",
-    "heldout_lines",
 ]
 
 logger = logging.getLogger(__name__)
@@ -283,10 +282,3 @@ def evaluate_library(
     finally:
         runtime.close()
     return results
-
-
-def heldout_lines(library: Path = LIBRARY_DIR) -> list[str]:
-    """The markdown section of a library's held-out figures (:func:`policylib.report.library_section.library_lines`)."""
-    from policylib.report.library_section import library_lines
-
-    return library_lines(library)

@@ -19,7 +19,7 @@ from policylib.report.heldout import HELDOUT_SECOND_SEED, HELDOUT_SEED
 from policylib.spec import EVAL_EPISODES, SUCCESS_THRESHOLD
 from policylib.stats import wilson_interval
 
-__all__ = ["library_lines"]
+__all__ = ["heldout_lines"]
 
 
 def _early_stopping_text(entry: dict[str, Any]) -> str:
@@ -75,7 +75,7 @@ def _intro(bar: float) -> list[str]:
     ]
 
 
-def library_lines(library: Path = LIBRARY_DIR) -> list[str]:
+def heldout_lines(library: Path = LIBRARY_DIR) -> list[str]:
     """The markdown section of a library's held-out figures, marks and selections.
 
     :param library: library directory (default: the shipped one).

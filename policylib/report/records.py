@@ -30,6 +30,8 @@ PAPER_TASKS = [
 ]
 #: Runs per configuration in the paper.
 PAPER_RUNS_PER_CONFIG = 100
+#: The committed run records of this checkout.
+REPO_RUNS = Path(__file__).resolve().parents[2] / "runs"
 #: Timestep budget of a fine-tune.
 BUDGET = 2_000_000
 

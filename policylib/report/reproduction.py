@@ -20,7 +20,7 @@ from policylib.library import LIBRARY_DIR
 from policylib.report import figures
 from policylib.report.findings import paper_findings, previous_verdicts, render_findings
 from policylib.report.flops import flops_discussion
-from policylib.report.heldout import heldout_lines
+from policylib.report.library_section import heldout_lines
 from policylib.report.recipes import recipe_lines
 from policylib.report.records import BUDGET, PAPER_RUNS_PER_CONFIG, Summary, load_records, summarize, wilson95
 from policylib.report.versions import version_lines, version_text, versions_by_config
