@@ -180,4 +180,6 @@ def test_the_recipe_section_compares_presets_with_the_paper_on_the_same_seeds():
     recs += [_record("basketball-v3", s, True, preset="lora-hi-lr") for s in range(3)]
     md = "\n".join(recipe_lines(recs))
     assert "| basketball-v3 | lora-hi-lr (lora-8) | 3/3 [44%, 100%] | 1/3 [6%, 79%] | not distinguishable yet" in md
-    assert recipe_lines(recs[:5]) == []
+    assert "No run of a preset yet" in "\n".join(recipe_lines(recs[:5])) and "- `lora-hi-lr`: " in "\n".join(
+        recipe_lines(recs[:5])
+    )

@@ -16,7 +16,10 @@ from policylib.report.records import config_name
 __all__ = ["recipe_lines"]
 
 #: The target of the recipe: solved runs out of five at r=8 on both hard tasks.
-TARGET = "at r=8, at least 4 of 5 seeds reach the bar on basketball and peg-unplug-side within 2M steps"
+TARGET = (
+    "at r=8, at least 4 of 5 seeds reach the bar on basketball and peg-unplug-side within 2M steps, and the adapters "
+    "shipped from the recipe clear the bar on held-out seeds (interval lower bound >= 95%, point estimate >= 98%)"
+)
 
 
 def _finished(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -40,15 +43,29 @@ def _conclusion(preset: Counts, paper: Counts) -> str:
     return "not distinguishable yet: the intervals overlap"
 
 
+def _not_run_lines() -> list[str]:
+    """The section before any preset run: the presets and what each changes."""
+    from policylib.train.presets import load_presets
+
+    return [
+        "## Recipe experiment: named presets against the paper's configuration",
+        "",
+        f"Target: {TARGET}. No run of a preset yet; `policylib sweep runs/plans/recipe.yaml` trains each preset of "
+        "`policylib/train/presets.yml` on seeds 0-2 of basketball-v3 and peg-unplug-side-v3 at r=8:",
+        "",
+        *[f"- `{name}`: {p.about}" for name, p in load_presets().items()],
+    ]
+
+
 def recipe_lines(records: list[dict[str, Any]]) -> list[str]:
-    """The markdown lines of the recipe section (empty when no record names a preset)."""
+    """The markdown lines of the recipe section (the list of presets when no record names one)."""
     fin = _finished(records)
     by: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in fin:
         by.setdefault((r["task"], config_name(r)), []).append(r)
     rows = sorted(k for k in by if "+" in k[1])
     if not rows:
-        return []
+        return _not_run_lines()
     lines = [
         "## Recipe experiment: named presets against the paper's configuration",
         "",
