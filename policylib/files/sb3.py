@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from adapters_store.bounds import MAX_OBS_CLIP
 from policylib.errors import ArtifactError
 from policylib.files.artifacts import (
     AdapterArtifact,
@@ -74,12 +75,18 @@ def import_sb3(
     policy = model.policy
     if type(policy) is not ActorCriticPolicy or len(policy.observation_space.shape) != 1:
         raise ArtifactError(f"{model_zip}: only MlpPolicy on flat Box observations can be imported")
+    if not isinstance(policy.action_space, spaces.Box) or len(policy.action_space.shape) != 1:
+        raise ArtifactError(f"{model_zip}: only flat Box action spaces can be imported, got {policy.action_space}")
+    if policy.use_sde or policy.squash_output:
+        raise ArtifactError(f"{model_zip}: gSDE policies (use_sde=True) cannot be imported: train with use_sde=False")
     if vecnormalize is not None:
         norm = _load_vecnormalize(Path(vecnormalize), policy.observation_space)
     else:
         dim = policy.observation_space.shape[0]
-        # identity (1/sqrt(1+1e-8) rounds to 1 in float32), clipped far outside any Meta-World value
-        norm = ObsNorm(mean=np.zeros(dim, np.float32), var=np.ones(dim, np.float32), count=0.0, clip=1e6, epsilon=1e-8)
+        # identity (1/sqrt(1+1e-8) rounds to 1 in float32), clipped at the store's largest clip
+        norm = ObsNorm(
+            mean=np.zeros(dim, np.float32), var=np.ones(dim, np.float32), count=0.0, clip=MAX_OBS_CLIP, epsilon=1e-8
+        )
         logger.warning("no --vecnormalize given: the base will use identity normalization")
     meta = {"imported_from": model_zip.name, "timesteps": int(model.num_timesteps)}
     meta.update(extra or {})
