@@ -147,6 +147,7 @@ class RobotService:
         self.robot = robot
         self.runtime = runtime
         self._publisher: Any = None
+        self._act_queryable: Any = None  # the act queryable when the server's act thread answers it
         self._pub_lock = threading.Lock()
         self.threads: list[threading.Thread] = []
         self.served = {ep: 0 for ep in protocol.QUERYABLES}  # each entry written by one thread only
@@ -177,22 +178,28 @@ class RobotService:
             # (a full disk) serves from memory, and the runtime logs that a restart will not restore it.
             self.runtime.select(task, must_persist=False)
 
-    def declare(self, session: zenoh.Session) -> None:
+    def declare(self, session: zenoh.Session, act_handler: Any = None) -> None:
         """Declare the events publisher and one queryable (and its serving thread) per endpoint.
 
+        :param act_handler: the act queryable's handler when the server's act thread answers every
+            robot's acts (:class:`~policylib.serve.batched.BatchedActs`); then this robot has no act
+            thread of its own. ``None``: a FIFO channel and an act thread of this robot's.
         :raises NetworkError: a declaration failed.
         """
         queue_size = self.server.queue_size
+        endpoints = [e for e in protocol.QUERYABLES if not (e == ACT and act_handler is not None)]
         try:
             self._publisher = session.declare_publisher(self.keys.events)
             queryables = [
                 session.declare_queryable(protocol.key(self.robot, e), zenoh.handlers.FifoChannel(queue_size))
-                for e in protocol.QUERYABLES
+                for e in endpoints
             ]
+            if act_handler is not None:
+                self._act_queryable = session.declare_queryable(self.keys.act, act_handler)
         except zenoh.ZError as e:
             raise zconfig.session_error(e, self.server.config, f"declare the keys of robot {self.robot}") from None
         handlers = {SELECT: self._handle_select, STATUS: self._handle_status, ADD: self._handle_add}
-        for endpoint, q in zip(protocol.QUERYABLES, queryables, strict=True):
+        for endpoint, q in zip(endpoints, queryables, strict=True):
             loop: Callable[..., None] = self._act_loop if endpoint == ACT else self._control_loop
             args = (q,) if endpoint == ACT else (q, endpoint, handlers[endpoint])
             name = f"policylib-{self.robot}-{endpoint.replace('/', '-')}"

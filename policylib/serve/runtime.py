@@ -271,6 +271,17 @@ class Runtime:
 
         :raises NoActiveTask, TaskMismatch, BadObservation:
         """
+        p = self.check(obs, task)
+        with p.lock:
+            action = p.actor.act_into(obs).copy()
+        return action, p
+
+    def check(self, obs: np.ndarray, task: str | None = None) -> PreparedPolicy:
+        """The active policy, read once, after the checks of :meth:`act` on the request (the batched
+        act path computes with it: :mod:`policylib.serve.batched`).
+
+        :raises NoActiveTask, TaskMismatch, BadObservation:
+        """
         p = self._active  # read once: the whole action comes from this policy
         if p is None:
             raise NoActiveTask("no task selected")
@@ -281,9 +292,7 @@ class Runtime:
         s = float(obs.dot(self._zeros))  # NaN/Inf anywhere makes the dot NaN
         if s != s:
             raise BadObservation("observation contains NaN or Inf")
-        with p.lock:
-            action = p.actor.act_into(obs).copy()
-        return action, p
+        return p
 
     # -- persistence ---------------------------------------------------------------------
     def _persist(self, task: str, required: bool) -> bool:

@@ -46,6 +46,7 @@ import zenoh
 from policylib import __version__
 from policylib.errors import BadRequest, ConfigError
 from policylib.serve import protocol, zconfig
+from policylib.serve.batched import BatchedActs
 from policylib.serve.hostqos import check_poll_us
 from policylib.serve.presence import Presence
 from policylib.serve.robot import ACT_TIMES, QUEUE_SIZE, QueryPoller, RobotService, state_file_for
@@ -113,6 +114,10 @@ class PolicyServer:
     :param trust: the trusted signing keys (a :class:`policylib.trust.TrustSet`); with any key,
         only adapters with a valid signature by one of them are selected or added
         (:mod:`policylib.serve.trustcheck`). ``None`` or empty: no trust policy.
+    :param batch: one act thread answers every robot's acts, and the acts that arrive together are
+        computed in one batched pass (:mod:`policylib.serve.batched`); ``False``: an act thread per
+        robot. Default: batched for several robots, an act thread of its own for one (``poll_us``
+        applies to it).
     :raises policylib.errors.ConfigError: ``poll_us`` outside ``[0, 100000]``, no robot, an
         invalid or repeated robot id, or ``state_file`` with several robots.
 
@@ -136,6 +141,7 @@ class PolicyServer:
         queue_size: int = QUEUE_SIZE,
         poll_us: float = 0.0,
         trust: TrustSet | None = None,
+        batch: bool | None = None,
     ) -> None:
         from adapters_store import Store
         from policylib.serve.runtime import DEFAULT_CACHE_BYTES, Fleet, Runtime
@@ -160,6 +166,9 @@ class PolicyServer:
         self._stopped = threading.Event()
         self._started_at: float | None = None
         self._presence: Presence | None = None
+        # One act thread for every robot, the acts that arrive together computed together.
+        self.batch = len(self.robots) > 1 if batch is None else bool(batch)
+        self._acts = BatchedActs(self.queue_size) if self.batch else None
 
     # -- the robots --------------------------------------------------------------------
     def service(self, robot: str) -> RobotService:
@@ -218,14 +227,17 @@ class PolicyServer:
             self.fleet.close()
             raise
         try:
+            acts = self._acts
             for svc in self._services.values():
-                svc.declare(s)
+                svc.declare(s, acts.handler(svc) if acts is not None else None)
             self._presence = Presence(s, self.robots, self.config).start()
         except BaseException:
             s.close()
             self.fleet.close()
             raise
         self._started_at = time.time()
+        if self._acts is not None:
+            self._acts.start()
         for svc in self._services.values():
             for t in svc.threads:
                 t.start()
@@ -271,6 +283,8 @@ class PolicyServer:
             self._presence.close()  # the tokens go first: the robots are no longer listed as serving
         if self._session is not None:
             self._session.close()  # closes the channels: each loop's recv() raises and returns
+        if self._acts is not None:
+            self._acts.close()
         for svc in self._services.values():
             for t in svc.threads:
                 t.join(timeout=5)
