@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from policylib.bench.batching import LAYOUT_NOTE, cpu_per_act_us, cpu_seconds, fleet_targets
 from policylib.bench.common import (
     BENCH_MD,
     machine_info,
@@ -53,7 +54,7 @@ from policylib.stats import percentiles
 logger = logging.getLogger(__name__)
 
 #: Robot counts of a full run.
-COUNTS = (1, 4, 16, 64)
+COUNTS = (1, 4, 16, 64, 128)
 #: The settings of ``--quick``: every layout and section, few acts (for tests).
 QUICK: dict[str, Any] = {"counts": (1, 2), "seconds": 2.0, "blocks": 1}
 #: Memory and p99 targets at this robot count (one process against a one-robot server).
@@ -64,7 +65,11 @@ TARGET_RATIO = 1.5
 #: client processes (16 zenoh sessions) saturate the cores; either way the clients, not the
 #: server, set the 16-robot p99 (docs/performance-notes.md, "Many robots per process").
 CLIENT_PROCESSES = max(1, os.cpu_count() or 1)
-LAYOUTS = {"one": "one process", "per-robot": "one process per robot"}
+LAYOUTS = {
+    "one": "one process",
+    "threads": "one process, an act thread per robot",
+    "per-robot": "one process per robot",
+}
 
 
 @dataclass
@@ -80,6 +85,8 @@ class Layout:
     clients: list[ClientProcess] = field(default_factory=list)
     samples: dict[str, list[float]] = field(default_factory=dict)
     failed: int = 0
+    cpu_s: float = 0.0  # the server processes' CPU time over the measured blocks
+    loads: list[float] = field(default_factory=list)  # the 1-minute load average at each block's start
 
 
 def _store(workdir: Path) -> tuple[Path, list[str]]:
@@ -103,6 +110,7 @@ def _start(layout: Layout, store_dir: Path, workdir: Path, groups: list[list[str
         log = workdir / f"server-{group[0]}.log"
         cmd = [sys.executable, "-m", "policylib", "serve", "--store", str(store_dir), "--listen", endpoint]
         cmd += [a for r in group for a in ("--robot", r)]
+        cmd += ["--no-batch"] if layout.name == "threads" else []
         with log.open("w") as err:
             layout.procs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err))
         layout.endpoints.append(endpoint)
@@ -145,6 +153,8 @@ def _block(layout: Layout, hz: float, seconds: float) -> None:
     """One measured block: every robot's controller at once, phases spread over one period."""
     n = len(layout.robots)
     phase = {r: i / n for i, r in enumerate(layout.robots)}
+    cpu0 = cpu_seconds(p.pid for p in layout.procs)
+    layout.loads.append(os.getloadavg()[0])
     for c in layout.clients:
         c.send(seconds, hz, {r: phase[r] for r in c.robots})
     for c in layout.clients:
@@ -152,6 +162,7 @@ def _block(layout: Layout, hz: float, seconds: float) -> None:
         for r in c.robots:
             layout.samples.setdefault(r, []).extend(float(x) for x in out["rtt"][r])
             layout.failed += int(out["failed"][r])
+    layout.cpu_s += cpu_seconds(p.pid for p in layout.procs) - cpu0
 
 
 def _memory(layout: Layout) -> dict[str, Any]:
@@ -181,6 +192,8 @@ def _summary(layout: Layout) -> dict[str, Any]:
         "median_robot_p99": float(np.median(p99s)) if p99s else float("nan"),
         "worst_robot_p99": p99s[-1] if p99s else float("nan"),
         "failed": layout.failed,
+        "cpu_per_act_us": cpu_per_act_us(layout.cpu_s, sum(len(s) for s in layout.samples.values())),
+        "load": [min(layout.loads), max(layout.loads)] if layout.loads else None,
         "client_processes": len(layout.clients),
         "client_pids": [c.pid for c in layout.clients],
     }
@@ -197,9 +210,12 @@ def _measure_count(
     blocks: int,
     max_processes: int,
     client_processes: int,
+    threads: bool = False,
 ) -> dict[str, Any]:
     """Both layouts at ``n`` robots: start, select, alternate blocks, memory; the per-layout results."""
     layouts = [Layout("one", [f"fl-{n}-{i}" for i in range(n)])]
+    if threads and n > 1:  # one robot is never batched: the row would repeat the first
+        layouts.append(Layout("threads", [f"th-{n}-{i}" for i in range(n)]))
     skipped = None
     if n <= max_processes:
         layouts.append(Layout("per-robot", [f"sp-{n}-{i}" for i in range(n)]))
@@ -207,7 +223,7 @@ def _measure_count(
         skipped = f"{n} one-robot processes not run (capped at {max_processes}: --max-processes)"
     try:
         for lay in layouts:
-            _start(lay, store_dir, workdir, [lay.robots] if lay.name == "one" else [[r] for r in lay.robots])
+            _start(lay, store_dir, workdir, [[r] for r in lay.robots] if lay.name == "per-robot" else [lay.robots])
         for lay in layouts:
             _start_clients(lay, tasks, workdir, client_processes)
         for lay in layouts:
@@ -256,8 +272,10 @@ def _rows(results: dict[int, dict[str, Any]]) -> list[list[str]]:
     for n, res in sorted(results.items()):
         for name, label in LAYOUTS.items():
             r = res.get(name)
+            if r is None and name == "threads":
+                continue
             if r is None:
-                rows.append([str(n), label, "—", "—", "not run", "", "", "", "", "", ""])
+                rows.append([str(n), label, "—", "—", "not run", "", "", "", "", "", "", "", ""])
                 continue
             m, p = r["memory"], r["pooled"]
             rows.append(
@@ -271,6 +289,8 @@ def _rows(results: dict[int, dict[str, Any]]) -> list[list[str]]:
                     f"{p['p99']:.0f}",
                     f"{r['median_robot_p99']:.0f}",
                     f"{r['worst_robot_p99']:.0f}",
+                    f"{r['cpu_per_act_us']:.0f}",
+                    "{:.1f}-{:.1f}".format(*r["load"]) if r.get("load") else "",
                     f"{m['rss'] / 1e6:.0f}",
                     f"{m['pss'] / 1e6:.0f}",
                 ]
@@ -288,6 +308,8 @@ HEADER = [
     "act p99 (µs)",
     "median robot p99 (µs)",
     "worst robot p99 (µs)",
+    "server CPU per act (µs)",
+    "load",
     "RSS (MB)",
     "PSS (MB)",
 ]
@@ -324,6 +346,8 @@ def markdown(r: dict[str, Any]) -> str:
         "",
     ]
     lines += [f"- {res['skipped']}." for _, res in sorted(r["results"].items()) if res.get("skipped")]
+    lines += [f"- {LAYOUT_NOTE}"] if any("threads" in res for res in r["results"].values()) else []
+    lines += fleet_targets(r["results"])
     if t["memory_ratio"] is None:
         lines.append(f"- Targets at {TARGET_ROBOTS} robots: not measured in this run.")
     else:
@@ -347,6 +371,7 @@ def run_fleet_bench(
     client_processes: int = CLIENT_PROCESSES,
     quick: bool = False,
     note: str | None = None,
+    threads: bool = True,
 ) -> dict[str, Any]:
     """Run the fleet benchmark; write its section of ``out_md`` (unless ``None``) and print the table.
 
@@ -359,6 +384,8 @@ def run_fleet_bench(
         spread round-robin over this many, as threads of each process).
     :param quick: :data:`QUICK` settings (for tests).
     :param note: what else ran on the machine.
+    :param threads: also run the one-process layout with an act thread per robot (``serve --no-batch``)
+        beside the batched one, from 2 robots on.
     :return: the results, settings and targets (each layout's ``client_pids``: its client processes, all ended).
     :raises ConfigError: ``client_processes`` below 1.
     """
@@ -376,7 +403,7 @@ def run_fleet_bench(
         store_dir, tasks = _store(workdir)
         for n in counts:
             kw = {"hz": hz, "seconds": seconds, "blocks": blocks, "max_processes": max_processes}
-            kw["client_processes"] = client_processes
+            kw.update(client_processes=client_processes, threads=threads)
             results[n] = _measure_count(n, store_dir, tasks, workdir, **kw)
     settings = {"counts": list(counts), "hz": hz, "seconds": seconds, "blocks": blocks, "tasks": len(tasks)}
     settings.update(max_processes=max_processes, client_processes=client_processes)

@@ -139,6 +139,9 @@ def bench_fleet_cmd(
     quick: bool = typer.Option(False, "--quick", help="Robot counts 1 and 2, one 2 s block each (a smoke run)."),
     note: str | None = typer.Option(None, help="What else ran on the machine."),
     out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Fleet section is replaced."),
+    threads: bool = typer.Option(
+        True, "--threads/--no-threads", help="Also run one process with an act thread per robot (serve --no-batch)."
+    ),
 ) -> None:
     """Many robots in one server process vs one process per robot: act p50/p99 per robot, resident memory."""
     from policylib.bench.fleet import run_fleet_bench
@@ -161,6 +164,7 @@ def bench_fleet_cmd(
         **({} if client_processes is None else {"client_processes": client_processes}),
         quick=quick,
         note=note,
+        threads=threads,
     )
     typer.echo(json.dumps(res["targets"], indent=1, default=str))
     typer.echo(f"wrote the Fleet section of {out}")

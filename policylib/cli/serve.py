@@ -68,6 +68,10 @@ SERVE_ROBOT_HELP = (
     f"serves every robot given, the base in memory once, each with its own task and state. Default: {DEFAULT_ROBOT}."
 )
 ROBOTS_FILE_HELP = "Also serve the robot ids of this file: a YAML list, or one id per line."
+BATCH_HELP = (
+    "One act thread answers every robot's acts, and the acts that arrive together are computed in one batched "
+    "pass; --no-batch: an act thread per robot. Default: batched with several robots, not with one."
+)
 INSECURE_HELP = (
     "Serve even when reachable from the network without mutual TLS (a warning at every start). "
     "Without it, listening beyond loopback needs TLS: see `policylib secure init`."
@@ -102,6 +106,7 @@ def serve_cmd(
     trust: list[Path] | None = typer.Option(None, "--trust", help=TRUST_HELP),
     insecure: bool = typer.Option(False, "--insecure", help=INSECURE_HELP),
     lowlatency: bool = LOWLATENCY_OPTION,
+    batch: bool | None = typer.Option(None, "--batch/--no-batch", help=BATCH_HELP),
     verbose: bool = VERBOSE_OPTION,
 ) -> None:
     """Serve the policy library over Zenoh to one robot or several (one process) until SIGTERM/SIGINT."""
@@ -137,6 +142,7 @@ def serve_cmd(
         trust=trust or (),
         insecure=insecure,
         lowlatency=lowlatency,
+        batch=batch,
     )
     raise typer.Exit(code)
 

@@ -61,6 +61,7 @@ def serve(
     trust: Sequence[Path | str] = (),
     insecure: bool = False,
     lowlatency: bool = False,
+    batch: bool | None = None,
 ) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
@@ -119,6 +120,7 @@ def serve(
             merge=merge,
             poll_us=poll_us,
             trust=trust_set,
+            batch=batch,
         )
         return _run_until_signal(server)
 

@@ -33,6 +33,7 @@ from policylib import __version__
 from policylib.errors import BadRequest
 from policylib.serve import hostqos, protocol, zconfig
 from policylib.serve.hostqos import SpinBackoff, poll
+from policylib.serve.inbox import Inbox
 from policylib.serve.intake import check_bundle
 from policylib.serve.protocol import ACT, ADD, SELECT, STATUS, Keys
 from policylib.stats import percentiles
@@ -148,6 +149,7 @@ class RobotService:
         self.runtime = runtime
         self._publisher: Any = None
         self._act_queryable: Any = None  # the act queryable when the server's act thread answers it
+        self._queryables: list[Any] = []  # the others (kept: a queryable lives while it is referenced)
         self._pub_lock = threading.Lock()
         self.threads: list[threading.Thread] = []
         self.served = {ep: 0 for ep in protocol.QUERYABLES}  # each entry written by one thread only
@@ -190,8 +192,13 @@ class RobotService:
         endpoints = [e for e in protocol.QUERYABLES if not (e == ACT and act_handler is not None)]
         try:
             self._publisher = session.declare_publisher(self.keys.events)
+            # The act thread's poller needs a FIFO channel; the control threads sleep in an Inbox.
+            inboxes = {e: Inbox(queue_size, self._refuser(e)) for e in endpoints if e != ACT}
             queryables = [
-                session.declare_queryable(protocol.key(self.robot, e), zenoh.handlers.FifoChannel(queue_size))
+                session.declare_queryable(
+                    protocol.key(self.robot, e),
+                    zenoh.handlers.FifoChannel(queue_size) if e == ACT else inboxes[e].handler(),
+                )
                 for e in endpoints
             ]
             if act_handler is not None:
@@ -199,9 +206,10 @@ class RobotService:
         except zenoh.ZError as e:
             raise zconfig.session_error(e, self.server.config, f"declare the keys of robot {self.robot}") from None
         handlers = {SELECT: self._handle_select, STATUS: self._handle_status, ADD: self._handle_add}
+        self._queryables = queryables
         for endpoint, q in zip(endpoints, queryables, strict=True):
             loop: Callable[..., None] = self._act_loop if endpoint == ACT else self._control_loop
-            args = (q,) if endpoint == ACT else (q, endpoint, handlers[endpoint])
+            args = (q,) if endpoint == ACT else (inboxes[endpoint], endpoint, handlers[endpoint])
             name = f"policylib-{self.robot}-{endpoint.replace('/', '-')}"
             self.threads.append(threading.Thread(target=loop, args=args, daemon=True, name=name))
 
@@ -284,15 +292,20 @@ class RobotService:
                     self._reply_error(query, e, ACT)
             poller.answered()
 
-    def _control_loop(self, queryable, endpoint: str, handler: Callable[[bytes | None], bytes]) -> None:
+    def _refuser(self, endpoint: str) -> Callable[[Any], None]:
+        """What answers a query of ``endpoint`` beyond the queue's capacity: a ``bad_request`` error reply."""
+
+        def refuse(query: Any) -> None:
+            exc = BadRequest(f"robot {self.robot} has {self.server.queue_size} {endpoint} requests waiting; try again")
+            self._reply_error(query, exc, endpoint)
+
+        return refuse
+
+    def _control_loop(self, inbox: Inbox, endpoint: str, handler: Callable[[bytes | None], bytes]) -> None:
         reply_key = zenoh.KeyExpr(protocol.key(self.robot, endpoint))
         limit = protocol.MAX_PAYLOAD[endpoint]
         reply_limit = zconfig.LOWLATENCY_MAX_PAYLOAD if zconfig.is_lowlatency(self.server.config) else None
-        while True:
-            try:
-                query = queryable.recv()
-            except zenoh.ZError:
-                return
+        while (query := inbox.recv()) is not None:
             with query:
                 try:
                     payload = query.payload
