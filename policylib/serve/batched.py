@@ -93,6 +93,7 @@ class BatchedActs:
         self._inbox.put(None)
         if self.thread.is_alive():
             self.thread.join(timeout)
+        logger.info("answered %d acts in %d batched passes", self.rows, self.batches)
 
     # -- the loop ----------------------------------------------------------------------
     def _take(self) -> list[tuple[_Robot, Any]] | None:
