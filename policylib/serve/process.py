@@ -73,10 +73,8 @@ def serve(
 
     :param cpu_latency_us: hold a Linux CPU latency request of this many µs while serving
         (``0``: idle CPUs poll instead of sleeping; see :mod:`policylib.serve.hostqos`).
-    :param cpus: pin the server process to these CPUs (``taskset -c`` syntax, e.g. ``"1"``)
-        before the session opens, so every thread inherits the mask.
-    :param poll_us: busy-poll window of the act thread (see :class:`PolicyServer`); ``None``:
-        :func:`policylib.serve.hostqos.auto_poll_us`.
+    :param cpus: pin the process to these CPUs (``taskset -c`` syntax) before the session opens.
+    :param poll_us: busy-poll window of the act thread (:class:`PolicyServer`); ``None``: :func:`.auto_poll_us`.
     :param trust: public key files (``NAME.pub``) and directories of them: with any, only
         adapters signed by one of these keys are selected or added. Without, a warning says
         that adapters are not verified.
