@@ -49,7 +49,12 @@ def bench_serve_cmd(
     n: int | None = typer.Option(
         None, help="Requests per act row (default 10000; p50/p99 need >= 10,000); with --only load: per path (3500)."
     ),
-    only: str = typer.Option("all", "--only", help="all: every section; load: the Serve under load section alone."),
+    only: str = typer.Option(
+        "all", "--only", help="all: every section; load: the Serve under load section alone; rate: the rate section."
+    ),
+    cpu_latency: bool = typer.Option(
+        False, "--cpu-latency", help="With --only rate: repeat the run holding a CPU latency request of 0 µs."
+    ),
     quick: bool = typer.Option(False, "--quick", help="Every row with few requests (a smoke run)."),
     out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Serve sections are replaced."),
     nice: int | None = typer.Option(
@@ -61,21 +66,26 @@ def bench_serve_cmd(
     """Serving benchmark: act over Zenoh (plain and mTLS) vs raw echo vs in-process vs SB3, select, memory, load."""
     from policylib.bench.serve import QUICK, run_load_bench, run_serve_bench
 
-    if only not in ("all", "load"):
-        fail(f"--only must be all or load, got {only!r}")
+    if only not in ("all", "load", "rate"):
+        fail(f"--only must be all, load or rate, got {only!r}")
     if n is not None and n <= 0:
         fail("--n must be > 0")
     setup_logging()
     kw = dict(QUICK) if quick else {}
     if n is not None:
         kw["n"] = n
-    if only == "load":
+    if only == "rate":
+        from policylib.bench.rate import run_rate_bench
+
+        res = run(run_rate_bench, out, cpu_latency=cpu_latency, note=note, quick=quick, **({"n": n} if n else {}))
+    elif only == "load":
         res = run(run_load_bench, out, kw.get("n", 3500), note=note, show=not as_json)
     else:
         res = run(run_serve_bench, out, nice=nice, note=note, show=not as_json, **kw)
     if as_json:
         typer.echo(json.dumps(res, indent=1, default=str))
-    typer.echo(f"wrote the {'Serve under load section' if only == 'load' else 'Serve sections'} of {out}", err=True)
+    what = {"load": "Serve under load section", "rate": "rate section"}.get(only, "Serve sections")
+    typer.echo(f"wrote the {what} of {out}", err=True)
 
 
 @bench_app.command("soak")

@@ -1,0 +1,261 @@
+"""At the robot's own rate: ``policylib bench serve --only rate``.
+
+A robot does not send acts back to back: it sends one observation per control period and
+waits, and between acts the caches go cold and the cores go idle. This section measures each
+path at a rate, with think time: every request is sent at its tick (``1/hz`` after the
+previous tick, or at once when the reply came late) and timed from send to reply, after
+back-to-back requests (rate ``0``) as the reference. The paths, each with its own server
+subprocess on the store's task (:mod:`policylib.bench.serve_load` starts them):
+
+- ``act``: ``policylib serve`` as shipped, through :class:`~policylib.serve.client.PolicyClient`
+  as the controller example configures it (a reply-poll window of
+  :data:`~policylib.serve.hostqos.CONTROLLER_SPIN_US`);
+- ``echo``: the raw zenoh-python query/reply echo with an act reply's size (the floor);
+- ``websocket`` and ``grpc``: the peers of :mod:`policylib.bench.peers` (openpi's and LeRobot's way);
+- the levers, each the shipped act with one change: ``act_client_block`` (the same server, a
+  client that sleeps in ``recv()`` instead of polling for its reply), ``act_block`` (the
+  server's act thread never polls: ``--poll-us 0``) and ``act_lowlatency`` (zenoh's
+  low-latency transport on both ends).
+
+Rows run interleaved in blocks, in rotating order, at each rate in turn; the 1-minute load
+average is recorded at the start of every rate. With ``cpu_latency``, the whole run repeats
+while this process holds a CPU latency request of 0 µs (:func:`policylib.serve.hostqos.cpu_latency_request`:
+system-wide, so it cannot be interleaved with the rows without it). Results go between
+``<!-- bench:serve-rate:start -->`` and ``<!-- bench:serve-rate:end -->`` in docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from policylib.bench.common import BENCH_MD, machine_info, machine_note, md_table, met, print_table, write_section
+from policylib.bench.serve_load import TASK, LoadRow, _check_actions, _clients, _reference, _robot, _Servers, _start
+from policylib.bench.serve_wire import Call
+from policylib.stats import percentiles
+
+logger = logging.getLogger(__name__)
+
+#: Rates of a run, Hz (0: back to back).
+RATES = (0.0, 50.0, 100.0, 500.0)
+#: The servers of the section (``act_client_block`` is a second client of the ``act`` server).
+RATE_ROWS = (
+    LoadRow("act", "serve"),
+    LoadRow("echo", "echo"),
+    LoadRow("websocket", "websocket"),
+    LoadRow("grpc", "grpc"),
+    LoadRow("act_block", "serve", poll_us="0"),
+    LoadRow("act_lowlatency", "serve", lowlatency=True),
+)
+ROW_LABELS = {
+    "act": "policylib act (`PolicyClient`, as the controller example)",
+    "echo": "raw zenoh echo",
+    "websocket": "websocket act, openpi style",
+    "grpc": "gRPC act, LeRobot style",
+    "act_client_block": "lever: act, a client that sleeps for its reply",
+    "act_block": "lever: act, server act thread never polls (`--poll-us 0`)",
+    "act_lowlatency": "lever: act over zenoh's low-latency transport",
+}
+#: Targets at 50 Hz: act p50 <= the websocket p50; act p99 <= 1 ms; act p50 <= 1.5x its own back-to-back p50.
+TARGET_HZ, TARGET_P99_US, TARGET_B2B_RATIO = 50.0, 1000.0, 1.5
+#: Settings of a quick run (tests).
+QUICK: dict[str, Any] = {"n": 40, "block": 20, "rates": (0.0, 100.0)}
+
+
+def _act_calls(calls: dict[str, Call], servers: _Servers, obs: np.ndarray, stack: contextlib.ExitStack) -> None:
+    """The act rows through ``PolicyClient`` with the controller's reply poll, and ``act_client_block`` beside them."""
+    from policylib.serve.client import PolicyClient
+    from policylib.serve.hostqos import CONTROLLER_SPIN_US
+    from policylib.serve.zconfig import build_config, open_session
+
+    for row in RATE_ROWS:
+        if row.kind != "serve" or row.name not in servers.addresses:
+            continue
+        conf = build_config("peer", connect=[servers.addresses[row.name]], lowlatency=row.lowlatency)
+        session = stack.enter_context(open_session(conf))
+        spun = PolicyClient(_robot(row), session=session, spin_us=CONTROLLER_SPIN_US)
+        spun.wait_ready(timeout=60)
+        calls[row.name] = lambda i, c=spun: c.act(obs[i]).action
+        if row.name == "act":
+            block = PolicyClient(_robot(row), session=session, spin_us=0.0)
+            calls["act_client_block"] = lambda i, c=block: c.act(obs[i]).action
+
+
+def paced(calls: dict[str, Call], hz: float, n: int, block: int, n_obs: int, warmup: int = 20) -> dict[str, Any]:
+    """``n`` timed calls per row at ``hz`` (0: back to back), in blocks of ``block``, the rows' order rotating.
+
+    :return: the percentiles (µs) by row, with ``errors``.
+    """
+    period, clock = (1.0 / hz if hz > 0 else 0.0), time.perf_counter
+    lat: dict[str, list[float]] = {r: [] for r in calls}
+    errors = dict.fromkeys(calls, 0)
+    rows, sizes = list(calls), [min(block, n - k) for k in range(0, n, block)]
+    for b, size in enumerate(sizes):
+        for row in rows[b % len(rows) :] + rows[: b % len(rows)]:
+            call, out, tick = calls[row], lat[row], clock()
+            for i in range(-warmup if b == 0 else 0, size):
+                now = clock()
+                if tick > now:
+                    time.sleep(tick - now)
+                t0 = clock()
+                try:
+                    call((b * block + i) % n_obs)
+                except Exception:
+                    errors[row] += 1
+                    continue
+                if i >= 0:
+                    out.append(clock() - t0)
+                tick = max(tick + period, clock())
+    return {r: {**(percentiles(v, 1e6) if v else {"n": 0}), "errors": errors[r]} for r, v in lat.items()}
+
+
+def _one_pass(store_dir: Path, obs: np.ndarray, rates: tuple[float, ...], n: int, block: int) -> dict[str, Any]:
+    """Every row at every rate, with the servers of one start."""
+    from policylib.serve import protocol
+
+    reference = _reference(store_dir, obs)
+    reply_size = len(protocol.encode_act_reply(np.zeros(len(reference), np.float32), TASK, "sha256:" + "0" * 64))
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="policylib-bench-rate-") as tmp:
+        servers = _Servers({}, {}, {}, {})
+        try:
+            _start(servers, RATE_ROWS, store_dir, Path(tmp), reply_size)
+            with contextlib.ExitStack() as stack:
+                calls, _status = _clients(stack, servers, tuple(r for r in RATE_ROWS if r.kind != "serve"), obs)
+                _act_calls(calls, servers, obs, stack)
+                order = [r for r in ROW_LABELS if r in calls]
+                calls = {r: calls[r] for r in order}
+                _check_actions(calls, reference)
+                for hz in rates:
+                    load = os.getloadavg()[0]
+                    logger.info("rate section: %g Hz (load %.2f)", hz, load)
+                    out[f"{hz:g}"] = {"hz": hz, "load": load, "rows": paced(calls, hz, n, block, len(obs))}
+        finally:
+            servers.stop()
+    return out
+
+
+def rate_targets(passes: dict[str, Any]) -> dict[str, Any]:
+    """The verdicts at :data:`TARGET_HZ` of the pass without the CPU latency request."""
+    base = passes.get("default") or {}
+    at, b2b = base.get(f"{TARGET_HZ:g}", {}).get("rows", {}), base.get("0", {}).get("rows", {})
+    act, ws, act0 = at.get("act") or {}, at.get("websocket") or {}, b2b.get("act") or {}
+    if not (act.get("n") and ws.get("n")):
+        return {}
+    t = {"act_p50": act["p50"], "websocket_p50": ws["p50"], "act_p99": act["p99"]}
+    t["p50_vs_websocket_ok"] = act["p50"] <= ws["p50"]
+    t["p99_ok"] = act["p99"] <= TARGET_P99_US
+    if act0.get("n"):
+        t["vs_back_to_back"] = act["p50"] / act0["p50"]
+        t["vs_back_to_back_ok"] = t["vs_back_to_back"] <= TARGET_B2B_RATIO
+    return t
+
+
+def _rows(passes: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    header = ["path"]
+    cols = [(p, k) for p, rates in passes.items() for k in rates]
+    for p, k in cols:
+        hz = passes[p][k]["hz"]
+        name = "back to back" if hz == 0 else f"{hz:g} Hz"
+        header.append(f"{name}{' + CPU latency request' if p == 'cpu_latency' else ''}, p50 / p99 (µs)")
+    rows = []
+    for r, label in ROW_LABELS.items():
+        cells = []
+        for p, k in cols:
+            m = passes[p][k]["rows"].get(r)
+            cells.append(f"{m['p50']:,.0f} / {m['p99']:,.0f}" if m and m.get("n") else "—")
+        if any(c != "—" for c in cells):
+            rows.append([label, *cells])
+    rows.append(["1-minute load average at the rate's start", *[f"{passes[p][k]['load']:.2f}" for p, k in cols]])
+    return header, rows
+
+
+def markdown(r: dict[str, Any]) -> str:
+    """The rate section of docs/benchmarks.md."""
+    header, rows = _rows(r["passes"])
+    t = r["targets"]
+    s = r["settings"]
+    lines = [
+        f"Generated by `policylib bench serve --only rate` on {r['date']}: {r['machine']}. {r.get('note') or ''}".rstrip(),
+        "",
+        f"Each path is timed at each rate with think time ({s['n']:,} requests per path and rate, in interleaved "
+        f"blocks of {s['block']}): a request is sent at its tick and timed from send to reply. One server "
+        "subprocess per path, the same `Runtime` and task behind each; the levers are the shipped act with one "
+        "change.",
+        "",
+        *md_table(header, rows, align="l" + "r" * (len(header) - 1)),
+        "",
+    ]
+    if t:
+        lines += [
+            f"- At {TARGET_HZ:g} Hz: act p50 {t['act_p50']:,.0f} µs against the websocket peer's "
+            f"{t['websocket_p50']:,.0f} µs; target <=: {met(t['p50_vs_websocket_ok'])}.",
+            f"- At {TARGET_HZ:g} Hz: act p99 {t['act_p99']:,.0f} µs; target <= {TARGET_P99_US:,.0f} µs: {met(t['p99_ok'])}.",
+        ]
+        if "vs_back_to_back" in t:
+            lines.append(
+                f"- At {TARGET_HZ:g} Hz: act p50 is {t['vs_back_to_back']:.2f}x its own back-to-back p50; target <= "
+                f"{TARGET_B2B_RATIO:g}x: {met(t['vs_back_to_back_ok'])}."
+            )
+    else:
+        lines.append(f"- Targets at {TARGET_HZ:g} Hz: not measured in this run.")
+    return "\n".join(lines)
+
+
+def run_rate_bench(
+    out_md: Path | None = BENCH_MD,
+    *,
+    n: int = 500,
+    block: int = 50,
+    rates: tuple[float, ...] = RATES,
+    cpu_latency: bool = False,
+    note: str | None = None,
+    quick: bool = False,
+) -> dict[str, Any]:
+    """Run the rate section; write it into ``out_md`` (unless ``None``) and print its table.
+
+    :param n: timed requests per path and rate.
+    :param block: requests per interleaved block.
+    :param rates: the rates, Hz (0: back to back).
+    :param cpu_latency: repeat the run while holding a CPU latency request of 0 µs (needs write
+        access to ``/dev/cpu_dma_latency``).
+    :param note: what else ran on the machine.
+    :param quick: :data:`QUICK` settings (for tests).
+    :raises LatencyQosError: ``cpu_latency`` without access to the device.
+    :return: ``passes`` (``default``, and ``cpu_latency``) of per-rate figures, ``targets``, ``settings``.
+    """
+    from policylib.bench.serve import _library_with_mem_tasks, _quiet
+    from policylib.serve.hostqos import cpu_latency_request
+    from policylib.spec import OBS_DIM
+
+    if quick:
+        n, block, rates = QUICK["n"], QUICK["block"], QUICK["rates"]
+    info = machine_info()
+    obs = np.random.default_rng(0).normal(0.0, 1.0, (500, OBS_DIM)).astype(np.float32)
+    passes: dict[str, Any] = {}
+    with _quiet("policylib.serve.runtime", "adapters_store"), tempfile.TemporaryDirectory() as tmp:
+        store_dir, _ = _library_with_mem_tasks(Path(tmp) / "lib", 0)
+        passes["default"] = _one_pass(store_dir, obs, tuple(rates), n, block)
+        if cpu_latency:
+            with cpu_latency_request(0):
+                passes["cpu_latency"] = _one_pass(store_dir, obs, tuple(rates), n, block)
+    r = {
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": machine_note(info),
+        "note": note,
+        "settings": {"n": n, "block": block, "rates": list(rates), "cpu_latency": cpu_latency},
+        "passes": passes,
+    }
+    r["targets"] = rate_targets(passes)
+    header, rows = _rows(passes)
+    print_table("policylib bench serve --only rate", header, rows, align="l" + "r" * (len(header) - 1))
+    if out_md is not None:
+        write_section(Path(out_md), "serve-rate", markdown(r), heading="## Serve at the robot's rate")
+    return r
