@@ -13,6 +13,7 @@ import json
 import re
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -20,9 +21,13 @@ from service_helpers import REPO, TASKS, build_library, client_for, offline_acti
 from service_helpers import subprocess_env as env
 
 from adapters_store import Store
+from policylib.serve import protocol as P
 from policylib.serve import zconfig
 from policylib.serve.batch import act_batch
+from policylib.serve.batched import BatchedActs, _Robot
 from policylib.serve.fleet import Fleet
+from policylib.serve.inbox import Inbox
+from policylib.serve.server import PolicyServer
 
 ROBOTS = ("b0", "b1", "b2", "b3")
 
@@ -141,3 +146,86 @@ def test_batched_server_under_load_keeps_each_robots_policy(lib, tmp_path):
     assert seen_b0 == set(TASKS[:2])  # both of the storm's tasks served b0 while it switched
     m = re.search(r"answered (\d+) acts in (\d+) batched passes", log.read_text())
     assert m is not None and int(m.group(2)) > 0 and int(m.group(1)) >= 2 * int(m.group(2)), m
+
+
+# --------------------------------------------------------------------------- queues, real sessions in process
+
+
+def _result(handler):
+    """The action of a query's first reply, or the error it replied (raised)."""
+    reply = handler.recv()
+    if reply.ok is not None:
+        return P.decode_act_reply(reply.ok.payload.to_bytes())
+    raise P.decode_error(reply.err.payload.to_bytes())
+
+
+@pytest.fixture
+def sessions():
+    endpoint = zconfig.tcp_endpoint(zconfig.free_port())
+    with zconfig.open_session(zconfig.server_config(listen=[endpoint])) as srv:
+        with zconfig.open_session(zconfig.client_config([endpoint])) as cli:
+            yield srv, cli
+
+
+def _queries(srv, cli, key: str, payloads: list[bytes]) -> tuple[list, list]:
+    """Send ``payloads`` to ``key`` and take the real queries the server side receives, in order."""
+    inbox = Inbox(len(payloads), lambda q: None)
+    qa = srv.declare_queryable(key, inbox.handler())
+    time.sleep(1.0)  # the declaration reaches the client session
+    handlers = [cli.get(key, payload=p, timeout=10.0) for p in payloads]
+    queries = [inbox.recv() for _ in payloads]
+    return handlers, queries + [qa]
+
+
+def test_inbox_refuses_beyond_its_capacity_and_ends(sessions):
+    srv, cli = sessions
+    refused = []
+
+    def refuse(q):
+        refused.append(q)
+        q.reply_err(P.encode_error("bad_request", "the inbox is full"))
+
+    inbox = Inbox(1, refuse)
+    qa = srv.declare_queryable("p28/inbox", inbox.handler())
+    time.sleep(1.0)
+    handlers = [cli.get("p28/inbox", payload=b"x", timeout=10.0) for _ in range(3)]
+    for h in handlers[1:]:
+        with pytest.raises(P.RemoteBadRequest, match="the inbox is full"):
+            _result(h)
+    assert len(refused) == 2
+    first = inbox.recv()
+    first.reply("p28/inbox", b"ok")
+    first.drop()
+    assert handlers[0].recv().ok.payload.to_bytes() == b"ok"
+    inbox.close()
+    assert inbox.recv() is None and inbox.recv() is None
+    del qa
+
+
+def test_a_flooding_robot_is_refused_beyond_its_queue_and_served_in_order(lib, sessions):
+    srv, cli = sessions
+    server = PolicyServer(lib.store_dir, robots=["q0", "q1"])  # not started: its services and runtimes only
+    svc = server.service("q0")
+    svc.runtime.select(TASKS[1], must_persist=False)
+    obs = np.random.default_rng(5).normal(0.0, 1.0, (5, 39)).astype(np.float32)
+    handlers, queries = _queries(srv, cli, "policylib/q0/act", [P.encode_act(o, seq=i) for i, o in enumerate(obs)])
+    acts = BatchedActs(queue_size=2)
+    robot = _Robot(svc)
+    for q in queries[:5]:
+        acts._inbox.put((robot, q))
+    answered = []
+    while len(answered) < 3:
+        batch = acts._take()
+        assert len(batch) == 1  # one robot: one act per pass
+        acts._answer(batch)
+        batch[0][1].drop()
+        answered.append(batch[0][1])
+    for h in handlers[3:]:  # the newest two, beyond the two waiting behind the first
+        with pytest.raises(P.RemoteBadRequest, match="has more than 2 acts waiting"):
+            _result(h)
+    got = [_result(h) for h in handlers[:3]]
+    assert [g.seq for g in got] == [0, 1, 2] and all(g.task == TASKS[1] for g in got)
+    want = offline_actions(lib.store_dir, TASKS[1], obs[:3])
+    np.testing.assert_allclose(np.stack([g.action for g in got]), want, rtol=1e-5, atol=1e-6)
+    assert svc.served[P.ACT] == 3 and svc.errors[P.ACT] == 2
+    server.fleet.close()

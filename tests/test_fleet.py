@@ -260,6 +260,9 @@ def test_bench_fleet_quick(tmp_path):
     text = out.read_text()
     assert "<!-- bench:fleet:start -->" in text
     assert "| 2 | one process | 1 | 2 |" in text and "| 2 | one process per robot | 2 | 2 |" in text
+    assert "| 2 | one process, an act thread per robot | 1 | 2 |" in text  # serve --no-batch beside it
+    assert "threads" not in res["results"][1]  # one robot is never batched
+    assert all(r[lay]["cpu_per_act_us"] > 0 for r in res["results"].values() for lay in ("one", "per-robot"))
     assert "in its own client process, with its own session (2 client processes at 2 robots)" in text
     assert res["targets"]["memory_ratio"] is None and "not measured in this run" in text
     assert pids and not [pid for pid in pids if psutil.pid_exists(pid)]  # every client process ended
