@@ -5,7 +5,7 @@
   (the servers' utime + stime over the acts answered), measured from outside the server.
 - :func:`fleet_targets`: the targets of the one-process layout: p99 at 64 and at 128 robots,
   CPU per act at 64 robots, and one robot's p50/p99 against the run's one-robot row.
-- :func:`run_batching_bench` (``policylib bench batching``): in process, the two ways of
+- :func:`run_batching_bench` (``python -m policylib.bench.batching``): in process, the two ways of
   computing one batch of acts of robots on several adapters, side by side: the base once for
   the batch with each adapter's low-rank part added to its rows, against one folded copy per
   adapter with one product per copy; and a loop of single acts beside them. It prints the
@@ -166,3 +166,22 @@ def run_batching_bench(
         align="rrrr",
     )
     return res
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m policylib.bench.batching [--rows 2,8,64,128] [--adapters 6] [--json]``."""
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(prog="python -m policylib.bench.batching", description=run_batching_bench.__doc__)
+    p.add_argument("--rows", default="2,8,64,128", help="batch sizes, comma-separated")
+    p.add_argument("--adapters", type=int, default=6, help="distinct adapters, round-robin over the rows")
+    p.add_argument("--json", action="store_true", help="also print the figures as JSON")
+    args = p.parse_args(argv)
+    res = run_batching_bench(tuple(int(x) for x in args.rows.split(",")), args.adapters)
+    if args.json:
+        print(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()

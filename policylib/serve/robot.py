@@ -3,7 +3,8 @@
 Each robot a server serves has a :class:`RobotService`: its own
 :class:`~policylib.serve.runtime.Runtime` (active task, persisted state, select lock) over the
 server's shared :class:`~policylib.serve.fleet.Fleet`, its own queryables on
-``policylib/<robot>/...`` with one FIFO channel and one thread each, its own events publisher,
+``policylib/<robot>/...`` with one thread each (the act thread's is the server's, shared, when it
+serves several robots: :mod:`policylib.serve.batched`), its own events publisher,
 counters and act-time ring. Nothing a client sends to one robot (a failed select, a bad
 request, a flood of acts) reaches the queue, the lock or the state of another.
 

@@ -7,10 +7,12 @@ once) and, for each robot, a :class:`~policylib.serve.robot.RobotService`: the r
 queryables of :mod:`policylib.serve.protocol` on ``policylib/<robot>/...``, its serving threads,
 events and counters. One zenoh session carries them all.
 
-- ``act`` runs on a dedicated thread per robot that drains the robot's FIFO channel, so its
-  acts are serialized and never wait behind a select or an upload, nor behind another
-  robot's acts (:class:`~policylib.serve.robot.RobotService`; one queryable per robot rather than
-  one wildcard queryable: docs/performance-notes.md, "Many robots per process").
+- ``act``: for one robot, a dedicated thread drains the robot's FIFO channel, so its acts are
+  serialized and never wait behind a select or an upload (:class:`~policylib.serve.robot.RobotService`).
+  For several robots, one act thread answers them all, the acts that arrive together computed
+  in one batched pass, at most one act per robot per pass (:mod:`policylib.serve.batched`);
+  each robot keeps a queryable of its own rather than one wildcard queryable
+  (docs/performance-notes.md, "Many robots per process").
 - ``select``, ``status`` and ``adapters/add`` each have their own thread per robot (off the hot
   path). A select prepares the new policy completely, then swaps one reference; an act
   in flight finishes with the policy it started with.
