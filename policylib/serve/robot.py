@@ -3,7 +3,8 @@
 Each robot a server serves has a :class:`RobotService`: its own
 :class:`~policylib.serve.runtime.Runtime` (active task, persisted state, select lock) over the
 server's shared :class:`~policylib.serve.fleet.Fleet`, its own queryables on
-``policylib/<robot>/...`` with one FIFO channel and one thread each, its own events publisher,
+``policylib/<robot>/...`` with one thread each (the act thread's is the server's, shared, when it
+serves several robots: :mod:`policylib.serve.batched`), its own events publisher,
 counters and act-time ring. Nothing a client sends to one robot (a failed select, a bad
 request, a flood of acts) reaches the queue, the lock or the state of another.
 
@@ -33,6 +34,7 @@ from policylib import __version__
 from policylib.errors import BadRequest
 from policylib.serve import hostqos, protocol, zconfig
 from policylib.serve.hostqos import SpinBackoff, poll
+from policylib.serve.inbox import Inbox
 from policylib.serve.intake import check_bundle
 from policylib.serve.protocol import ACT, ADD, SELECT, STATUS, Keys
 from policylib.stats import percentiles
@@ -147,6 +149,8 @@ class RobotService:
         self.robot = robot
         self.runtime = runtime
         self._publisher: Any = None
+        self._act_queryable: Any = None  # the act queryable when the server's act thread answers it
+        self._queryables: list[Any] = []  # the others (kept: a queryable lives while it is referenced)
         self._pub_lock = threading.Lock()
         self.threads: list[threading.Thread] = []
         self.served = {ep: 0 for ep in protocol.QUERYABLES}  # each entry written by one thread only
@@ -177,24 +181,36 @@ class RobotService:
             # (a full disk) serves from memory, and the runtime logs that a restart will not restore it.
             self.runtime.select(task, must_persist=False)
 
-    def declare(self, session: zenoh.Session) -> None:
+    def declare(self, session: zenoh.Session, act_handler: Any = None) -> None:
         """Declare the events publisher and one queryable (and its serving thread) per endpoint.
 
+        :param act_handler: the act queryable's handler when the server's act thread answers every
+            robot's acts (:class:`~policylib.serve.batched.BatchedActs`); then this robot has no act
+            thread of its own. ``None``: a FIFO channel and an act thread of this robot's.
         :raises NetworkError: a declaration failed.
         """
         queue_size = self.server.queue_size
+        endpoints = [e for e in protocol.QUERYABLES if not (e == ACT and act_handler is not None)]
         try:
             self._publisher = session.declare_publisher(self.keys.events)
+            # The act thread's poller needs a FIFO channel; the control threads sleep in an Inbox.
+            inboxes = {e: Inbox(queue_size, self._refuser(e)) for e in endpoints if e != ACT}
             queryables = [
-                session.declare_queryable(protocol.key(self.robot, e), zenoh.handlers.FifoChannel(queue_size))
-                for e in protocol.QUERYABLES
+                session.declare_queryable(
+                    protocol.key(self.robot, e),
+                    zenoh.handlers.FifoChannel(queue_size) if e == ACT else inboxes[e].handler(),
+                )
+                for e in endpoints
             ]
+            if act_handler is not None:
+                self._act_queryable = session.declare_queryable(self.keys.act, act_handler)
         except zenoh.ZError as e:
             raise zconfig.session_error(e, self.server.config, f"declare the keys of robot {self.robot}") from None
         handlers = {SELECT: self._handle_select, STATUS: self._handle_status, ADD: self._handle_add}
-        for endpoint, q in zip(protocol.QUERYABLES, queryables, strict=True):
+        self._queryables = queryables
+        for endpoint, q in zip(endpoints, queryables, strict=True):
             loop: Callable[..., None] = self._act_loop if endpoint == ACT else self._control_loop
-            args = (q,) if endpoint == ACT else (q, endpoint, handlers[endpoint])
+            args = (q,) if endpoint == ACT else (inboxes[endpoint], endpoint, handlers[endpoint])
             name = f"policylib-{self.robot}-{endpoint.replace('/', '-')}"
             self.threads.append(threading.Thread(target=loop, args=args, daemon=True, name=name))
 
@@ -277,15 +293,20 @@ class RobotService:
                     self._reply_error(query, e, ACT)
             poller.answered()
 
-    def _control_loop(self, queryable, endpoint: str, handler: Callable[[bytes | None], bytes]) -> None:
+    def _refuser(self, endpoint: str) -> Callable[[Any], None]:
+        """What answers a query of ``endpoint`` beyond the queue's capacity: a ``bad_request`` error reply."""
+
+        def refuse(query: Any) -> None:
+            exc = BadRequest(f"robot {self.robot} has {self.server.queue_size} {endpoint} requests waiting; try again")
+            self._reply_error(query, exc, endpoint)
+
+        return refuse
+
+    def _control_loop(self, inbox: Inbox, endpoint: str, handler: Callable[[bytes | None], bytes]) -> None:
         reply_key = zenoh.KeyExpr(protocol.key(self.robot, endpoint))
         limit = protocol.MAX_PAYLOAD[endpoint]
         reply_limit = zconfig.LOWLATENCY_MAX_PAYLOAD if zconfig.is_lowlatency(self.server.config) else None
-        while True:
-            try:
-                query = queryable.recv()
-            except zenoh.ZError:
-                return
+        while (query := inbox.recv()) is not None:
             with query:
                 try:
                     payload = query.payload
