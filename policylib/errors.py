@@ -25,7 +25,8 @@ exception into the code of its error reply (``internal`` for anything without on
     │   ├── TaskMismatch          task_mismatch
     │   ├── BadObservation        bad_obs
     │   ├── BadPolicyError        bad_policy
-    │   └── StorageError          storage_error
+    │   ├── StorageError          storage_error
+    │   └── RegistryUnreachable   registry_unreachable
     ├── ProtocolError             bad_request   (the codec's errors, either side)
     │   ├── BadRequest            bad_request
     │   ├── BadObs                bad_obs
@@ -59,6 +60,7 @@ class ErrorCode(str, Enum):
     BAD_POLICY = "bad_policy"
     STORAGE_ERROR = "storage_error"
     TOO_LARGE = "too_large"
+    REGISTRY_UNREACHABLE = "registry_unreachable"
     INTERNAL = "internal"
 
 
@@ -168,6 +170,15 @@ class StorageError(ServingError):
     """
 
     code: ClassVar[str] = ErrorCode.STORAGE_ERROR.value
+
+
+class RegistryUnreachable(ServingError):
+    """No registry answered a robot's fetch in time: none reachable, or a transfer that stalled.
+
+    A ``select`` of a task the robot does not hold raises it; the previous task keeps serving.
+    """
+
+    code: ClassVar[str] = ErrorCode.REGISTRY_UNREACHABLE.value
 
 
 # --------------------------------------------------------------------------- wire codec
@@ -301,6 +312,12 @@ class RemoteTooLarge(ServiceError):
     """The payload exceeded the endpoint's limit."""
 
     code = ErrorCode.TOO_LARGE.value
+
+
+class RemoteRegistryUnreachable(ServiceError):
+    """The robot could not fetch the adapter from a registry; the previous task serves."""
+
+    code = ErrorCode.REGISTRY_UNREACHABLE.value
 
 
 class RemoteInternal(ServiceError):

@@ -15,7 +15,7 @@ import importlib.util
 
 import typer
 
-from policylib.cli import bench, demo, interop, library, network, report, serve, store, train, trust
+from policylib.cli import bench, demo, interop, library, network, registry, report, serve, store, train, trust
 
 HELP = "LoRA policy libraries for Meta-World robots: train, store, serve."
 
@@ -57,6 +57,8 @@ def _register() -> None:
     app.add_typer(store.adapters_app, name="adapters")
     app.command("serve")(serve.serve_cmd)
     app.command("push")(serve.push_cmd)
+    app.add_typer(registry.registry_app, name="registry")
+    app.command("publish")(registry.publish_cmd)
     app.command("robots")(network.robots_cmd)
     app.command("events")(network.events_cmd)
     app.command("sign")(trust.sign_cmd)

@@ -68,6 +68,12 @@ SERVE_ROBOT_HELP = (
     f"serves every robot given, the base in memory once, each with its own task and state. Default: {DEFAULT_ROBOT}."
 )
 ROBOTS_FILE_HELP = "Also serve the robot ids of this file: a YAML list, or one id per line."
+REGISTRY_HELP = (
+    "Resolve a select through the registry this server's session reaches (`policylib registry serve`): "
+    "a task the robot lacks, or holds at an older adapter than the registry's ref, is fetched, verified "
+    "(as add-adapter, and --trust) and stored before the swap. Without a reachable registry, tasks held "
+    "locally serve and the select reply says so."
+)
 INSECURE_HELP = (
     "Serve even when reachable from the network without mutual TLS (a warning at every start). "
     "Without it, listening beyond loopback needs TLS: see `policylib secure init`."
@@ -102,6 +108,10 @@ def serve_cmd(
     trust: list[Path] | None = typer.Option(None, "--trust", help=TRUST_HELP),
     insecure: bool = typer.Option(False, "--insecure", help=INSECURE_HELP),
     lowlatency: bool = LOWLATENCY_OPTION,
+    registry: bool = typer.Option(False, "--registry", help=REGISTRY_HELP),
+    fetch_deadline: float = typer.Option(
+        30.0, "--fetch-deadline", min=0.1, help="Seconds one registry fetch may take."
+    ),
     verbose: bool = VERBOSE_OPTION,
 ) -> None:
     """Serve the policy library over Zenoh to one robot or several (one process) until SIGTERM/SIGINT."""
@@ -137,6 +147,7 @@ def serve_cmd(
         trust=trust or (),
         insecure=insecure,
         lowlatency=lowlatency,
+        fetch_deadline=fetch_deadline if registry else None,
     )
     raise typer.Exit(code)
 

@@ -61,6 +61,7 @@ def serve(
     trust: Sequence[Path | str] = (),
     insecure: bool = False,
     lowlatency: bool = False,
+    fetch_deadline: float | None = None,
 ) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
@@ -89,10 +90,7 @@ def serve(
         or an unprotected session without ``insecure``.
     :return: the process exit code.
     """
-    if cpus is not None:
-        parse_cpu_list(cpus)  # a bad list is a start error before anything else happens
-    if poll_us is not None:
-        check_poll_us(poll_us)
+    _check_cpu_options(cpus, poll_us)  # a bad list is a start error before anything else happens
     conf = zconfig.server_config(
         listen=listen, connect=connect, mode=mode, config_file=zenoh_config, multicast=multicast, lowlatency=lowlatency
     )
@@ -119,8 +117,18 @@ def serve(
             merge=merge,
             poll_us=poll_us,
             trust=trust_set,
+            registry=fetch_deadline is not None,
+            fetch_deadline=fetch_deadline,
         )
         return _run_until_signal(server)
+
+
+def _check_cpu_options(cpus: str | None, poll_us: float | None) -> None:
+    """Raise for a ``cpus`` list or a ``poll_us`` that cannot be used."""
+    if cpus is not None:
+        parse_cpu_list(cpus)
+    if poll_us is not None:
+        check_poll_us(poll_us)
 
 
 def read_robots_file(path: Path | str) -> list[str]:
@@ -186,3 +194,7 @@ def _run_until_signal(server: PolicyServer) -> int:
         for sig, h in old.items():
             signal.signal(sig, h)
     return 0
+
+
+#: Run anything served (a :class:`PolicyServer`, a registry) until SIGTERM or SIGINT.
+run_until_signal = _run_until_signal

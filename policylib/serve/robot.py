@@ -311,7 +311,13 @@ class RobotService:
             raise BadRequest('select needs a payload: {"task": <name>}')
         req = protocol.decode_request(SELECT, data)
         prev = self.runtime.active
-        r = self.runtime.select(req.task)
+        via = self.server.registry_select
+        fetched, registry = False, None
+        if via is not None:  # serve --registry: fetch a task this robot lacks or holds at an older adapter
+            step = via.select(self, req.task)
+            r, fetched, registry = step.result, step.fetched, step.registry
+        else:
+            r = self.runtime.select(req.task)
         self.publish(
             "task_switched",
             task=r.task,
@@ -319,8 +325,13 @@ class RobotService:
             swap_ms=r.swap_ms,
             cached=r.cached,
             previous=prev.task if prev else None,
+            **({"fetched": fetched, "registry": registry} if via is not None else {}),
         )
-        return protocol.encode(protocol.SelectReply(task=r.task, adapter=r.digest, swap_ms=r.swap_ms, cached=r.cached))
+        return protocol.encode(
+            protocol.SelectReply(
+                task=r.task, adapter=r.digest, swap_ms=r.swap_ms, cached=r.cached, fetched=fetched, registry=registry
+            )
+        )
 
     # -- status ------------------------------------------------------------------------
     def memory(self) -> dict[str, int]:

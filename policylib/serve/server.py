@@ -113,6 +113,12 @@ class PolicyServer:
     :param trust: the trusted signing keys (a :class:`policylib.trust.TrustSet`); with any key,
         only adapters with a valid signature by one of them are selected or added
         (:mod:`policylib.serve.trustcheck`). ``None`` or empty: no trust policy.
+    :param registry: resolve selects through the registry the session reaches
+        (:mod:`policylib.serve.registry_select`): a task the robot lacks, or holds at an older
+        adapter than the registry's ref, is fetched, verified and stored before the select.
+    :param fetch_deadline: seconds one fetch may take (default
+        :data:`policylib.serve.fetch.DEFAULT_FETCH_DEADLINE`). :func:`policylib.serve.process.serve`
+        takes ``fetch_deadline`` alone: a number turns the registry on.
     :raises policylib.errors.ConfigError: ``poll_us`` outside ``[0, 100000]``, no robot, an
         invalid or repeated robot id, or ``state_file`` with several robots.
 
@@ -136,6 +142,8 @@ class PolicyServer:
         queue_size: int = QUEUE_SIZE,
         poll_us: float = 0.0,
         trust: TrustSet | None = None,
+        registry: bool = False,
+        fetch_deadline: float | None = None,
     ) -> None:
         from adapters_store import Store
         from policylib.serve.runtime import DEFAULT_CACHE_BYTES, Fleet, Runtime
@@ -160,6 +168,10 @@ class PolicyServer:
         self._stopped = threading.Event()
         self._started_at: float | None = None
         self._presence: Presence | None = None
+        self.registry = bool(registry)
+        self.fetch_deadline = fetch_deadline
+        #: the registry step of selects (``registry=True``, once the session is open)
+        self.registry_select: Any = None
 
     # -- the robots --------------------------------------------------------------------
     def service(self, robot: str) -> RobotService:
@@ -221,6 +233,8 @@ class PolicyServer:
             for svc in self._services.values():
                 svc.declare(s)
             self._presence = Presence(s, self.robots, self.config).start()
+            if self.registry:
+                self.registry_select = _registry_select(s, self.fetch_deadline)
         except BaseException:
             s.close()
             self.fleet.close()
@@ -292,3 +306,11 @@ class PolicyServer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def _registry_select(session: zenoh.Session, deadline: float | None) -> Any:
+    """The registry step of a ``registry=True`` server's selects (:mod:`policylib.serve.registry_select`)."""
+    from policylib.serve.fetch import DEFAULT_FETCH_DEADLINE
+    from policylib.serve.registry_select import RegistrySelect
+
+    return RegistrySelect(session, DEFAULT_FETCH_DEADLINE if deadline is None else deadline)

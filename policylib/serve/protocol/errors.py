@@ -27,6 +27,7 @@ from policylib.errors import (
     RemoteIncompatibleAdapter,
     RemoteInternal,
     RemoteNoActiveTask,
+    RemoteRegistryUnreachable,
     RemoteStorageError,
     RemoteTaskMismatch,
     RemoteTooLarge,
@@ -46,6 +47,7 @@ __all__ = [
     "RemoteIncompatibleAdapter",
     "RemoteInternal",
     "RemoteNoActiveTask",
+    "RemoteRegistryUnreachable",
     "RemoteStorageError",
     "RemoteTaskMismatch",
     "RemoteTooLarge",
@@ -76,6 +78,7 @@ REMOTE_ERRORS: MappingProxyType[str, type[ServiceError]] = MappingProxyType(
             RemoteBadPolicy,
             RemoteStorageError,
             RemoteTooLarge,
+            RemoteRegistryUnreachable,
             RemoteInternal,
         )
     }

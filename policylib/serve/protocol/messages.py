@@ -162,6 +162,11 @@ class SelectReply(Message):
     adapter: _Digest
     swap_ms: float
     cached: bool = False
+    #: ``serve --registry``: whether the adapter was fetched from the registry by this select
+    fetched: bool = False
+    #: ``serve --registry``: ``fetched``, ``current`` (held already), ``local`` (the registry does not
+    #: list the robot's adapter) or ``unreachable`` (no registry answered: served from the robot's store)
+    registry: str | None = None
 
 
 class StatusRequest(Message):
