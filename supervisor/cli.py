@@ -70,17 +70,74 @@ def select(
     lowlatency: bool = LOWLATENCY_OPTION,
     timeout: float = _TIMEOUT,
     as_json: bool = JSON_OPTION,
+    robots: str | None = typer.Option(None, "--robots", help="Select on these robots at once (r1,r2,...)."),
+    every: bool = typer.Option(False, "--all", help="Select on every serving robot (their liveliness tokens)."),
+    canary: int | None = typer.Option(
+        None,
+        "--canary",
+        min=1,
+        help="With --robots/--all: select on the first K robots first; go on only if they pass.",
+    ),
+    until_success: int = typer.Option(
+        0, "--until-success", min=0, help="--canary: successful episodes each canary must report."
+    ),
+    window: float = typer.Option(120.0, "--window", min=0.1, help="--canary: seconds the canaries have to pass."),
+    max_errors: int | None = typer.Option(
+        None, "--max-errors", min=0, help="--canary: most new error replies a canary may send over --window."
+    ),
 ) -> None:
-    """Switch the robot's active task; print the adapter digest and the swap time."""
+    """Switch the robot's active task; print the adapter digest and the swap time.
+
+    With ``--robots r1,r2`` or ``--all``, on many robots at once: one line per robot (digest, swap
+    time, fetched/cached/loaded). With ``--canary K`` the first K go first; a canary that fails
+    (an error, too few successes, too many errors) is put back on its previous adapter and the
+    others are never touched (exit 1).
+    """
     from supervisor.api import Supervisor
 
     conf = _config(connect, mode, zenoh_config, lowlatency)
+    if robots is not None or every:
+        _fleet_select(task, conf, robots, every, timeout, as_json, canary, until_success, window, max_errors)
+        return
     with user_errors(), Supervisor(robot, conf, timeout=timeout) as sup:
         ack = sup.select(task)
     if as_json:
         _emit_json(ack.model_dump())
         return
     typer.echo(f"{ack.task} {ack.adapter} swap {ack.swap_ms:.3f} ms{' (cached)' if ack.cached else ''}")
+
+
+def _fleet_select(
+    task: str, conf: Any, robots: str | None, every: bool, timeout: float, as_json: bool, *canary: Any
+) -> None:
+    """``select --robots/--all [--canary K ...]``: print one line per robot; exit 1 on any failure."""
+    from supervisor.rollout import FleetSupervisor, RolloutReport, parse_robots
+
+    if robots is not None and every:
+        fail("give --robots or --all, not both", 2)
+    k, until_success, window, max_errors = canary
+    with user_errors(), FleetSupervisor(conf, timeout=max(timeout, 60.0)) as fleet:
+        ids = parse_robots(robots) if robots is not None else fleet.serving()
+        if not ids:
+            fail("no robot is serving", 3)
+        if k is None:
+            report = RolloutReport(task, [], ids, fleet.select(task, ids))
+        else:
+            report = fleet.rollout(
+                task, ids, canaries=k, until_success=until_success, window_s=window, max_errors=max_errors
+            )
+    if as_json:
+        _emit_json(report.to_json())
+    else:
+        for a in report.acks:
+            line = f"{a.adapter} swap {a.swap_ms:.3f} ms {a.source}" if a.ok else f"error {a.error}"
+            typer.echo(f"{a.robot:<12} {'canary ' if a.robot in report.canaries else ''}{line}")
+        for a in report.restored:
+            typer.echo(f"{a.robot:<12} restored {a.adapter if a.ok else 'FAILED: ' + str(a.error)}")
+        if report.failure:
+            typer.echo(f"canary failed: {report.failure}; untouched: {', '.join(report.rest) or '-'}")
+    if not report.ok:
+        fail(report.failure or f"{sum(not a.ok for a in report.acks)} robot(s) failed", EXIT_FAILURE)
 
 
 def _by_code(codes: dict[str, int]) -> str:
