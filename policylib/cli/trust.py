@@ -217,7 +217,17 @@ def sign_cmd(
 @secure_app.command("init")
 def secure_init_cmd(
     directory: Path = typer.Argument(..., metavar="DIR", help="Directory to write into (no file is overwritten)."),
-    robot: str = typer.Option(..., "--robot", "-r", help="Robot id (the key expressions policylib/<robot>/...)."),
+    robot: list[str] = typer.Option(
+        ...,
+        "--robot",
+        "-r",
+        help="Robot id (the key expressions policylib/<robot>/...). Repeat it for a fleet: one CA, a router "
+        "holding a per-robot ACL, certificates for each robot's server and controller, the supervisor, the "
+        "trainer, the operator and the registry.",
+    ),
+    router: str | None = typer.Option(
+        None, "--router", help="Make a fleet (also of one robot) whose router is reached at this host."
+    ),
     roles: str = typer.Option("controller,supervisor,trainer,operator", "--roles", help=_ROLES_HELP),
     host: list[str] | None = typer.Option(
         None,
@@ -235,11 +245,67 @@ def secure_init_cmd(
     """
     from policylib.serve.secure import DEFAULT_HOSTS, init_secure
 
+    if len(robot) > 1 or router is not None:
+        _init_fleet(directory, robot, router, host, port)
+        return
     chosen = [r.strip() for r in roles.split(",") if r.strip()]
     if not chosen:
         fail("--roles names no role")
-    layout = run(init_secure, directory, robot, chosen, tuple(host or DEFAULT_HOSTS), port=port)
+    layout = run(init_secure, directory, robot[0], chosen, tuple(host or DEFAULT_HOSTS), port=port)
     typer.echo(f"CA:      {layout.ca_cert} (its key {layout.ca_key}: keep it offline)")
     for name, config in layout.configs.items():
         typer.echo(f"{name + ':':<12} --zenoh-config {config}  (certificate CN {layout.common_names[name]})")
     typer.echo(f"the server listens on {', '.join(layout.listen)}; roles connect to {', '.join(layout.connect)}")
+
+
+def _print_fleet(layout) -> None:
+    for name, config in layout.configs.items():
+        typer.echo(f"{name + ':':<22} --zenoh-config {config}")
+
+
+def _init_fleet(directory: Path, robots: list[str], router: str | None, host: list[str] | None, port: int) -> None:
+    """``secure init --robot r1 --robot r2 ... [--router HOST]``: one CA for the fleet."""
+    from policylib.serve.secure import DEFAULT_HOSTS
+    from policylib.serve.secure_fleet import init_fleet
+
+    hosts = tuple(dict.fromkeys([*([router] if router else []), *(host or DEFAULT_HOSTS)]))
+    layout = run(init_fleet, directory, robots, hosts, port=port)
+    typer.echo(f"CA:      {directory / 'ca.pem'} (its key {directory / 'ca.key'}: keep it offline)")
+    _print_fleet(layout)
+    typer.echo(
+        f"run the router with `policylib secure router {directory}` (it listens on {', '.join(layout.listen)}); "
+        "every other program connects to it with its own config"
+    )
+
+
+@secure_app.command("add-robot")
+def secure_add_robot_cmd(
+    directory: Path = typer.Argument(
+        ..., metavar="DIR", help="A fleet directory of `secure init --robot ... --robot ...`."
+    ),
+    robot: str = typer.Option(..., "--robot", "-r", help="The new robot's id."),
+) -> None:
+    """Issue a new robot's server and controller certificates with the fleet's CA; extend the router's ACL.
+
+    No other certificate is re-issued. Restart the router to apply its new ACL.
+    """
+    from policylib.serve.secure_fleet import add_robot
+
+    layout = run(add_robot, directory, robot)
+    _print_fleet(layout)
+    typer.echo(f"the fleet now has {len(layout.robots)} robots; restart the router to apply its ACL")
+
+
+@secure_app.command("router")
+def secure_router_cmd(
+    directory: Path = typer.Argument(
+        ..., metavar="DIR", help="A fleet directory (its router.json5), or a config file."
+    ),
+) -> None:
+    """Run the fleet's Zenoh router (mTLS and the per-robot ACL) until SIGTERM/SIGINT."""
+    from policylib.cli.common import setup_logging
+    from policylib.serve.secure_fleet import run_router
+
+    setup_logging(False)
+    config = directory / "router.json5" if directory.is_dir() else directory
+    raise typer.Exit(run(run_router, config))
