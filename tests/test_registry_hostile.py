@@ -29,18 +29,21 @@ OBS = [0.1] * 39
 class HostileRegistry:
     """Answers ``ref``/``object``/``signatures`` about ``bundle`` the way ``mode`` says.
 
+    :param endpoint: the router to connect to (a plain client), or ``None`` with ``config``.
     :param mode: ``corrupt`` (one byte flipped), ``truncate`` (chunks announce a shorter object),
         ``oversize`` (a ref above the bound), ``long`` (more bytes than asked), ``short`` (an
         empty chunk), ``stall`` (object queries never answered), ``vanish`` (the session closes
         at the second chunk), ``honest``.
     """
 
-    def __init__(self, endpoint: str, bundle: bytes, mode: str, chunk: int = 16 * 1024) -> None:
+    def __init__(
+        self, endpoint: str | None, bundle: bytes, mode: str, chunk: int = 16 * 1024, config: zenoh.Config | None = None
+    ) -> None:
         self.bundle, self.mode, self.chunk = bundle, mode, chunk
         self.digest = protocol.bundle_digest(bundle)
         self.held: list[zenoh.Query] = []  # stalled queries, kept so zenoh does not finish them
         self.object_queries = 0
-        self.session = zenoh.open(zconfig.client_config([endpoint], mode="client"))
+        self.session = zenoh.open(config or zconfig.client_config([endpoint], mode="client"))
         self.queryables = [
             self.session.declare_queryable(rp.registry_key(rp.REF), self._ref),
             self.session.declare_queryable(rp.registry_key(rp.OBJECT), self._object),

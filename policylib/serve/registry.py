@@ -20,12 +20,13 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
-from policylib.errors import BadRequest
+from policylib.errors import BadRequest, RegistryUnreachable
 from policylib.serve import protocol, zconfig
 from policylib.serve.protocol import registry as rp
 
@@ -180,15 +181,27 @@ def publish_adapter(
     :param signature: its detached signature document.
     :param timeout: seconds to wait for the registry's acknowledgement.
     :raises TooLarge: above :data:`~policylib.serve.protocol.registry.MAX_OBJECT`.
-    :raises ServiceError: the registry refused it, or no registry answered.
+    :raises ServiceError: the registry refused it.
+    :raises RegistryUnreachable: no registry answered within ``timeout`` (a query that nothing
+        serves is retried until then: a registry may be starting), or the registry stalled.
     """
     from policylib.serve.fetch import RegistryClient
 
     if len(bundle) > rp.MAX_OBJECT:
         raise protocol.TooLarge(f"the adapter is {len(bundle)} bytes, above the registry's {rp.MAX_OBJECT}")
     req = rp.PublishRequest(task=task, bundle=bundle, digest=protocol.bundle_digest(bundle), signature=signature)
+    payload = rp.encode_message(req)
+    end = time.monotonic() + timeout
     with RegistryClient(config if config is not None else zconfig.client_config()) as client:
-        data = client.request(PUBLISH, rp.encode_message(req), timeout)
+        while True:  # a registry that is starting, or a session still joining, answers a moment later
+            t0 = time.monotonic()
+            try:
+                data = client.request(PUBLISH, payload, end - t0)
+                break
+            except RegistryUnreachable:
+                if time.monotonic() - t0 > 1.0 or time.monotonic() + 0.25 >= end:
+                    raise
+                time.sleep(0.25)
     reply = rp.decode_registry_reply(PUBLISH, data)
     assert isinstance(reply, rp.PublishReply)
     if reply.adapter != req.digest:
