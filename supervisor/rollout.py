@@ -144,7 +144,8 @@ class FleetSupervisor:
     def _client(self, robot: str) -> PolicyClient:
         return PolicyClient(robot, session=self.session, timeout=self.timeout)
 
-    def _select_one(self, robot: str, task: str) -> RobotAck:
+    def select_one(self, robot: str, task: str) -> RobotAck:
+        """Select ``task`` on one robot: its ack (with the adapter it served before), or its error."""
         client = self._client(robot)
         try:
             previous = client.status().adapter
@@ -158,7 +159,7 @@ class FleetSupervisor:
         if not robots:
             return []
         with ThreadPoolExecutor(max_workers=min(16, len(robots))) as pool:
-            return list(pool.map(lambda r: self._select_one(r, task), robots))
+            return list(pool.map(lambda r: self.select_one(r, task), robots))
 
     def errors_of(self, robots: Sequence[str]) -> dict[str, int]:
         """Each robot's error count (``status``); a robot that does not answer is left out."""
@@ -240,7 +241,7 @@ class FleetSupervisor:
         """Put each canary that switched back on the adapter it served before."""
         back = [a for a in acks if a.ok and a.previous and a.previous != a.adapter]
         with ThreadPoolExecutor(max_workers=max(1, min(16, len(back)))) as pool:
-            return list(pool.map(lambda a: self._select_one(a.robot, str(a.previous)), back))
+            return list(pool.map(lambda a: self.select_one(a.robot, str(a.previous)), back))
 
 
 def _error_growth(before: dict[str, int], after: dict[str, int], max_errors: int) -> str | None:

@@ -56,7 +56,7 @@ def test_select_on_every_robot_reports_fetched_then_cached(fleet):
     for r in ROBOTS:
         active(fleet, r)  # every robot serves before --all looks for them
     first = supervisor_run("select", "button-press-v3", "--all", *sup_args(fleet))
-    assert first.returncode == 0, first.stderr
+    assert first.returncode == 0, first.stdout + first.stderr
     acks = json.loads(first.stdout)["acks"]
     assert sorted(a["robot"] for a in acks) == sorted(ROBOTS)
     assert {(a["adapter"], a["source"]) for a in acks} == {(digest, "fetched")}
@@ -128,3 +128,33 @@ def test_robot_lists_and_canaries_are_checked():
         assert sup.select("reach-v3", []) == []
         (ack,) = sup.select("reach-v3", ["nobody"])
     assert not ack.ok and ack.error.startswith("timeout") and protocol.ServiceTimeout.code == "timeout"
+
+
+def test_the_fleet_rollout_example(fleet, tmp_path):
+    import subprocess
+    import sys
+
+    from service_helpers import REPO, subprocess_env
+
+    f = tmp_path / "faucet-open.safetensors"
+    f.write_bytes(_variant(fleet.lib.bundles[TASKS[0]], "faucet-open-v3", 2.7))
+    argv = [
+        sys.executable,
+        "examples/fleet_rollout.py",
+        str(f),
+        "--task",
+        "faucet-open-v3",
+        "--connect",
+        fleet.endpoint,
+    ]
+    proc = subprocess.run(
+        [*argv, "--robots", ",".join(ROBOTS), "--canary", "c3"],
+        cwd=REPO, env=subprocess_env(), capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    digest = lines[0]["published"]
+    assert [(a["robot"], a["adapter"], a["source"]) for a in lines[1:-1]] == [
+        ("c3", digest, "fetched"), ("c1", digest, "fetched"), ("c2", digest, "fetched"),
+    ]  # fmt: skip
+    assert lines[-1] == {"ok": True, "failure": None, "restored": []}

@@ -166,6 +166,24 @@ def bench_fleet_cmd(
     typer.echo(f"wrote the Fleet section of {out}")
 
 
+@bench_app.command("rollout")
+def bench_rollout_cmd(
+    trials: int = typer.Option(3, min=1, help="Trials per robot count and link condition."),
+    counts: str = typer.Option("3,10", help="Robot counts, comma-separated (the largest is started)."),
+    note: str | None = typer.Option(None, help="What else ran on the machine."),
+    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Rollout section is replaced."),
+) -> None:
+    """One publish reaching 3 and 10 robots in network namespaces, by link condition (root)."""
+    from policylib.bench.rollout import run_rollout_bench
+
+    setup_logging()
+    ns = tuple(int(c) for c in counts.split(",") if c.strip().isdigit())
+    if not ns or min(ns) < 1:
+        fail(f"--counts must name robot counts >= 1, got {counts!r}")
+    run(run_rollout_bench, out, counts=ns, trials=trials, note=note)
+    typer.echo(f"wrote the Rollout section of {out}")
+
+
 @bench_app.command("install")
 def bench_install_cmd(
     venv: Path | None = typer.Option(

@@ -78,7 +78,9 @@ class RegistryClient:
         key = rp.registry_key(endpoint)
         t0 = time.monotonic()
         try:
-            replies = self.session.get(key, payload=payload, timeout=max(0.01, timeout))
+            replies = self.session.get(
+                key, payload=payload, timeout=max(0.01, timeout), consolidation=zenoh.ConsolidationMode.NONE
+            )  # each reply as it comes: a replica's answer is as good as any
             for reply in replies:
                 if reply.ok is not None:
                     return reply.ok.payload.to_bytes()

@@ -106,23 +106,27 @@ class RegistryServer:
         key = zenoh.KeyExpr(rp.registry_key(endpoint))
 
         def on_query(query: zenoh.Query) -> None:
-            try:
-                payload = query.payload
-                req = rp.decode_registry_request(endpoint, payload.to_bytes() if payload is not None else None)
-                reply = rp.encode_message(fn(req))
-                self.served[endpoint] += 1
-                query.reply(key, reply)
-            except Exception as e:
-                self.errors[endpoint] += 1
-                code, payload = protocol.error_payload(e)
-                log = logger.error if code == protocol.ErrorCode.INTERNAL.value else logger.debug
-                log("registry %s error reply %s: %s", endpoint, code, e)
-                try:
-                    query.reply_err(payload)
-                except Exception as exc:
-                    logger.debug("could not send an error reply on registry %s: %s", endpoint, exc)
+            with query:  # finalized on return: the querier gets its final message now, not at its timeout
+                self._answer(query, key, endpoint, fn)
 
         return on_query
+
+    def _answer(self, query: zenoh.Query, key: zenoh.KeyExpr, endpoint: str, fn: Callable[[Any], Any]) -> None:
+        try:
+            payload = query.payload
+            req = rp.decode_registry_request(endpoint, payload.to_bytes() if payload is not None else None)
+            reply = rp.encode_message(fn(req))
+            self.served[endpoint] += 1
+            query.reply(key, reply)
+        except Exception as e:
+            self.errors[endpoint] += 1
+            code, payload = protocol.error_payload(e)
+            log = logger.error if code == protocol.ErrorCode.INTERNAL.value else logger.debug
+            log("registry %s error reply %s: %s", endpoint, code, e)
+            try:
+                query.reply_err(payload)
+            except Exception as exc:
+                logger.debug("could not send an error reply on registry %s: %s", endpoint, exc)
 
     def start(self) -> RegistryServer:
         """Open the session and declare the queryables.
