@@ -73,6 +73,12 @@ BATCH_HELP = (
     "One act thread answers every robot's acts, and the acts that arrive together are computed in one batched "
     "pass; --no-batch: an act thread per robot. Default: batched with several robots, not with one."
 )
+REGISTRY_HELP = (
+    "Resolve a select through the registry this server's session reaches (`policylib registry serve`): "
+    "a task the robot lacks, or holds at an older adapter than the registry's ref, is fetched, verified "
+    "(as add-adapter, and --trust) and stored before the swap. Without a reachable registry, tasks held "
+    "locally serve and the select reply says so."
+)
 INSECURE_HELP = (
     "Serve even when reachable from the network without mutual TLS (a warning at every start). "
     "Without it, listening beyond loopback needs TLS: see `policylib secure init`."
@@ -108,6 +114,10 @@ def serve_cmd(
     insecure: bool = typer.Option(False, "--insecure", help=INSECURE_HELP),
     lowlatency: bool = LOWLATENCY_OPTION,
     batch: bool | None = typer.Option(None, "--batch/--no-batch", help=BATCH_HELP),
+    registry: bool = typer.Option(False, "--registry", help=REGISTRY_HELP),
+    fetch_deadline: float = typer.Option(
+        30.0, "--fetch-deadline", min=0.1, help="Seconds one registry fetch may take."
+    ),
     verbose: bool = VERBOSE_OPTION,
 ) -> None:
     """Serve the policy library over Zenoh to one robot or several (one process) until SIGTERM/SIGINT."""
@@ -144,6 +154,7 @@ def serve_cmd(
         insecure=insecure,
         lowlatency=lowlatency,
         batch=batch,
+        fetch_deadline=fetch_deadline if registry else None,
     )
     raise typer.Exit(code)
 

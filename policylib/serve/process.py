@@ -65,6 +65,7 @@ def serve(
     insecure: bool = False,
     lowlatency: bool = False,
     batch: bool | None = None,
+    fetch_deadline: float | None = None,
 ) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
@@ -91,10 +92,7 @@ def serve(
         or an unprotected session without ``insecure``.
     :return: the process exit code.
     """
-    if cpus is not None:
-        parse_cpu_list(cpus)  # a bad list is a start error before anything else happens
-    if poll_us is not None:
-        check_poll_us(poll_us)
+    _check_cpu_options(cpus, poll_us)  # a bad list is a start error before anything else happens
     conf = zconfig.server_config(
         listen=listen, connect=connect, mode=mode, config_file=zenoh_config, multicast=multicast, lowlatency=lowlatency
     )
@@ -122,8 +120,18 @@ def serve(
             poll_us=poll_us,
             trust=trust_set,
             batch=batch,
+            registry=fetch_deadline is not None,
+            fetch_deadline=fetch_deadline,
         )
         return _run_until_signal(server)
+
+
+def _check_cpu_options(cpus: str | None, poll_us: float | None) -> None:
+    """Raise for a ``cpus`` list or a ``poll_us`` that cannot be used."""
+    if cpus is not None:
+        parse_cpu_list(cpus)
+    if poll_us is not None:
+        check_poll_us(poll_us)
 
 
 def read_robots_file(path: Path | str) -> list[str]:
@@ -203,3 +211,7 @@ def _run_until_signal(server: PolicyServer) -> int:
         for sig, h in old.items():
             signal.signal(sig, h)
     return 0
+
+
+#: Run anything served (a :class:`PolicyServer`, a registry) until SIGTERM or SIGINT.
+run_until_signal = _run_until_signal

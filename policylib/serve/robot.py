@@ -332,7 +332,13 @@ class RobotService:
             raise BadRequest('select needs a payload: {"task": <name>}')
         req = protocol.decode_request(SELECT, data)
         prev = self.runtime.active
-        r = self.runtime.select(req.task)
+        via = self.server.registry_select
+        fetched, registry = False, None
+        if via is not None:  # serve --registry: fetch a task this robot lacks or holds at an older adapter
+            step = via.select(self, req.task)
+            r, fetched, registry = step.result, step.fetched, step.registry
+        else:
+            r = self.runtime.select(req.task)
         warning = self.server.bar_warning(r.task, r.digest)
         if warning is not None:
             logger.warning("robot %s selected %s", self.robot, warning)
@@ -343,10 +349,18 @@ class RobotService:
             swap_ms=r.swap_ms,
             cached=r.cached,
             previous=prev.task if prev else None,
+            **({"fetched": fetched, "registry": registry} if via is not None else {}),
         )
-        return protocol.encode(
-            protocol.SelectReply(task=r.task, adapter=r.digest, swap_ms=r.swap_ms, cached=r.cached, warning=warning)
+        reply = protocol.SelectReply(
+            task=r.task,
+            adapter=r.digest,
+            swap_ms=r.swap_ms,
+            cached=r.cached,
+            warning=warning,
+            fetched=fetched,
+            registry=registry,
         )
+        return protocol.encode(reply)
 
     # -- status ------------------------------------------------------------------------
     def memory(self) -> dict[str, int]:

@@ -121,6 +121,12 @@ class PolicyServer:
         computed in one batched pass (:mod:`policylib.serve.batched`); ``False``: an act thread per
         robot. Default: batched for several robots, an act thread of its own for one (``poll_us``
         applies to it).
+    :param registry: resolve selects through the registry the session reaches
+        (:mod:`policylib.serve.registry_select`): a task the robot lacks, or holds at an older
+        adapter than the registry's ref, is fetched, verified and stored before the select.
+    :param fetch_deadline: seconds one fetch may take (default
+        :data:`policylib.serve.fetch.DEFAULT_FETCH_DEADLINE`). :func:`policylib.serve.process.serve`
+        takes ``fetch_deadline`` alone: a number turns the registry on.
     :raises policylib.errors.ConfigError: ``poll_us`` outside ``[0, 100000]``, no robot, an
         invalid or repeated robot id, or ``state_file`` with several robots.
 
@@ -145,6 +151,8 @@ class PolicyServer:
         poll_us: float = 0.0,
         trust: TrustSet | None = None,
         batch: bool | None = None,
+        registry: bool = False,
+        fetch_deadline: float | None = None,
     ) -> None:
         from adapters_store import Store
         from policylib.serve.runtime import DEFAULT_CACHE_BYTES, Fleet, Runtime
@@ -173,6 +181,10 @@ class PolicyServer:
         # One act thread for every robot, the acts that arrive together computed together.
         self.batch = len(self.robots) > 1 if batch is None else bool(batch)
         self._acts = BatchedActs(self.queue_size) if self.batch else None
+        self.registry = bool(registry)
+        self.fetch_deadline = fetch_deadline
+        #: the registry step of selects (``registry=True``, once the session is open)
+        self.registry_select: Any = None
 
     # -- the robots --------------------------------------------------------------------
     def service(self, robot: str) -> RobotService:
@@ -248,6 +260,8 @@ class PolicyServer:
             for svc in self._services.values():
                 svc.declare(s, acts.handler(svc) if acts is not None else None)
             self._presence = Presence(s, self.robots, self.config).start()
+            if self.registry:
+                self.registry_select = _registry_select(s, self.fetch_deadline)
         except BaseException:
             s.close()
             self.fleet.close()
@@ -334,3 +348,11 @@ class PolicyServer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def _registry_select(session: zenoh.Session, deadline: float | None) -> Any:
+    """The registry step of a ``registry=True`` server's selects (:mod:`policylib.serve.registry_select`)."""
+    from policylib.serve.fetch import DEFAULT_FETCH_DEADLINE
+    from policylib.serve.registry_select import RegistrySelect
+
+    return RegistrySelect(session, DEFAULT_FETCH_DEADLINE if deadline is None else deadline)

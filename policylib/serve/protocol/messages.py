@@ -162,6 +162,11 @@ class SelectReply(Message):
     cached: bool = False
     #: set when the shipped library marks the selected adapter below its success bar (names the figure)
     warning: str | None = None
+    #: ``serve --registry``: whether the adapter was fetched from the registry by this select
+    fetched: bool = False
+    #: ``serve --registry``: ``fetched``, ``current`` (held already), ``local`` (the registry does not
+    #: list the robot's adapter) or ``unreachable`` (no registry answered: served from the robot's store)
+    registry: str | None = None
 
 
 class StatusRequest(Message):
