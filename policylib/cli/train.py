@@ -44,6 +44,12 @@ _ROLLOUT: Any = typer.Option(
     "numpy", help="How rollouts run the policy: numpy (the fast NumPy actor) or sb3 (SB3's own collect_rollouts)."
 )
 _EVAL_EVERY: Any = typer.Option(100_000, help="Steps between evaluations/checkpoints (at rollout boundaries).")
+_PRESET: Any = typer.Option(
+    None, help="A named recipe of policylib/train/presets.yml (e.g. lora-hi-lr); default: the paper's configuration."
+)
+_EVAL_EVERY_FT: Any = typer.Option(
+    None, help="Steps between evaluations/checkpoints (at rollout boundaries); default 100,000 or the preset's."
+)
 _EVAL_EPISODES: Any = typer.Option(EVAL_EPISODES, help="Episodes per evaluation.")
 _EVAL_SCREEN: Any = typer.Option(
     True,
@@ -260,7 +266,8 @@ def finetune_cmd(
     lora_alpha: float | None = typer.Option(None, help="LoRA alpha (scaling = lora_alpha / r); default = r."),
     target: list[str] | None = typer.Option(None, help="LoRA target layer (repeat); default: the six hidden layers."),
     max_timesteps: int = typer.Option(2_000_000, help="Step budget."),
-    eval_every: int = _EVAL_EVERY,
+    preset: str | None = _PRESET,
+    eval_every: int | None = _EVAL_EVERY_FT,
     eval_episodes: int = _EVAL_EPISODES,
     eval_screen: bool = _EVAL_SCREEN,
     success_threshold: float = _THRESHOLD,
@@ -297,7 +304,6 @@ def finetune_cmd(
 ) -> None:
     """Fine-tune a base policy on a task with LoRA or fully, stopping early at >= 98% success.
 
-
     With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards (``--connect``,
     ``--zenoh-mode``, ``--zenoh-config``); with ``--sign-key`` it is signed first.
     """
@@ -305,7 +311,7 @@ def finetune_cmd(
     _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config)
     gym_env = _checked_env(task, base if mode != "scratch" else None, env, env_kwargs, success_key, success_return)
     _check_sign_key(sign_key, mode, rollout)
-    from policylib.train.loop import TrainConfig
+    from policylib.train.config import TrainConfig, with_preset
 
     cfg = TrainConfig(
         task=task,
@@ -315,7 +321,7 @@ def finetune_cmd(
         base_path=base if mode != "scratch" else None,
         lora_config=run(_lora_config, rank, lora_alpha, target, base if mode == "lora" else None),
         seed=seed,
-        eval_every=eval_every,
+        eval_every=100_000 if eval_every is None else eval_every,
         eval_episodes=eval_episodes,
         eval_screen=eval_screen,
         success_threshold=success_threshold,
@@ -326,9 +332,10 @@ def finetune_cmd(
         tensorboard_log=tensorboard,
         progress_bar=progress,
         log_formats=log_formats(log_format, verbose),
+        preset=preset,
         env=gym_env,
     )
-    _train(cfg, resume)
+    _train(run(with_preset, cfg, eval_every is not None), resume)
     _sign_and_publish(out, task, sign_key, publish, robot, (connect, zenoh_mode, zenoh_config), publish_timeout, force)
 
 

@@ -65,6 +65,28 @@ def key_id(public_key: Ed25519PublicKey | Ed25519PrivateKey) -> str:
     return KEY_ID_PREFIX + hashlib.sha256(raw).hexdigest()[:16]
 
 
+def make_private_dir(path: str | Path) -> Path:
+    """Create ``path`` and its missing parents with mode 0700, whatever the umask (an existing
+    directory is left as it is): where private keys and certificates are written.
+
+    :param path: the directory.
+    :raises OSError: it cannot be created.
+    :return: the directory.
+    """
+    p = Path(path)
+    missing = []
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    for d in reversed(missing):
+        try:
+            os.mkdir(d, 0o700)
+        except FileExistsError:
+            continue  # made meanwhile by someone else: theirs
+        os.chmod(d, 0o700)  # the umask may have masked bits off mkdir's mode, never added them: exact
+    return Path(path)
+
+
 def _write_new(path: Path, data: bytes, mode: int) -> None:
     """Write ``data`` to a file that must not exist yet, with permission bits ``mode``."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
@@ -85,8 +107,7 @@ def generate_key(name: str, out_dir: str | Path = ".") -> tuple[Path, Path]:
     :return: ``(private_path, public_path)``.
     """
     validate_signer(name)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_private_dir(out_dir)
     private_path, public_path = out / f"{name}{PRIVATE_SUFFIX}", out / f"{name}{PUBLIC_SUFFIX}"
     for path in (private_path, public_path):
         if path.exists() or path.is_symlink():
@@ -111,19 +132,33 @@ def generate_key(name: str, out_dir: str | Path = ".") -> tuple[Path, Path]:
     return private_path, public_path
 
 
-def _read_key_file(path: str | Path, what: str) -> bytes:
-    p = Path(path)
+def read_bounded(path: str | Path, limit: int, what: str) -> bytes:
+    """Read a key, certificate, config or signature file with the store's one bounded reader.
+
+    :func:`adapters_store.readers.read_input_file`: a regular file only (a symbolic link is
+    followed once), opened non-blocking, at most ``limit`` plus one byte read; a FIFO, a
+    device such as ``/dev/zero``, a directory or an oversized file is refused before
+    anything is read, so the call neither blocks nor reads without bound.
+
+    :param path: the file.
+    :param limit: the largest acceptable size in bytes.
+    :param what: how to call the file in the error (``"public key file"``).
+    :raises ConfigError: the file is missing, unreadable, not a regular file, or too large.
+    :return: its bytes.
+    """
+    from adapters_store.errors import BadInputFile
+    from adapters_store.readers import read_input_file
+
     try:
-        size = p.stat().st_size
-        if size > MAX_KEY_FILE:
-            raise ConfigError(f"{what} {p} is {size} bytes, larger than a key file can be ({MAX_KEY_FILE})")
-        return p.read_bytes()
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{what} {p} does not exist") from exc
-    except IsADirectoryError as exc:
-        raise ConfigError(f"{what} {p} is a directory, not a key file") from exc
-    except OSError as exc:
-        raise ConfigError(f"cannot read {what} {p}: {exc}") from exc
+        return read_input_file(path, limit, what="it")
+    except BadInputFile as exc:
+        if not os.path.lexists(path):
+            raise ConfigError(f"{what} {path} does not exist") from None
+        raise ConfigError(f"cannot read {what} {path}: {exc.reason}") from None
+
+
+def _read_key_file(path: str | Path, what: str) -> bytes:
+    return read_bounded(path, MAX_KEY_FILE, what)
 
 
 def load_private_key(path: str | Path) -> Ed25519PrivateKey:

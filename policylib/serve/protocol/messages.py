@@ -160,6 +160,13 @@ class SelectReply(Message):
     adapter: _Digest
     swap_ms: float
     cached: bool = False
+    #: set when the shipped library marks the selected adapter below its success bar (names the figure)
+    warning: str | None = None
+    #: ``serve --registry``: whether the adapter was fetched from the registry by this select
+    fetched: bool = False
+    #: ``serve --registry``: ``fetched``, ``current`` (held already), ``local`` (the registry does not
+    #: list the robot's adapter) or ``unreachable`` (no registry answered: served from the robot's store)
+    registry: str | None = None
 
 
 class StatusRequest(Message):
@@ -206,6 +213,8 @@ class StatusReply(Message):
     #: weights), ``adapters`` (the shared cache), ``folded`` (folded copies), ``rss`` (resident set),
     #: and ``robots`` (how many it serves)
     memory: dict[str, int] = {}
+    #: the store's tasks whose adapter the shipped library marks below its success bar, task -> the figure
+    below_bar: dict[str, str] = {}
     #: the base's task family (``metaworld-v3``, ...) and spaces: observation and action sizes, and
     #: the action bounds (``None`` for an unbounded side); ``None`` from a server that does not say
     family: str | None = None
