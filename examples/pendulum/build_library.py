@@ -5,12 +5,17 @@ Reproduce it (a few minutes on one core; the adapters are trained by ``policylib
     python examples/pendulum/train_base.py --out RUNS/base
     policylib import-base RUNS/base/pendulum.zip --vecnormalize RUNS/base/vecnormalize.pkl \\
         --family examples/pendulum/family.json --task pendulum-g9.81 --out RUNS/base/base.safetensors
-    for g in 6 9.81 12 14; do
+    for g in 6 9.81 12; do
       policylib finetune --base RUNS/base/base.safetensors --task pendulum-g$g \\
         --env Pendulum-v1 --env-kwargs g=$g --success-return -250 --success-threshold 0.8 \\
         --rank 8 --max-timesteps 200000 --eval-every 16384 --eval-episodes 30 \\
         --hyperparams examples/pendulum/ppo.yml --out RUNS/g$g
     done
+    # g = 14 needs a new swing-up: rank 12, a larger budget
+    policylib finetune --base RUNS/base/base.safetensors --task pendulum-g14 \\
+        --env Pendulum-v1 --env-kwargs g=14 --success-return -250 --success-threshold 0.8 \\
+        --rank 12 --lora-alpha 24 --max-timesteps 400000 --eval-every 32768 --eval-episodes 30 \\
+        --hyperparams examples/pendulum/ppo.yml --out RUNS/g14
     python examples/pendulum/build_library.py --base RUNS/base/base.safetensors RUNS/g6 RUNS/g9.81 RUNS/g12 RUNS/g14
 """
 
