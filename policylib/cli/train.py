@@ -244,9 +244,10 @@ def _lora_config(r: int | None, lora_alpha: float | None, target: list[str] | No
     settings: dict[str, Any] = {"r": r, "lora_alpha": lora_alpha}
     if target:
         settings["target_modules"] = target
-    elif base is not None:
-        settings["target_modules"] = _hidden_layers(base)
-    return LoraConfig(**settings)
+    cfg = LoraConfig(**settings)  # bad settings are refused before the base is read
+    if not target and base is not None:
+        cfg = LoraConfig(**settings, target_modules=_hidden_layers(base))
+    return cfg
 
 
 def _hidden_layers(base: Path) -> list[str]:
