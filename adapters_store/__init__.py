@@ -25,6 +25,7 @@ from . import bounds, formats, names
 from .errors import (
     BadInputFile,
     BadMetadata,
+    BadRef,
     BadSignatureDocument,
     BadTensor,
     CorruptObject,
@@ -87,6 +88,7 @@ __all__ = [
     "BadMetadata",
     "BadSignatureDocument",
     "BadInputFile",
+    "BadRef",
     "IncompatibleAdapter",
     "UnknownTask",
     "ObjectNotFound",

@@ -258,7 +258,7 @@ class RobotService:
         np.seterr(invalid="ignore")  # this thread only: a NaN/Inf obs is an error reply, not also a warning
         runtime = self.runtime
         reply_key = zenoh.KeyExpr(self.keys.act)
-        decode = protocol.decode_act
+        decode, obs_dim = protocol.decode_act, runtime.obs_dim
         limit = protocol.MAX_PAYLOAD[ACT]
         served = self.served
         encode = protocol.ActReplyEncoder("", "")  # replaced on the first act of each adapter
@@ -274,10 +274,10 @@ class RobotService:
                 try:
                     payload = query.payload
                     if payload is None:
-                        raise BadRequest('act needs a payload: {"obs": <39 x float32>}')
+                        raise BadRequest(f'act needs a payload: {{"obs": <{obs_dim} x float32>}}')
                     if len(payload) > limit:
                         protocol.check_size(ACT, len(payload))
-                    obs, seq, task = decode(payload.to_bytes())
+                    obs, seq, task = decode(payload.to_bytes(), obs_dim)
                     r = runtime.act(obs, task)
                     if r.digest is not encode.adapter or r.task is not encode.task:
                         encode = protocol.ActReplyEncoder(r.task, r.digest)
@@ -332,7 +332,16 @@ class RobotService:
             raise BadRequest('select needs a payload: {"task": <name>}')
         req = protocol.decode_request(SELECT, data)
         prev = self.runtime.active
-        r = self.runtime.select(req.task)
+        via = self.server.registry_select
+        fetched, registry = False, None
+        if via is not None:  # serve --registry: fetch a task this robot lacks or holds at an older adapter
+            step = via.select(self, req.task)
+            r, fetched, registry = step.result, step.fetched, step.registry
+        else:
+            r = self.runtime.select(req.task)
+        warning = self.server.bar_warning(r.task, r.digest)
+        if warning is not None:
+            logger.warning("robot %s selected %s", self.robot, warning)
         self.publish(
             "task_switched",
             task=r.task,
@@ -340,8 +349,18 @@ class RobotService:
             swap_ms=r.swap_ms,
             cached=r.cached,
             previous=prev.task if prev else None,
+            **({"fetched": fetched, "registry": registry} if via is not None else {}),
         )
-        return protocol.encode(protocol.SelectReply(task=r.task, adapter=r.digest, swap_ms=r.swap_ms, cached=r.cached))
+        reply = protocol.SelectReply(
+            task=r.task,
+            adapter=r.digest,
+            swap_ms=r.swap_ms,
+            cached=r.cached,
+            warning=warning,
+            fetched=fetched,
+            registry=registry,
+        )
+        return protocol.encode(reply)
 
     # -- status ------------------------------------------------------------------------
     def memory(self) -> dict[str, int]:
@@ -385,6 +404,8 @@ class RobotService:
             signer=server.trust.signer_of(active.task, active.digest) if active else None,
             robots=list(server.robots),
             memory=self.memory(),
+            below_bar=self.server.below_bar(refs or {}),
+            **self.runtime.fleet.spec.status_fields(),
             version=__version__,
             protocol=protocol.PROTOCOL_VERSION,
         )

@@ -47,6 +47,7 @@ import zenoh
 
 from policylib import __version__
 from policylib.errors import BadRequest, ConfigError
+from policylib.library.marks import below_bar_adapters
 from policylib.serve import protocol, zconfig
 from policylib.serve.batched import BatchedActs
 from policylib.serve.hostqos import check_poll_us
@@ -120,6 +121,12 @@ class PolicyServer:
         computed in one batched pass (:mod:`policylib.serve.batched`); ``False``: an act thread per
         robot. Default: batched for several robots, an act thread of its own for one (``poll_us``
         applies to it).
+    :param registry: resolve selects through the registry the session reaches
+        (:mod:`policylib.serve.registry_select`): a task the robot lacks, or holds at an older
+        adapter than the registry's ref, is fetched, verified and stored before the select.
+    :param fetch_deadline: seconds one fetch may take (default
+        :data:`policylib.serve.fetch.DEFAULT_FETCH_DEADLINE`). :func:`policylib.serve.process.serve`
+        takes ``fetch_deadline`` alone: a number turns the registry on.
     :raises policylib.errors.ConfigError: ``poll_us`` outside ``[0, 100000]``, no robot, an
         invalid or repeated robot id, or ``state_file`` with several robots.
 
@@ -144,6 +151,8 @@ class PolicyServer:
         poll_us: float = 0.0,
         trust: TrustSet | None = None,
         batch: bool | None = None,
+        registry: bool = False,
+        fetch_deadline: float | None = None,
     ) -> None:
         from adapters_store import Store
         from policylib.serve.runtime import DEFAULT_CACHE_BYTES, Fleet, Runtime
@@ -162,6 +171,7 @@ class PolicyServer:
             rt = Runtime(fleet=self.fleet, state_file=sf, merge=merge, verify=verify)
             self._services[r] = RobotService(self, r, rt)
         self.config = config if config is not None else zconfig.server_config()
+        self.library_marks = below_bar_adapters()
         self.initial_task = task
         self.queue_size = int(queue_size)
         self._session: zenoh.Session | None = None
@@ -171,6 +181,10 @@ class PolicyServer:
         # One act thread for every robot, the acts that arrive together computed together.
         self.batch = len(self.robots) > 1 if batch is None else bool(batch)
         self._acts = BatchedActs(self.queue_size) if self.batch else None
+        self.registry = bool(registry)
+        self.fetch_deadline = fetch_deadline
+        #: the registry step of selects (``registry=True``, once the session is open)
+        self.registry_select: Any = None
 
     # -- the robots --------------------------------------------------------------------
     def service(self, robot: str) -> RobotService:
@@ -203,6 +217,19 @@ class PolicyServer:
         """The (first) robot's status (what its ``status`` queryable replies)."""
         return self._first.status()
 
+    def bar_warning(self, task: str, digest: str) -> str | None:
+        """``<task> (adapter <digest>), which the shipped library marks below the 98% bar: held-out ...``,
+        or ``None`` for an adapter the library does not mark below its bar."""
+        found = self.library_marks.get(str(digest))
+        if found is None:
+            return None
+        return f"{task} (adapter {digest}), which the shipped library marks {found[1].text()}"
+
+    def below_bar(self, refs: dict[str, str]) -> dict[str, str]:
+        """The tasks of ``refs`` (task -> digest) whose adapter the shipped library marks below its bar,
+        task -> the mark's text."""
+        return {t: self.library_marks[d][1].text() for t, d in refs.items() if d in self.library_marks}
+
     def act_times_us(self) -> dict[str, float]:
         """p50/p99 (µs) of the (first) robot's recent server-side act times (:meth:`RobotService.act_times_us`)."""
         return self._first.act_times_us()
@@ -233,6 +260,8 @@ class PolicyServer:
             for svc in self._services.values():
                 svc.declare(s, acts.handler(svc) if acts is not None else None)
             self._presence = Presence(s, self.robots, self.config).start()
+            if self.registry:
+                self.registry_select = _registry_select(s, self.fetch_deadline)
         except BaseException:
             s.close()
             self.fleet.close()
@@ -243,6 +272,7 @@ class PolicyServer:
         for svc in self._services.values():
             for t in svc.threads:
                 t.start()
+        self._log_below_bar()
         links = zconfig.describe_links(self.config)
         for svc in self._services.values():
             active = svc.runtime.active
@@ -261,6 +291,16 @@ class PolicyServer:
                 links,
             )
         return self
+
+    def _log_below_bar(self) -> None:
+        """Warn once at start-up about each stored task whose adapter the shipped library marks below its bar."""
+        try:
+            refs = {t: str(d) for t, d in self.store.refs().items()}
+        except Exception as e:  # the status path reports a store that cannot list its tasks
+            logger.warning("cannot list the store's tasks: %s", e)
+            return
+        for task, text in sorted(self.below_bar(refs).items()):
+            logger.warning("task %s is %s; selecting it still works", task, text)
 
     def locators(self) -> list[str]:
         """The endpoints this server listens on (none in client mode: :func:`.zconfig.listen_endpoints`)."""
@@ -308,3 +348,11 @@ class PolicyServer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def _registry_select(session: zenoh.Session, deadline: float | None) -> Any:
+    """The registry step of a ``registry=True`` server's selects (:mod:`policylib.serve.registry_select`)."""
+    from policylib.serve.fetch import DEFAULT_FETCH_DEADLINE
+    from policylib.serve.registry_select import RegistrySelect
+
+    return RegistrySelect(session, DEFAULT_FETCH_DEADLINE if deadline is None else deadline)

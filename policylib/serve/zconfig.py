@@ -120,15 +120,21 @@ def build_config(
 
 
 def _read_config_file(path: str | Path) -> zenoh.Config:
-    """``zenoh.Config.from_file``, its errors as one line (a malformed endpoint names the expected form)."""
+    """A zenoh config file, read bounded with its TLS files checked (:mod:`policylib.serve.zconfigfile`),
+    its errors as one line (a malformed endpoint names the expected form)."""
+    from policylib.serve.zconfigfile import check_tls_files, read_config_text
+
+    text = read_config_text(path)
     try:
-        return zenoh.Config.from_file(str(path))
+        conf = zenoh.Config.from_json5(text)
     except zenoh.ZError as e:
         message = clean_message(str(e))
         bad = re.search(r"Endpoints must be of the form \S+: (\S+)", message)
         if bad:
             raise BadEndpoint(f"malformed endpoint {bad.group(1)!r} in {path}: expected {EXPECTED_FORM}") from None
         raise ConfigError(f"cannot read the zenoh config {path}: {message}") from None
+    check_tls_files(conf, path)
+    return conf
 
 
 def server_config(
@@ -331,6 +337,11 @@ def is_lowlatency(config: Any) -> bool:
     return _get(config, "transport/unicast/lowlatency") is True
 
 
+def mtls_enabled(config: Any) -> bool:
+    """Whether ``config`` turns mutual TLS on (``transport/link/tls/enable_mtls``)."""
+    return _get(config, "transport/link/tls/enable_mtls") is True
+
+
 def config_mode(config: Any) -> str:
     """The mode of a ``zenoh.Config`` (``peer`` when it names none)."""
     mode = _get(config, "mode")
@@ -338,15 +349,14 @@ def config_mode(config: Any) -> str:
 
 
 def listen_endpoints(config: Any) -> list[str]:
-    """The endpoints a session of ``config`` listens on: none for a client, zenoh's defaults
-    (:data:`ZENOH_DEFAULT_LISTEN`) for a peer or router told none.
+    """The endpoints a session of ``config`` listens on: those it is given, in every mode (a
+    client given some listens on them too), else zenoh's defaults (:data:`ZENOH_DEFAULT_LISTEN`:
+    none for a client).
 
     :param config: a ``zenoh.Config``.
     :return: the endpoints.
     """
     mode = config_mode(config)
-    if mode == "client":
-        return []
     return _mode_entry(_get(config, "listen/endpoints"), mode) or list(ZENOH_DEFAULT_LISTEN.get(mode, []))
 
 
