@@ -39,6 +39,9 @@ __all__ = ["DEFAULT_FETCH_DEADLINE", "BadTransfer", "RegistryClient"]
 DEFAULT_FETCH_DEADLINE = 30.0
 #: Seconds a ref or signatures query waits for a registry (a query nothing serves ends sooner).
 LOOKUP_TIMEOUT = 5.0
+#: Seconds during which a query answered by nobody is asked again: a route that is still being
+#: set up (a session just opened, a queryable just reconnected) can answer empty at once.
+EMPTY_ANSWER_GRACE = 1.0
 #: zenoh's own error payload for a query that a reached queryable did not answer in time.
 _ZENOH_TIMEOUT = b"Timeout"
 
@@ -77,9 +80,22 @@ class RegistryClient:
         """
         key = rp.registry_key(endpoint)
         t0 = time.monotonic()
+        while True:
+            data = self._query_once(key, payload, max(0.01, timeout - (time.monotonic() - t0)))
+            if data is not None:
+                return data
+            waited = time.monotonic() - t0
+            if waited >= min(timeout, EMPTY_ANSWER_GRACE):
+                break
+            time.sleep(0.05)  # an empty answer right after a route change (zenoh#2767): ask again
+        why = "no registry is reachable" if waited < 0.9 * timeout else "the registry stalled"
+        raise RegistryUnreachable(f"no answer on {key} within {waited:.2f} s ({why})")
+
+    def _query_once(self, key: str, payload: bytes, timeout: float) -> bytes | None:
+        """The first ok answer of one query, or ``None`` when none came."""
         try:
             replies = self.session.get(
-                key, payload=payload, timeout=max(0.01, timeout), consolidation=zenoh.ConsolidationMode.NONE
+                key, payload=payload, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
             )  # each reply as it comes: a replica's answer is as good as any
             for reply in replies:
                 if reply.ok is not None:
@@ -89,9 +105,7 @@ class RegistryClient:
                     raise protocol.decode_error(err)
         except zenoh.ZError as e:
             raise RegistryUnreachable(f"cannot query {key}: {zconfig.clean_message(str(e))}") from None
-        waited = time.monotonic() - t0
-        why = "no registry is reachable" if waited < 0.9 * timeout else "the registry stalled"
-        raise RegistryUnreachable(f"no answer on {key} within {waited:.2f} s ({why})")
+        return None
 
     def _ask(self, endpoint: str, message: Any, timeout: float) -> Any:
         data = self.request(endpoint, rp.encode_message(message), timeout)
