@@ -235,7 +235,7 @@ def test_robots_file_errors(tmp_path, text, match):
     f.write_text(text)
     with pytest.raises(ConfigError, match=match):
         read_robots_file(f)
-    with pytest.raises(ConfigError, match="cannot read"):
+    with pytest.raises(ConfigError, match="does not exist"):
         read_robots_file(tmp_path / "missing")
 
 

@@ -17,7 +17,8 @@ import typer
 from typer.testing import CliRunner
 
 from adapters_store import Store, digest_of, formats
-from policylib.cli.store import adapters_app, add_adapter_cmd, add_base_cmd
+from policylib.cli.add import add_adapter_cmd, add_base_cmd
+from policylib.cli.store import adapters_app
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -244,7 +245,8 @@ import sys
 import time
 sys.path.insert(0, sys.argv[1])
 import typer
-from policylib.cli.store import adapters_app, add_adapter_cmd, add_base_cmd
+from policylib.cli.add import add_adapter_cmd, add_base_cmd
+from policylib.cli.store import adapters_app
 app = typer.Typer()
 app.add_typer(adapters_app, name="adapters")
 app.command("add-adapter")(add_adapter_cmd)

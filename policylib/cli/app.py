@@ -15,7 +15,7 @@ import importlib.util
 
 import typer
 
-from policylib.cli import bench, demo, interop, library, network, registry, report, serve, store, train, trust
+from policylib.cli import add, bench, demo, interop, library, network, registry, report, serve, store, train, trust
 
 HELP = "LoRA policy libraries for Meta-World robots: train, store, serve."
 
@@ -52,8 +52,8 @@ def _register() -> None:
     app.command("eval")(train.eval_cmd)
     app.command("import-base")(interop.import_base_cmd)
     app.command("export")(interop.export_cmd)
-    app.command("add-adapter")(store.add_adapter_cmd)
-    app.command("add-base")(store.add_base_cmd)
+    app.command("add-adapter")(add.add_adapter_cmd)
+    app.command("add-base")(add.add_base_cmd)
     app.add_typer(store.adapters_app, name="adapters")
     app.command("serve")(serve.serve_cmd)
     app.command("push")(serve.push_cmd)

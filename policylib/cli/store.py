@@ -28,18 +28,13 @@ import typer
 from adapters_store import DEFAULT_GRACE_SECONDS, Store, StoreError
 from policylib.cli.common import (
     EXIT_FAILURE,
-    FORCE_OPTION,
     JSON_OPTION,
-    adapter_family,
-    check_adapter_task,
-    check_task,
     emit_json,
     fail,
-    read_input,
     user_errors,
 )
 
-__all__ = ["adapters_app", "add_adapter_cmd", "add_base_cmd"]
+__all__ = ["STORE_HELP", "adapters_app", "open_store"]
 
 log = logging.getLogger(__name__)
 
@@ -50,13 +45,13 @@ adapters_app = typer.Typer(
     add_completion=False,
 )
 
-_STORE_HELP = "Store directory (default: $POLICYLIB_STORE, else the user data dir's policylib/store)."
+STORE_HELP = "Store directory (default: $POLICYLIB_STORE, else the user data dir's policylib/store)."
 _TARGET_HELP = (
     "Task name, or digest: sha256:<64 hex> or the hex digits alone, or an unambiguous prefix of 4+ hex digits."
 )
 
 
-def _open(store: Path | None, *, create: bool = False, read_only: bool = False) -> Store:
+def open_store(store: Path | None, *, create: bool = False, read_only: bool = False) -> Store:
     """The store at ``store`` (default: :func:`adapters_store.layout.default_root`).
 
     :param create: create a missing store (the commands that add objects); otherwise a
@@ -138,88 +133,18 @@ def _signer_line(sig: dict[str, Any]) -> str:
 # ---------------------------------------------------------------------------- top-level commands
 
 
-def add_adapter_cmd(
-    file: Path = typer.Argument(..., help="Adapter file (.safetensors) to validate and store.", show_default=False),
-    task: str = typer.Option(
-        ...,
-        "--task",
-        "-t",
-        help="Task to point at the adapter: a Meta-World v3 task, or a task of the adapter's base's family "
-        "(another name needs --force; any name follows the pattern ^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$, no '..').",
-    ),
-    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
-    dry_run: bool = typer.Option(False, "--dry-run", help="Validate only; write nothing."),
-    json: bool = JSON_OPTION,
-    base: Path | None = typer.Option(
-        None,
-        "--base",
-        help="Base file, if the adapter's base is not yet in the store (it is validated and stored too).",
-    ),
-    signature: Path | None = typer.Option(
-        None,
-        "--signature",
-        help="Detached signature (from `policylib sign`) to store with the adapter; it must cover this "
-        "adapter, TASK and its base.",
-    ),
-    force: bool = FORCE_OPTION,
-) -> None:
-    """Validate an adapter, store it, and point TASK at it (atomically).
-
-    Refuses a task that is not a task of the adapter's family (Meta-World v3 for an adapter of
-    Meta-World's sizes, the task list of a ``--base`` that declares one) and an adapter whose
-    metadata names another task (``--force`` accepts both, with a warning).
-    """
-    from adapters_store.names import validate_task_name
-    from policylib.cli.trust import adapter_facts, check_covers, read_signature
-
-    with user_errors(catch_all=True):
-        _check_adapter_family(validate_task_name(task), file, base, force)
-        data = read_input(file)
-        check_adapter_task(data, str(file), task, force=force)
-        base_bytes = read_input(base) if base is not None else None
-        document = read_signature(signature) if signature is not None else None
-        if document is not None:
-            check_covers(document, adapter_facts(data, source=str(file)), task)
-        st = _open(store, create=True)
-        res = st.add_adapter(data, task, dry_run=dry_run, base=base_bytes, source=str(file))
-        if document is not None and not dry_run:
-            st.add_signature(res.digest, document)
-        if json:
-            emit_json(res.to_json())
-            return
-        verb = "would point" if dry_run else "pointed"
-        note = " (already stored)" if res.existed else ""
-        typer.echo(f"{'valid adapter' if dry_run else 'stored adapter'} {res.digest}{note}")
-        typer.echo(f"{verb} task {task} -> {res.digest.short} (was {res.previous or 'unset'})")
-
-
-def add_base_cmd(
-    file: Path = typer.Argument(..., help="Base policy file (.safetensors) to validate and store.", show_default=False),
-    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
-    json: bool = JSON_OPTION,
-) -> None:
-    """Validate a base policy and store it."""
-    with user_errors(catch_all=True):
-        data = read_input(file)
-        res = _open(store, create=True).add_base(data, source=str(file))
-        if json:
-            emit_json(res.to_json())
-            return
-        typer.echo(f"stored base {res.digest}{' (already stored)' if res.existed else ''}")
-
-
 # ---------------------------------------------------------------------------- adapters sub-commands
 
 
 @adapters_app.command("list")
 def list_cmd(
-    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
+    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
     all_objects: bool = typer.Option(False, "--all", "-a", help="List every object, not only task refs."),
     json: bool = JSON_OPTION,
 ) -> None:
     """List tasks and the objects they point at (or every object with --all)."""
     with user_errors(catch_all=True):
-        st = _open(store, read_only=True)
+        st = open_store(store, read_only=True)
         refs = st.refs()
         if all_objects:
             by_digest: dict[str, list[str]] = {}
@@ -265,7 +190,7 @@ def list_cmd(
 @adapters_app.command("show")
 def show_cmd(
     target: str = typer.Argument(..., metavar="TASK-or-DIGEST", help=_TARGET_HELP),
-    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
+    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
     trust: list[Path] | None = typer.Option(
         None, "--trust", help="Verify the signatures against these public keys (NAME.pub files or directories)."
     ),
@@ -280,7 +205,7 @@ def show_cmd(
 
     with user_errors(catch_all=True):
         trust_set = TrustSet.from_paths(trust) if trust else None
-        st = _open(store, read_only=True)
+        st = open_store(store, read_only=True)
         inf = st.info(_target(st, target))
         tasks = st.tasks_for(inf.digest)
         signatures = _signatures(st, inf.digest, trust_set, inf.base_digest) if inf.kind == "adapter" else []
@@ -311,27 +236,13 @@ def show_cmd(
 
 
 def _library_mark(digest: str) -> dict[str, Any] | None:
-    """The shipped library's mark of an adapter (``None`` if the library does not list it); a warning
-    on stderr names the figure of one below the bar."""
-    from policylib.library.marks import BELOW_BAR, adapter_marks
+    """The shipped library's mark of an adapter; a warning on stderr names the figure of one below the bar."""
+    from policylib.library.marks import BELOW_BAR, adapter_mark_json
 
-    found = adapter_marks().get(digest)
-    if found is None:
-        return None
-    task, m = found
-    text = f"{task}: {m.text()}"
-    if m.verdict == BELOW_BAR:
-        typer.echo(f"warning: the shipped library's {text}; selecting it still works", err=True)
-    lo, hi = m.interval
-    return {
-        "task": task,
-        "verdict": m.verdict,
-        "successes": m.successes,
-        "episodes": m.episodes,
-        "wilson95": [lo, hi],
-        "bar": m.bar,
-        "text": text,
-    }
+    mark = adapter_mark_json(digest)
+    if mark is not None and mark["verdict"] == BELOW_BAR:
+        typer.echo(f"warning: the shipped library's {mark['text']}; selecting it still works", err=True)
+    return mark
 
 
 @adapters_app.command("export")
@@ -339,7 +250,7 @@ def export_cmd(
     target: str | None = typer.Argument(None, metavar="[TASK-or-DIGEST]", help=_TARGET_HELP, show_default=False),
     out: Path = typer.Option(..., "--out", "-o", help="File to write (replaced atomically if it exists)."),
     base: bool = typer.Option(False, "--base", help="Export the store's base (the only one; else give its digest)."),
-    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
+    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
     json: bool = JSON_OPTION,
 ) -> None:
     """Write one object of the store (an adapter, or the base with --base) to a file, verified.
@@ -350,7 +261,7 @@ def export_cmd(
     from adapters_store.fsio import atomic_write_bytes
 
     with user_errors(catch_all=True):
-        st = _open(store, read_only=True)
+        st = open_store(store, read_only=True)
         if not out.parent.is_dir() or out.is_dir():
             fail(f"--out {out}: {'is a directory' if out.is_dir() else f'no such directory {out.parent}'}")
         digest = _export_digest(st, target, base)
@@ -382,12 +293,12 @@ def _export_digest(st: Store, target: str | None, base: bool) -> str:
 @adapters_app.command("history")
 def history_cmd(
     task: str = typer.Argument(..., help="Task name."),
-    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
+    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
     json: bool = JSON_OPTION,
 ) -> None:
     """Show the history of a task's ref, oldest first."""
     with user_errors(catch_all=True):
-        st = _open(store, read_only=True)
+        st = open_store(store, read_only=True)
         entries = st.history(task)
         current = st.ref(task)
         if json:
@@ -417,12 +328,12 @@ def rollback_cmd(
         metavar="DIGEST",
         help="Digest (or unique prefix) from the task's history; default: undo the last change.",
     ),
-    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
+    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
     json: bool = JSON_OPTION,
 ) -> None:
     """Point TASK back at an earlier version."""
     with user_errors(catch_all=True):
-        st = _open(store)
+        st = open_store(store)
         before = st.ref(task)
         d = st.rollback(task, "sha256:" + to.lower() if to is not None and _HEX.match(to.lower()) else to)
         if json:
@@ -434,12 +345,12 @@ def rollback_cmd(
 @adapters_app.command("rm")
 def rm_cmd(
     task: str = typer.Argument(..., help="Task name whose ref to remove (objects are kept until gc)."),
-    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
+    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
     json: bool = JSON_OPTION,
 ) -> None:
     """Remove a task's ref (history is kept, so `rollback` can restore it)."""
     with user_errors(catch_all=True):
-        prev = _open(store).remove_ref(task)
+        prev = open_store(store).remove_ref(task)
         if json:
             emit_json({"task": task, "removed": prev})
             return
@@ -448,7 +359,7 @@ def rm_cmd(
 
 @adapters_app.command("verify")
 def verify_cmd(
-    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
+    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
     quarantine: bool = typer.Option(False, "--quarantine", help="Move corrupt objects to quarantine/."),
     repair: bool = typer.Option(
         False, "--repair", help="First drop history lines whose change never took effect (as each ref's state says)."
@@ -462,7 +373,7 @@ def verify_cmd(
     exit code stays 0, and ``--repair`` settles them.
     """
     with user_errors(catch_all=True):
-        st = _open(store, read_only=not (quarantine or repair))
+        st = open_store(store, read_only=not (quarantine or repair))
         settled = st.repair_history() if repair else {}
         rep = st.verify_report(quarantine=quarantine)
         if json:
@@ -492,12 +403,12 @@ def gc_cmd(
         False, "--prune-history", help="Do not count objects named only in task histories as referenced."
     ),
     dry_run: bool = typer.Option(False, "--dry-run", help="Report what would be removed; remove nothing."),
-    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
+    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
     json: bool = JSON_OPTION,
 ) -> None:
     """Remove unreferenced objects older than the grace period."""
     with user_errors(catch_all=True):
-        st = _open(store, read_only=dry_run)
+        st = open_store(store, read_only=dry_run)
         rep = st.gc(grace, prune_history=prune_history, dry_run=dry_run)
         rep = dataclasses.replace(rep, swept_temp=rep.swept_temp + st.swept_on_open)  # the open's sweep counts too
         if json:
@@ -511,19 +422,3 @@ def gc_cmd(
             f"{len(rep.removed)} object(s) {'to remove' if dry_run else 'removed'} "
             f"({rep.freed_bytes / 1e6:.1f} MB), {rep.kept} kept, {rep.swept_temp} temp file(s) swept"
         )
-
-
-def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool) -> None:
-    """Refuse ``task`` if it is not a task of the adapter's family (a Meta-World name needs no file read)."""
-    from policylib.family import METAWORLD_V3
-
-    family = METAWORLD_V3
-    if not METAWORLD_V3.knows(task):
-        try:
-            from adapters_store import formats
-
-            meta = formats.parse_object(read_input(base), source=str(base)).meta if base is not None else None
-            family = adapter_family(read_input(file), str(file), meta)
-        except Exception:  # an unreadable file: refused by name here, by its own error otherwise
-            family = METAWORLD_V3
-    check_task(task, force=force, forceable=True, family=family)

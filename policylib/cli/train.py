@@ -181,7 +181,9 @@ def train_base_cmd(
     _train(cfg, resume)
 
 
-def _check_finetune(mode: str, rank: int | None, publish: bool, zenoh_mode: str | None, zenoh_config: Path | None):
+def _check_finetune(
+    mode: str, rank: int | None, publish: bool, zenoh_mode: str | None, zenoh_config: Path | None, sign_key: Path | None
+) -> None:
     check_zenoh_options(zenoh_mode, zenoh_config)
     if mode not in ("lora", "full", "scratch"):
         fail(f"--mode must be lora, full or scratch, got {mode!r}")
@@ -189,6 +191,7 @@ def _check_finetune(mode: str, rank: int | None, publish: bool, zenoh_mode: str 
         fail("--mode lora needs --rank")
     if publish and mode != "lora":
         fail("--publish pushes a LoRA adapter: it needs --mode lora")
+    _check_sign_key(sign_key, mode)
 
 
 def _check_sign_key(sign_key: Path | None, mode: str) -> None:
@@ -237,6 +240,17 @@ def _hidden_layers(base: Path) -> list[str]:
     return [n for n in formats.linear_layer_shapes(meta) if n not in HEAD_TARGETS]
 
 
+_SIGN_KEY = typer.Option(
+    None,
+    "--sign-key",
+    help="Sign the actor-only adapter with this private key (NAME.key): writes adapter.actor.sig beside it, "
+    "and --publish sends the signature along.",
+)
+_FORCE_PUBLISH = typer.Option(
+    False, "--force", help="--publish even if the adapter's metadata names another task (a warning is logged)."
+)
+
+
 def finetune_cmd(
     base: Path | None = typer.Option(None, help="Base policy file (base.safetensors); needed for lora/full."),
     task: str = typer.Option(..., help=TASK_HELP),
@@ -266,15 +280,8 @@ def finetune_cmd(
     zenoh_mode: str | None = zenoh_mode_option("--zenoh-mode"),
     zenoh_config: Path | None = ZENOH_CONFIG_OPTION,
     publish_timeout: float = typer.Option(60.0, help="Seconds to wait for the robot's acknowledgement (--publish)."),
-    sign_key: Path | None = typer.Option(
-        None,
-        "--sign-key",
-        help="Sign the actor-only adapter with this private key (NAME.key): writes adapter.actor.sig beside it, "
-        "and --publish sends the signature along.",
-    ),
-    force: bool = typer.Option(
-        False, "--force", help="--publish even if the adapter's metadata names another task (a warning is logged)."
-    ),
+    sign_key: Path | None = _SIGN_KEY,
+    force: bool = _FORCE_PUBLISH,
     env: str | None = _ENV,
     env_kwargs: list[str] | None = _ENV_KWARGS,
     success_key: list[str] | None = _SUCCESS_KEY,
@@ -283,20 +290,15 @@ def finetune_cmd(
 ) -> None:
     """Fine-tune a base policy on a task with LoRA or fully, stopping early at >= 98% success.
 
-    ``--env`` trains on any Gymnasium environment (``--env-kwargs``, ``--success-key``,
-    ``--success-return``); give ``--hyperparams`` for its PPO settings (the network is the base's).
+    ``--env`` trains on any Gymnasium environment (``--env-kwargs``, ``--success-key``, ``--success-return``);
+    give ``--hyperparams`` for its PPO settings (the network is the base's).
 
-    With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards (over
-    ``--connect``, ``--zenoh-mode``, ``--zenoh-config``); with ``--sign-key`` it is signed first.
+    With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards (over ``--connect``,
+    ``--zenoh-mode``, ``--zenoh-config``); with ``--sign-key`` it is signed first.
     """
     setup_logging(verbose)
-    _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config)
-    gym_env = env_spec(env, env_kwargs, success_key, success_return)
-    if gym_env is None:
-        run(check_task, task)
-    else:
-        check_env_task(task, base if mode != "scratch" else None)
-    _check_sign_key(sign_key, mode)
+    _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config, sign_key)
+    gym_env = _check_finetune_task(task, mode, base, env_spec(env, env_kwargs, success_key, success_return))
     from policylib.train.config import TrainConfig, check_backend, with_preset
 
     run(check_backend, rollout)
@@ -329,6 +331,15 @@ def finetune_cmd(
         _publish(
             adapter, task, robot, client_config(connect, zenoh_mode, zenoh_config), publish_timeout, document, force
         )
+
+
+def _check_finetune_task(task: str, mode: str, base: Path | None, gym_env: Any) -> Any:
+    """Check ``task`` (a Meta-World task, or one of the base's family with ``--env``); return ``gym_env``."""
+    if gym_env is None:
+        run(check_task, task)
+    else:
+        check_env_task(task, base if mode != "scratch" else None)
+    return gym_env
 
 
 def _publish(

@@ -36,6 +36,7 @@ __all__ = [
     "NOT_MEASURED",
     "UNDECIDED",
     "Mark",
+    "adapter_mark_json",
     "adapter_marks",
     "apply_mark",
     "below_bar_adapters",
@@ -150,3 +151,21 @@ def adapter_marks(library: Path = LIBRARY_DIR) -> dict[str, tuple[str, Mark]]:
 def below_bar_adapters(library: Path = LIBRARY_DIR) -> dict[str, tuple[str, Mark]]:
     """The adapters a library marks below its bar, by digest (see :func:`adapter_marks`)."""
     return {d: (t, m) for d, (t, m) in adapter_marks(library).items() if m.verdict == BELOW_BAR}
+
+
+def adapter_mark_json(digest: str) -> dict[str, Any] | None:
+    """The shipped library's mark of an adapter as JSON (``None`` if the library does not list it)."""
+    found = adapter_marks().get(digest)
+    if found is None:
+        return None
+    task, m = found
+    lo, hi = m.interval
+    return {
+        "task": task,
+        "verdict": m.verdict,
+        "successes": m.successes,
+        "episodes": m.episodes,
+        "wilson95": [lo, hi],
+        "bar": m.bar,
+        "text": f"{task}: {m.text()}",
+    }
