@@ -181,25 +181,8 @@ def train_base_cmd(
     _train(cfg, resume)
 
 
-def _checked_env(
-    task: str,
-    base: Path | None,
-    env: str | None,
-    env_kwargs: list[str] | None,
-    success_key: list[str] | None,
-    success_return: float | None,
-) -> Any:
-    """Check ``--task`` (against Meta-World, or with ``--env`` against the base's family); return the env spec."""
-    gym_env = env_spec(env, env_kwargs, success_key, success_return)
-    if gym_env is None:
-        run(check_task, task)
-    else:
-        check_env_task(task, base)
-    return gym_env
-
-
 def _check_finetune(
-    mode: str, rank: int | None, publish: bool, zenoh_mode: str | None, zenoh_config: Path | None
+    mode: str, rank: int | None, publish: bool, zenoh_mode: str | None, zenoh_config: Path | None, sign_key: Path | None
 ) -> None:
     check_zenoh_options(zenoh_mode, zenoh_config)
     if mode not in ("lora", "full", "scratch"):
@@ -208,19 +191,18 @@ def _check_finetune(
         fail("--mode lora needs --rank")
     if publish and mode != "lora":
         fail("--publish pushes a LoRA adapter: it needs --mode lora")
+    _check_sign_key(sign_key, mode)
 
 
-def _check_sign_key(sign_key: Path | None, mode: str, rollout: str) -> None:
-    """Refuse ``--sign-key`` outside LoRA mode, an unusable key, and an unknown ``--rollout``, before the training starts."""
-    from policylib.train.config import check_backend
+def _check_sign_key(sign_key: Path | None, mode: str) -> None:
+    """Refuse ``--sign-key`` outside LoRA mode, and an unusable key before the training starts."""
+    if sign_key is None:
+        return
+    from policylib.trust import load_private_key
 
-    if sign_key is not None:
-        from policylib.trust import load_private_key
-
-        if mode != "lora":
-            fail("--sign-key signs a LoRA adapter: it needs --mode lora")
-        run(load_private_key, sign_key)
-    run(check_backend, rollout)
+    if mode != "lora":
+        fail("--sign-key signs a LoRA adapter: it needs --mode lora")
+    run(load_private_key, sign_key)
 
 
 def _sign(adapter: Path, sign_key: Path, task: str) -> bytes:
@@ -259,6 +241,17 @@ def _hidden_layers(base: Path) -> list[str]:
     return [n for n in formats.linear_layer_shapes(meta) if n not in HEAD_TARGETS]
 
 
+_SIGN_KEY = typer.Option(
+    None,
+    "--sign-key",
+    help="Sign the actor-only adapter with this private key (NAME.key): writes adapter.actor.sig beside it, "
+    "and --publish sends the signature along.",
+)
+_FORCE_PUBLISH = typer.Option(
+    False, "--force", help="--publish even if the adapter's metadata names another task (a warning is logged)."
+)
+
+
 def finetune_cmd(
     base: Path | None = typer.Option(None, help="Base policy file (base.safetensors); needed for lora/full."),
     task: str = typer.Option(..., help=TASK_HELP),
@@ -288,15 +281,8 @@ def finetune_cmd(
     zenoh_mode: str | None = zenoh_mode_option("--zenoh-mode"),
     zenoh_config: Path | None = ZENOH_CONFIG_OPTION,
     publish_timeout: float = typer.Option(60.0, help="Seconds to wait for the robot's acknowledgement (--publish)."),
-    sign_key: Path | None = typer.Option(
-        None,
-        "--sign-key",
-        help="Sign the actor-only adapter with this private key (NAME.key): writes adapter.actor.sig beside it, "
-        "and --publish sends the signature along.",
-    ),
-    force: bool = typer.Option(
-        False, "--force", help="--publish even if the adapter's metadata names another task (a warning is logged)."
-    ),
+    sign_key: Path | None = _SIGN_KEY,
+    force: bool = _FORCE_PUBLISH,
     env: str | None = _ENV,
     env_kwargs: list[str] | None = _ENV_KWARGS,
     success_key: list[str] | None = _SUCCESS_KEY,
@@ -305,15 +291,18 @@ def finetune_cmd(
 ) -> None:
     """Fine-tune a base policy on a task with LoRA or fully, stopping early at >= 98% success.
 
-    With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards (``--connect``,
+    ``--env`` trains on any Gymnasium environment (``--env-kwargs``, ``--success-key``, ``--success-return``);
+    give ``--hyperparams`` for its PPO settings (the network is the base's).
+
+    With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards (over ``--connect``,
     ``--zenoh-mode``, ``--zenoh-config``); with ``--sign-key`` it is signed first.
     """
     setup_logging(verbose)
-    _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config)
-    gym_env = _checked_env(task, base if mode != "scratch" else None, env, env_kwargs, success_key, success_return)
-    _check_sign_key(sign_key, mode, rollout)
-    from policylib.train.config import TrainConfig, with_preset
+    _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config, sign_key)
+    gym_env = _check_finetune_task(task, mode, base, env_spec(env, env_kwargs, success_key, success_return))
+    from policylib.train.config import TrainConfig, check_backend, with_preset
 
+    run(check_backend, rollout)
     cfg = TrainConfig(
         task=task,
         mode=mode,
@@ -337,17 +326,21 @@ def finetune_cmd(
         env=gym_env,
     )
     _train(run(with_preset, cfg, eval_every is not None), resume)
-    _sign_and_publish(out, task, sign_key, publish, robot, (connect, zenoh_mode, zenoh_config), publish_timeout, force)
-
-
-def _sign_and_publish(
-    out: Path, task: str, sign_key: Path | None, publish: bool, robot: str, zenoh: tuple, timeout: float, force: bool
-) -> None:
-    """After a fine-tune: sign its actor-only adapter (``--sign-key``) and push it (``--publish``)."""
     adapter = out / "adapter.actor.safetensors"
     document = _sign(adapter, sign_key, task) if sign_key is not None else None
     if publish:
-        _publish(adapter, task, robot, client_config(*zenoh), timeout, document, force)
+        _publish(
+            adapter, task, robot, client_config(connect, zenoh_mode, zenoh_config), publish_timeout, document, force
+        )
+
+
+def _check_finetune_task(task: str, mode: str, base: Path | None, gym_env: Any) -> Any:
+    """Check ``task`` (a Meta-World task, or one of the base's family with ``--env``); return ``gym_env``."""
+    if gym_env is None:
+        run(check_task, task)
+    else:
+        check_env_task(task, base if mode != "scratch" else None)
+    return gym_env
 
 
 def _publish(
@@ -390,7 +383,11 @@ def eval_cmd(
     An adapter whose metadata names another task than ``--task`` is refused (``--force``
     evaluates it anyway).
     """
-    gym_env = _checked_env(task, base or policy, env, env_kwargs, success_key, success_return)
+    gym_env = env_spec(env, env_kwargs, success_key, success_return)
+    if gym_env is None:
+        run(check_task, task)
+    else:
+        check_env_task(task, base or policy)
     if episodes <= 0:
         fail("--episodes must be > 0")
     run(_check_eval_policy, policy, task, force)
