@@ -25,7 +25,7 @@ from typing import Any
 from policylib.errors import ConfigError, UnknownTaskError
 from policylib.spec import ACT_DIM, METAWORLD_V3_TASKS, OBS_DIM
 
-__all__ = ["METAWORLD_V3", "OPEN", "BaseSpec", "Box", "TaskFamily", "family_of", "read_family"]
+__all__ = ["METAWORLD_V3", "OPEN", "BaseSpec", "Box", "TaskFamily", "default_family", "family_of", "read_family"]
 
 
 @dataclass(frozen=True)
@@ -89,22 +89,24 @@ class TaskFamily:
 
 #: The reference family: Meta-World v3's 50 tasks.
 METAWORLD_V3 = TaskFamily("metaworld-v3", METAWORLD_V3_TASKS, "Meta-World v3 (MT1), Sawyer arm")
-#: The family of a base on other spaces that declares none: any valid task name.
+#: A family without a task list: any valid task name (``import-base`` of a policy on other spaces, without ``--family``).
 OPEN = TaskFamily("open", (), "a base that declares no task family: any task name")
 
 
 def family_of(base_meta: Mapping[str, Any]) -> TaskFamily:
-    """The task family of a base: the one it declares; without one, Meta-World v3 for a base on
-    Meta-World's spaces (every base written before families existed) and :data:`OPEN` otherwise.
+    """The task family of a base: the one it declares; without one, Meta-World v3 (every base
+    written before families existed). ``import-base`` declares :data:`OPEN` for a policy on
+    other spaces imported without a family file.
 
     :param base_meta: a (validated) base metadata object.
     """
     d = base_meta.get("family")
-    if d:
-        return TaskFamily.from_meta(d)
-    if int(base_meta.get("obs_dim", OBS_DIM)) == OBS_DIM and int(base_meta.get("act_dim", ACT_DIM)) == ACT_DIM:
-        return METAWORLD_V3
-    return OPEN
+    return TaskFamily.from_meta(d) if d else METAWORLD_V3
+
+
+def default_family(obs_dim: int, act_dim: int) -> TaskFamily:
+    """The family of a policy with these sizes and no declared family: Meta-World v3 for 39 x 4, else :data:`OPEN`."""
+    return METAWORLD_V3 if (obs_dim, act_dim) == (OBS_DIM, ACT_DIM) else OPEN
 
 
 def read_family(path: Path | str) -> TaskFamily:

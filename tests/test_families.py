@@ -17,7 +17,7 @@ import pytest
 from adapters_store.errors import BadMetadata
 from adapters_store.meta import check_base_meta
 from policylib.errors import ConfigError, UnknownTaskError
-from policylib.family import METAWORLD_V3, OPEN, BaseSpec, Box, TaskFamily, family_of, read_family
+from policylib.family import METAWORLD_V3, OPEN, BaseSpec, Box, TaskFamily, default_family, family_of, read_family
 from policylib.serve import protocol as P
 from policylib.spec import ACT_DIM, OBS_DIM
 
@@ -47,7 +47,8 @@ def test_a_base_without_family_reads_as_metaworld_or_open():
     spec = BaseSpec.from_meta(old)
     assert spec.family is METAWORLD_V3 and len(spec.family.tasks) == 50
     assert spec.action.hold() == (0.0,) * ACT_DIM and spec.observation.low == (None,) * OBS_DIM
-    assert family_of(_meta()) is OPEN and OPEN.knows("anything-at-all")
+    assert family_of(_meta()) is METAWORLD_V3  # a base that declares no family: Meta-World's names
+    assert default_family(3, 1) is OPEN and OPEN.knows("anything-at-all") and default_family(39, 4) is METAWORLD_V3
 
 
 def test_family_did_you_mean_and_hold():

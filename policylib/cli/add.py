@@ -62,7 +62,7 @@ def add_adapter_cmd(
     from policylib.cli.trust import adapter_facts, check_covers, read_signature
 
     with user_errors(catch_all=True):
-        _check_adapter_family(validate_task_name(task), file, base, force)
+        _check_adapter_family(validate_task_name(task), file, base, force, store)
         data = read_input(file)
         check_adapter_task(data, str(file), task, force=force)
         base_bytes = read_input(base) if base is not None else None
@@ -97,7 +97,20 @@ def add_base_cmd(
         typer.echo(f"stored base {res.digest}{' (already stored)' if res.existed else ''}")
 
 
-def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool) -> None:
+def _stored_base_meta(adapter: bytes, store: Path | None) -> dict | None:
+    """The metadata of the adapter's base if ``store`` holds it (``None`` otherwise)."""
+    from adapters_store import formats
+    from adapters_store.layout import default_root
+
+    digest = formats.parse_object(adapter).meta.get("base_digest")
+    root = Path(store).expanduser() if store is not None else default_root()
+    if not isinstance(digest, str) or not (root / "store.json").is_file():
+        return None
+    st = open_store(root, read_only=True)
+    return formats.parse_object(st.get(digest)).meta if st.has(digest) else None
+
+
+def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool, store: Path | None) -> None:
     """Refuse ``task`` if it is not a task of the adapter's family (a Meta-World name needs no file read)."""
     from policylib.family import METAWORLD_V3
 
@@ -106,8 +119,9 @@ def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool)
         try:
             from adapters_store import formats
 
+            data = read_input(file)
             meta = formats.parse_object(read_input(base), source=str(base)).meta if base is not None else None
-            family = adapter_family(read_input(file), str(file), meta)
+            family = adapter_family(data, str(file), meta if meta is not None else _stored_base_meta(data, store))
         except Exception:  # an unreadable file: refused by name here, by its own error otherwise
             family = METAWORLD_V3
     check_task(task, force=force, forceable=True, family=family)

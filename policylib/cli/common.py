@@ -193,14 +193,13 @@ def adapter_family(data: bytes, source: str, base_meta: dict | None = None) -> T
     :raises adapters_store.InvalidObject: not a safetensors object of policylib.
     """
     from adapters_store import formats
-    from policylib.family import family_of
+    from policylib.family import default_family, family_of
 
     if base_meta is not None:
         return family_of(base_meta)
     parsed = formats.parse_object(data, source=source)
     mean, log_std = parsed.tensors.get("obs_rms.mean"), parsed.tensors.get("log_std")
-    dims = {"obs_dim": mean.shape[0] if mean else 0, "act_dim": log_std.shape[0] if log_std else 0}
-    return family_of(dims)
+    return default_family(mean.shape[0] if mean else 0, log_std.shape[0] if log_std else 0)
 
 
 def read_input(path: Path) -> bytes:

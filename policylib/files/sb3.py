@@ -20,6 +20,7 @@ from gymnasium import spaces
 
 from adapters_store.bounds import MAX_OBS_CLIP
 from policylib.errors import ArtifactError
+from policylib.family import METAWORLD_V3, default_family
 from policylib.files.artifacts import (
     AdapterArtifact,
     BaseArtifact,
@@ -89,6 +90,9 @@ def import_sb3(
         )
         logger.warning("no --vecnormalize given: the base will use identity normalization")
     meta = {"imported_from": model_zip.name, "timesteps": int(model.num_timesteps)}
+    family = default_family(policy.observation_space.shape[0], policy.action_space.shape[0])
+    if family is not METAWORLD_V3:
+        meta["family"] = family.to_meta()  # another policy than Meta-World's: any task name, unless --family
     meta.update(extra or {})
     return save_base(Path(out), policy, norm, meta)
 
