@@ -119,7 +119,11 @@ class Publisher:
                 existed, staged = self.files.commit_locked(data, digest, staged)
                 if requires is not None:
                     self.files.touch(requires)
-                previous = self.refs.set_locked(task, digest, action="set") if task is not None else None
-                return existed, previous
+                if task is None:
+                    return existed, None
+                current = self.refs.ref(task)
+                if existed and current == digest:  # a repeated push (a retry): the ref already names it
+                    return existed, current
+                return existed, self.refs.set_locked(task, digest, action="set")
         finally:
             self.files.discard(staged)

@@ -266,6 +266,9 @@ class Store:
     ) -> AddResult:
         """Validate an adapter, store it and point ``task`` at it, atomically.
 
+        Adding again the adapter that ``task`` already names changes nothing and appends no
+        history line (a retried push is idempotent).
+
         The object write and the ref update happen under the store lock, so a
         concurrent :meth:`gc` cannot collect the object in between.
 

@@ -102,7 +102,7 @@ def test_an_unreachable_robot_exits_3(tmp_path):
     p = _supervisor("status", "--robot", "nobody", "--connect", endpoint, "--timeout", "1")
     assert p.returncode == EXIT_UNREACHABLE
     _one_error_line(p.stderr, "timeout: no reply on policylib/nobody/status within ")  # the time waited:
-    _one_error_line(p.stderr, "the query ended before its 1 s timeout, so no server answers it")  # nobody serves it
+    _one_error_line(p.stderr, "queries, each ended without a reply)")  # nobody serves it: asked again until the timeout
 
 
 def test_no_router_exits_3(tmp_path):

@@ -304,9 +304,7 @@ def test_no_router_names_the_endpoint_tried():
 
 def test_a_timeout_says_how_long_it_waited(server):
     with PolicyClient("net-nobody", zconfig.client_config([server["endpoint"]]), timeout=3) as c:
-        ended_early = (
-            r"no reply on policylib/net-nobody/status within \d+\.\d\d s: the query ended before its 3 s timeout"
-        )
+        ended_early = r"no reply on policylib/net-nobody/status within 3 s \(\d+ queries, each ended without a reply\)"
         with pytest.raises(ServiceTimeout, match=ended_early):
             c.status()
         with pytest.raises(ServiceTimeout, match=r"the server for robot 'net-nobody' did not answer within 0\.3 s$"):

@@ -186,3 +186,32 @@ def bench_install_cmd(
     with progress("serve starts", 2 * (WARMUP + repeat)) as advance:
         run(run_install_bench, out, venv=venv, keep=keep, repeat=repeat, on_start=advance, note=note)
     typer.echo(f"wrote the Install section of {out}")
+
+
+@bench_app.command("network")
+def bench_network_cmd(
+    hz: float = typer.Option(50.0, min=1.0, help="The controller's rate (its deadline is one period)."),
+    short: bool = typer.Option(
+        False, "--short", help="A few seconds per condition (2 s partition) instead of the long matrix."
+    ),
+    only: list[str] = typer.Option(
+        [], "--only", help="Run only this condition (repeatable): clean, lan, wifi, loss, partition, router, freeze."
+    ),
+    out: Path = typer.Option(
+        Path("docs/benchmarks.md"),
+        help="Markdown file whose Network section is replaced; docs/controller.md beside it gets the bounds.",
+    ),
+) -> None:
+    """Network: the fail-safe controller over real links (network namespaces, a fault proxy) with real faults.
+
+    Needs root, iproute2 and a source checkout (the lab lives in tests/netlab).
+    Exits 1 if any executed action was late or non-finite.
+    """
+    from policylib.bench.network import run_network
+
+    setup_logging()
+    rows = run(run_network, out, short=short, hz=hz, only=list(only) or None)
+    typer.echo(json.dumps(rows, indent=1, default=str))
+    typer.echo(f"wrote the Network section of {out}")
+    if any(r["audit"]["late_executed"] or r["audit"]["nonfinite_executed"] for r in rows):
+        raise typer.Exit(EXIT_FAILURE)

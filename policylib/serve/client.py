@@ -45,6 +45,10 @@ DEFAULT_TIMEOUT = 5.0
 _ZENOH_TIMEOUT = b"Timeout"
 #: Uploads can take longer (validation + fsync on the robot).
 ADD_TIMEOUT = 60.0
+#: Seconds before a request whose query ended without a reply is sent again (doubling each time).
+EMPTY_RETRY_S = 0.05
+#: The longest wait between two such repeats.
+EMPTY_RETRY_MAX_S = 0.5
 #: Seconds a liveliness query for the serving robots waits for answers.
 DISCOVERY_TIMEOUT = 2.0
 #: The liveliness key expression of every serving robot.
@@ -126,39 +130,75 @@ class PolicyClient:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _first_reply(self, replies, key: str, timeout: float, t0: float, spin_s: float = 0.0) -> bytes:
+    def _reply_payload(self, replies, spin_s: float = 0.0) -> bytes | None:
+        """The first reply's payload; ``None`` when the query ended without one.
+
+        :raises ServiceError: the first reply is a server's error reply.
+        """
         try:
             # the first reply: no need to wait for the query's final message
             reply = poll_recv(replies, spin_s, self._backoff)
         except zenoh.ZError:  # the channel closed without a reply: nobody answered in time
-            reply = None
-        if reply is not None:
-            ok = reply.ok
-            if ok is not None:
-                return ok.payload.to_bytes()
-            err = reply.err.payload.to_bytes()
-            if err != _ZENOH_TIMEOUT:  # zenoh's own error reply when a reached queryable did not answer in time
-                raise protocol.decode_error(err)
-        raise ServiceTimeout(
-            f"no reply on {key} {waited_phrase(t0, timeout)} "
-            f"(is `policylib serve --robot {self.robot}` running and reachable?)"
+            return None
+        if reply is None:
+            return None
+        ok = reply.ok
+        if ok is not None:
+            return ok.payload.to_bytes()
+        err = reply.err.payload.to_bytes()
+        if err == _ZENOH_TIMEOUT:  # zenoh's own error reply when a reached queryable did not answer in time
+            return None
+        raise protocol.decode_error(err)
+
+    def _no_reply(self, key: str, timeout: float, t0: float, tries: int = 1) -> ServiceTimeout:
+        waited = (
+            waited_phrase(t0, timeout)
+            if tries == 1
+            else f"within {timeout:g} s ({tries} queries, each ended without a reply)"
         )
+        return ServiceTimeout(
+            f"no reply on {key} {waited} (is `policylib serve --robot {self.robot}` running and reachable?)"
+        )
+
+    def _first_reply(self, replies, key: str, timeout: float, t0: float, spin_s: float = 0.0) -> bytes:
+        data = self._reply_payload(replies, spin_s)
+        if data is None:
+            raise self._no_reply(key, timeout, t0)
+        return data
 
     def request(self, endpoint: str, payload: bytes | None, timeout: float | None = None) -> bytes:
         """Send raw bytes to a queryable endpoint; return the raw reply payload.
 
+        A query that ends without any reply while the timeout has time left is sent again
+        (after :data:`EMPTY_RETRY_S`, doubling up to :data:`EMPTY_RETRY_MAX_S`), until a reply
+        comes or the timeout is spent: right after a server or a router reconnects, zenoh can
+        end a query at once with no reply although the server is about to answer
+        (eclipse-zenoh/zenoh#2767). select, status and adapters/add are idempotent, so a repeat is safe.
+        :meth:`act` does not repeat: its deadline is one control period.
+
         :raises TooLarge: before anything is sent, a payload above
             :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD` on a low-latency session
             (:func:`lowlatency_too_large`).
-        :raises ServiceError: on an error reply; ServiceTimeout when nobody answers.
+        :raises ServiceError: on an error reply; ServiceTimeout when nobody answers in time.
         """
         key = protocol.key(self.robot, endpoint)
         if self.lowlatency and payload is not None and len(payload) > zconfig.LOWLATENCY_MAX_PAYLOAD:
             raise lowlatency_too_large(key, len(payload))
         t = self.timeout if timeout is None else float(timeout)
         t0 = time.monotonic()
-        replies = self.session.get(key, payload=payload, timeout=t)
-        return self._first_reply(replies, key, t, t0)
+        deadline, pause, tries = t0 + t, EMPTY_RETRY_S, 0
+        while True:
+            tries += 1
+            left = max(deadline - time.monotonic(), 0.001)
+            data = self._reply_payload(self.session.get(key, payload=payload, timeout=left))
+            if data is not None:
+                return data
+            left = deadline - time.monotonic()
+            if left <= 0.01:
+                raise self._no_reply(key, t, t0, tries)
+            logger.debug("%s: query %d ended without a reply; again in %.2f s", key, tries, min(pause, left))
+            time.sleep(min(pause, left))
+            pause = min(pause * 2, EMPTY_RETRY_MAX_S)
 
     # -- the API -------------------------------------------------------------------------
     def act(self, obs: np.ndarray | list[float], task: str | None = None, seq: int | None = None) -> protocol.Action:

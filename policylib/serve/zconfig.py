@@ -31,6 +31,7 @@ from typing import Any
 import zenoh
 
 from policylib.errors import AddressInUse, BadEndpoint, ConfigError, NetworkError, NotReachable
+from policylib.serve.linkwatch import apply_link_settings
 
 #: The embedded default endpoint (the server listens, clients connect).
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -114,6 +115,7 @@ def build_config(
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
         for key, value in LOWLATENCY.items() if lowlatency else ():
             conf.insert_json5(key, json.dumps(value))
+        apply_link_settings(conf)  # lease and connect retry: how fast a lost peer is noticed and found
     except zenoh.ZError as e:
         raise ConfigError(f"invalid zenoh configuration: {clean_message(str(e))}") from None
     return conf

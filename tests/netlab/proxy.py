@@ -100,7 +100,8 @@ class _Pipe:
     def _read(self) -> None:
         try:
             while not self.done.is_set():
-                data = self.src.recv(CHUNK)
+                rate = self.proxy.faults.rate_bps  # a throttled link moves small chunks, evenly
+                data = self.src.recv(CHUNK if not rate else max(256, min(CHUNK, int(rate / 50))))
                 if not data:
                     break
                 f = self.proxy.faults

@@ -1,0 +1,350 @@
+"""``policylib bench network``: the fail-safe controller over real links with real faults.
+
+The lab (``tests/netlab``, from a source checkout: it needs root and iproute2) makes three
+network namespaces on one bridge: a zenoh router, the robot's policy server (a client of the
+router) and the robot's controller (another client, reaching the router through a TCP fault
+proxy on its own link). Each :class:`Condition` runs the controller at ``hz`` on a real
+Meta-World environment (:mod:`policylib.bench.network_driver`) and applies one fault:
+
+- link conditions made by the proxy for the whole run: ``clean``, ``lan`` (5 ± 2 ms round
+  trip), ``wifi`` (30 ± 15 ms round trip with stalls), ``loss`` (random 200 ms stalls, what
+  TCP makes of loss);
+- events after a clean warm-up: ``partition`` (the robot's link down, then up), ``router``
+  (the router killed with SIGKILL, restarted), ``freeze`` (the server SIGSTOPped, then
+  SIGCONT).
+
+For each it reports the acts, the misses, the holds (fallbacks executed), the SAFE_STOP
+entries, the time from the fault to SAFE_STOP and from the heal (the link up, the router
+listening again, the server continued) to the first policy action executed, and the act
+round trip p50/p99; and it audits what was executed: no action late past its deadline or
+non-finite, and exactly one policy action per good reply while running.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from policylib.bench.common import repo_env
+from policylib.stats import percentiles
+
+logger = logging.getLogger(__name__)
+
+ROBOT = "r0"
+TASK = "drawer-open-v3"
+ROUTER_PORT = 7447
+PROXY_PORT = 7448
+#: The zenoh config of every process in the lab: zenoh carries payloads over 3 KB between
+#: processes of one machine in shared memory (``transport/shared_memory``), which namespaces do
+#: not separate, so a push would skip the link under test. Across machines it never applies.
+LAB_ZENOH_CONFIG = "{transport: {shared_memory: {enabled: false}}}\n"
+#: seconds of clean link before an event condition's fault
+WARMUP_S = 2.0
+#: seconds waited at most for the controller to resume after a heal (a bound, not a target)
+RESUME_CAP_S = 60.0
+
+_ROUTER = """
+import sys, time
+from policylib.serve import zconfig
+s = zconfig.open_session(zconfig.build_config("router", listen=[sys.argv[1]], config_file=sys.argv[2]))
+print("ready", flush=True)
+while True:
+    time.sleep(3600)
+"""
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One row of the matrix.
+
+    :ivar name: its name in the tables.
+    :ivar what: what it does, for the tables.
+    :ivar faults: the proxy's :class:`LinkFaults` fields for the whole run.
+    :ivar event: ``partition``, ``router``, ``freeze`` or ``None``.
+    :ivar fault_s: how long the event lasts (link down, router gone, server stopped).
+    :ivar seconds: how long a condition without an event runs (after the controller is ready).
+    :ivar after_s: how long the run goes on after the controller resumed.
+    :ivar direct: connect to the router directly, without the proxy (the baseline).
+    """
+
+    name: str
+    what: str
+    faults: dict[str, Any] = field(default_factory=dict)
+    event: str | None = None
+    fault_s: float = 0.0
+    seconds: float = 4.0
+    after_s: float = 1.0
+    direct: bool = False
+
+
+def conditions(short: bool = True) -> list[Condition]:
+    """The matrix: a few seconds a condition (``short``), or the long one (10 s partition, 20 s runs)."""
+    run, part = (4.0, 2.0) if short else (20.0, 10.0)
+    return [
+        Condition("direct", "no proxy: the lab's veth link only", seconds=run, direct=True),
+        Condition("clean", "the proxy, no fault", seconds=run),
+        Condition("lan", "5 ± 2 ms round trip", dict(delay_s=0.0025, jitter_s=0.001), seconds=run),
+        Condition(
+            "wifi",
+            "30 ± 15 ms round trip, 200 ms stalls (0.5/s each way)",
+            dict(delay_s=0.015, jitter_s=0.0075, stall_rate_hz=0.5, stall_s=0.2),
+            seconds=run,
+        ),
+        Condition("loss", "random 200 ms stalls (1/s each way)", dict(stall_rate_hz=1.0, stall_s=0.2), seconds=run),
+        Condition("partition", f"link down {part:g} s, then up", event="partition", fault_s=part),
+        Condition("router", "router SIGKILLed, restarted after 1 s", event="router", fault_s=1.0),
+        Condition("freeze", "server SIGSTOPped 2 s", event="freeze", fault_s=2.0),
+    ]
+
+
+def _netlab():
+    """The lab helpers of the test suite (``tests/netlab``), from a source checkout."""
+    tests = Path(__file__).resolve().parents[2] / "tests"
+    if not (tests / "netlab").is_dir():
+        raise RuntimeError("policylib bench network needs a source checkout: tests/netlab is not there")
+    if str(tests) not in sys.path:
+        sys.path.insert(0, str(tests))
+    import netlab
+
+    return netlab
+
+
+class NetworkRig:
+    """The lab with a router, a server, a robot and an operator's host, the store seeded from the shipped library.
+
+    Use as a context manager; :meth:`run` runs one :class:`Condition`.
+
+    :param workdir: scratch directory (store, logs, the driver's output).
+    :param hz: the controller's rate.
+    """
+
+    def __init__(self, workdir: Path, hz: float = 50.0) -> None:
+        self.netlab = _netlab()
+        self.workdir, self.hz = Path(workdir), hz
+        self.lab = self.netlab.Lab()
+        self.router_proc: subprocess.Popen | None = None
+        self.server_proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> NetworkRig:
+        from adapters_store import Store
+        from policylib.library import LIBRARY_DIR
+        from policylib.library.seed import seed_store
+
+        self.store_dir = self.workdir / "store"
+        self.zenoh_config = self.workdir / "lab-zenoh.json5"
+        self.zenoh_config.write_text(LAB_ZENOH_CONFIG)
+        seed_store(Store(self.store_dir), LIBRARY_DIR)
+        self.lab.__enter__()
+        try:
+            hosts = (self.lab.add_host(n) for n in ("router", "server", "robot", "ops"))
+            self.router, self.server, self.robot, self.ops = hosts
+            self.router_ep = self.router.endpoint(ROUTER_PORT)
+            self.start_router()
+            self.start_server()
+        except BaseException:
+            self.lab.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.lab.close()
+
+    def start_router(self) -> None:
+        """Start (or restart) the router; return once it listens."""
+        self.router_proc = self.router.popen(
+            [sys.executable, "-c", _ROUTER, self.router_ep, str(self.zenoh_config)],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=repo_env(),
+        )
+        line = self.router_proc.stdout.readline().strip()
+        if line != "ready":
+            raise RuntimeError(f"the lab's router did not start: {line!r}")
+
+    def start_server(self) -> None:
+        """Start the policy server on the server host, a client of the router."""
+        log = open(self.workdir / "server.log", "ab")  # noqa: SIM115 (the child keeps it)
+        cmd = [sys.executable, "-m", "policylib", "serve", "--store", str(self.store_dir), "--robot", ROBOT]
+        cmd += ["--mode", "client", "--connect", self.router_ep, "--task", TASK, "--insecure"]
+        cmd += ["--zenoh-config", str(self.zenoh_config)]
+        self.server_proc = self.server.popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=repo_env())
+
+    def kill_router(self) -> None:
+        assert self.router_proc is not None
+        self.router_proc.send_signal(signal.SIGKILL)
+        self.router_proc.wait(30)
+
+    def run(self, cond: Condition) -> dict[str, Any]:
+        """Run one condition; return its figures and audit (:func:`summarize`)."""
+        nl = self.netlab
+        proxy = nl.FaultProxy(
+            (self.router.addr, ROUTER_PORT),
+            ("127.0.0.1", PROXY_PORT),
+            listen_ns=self.robot.ns,
+            target_ns=self.robot.ns,
+            faults=nl.LinkFaults(**cond.faults),
+        )
+        out = self.workdir / f"{cond.name}.json"
+        connect = self.router_ep if cond.direct else f"tcp/127.0.0.1:{PROXY_PORT}"
+        cmd = [sys.executable, "-m", "policylib.bench.network_driver", "--connect", connect]
+        cmd += ["--robot", ROBOT, "--task", TASK, "--hz", str(self.hz), "--out", str(out)]
+        cmd += ["--zenoh-config", str(self.zenoh_config)]
+        marks: dict[str, float] = {}
+        with proxy:
+            driver = self.robot.popen(cmd, stdout=subprocess.PIPE, text=True, env=repo_env())
+            lines = _Lines(driver)
+            try:
+                if lines.wait_for("ready", 300) is None:
+                    raise RuntimeError(f"the controller did not start ({cond.name})")
+                self._apply(cond, lines, marks)
+            finally:
+                if driver.poll() is None:
+                    driver.send_signal(signal.SIGTERM)
+                driver.wait(60)
+        doc = json.loads(out.read_text())
+        return summarize(cond, doc, marks, proxy.stats)
+
+    def _apply(self, cond: Condition, lines: _Lines, marks: dict[str, float]) -> None:
+        if cond.event is None:
+            marks["start"] = time.monotonic()
+            time.sleep(cond.seconds)
+            return
+        time.sleep(WARMUP_S)
+        marks["fault"] = time.monotonic()
+        if cond.event == "partition":
+            with self.lab.partitioned(self.robot):
+                time.sleep(cond.fault_s)
+        elif cond.event == "router":
+            self.kill_router()
+            time.sleep(cond.fault_s)
+            self.start_router()
+        elif cond.event == "freeze":
+            assert self.server_proc is not None
+            self.netlab.pause(self.server_proc)
+            time.sleep(cond.fault_s)
+            self.netlab.resume(self.server_proc)
+        marks["heal"] = time.monotonic()
+        time.sleep(0.5)  # misses right after the heal may still enter SAFE_STOP
+        lines.wait_running(RESUME_CAP_S)
+        time.sleep(cond.after_s)
+
+
+class _Lines:
+    """The driver's stdout lines (``ready``, ``safe_stop T``, ``resumed T``), read in a thread."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.lines: list[tuple[float, str]] = []
+        self._cond = threading.Condition()
+        threading.Thread(target=self._read, args=(proc,), daemon=True).start()
+
+    def _read(self, proc: subprocess.Popen) -> None:
+        for line in proc.stdout:
+            with self._cond:
+                self.lines.append((time.monotonic(), line.strip()))
+                self._cond.notify_all()
+        with self._cond:
+            self.lines.append((time.monotonic(), "eof"))
+            self._cond.notify_all()
+
+    def wait_for(self, word: str, timeout: float) -> float | None:
+        """Wait for a line starting with ``word``; its time, or ``None`` (timeout, end of output)."""
+        end = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                for t, w in self.lines:
+                    if w.startswith(word):
+                        return t
+                    if w == "eof":
+                        return None
+                left = end - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(min(left, 0.1))
+
+    def wait_running(self, timeout: float) -> float | None:
+        """Wait until the last ``safe_stop`` line has a ``resumed`` line after it; its time (``None``: timeout, eof)."""
+        end = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                states = [(t, w.split()[0]) for t, w in self.lines if w.startswith(("safe_stop", "resumed", "eof"))]
+                if not states or states[-1][1] == "resumed":
+                    return states[-1][0] if states else time.monotonic()
+                left = end - time.monotonic()
+                if states[-1][1] == "eof" or left <= 0:
+                    return None
+                self._cond.wait(min(left, 0.1))
+
+
+def summarize(cond: Condition, doc: dict[str, Any], marks: dict[str, float], proxy_stats: Any = None) -> dict[str, Any]:
+    """The figures and the audit of one run (times in ms; ``None`` where it does not apply)."""
+    ticks, deadline = doc["ticks"], doc["deadline_ms"]
+    executed, steps = doc["executed"], doc["steps"]
+    rtts = [r for _, _, r, _ in ticks if r is not None]
+    p = percentiles(rtts)
+    fault, heal = marks.get("fault"), marks.get("heal")
+    stops = [t for t, e in doc["events"] if e == "safe_stop"]
+    to_stop = next((t - fault for t in stops if fault is not None and t >= fault), None)
+    resume = None
+    if heal is not None:
+        resume = next((t - heal for t, v, _, s in ticks if t >= heal and v == "ok" and s == "running"), None)
+    verdicts: dict[str, int] = {}
+    for _, v, _, _ in ticks:
+        verdicts[v] = verdicts.get(v, 0) + 1
+    policy = [age for _, src, age in executed if src == "policy"]
+    ok_running = sum(1 for _, v, _, s in ticks if v == "ok" and s == "running")
+    return {
+        "condition": cond.name,
+        "what": cond.what,
+        "acts": len(ticks),
+        "ok": verdicts.get("ok", 0),
+        "misses": len(ticks) - verdicts.get("ok", 0),
+        "verdicts": verdicts,
+        "holds": sum(1 for _, src, _ in executed if src == "fallback"),
+        "policy_actions": len(policy),
+        "safe_stops": len(stops),
+        "to_safe_stop_ms": None if to_stop is None else round(to_stop * 1e3, 1),
+        "to_resume_ms": None if resume is None else round(resume * 1e3, 1),
+        "fault_s": cond.fault_s if cond.event else None,
+        "act_p50_ms": p["p50"],
+        "act_p99_ms": p["p99"],
+        "proxy_stalls": getattr(proxy_stats, "stalls", None),
+        "audit": {
+            "deadline_ms": deadline,
+            "late_executed": sum(1 for a in policy if a > deadline),
+            "nonfinite_executed": sum(1 for _, finite in steps if not finite),
+            "executed_matches_steps": len(executed) == len(steps),
+            "one_policy_action_per_good_reply": ok_running == len(policy),
+        },
+    }
+
+
+def run_network(
+    out: Path | None = None, *, short: bool = False, hz: float = 50.0, only: list[str] | None = None
+) -> list[dict[str, Any]]:
+    """Run the matrix (or the conditions named in ``only``); write docs when ``out`` is given.
+
+    :param out: docs/benchmarks.md to update (``network`` section); docs/controller.md beside it
+        gets the measured bounds.
+    :return: one summary per condition (:func:`summarize`).
+    """
+    from policylib.bench.network_report import write_docs
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="policylib-bench-network-") as tmp, NetworkRig(Path(tmp), hz) as rig:
+        for cond in conditions(short):
+            if only and cond.name not in only:
+                continue
+            logger.info("network: %s (%s)", cond.name, cond.what)
+            rows.append(rig.run(cond))
+    if out is not None:
+        write_docs(rows, Path(out), hz=hz, short=short)
+    return rows

@@ -1,0 +1,94 @@
+"""The tables of ``policylib bench network``: docs/benchmarks.md and docs/controller.md."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from policylib.bench.common import machine_note, md_table, write_section
+
+__all__ = ["bounds_markdown", "markdown", "write_docs"]
+
+
+def _ms(v: Any) -> str:
+    return "n/a" if v is None else f"{v:.1f}"
+
+
+def _audit_ok(r: dict[str, Any]) -> str:
+    a = r["audit"]
+    ok = (
+        a["late_executed"] == 0
+        and a["nonfinite_executed"] == 0
+        and a["executed_matches_steps"]
+        and a["one_policy_action_per_good_reply"]
+    )
+    return "yes" if ok else "**no**"
+
+
+def markdown(rows: list[dict[str, Any]], hz: float, short: bool, note: str | None = None) -> str:
+    """The matrix of figures, one row per condition."""
+    header = ["condition", "link", "acts", "misses", "holds", "SAFE_STOP", "to SAFE_STOP ms", "to resume ms"]
+    header += ["act p50 ms", "act p99 ms", "audit ok"]
+    body = [
+        [
+            r["condition"],
+            r["what"],
+            r["acts"],
+            r["misses"],
+            r["holds"],
+            r["safe_stops"],
+            _ms(r["to_safe_stop_ms"]),
+            _ms(r["to_resume_ms"]),
+            _ms(r["act_p50_ms"]),
+            _ms(r["act_p99_ms"]),
+            _audit_ok(r),
+        ]
+        for r in rows
+    ]
+    lines = [
+        f"`policylib bench network{' --short' if short else ''}`: the fail-safe controller at {hz:g} Hz (deadline "
+        "one period, K = 5, M = 10) on a real Meta-World environment, in its own network namespace, a client of "
+        "a zenoh router in another, reaching it through the lab's TCP fault proxy; the policy server is a client "
+        "of the router from a third namespace. Link conditions are made by the proxy (round trips; loss appears "
+        "as TCP stalls); events follow a clean warm-up. `to resume` runs from the heal (link up, router "
+        "listening again, server continued) to the first policy action executed. `audit ok`: no executed action "
+        "late or non-finite, one policy action per good reply.",
+        "",
+        *md_table(header, body),
+        "",
+        f"Machine: {note or machine_note()}.",
+    ]
+    return "\n".join(lines)
+
+
+def bounds_markdown(rows: list[dict[str, Any]], hz: float) -> str:
+    """The measured bounds per link condition, for docs/controller.md."""
+    header = ["condition", "link", "SAFE_STOP entries", "time to SAFE_STOP ms", "time to resume ms", "act p99 ms"]
+    body = [
+        [
+            r["condition"],
+            r["what"],
+            r["safe_stops"],
+            _ms(r["to_safe_stop_ms"]),
+            _ms(r["to_resume_ms"]),
+            _ms(r["act_p99_ms"]),
+        ]
+        for r in rows
+    ]
+    return "\n".join(
+        [
+            f"Measured by `policylib bench network` at {hz:g} Hz (K = 5, M = 10; docs/benchmarks.md has the "
+            "whole matrix and the machine). Time to SAFE_STOP runs from the fault, time to resume from the heal.",
+            "",
+            *md_table(header, body),
+        ]
+    )
+
+
+def write_docs(rows: list[dict[str, Any]], out: Path, hz: float, short: bool) -> None:
+    """Write the ``network`` section of ``out`` and the ``network-bounds`` section of docs/controller.md beside it."""
+    write_section(out, "network", markdown(rows, hz, short), heading="## Network: real links, real faults")
+    controller = Path(out).parent / "controller.md"
+    write_section(
+        controller, "network-bounds", bounds_markdown(rows, hz), heading="## Measured bounds per link condition"
+    )
