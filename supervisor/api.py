@@ -17,7 +17,8 @@ first of: ``duration`` seconds elapsed, the controller reported a successful epi
         timeout: 300
 
 Episode reports count for a step only if they name the step's task and arrive after the
-select was acknowledged.
+select was acknowledged, and once each: a report delivered again (the same controller ``run``
+id and ``episode`` number) is not counted twice.
 
 Zenoh gives a subscriber no authenticated identity of an event's publisher (a sample's
 ``source_info`` is whatever the publisher wrote), so the supervisor does not judge who
@@ -276,6 +277,7 @@ class Supervisor:
         )
         deadline = t0 + step.deadline_s
         end_by_event = step.until is not None or step.episodes is not None
+        seen: set[tuple[Any, Any]] = set()
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
@@ -289,6 +291,11 @@ class Supervisor:
             if ev.event != "episode" or ev.task != ack.task:
                 continue
             extra = ev.model_extra or {}
+            key = (extra.get("run"), extra.get("episode"))
+            if key[0] is not None and key[1] is not None:  # one report per controller run and episode
+                if key in seen:
+                    continue
+                seen.add(key)
             success = bool(extra.get("success", False))
             res.episodes += 1
             res.successes += int(success)

@@ -214,3 +214,30 @@ def test_adding_the_adapter_a_task_already_names_appends_no_history_line(tmp_pat
     again = store.add_adapter(data, OTHER)
     assert again.existed and str(again.previous) == str(first.digest) == str(store.ref(OTHER))
     assert len(store.history(OTHER)) == n + 1
+
+
+# --------------------------------------------------------------------------- the supervisor's until: success
+
+
+def test_an_until_success_step_counts_a_redelivered_report_once_and_ends_at_its_timeout(tmp_path):
+    from supervisor.api import Plan, PlanStep, Supervisor
+
+    from policylib.serve import protocol
+
+    store = Store(tmp_path / "store")
+    seed_store(store, LIBRARY_DIR)
+    endpoint = zconfig.tcp_endpoint(zconfig.free_port())
+    server = PolicyServer(store, robot="plan0", config=zconfig.server_config(listen=[endpoint]), task=TASK)
+    report = protocol.encode_event("episode", robot="plan0", task=OTHER, success=False, episode=1, run="c0ffee")
+    with server, Supervisor("plan0", zconfig.client_config([endpoint])) as sup:
+        pub = sup.client.session.declare_publisher(protocol.key("plan0", protocol.EVENTS))
+
+        def publish_twice() -> None:
+            time.sleep(0.5)
+            pub.put(report)
+            pub.put(report)  # the same report again, as after a reconnect
+
+        threading.Thread(target=publish_twice, daemon=True).start()
+        [res] = sup.run(Plan(steps=[PlanStep(task=OTHER, until="success", timeout=2.0)]))
+    assert res.outcome == "timeout" and not res.ok
+    assert res.episodes == 1 and res.successes == 0

@@ -200,7 +200,8 @@ class NetworkRig:
         cmd += ["--zenoh-config", str(self.zenoh_config)]
         marks: dict[str, float] = {}
         with proxy:
-            driver = self.robot.popen(cmd, stdout=subprocess.PIPE, text=True, env=repo_env())
+            log = open(self.workdir / f"{cond.name}.log", "w")  # noqa: SIM115 (the child keeps it)
+            driver = self.robot.popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True, env=repo_env())
             lines = _Lines(driver)
             try:
                 if lines.wait_for("ready", 300) is None:

@@ -30,8 +30,6 @@ import numpy as np
 
 __all__ = ["AuditedEnv", "EventTap", "main"]
 
-#: steps of a warm-up episode
-WARMUP_STEPS = 25
 #: seconds of warm-up before ``ready``
 WARMUP_S = 2.0
 
@@ -73,16 +71,21 @@ class AuditedEnv:
         self.env.close()
 
 
-def _warm_up(loop: Any, env: Any, task: str, stop: threading.Event, cap_s: float = 30.0) -> None:
-    """Run short episodes for :data:`WARMUP_S`, and on until the loop is RUNNING (at most ``cap_s``):
-    the simulator, the queriers and the routes are warm before anything is measured."""
-    from policylib.serve.controller import State
+def _warm_up(client: Any, env: Any, hz: float, seconds: float = WARMUP_S) -> None:
+    """Act and step for ``seconds`` at ``hz`` outside the loop (errors ignored), so the
+    simulator, the act querier and the routes are warm before anything is measured."""
+    from policylib.errors import ServiceError
 
-    t0 = time.monotonic()
-    while not stop.is_set() and time.monotonic() - t0 < cap_s:
-        loop.run_episode(env, task, max_steps=WARMUP_STEPS, stop=stop)
-        if time.monotonic() - t0 >= WARMUP_S and loop.state is State.RUNNING:
-            return
+    obs, _ = env.reset()
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        t = time.monotonic()
+        try:
+            client.act(obs)
+        except ServiceError:
+            pass
+        obs, *_ = env.step(np.zeros(4, np.float32))
+        time.sleep(max(0.0, 1.0 / hz - (time.monotonic() - t)))
 
 
 def _args(argv: list[str] | None) -> argparse.Namespace:
@@ -124,8 +127,9 @@ def main(argv: list[str] | None = None) -> int:
         client.wait_ready(timeout=60)
         tap = EventTap(client)
         fs = FailSafe(hz=a.hz, miss_limit=a.miss_limit, resume_after=a.resume_after)
+        with PolicyClient(a.robot, session=client.session, timeout=fs.deadline) as warm:
+            _warm_up(warm, env, a.hz)
         loop = ControlLoop(tap, fs, on_tick=on_tick)
-        _warm_up(loop, env, a.task, stop)
         ticks.clear()
         tap.events.clear()
         env.steps.clear()

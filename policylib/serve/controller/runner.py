@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -64,6 +65,8 @@ class Controller:
         self.interrupted = 0
         self.aborted = 0
         self.episodes = 0
+        #: this controller's id in its ``episode`` events (with ``episode``, a report's identity)
+        self.run_id = secrets.token_hex(6)
         self.totals: dict[str, float] = {}
 
     def _wait_active(self, stop: threading.Event | None) -> protocol.StatusReply | None:
@@ -127,6 +130,7 @@ class Controller:
             success=ep.success,
             steps=ep.steps,
             episode=self.episodes,
+            run=self.run_id,
             adapter=ep.adapter,
             **counters,
         )
