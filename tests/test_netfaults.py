@@ -220,9 +220,8 @@ def test_adding_the_adapter_a_task_already_names_appends_no_history_line(tmp_pat
 
 
 def test_an_until_success_step_counts_a_redelivered_report_once_and_ends_at_its_timeout(tmp_path):
-    from supervisor.api import Plan, PlanStep, Supervisor
-
     from policylib.serve import protocol
+    from supervisor.api import Plan, PlanStep, Supervisor
 
     store = Store(tmp_path / "store")
     seed_store(store, LIBRARY_DIR)
