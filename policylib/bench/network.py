@@ -14,8 +14,10 @@ Meta-World environment (:mod:`policylib.bench.network_driver`) and applies one f
   SIGCONT).
 
 For each it reports the acts, the misses, the holds (fallbacks executed), the SAFE_STOP
-entries, the time from the fault to SAFE_STOP and from the heal (the link up, the router
-listening again, the server continued) to the first policy action executed, and the act
+entries, the time from the fault to SAFE_STOP (0 when the loop was stopped already), from
+the heal (the link up, the router listening again, the server continued) to the first good
+reply (the link's recovery) and to the first policy action executed (the recovery plus M good
+replies in a row), and the act
 round trip p50/p99; and it audits what was executed: no action late past its deadline or
 non-finite, and exactly one policy action per good reply while running.
 """
@@ -294,9 +296,13 @@ def summarize(cond: Condition, doc: dict[str, Any], marks: dict[str, float], pro
     fault, heal = marks.get("fault"), marks.get("heal")
     stops = [t for t, e in doc["events"] if e == "safe_stop"]
     to_stop = next((t - fault for t in stops if fault is not None and t >= fault), None)
-    resume = None
+    before = [s for t, _, _, s in ticks if fault is not None and t < fault]
+    if before and before[-1] == "safe_stop":
+        to_stop = 0.0  # already stopped when the fault began (misses on a loaded machine)
+    resume = first_reply = None
     if heal is not None:
         resume = next((t - heal for t, v, _, s in ticks if t >= heal and v == "ok" and s == "running"), None)
+        first_reply = next((t - heal for t, v, _, _ in ticks if t >= heal and v == "ok"), None)
     verdicts: dict[str, int] = {}
     for _, v, _, _ in ticks:
         verdicts[v] = verdicts.get(v, 0) + 1
@@ -314,6 +320,7 @@ def summarize(cond: Condition, doc: dict[str, Any], marks: dict[str, float], pro
         "safe_stops": len(stops),
         "to_safe_stop_ms": None if to_stop is None else round(to_stop * 1e3, 1),
         "to_resume_ms": None if resume is None else round(resume * 1e3, 1),
+        "to_first_reply_ms": None if first_reply is None else round(first_reply * 1e3, 1),
         "fault_s": cond.fault_s if cond.event else None,
         "act_p50_ms": p["p50"],
         "act_p99_ms": p["p99"],

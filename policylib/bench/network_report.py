@@ -27,7 +27,8 @@ def _audit_ok(r: dict[str, Any]) -> str:
 
 def markdown(rows: list[dict[str, Any]], hz: float, short: bool, note: str | None = None) -> str:
     """The matrix of figures, one row per condition."""
-    header = ["condition", "link", "acts", "misses", "holds", "SAFE_STOP", "to SAFE_STOP ms", "to resume ms"]
+    header = ["condition", "link", "acts", "misses", "holds", "SAFE_STOP", "to SAFE_STOP ms", "to reply ms"]
+    header += ["to resume ms"]
     header += ["act p50 ms", "act p99 ms", "audit ok"]
     body = [
         [
@@ -38,6 +39,7 @@ def markdown(rows: list[dict[str, Any]], hz: float, short: bool, note: str | Non
             r["holds"],
             r["safe_stops"],
             _ms(r["to_safe_stop_ms"]),
+            _ms(r["to_first_reply_ms"]),
             _ms(r["to_resume_ms"]),
             _ms(r["act_p50_ms"]),
             _ms(r["act_p99_ms"]),
@@ -50,8 +52,10 @@ def markdown(rows: list[dict[str, Any]], hz: float, short: bool, note: str | Non
         "one period, K = 5, M = 10) on a real Meta-World environment, in its own network namespace, a client of "
         "a zenoh router in another, reaching it through the lab's TCP fault proxy; the policy server is a client "
         "of the router from a third namespace. Link conditions are made by the proxy (round trips; loss appears "
-        "as TCP stalls); events follow a clean warm-up. `to resume` runs from the heal (link up, router "
-        "listening again, server continued) to the first policy action executed. `audit ok`: no executed action "
+        "as TCP stalls); events follow a clean warm-up. `to SAFE_STOP` runs from the fault (0: the loop "
+        "was stopped already); `to reply` from the heal (link up, router listening again, server continued) to "
+        "the first good reply, the link's recovery; `to resume` to the first policy action executed, which also "
+        "needs M good replies in a row (on a loaded machine, late replies delay it). `audit ok`: no executed action "
         "late or non-finite, one policy action per good reply.",
         "",
         *md_table(header, body),
@@ -63,13 +67,15 @@ def markdown(rows: list[dict[str, Any]], hz: float, short: bool, note: str | Non
 
 def bounds_markdown(rows: list[dict[str, Any]], hz: float) -> str:
     """The measured bounds per link condition, for docs/controller.md."""
-    header = ["condition", "link", "SAFE_STOP entries", "time to SAFE_STOP ms", "time to resume ms", "act p99 ms"]
+    header = ["condition", "link", "SAFE_STOP entries", "time to SAFE_STOP ms", "time to first reply ms"]
+    header += ["time to resume ms", "act p99 ms"]
     body = [
         [
             r["condition"],
             r["what"],
             r["safe_stops"],
             _ms(r["to_safe_stop_ms"]),
+            _ms(r["to_first_reply_ms"]),
             _ms(r["to_resume_ms"]),
             _ms(r["act_p99_ms"]),
         ]
@@ -78,7 +84,9 @@ def bounds_markdown(rows: list[dict[str, Any]], hz: float) -> str:
     return "\n".join(
         [
             f"Measured by `policylib bench network` at {hz:g} Hz (K = 5, M = 10; docs/benchmarks.md has the "
-            "whole matrix and the machine). Time to SAFE_STOP runs from the fault, time to resume from the heal.",
+            "whole matrix and the machine). Time to SAFE_STOP runs from the fault (0: stopped already); time to "
+            "first reply (the link's recovery) and time to resume (the first policy action executed, after M good "
+            "replies in a row) from the heal.",
             "",
             *md_table(header, body),
         ]

@@ -12,7 +12,9 @@ reorders, so a chunk never overtakes the one before it). On top of that it can
 - **cut** every open connection at once (a reset on both sides), or **refuse** new ones,
 
 and every setting can be changed while connections are open (:meth:`FaultProxy.set`), or on
-a schedule (:meth:`FaultProxy.schedule`).
+a schedule (:meth:`FaultProxy.schedule`). Its forwarding threads run at nice
+:data:`LINK_NICE` when allowed, so on a busy machine the proxy adds little scheduling delay
+of its own.
 
 Loss shows up as TCP sees it: as stalls. The proxy sits above TCP, so it cannot drop a
 segment; a lost segment on a real link costs a retransmission timeout (200 ms or more),
@@ -29,6 +31,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import os
 import queue
 import random
 import socket
@@ -98,6 +101,7 @@ class _Pipe:
         return now + self.proxy.rng.expovariate(rate) if rate > 0 else float("inf")
 
     def _read(self) -> None:
+        _link_priority()
         try:
             while not self.done.is_set():
                 rate = self.proxy.faults.rate_bps  # a throttled link moves small chunks, evenly
@@ -117,6 +121,7 @@ class _Pipe:
         return not self.done.wait(max(0.0, seconds))
 
     def _write(self) -> None:
+        _link_priority()
         try:
             while (item := self.q.get()) is not None:
                 release, data = item
@@ -297,6 +302,18 @@ class FaultProxy:
             up = _Pipe(self, client, upstream, f"fp{n}-up")
             down = _Pipe(self, upstream, client, f"fp{n}-down")
             self._conns.append((client, upstream, up, down))
+
+
+#: The nice value of the proxy's forwarding threads (when allowed: root). A real link costs the
+#: hosts no CPU; on a busy machine the proxy's thread wake-ups would otherwise add their own
+#: scheduling delay to every chunk, on top of the link's.
+LINK_NICE = -10
+
+
+def _link_priority() -> None:
+    """Give the calling forwarding thread :data:`LINK_NICE` (ignored when not permitted)."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LINK_NICE)
 
 
 def _reset(s: socket.socket) -> None:
