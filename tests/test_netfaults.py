@@ -240,3 +240,21 @@ def test_an_until_success_step_counts_a_redelivered_report_once_and_ends_at_its_
         [res] = sup.run(Plan(steps=[PlanStep(task=OTHER, until="success", timeout=2.0)]))
     assert res.outcome == "timeout" and not res.ok
     assert res.episodes == 1 and res.successes == 0
+
+
+# --------------------------------------------------------------------------- the link settings
+
+
+def test_every_session_gets_the_lease_and_connect_retry_unless_its_file_sets_them(tmp_path):
+    from policylib.serve.linkwatch import CONNECT_RETRY, KEEP_ALIVE, LEASE_MS
+
+    conf = zconfig.build_config("client", connect=["tcp/127.0.0.1:7447"])
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == LEASE_MS
+    assert json.loads(conf.get_json("transport/link/tx/keep_alive")) == KEEP_ALIVE
+    assert json.loads(conf.get_json("connect/retry")) == {k: float(v) if k.endswith("factor") else v
+                                                         for k, v in CONNECT_RETRY.items()}  # fmt: skip
+    own = tmp_path / "own.json5"
+    own.write_text("{transport: {link: {tx: {lease: 20000}}}, connect: {retry: {period_init_ms: 2000}}}")
+    conf = zconfig.build_config("client", connect=["tcp/127.0.0.1:7447"], config_file=own)
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 20000  # the operator's file wins
+    assert json.loads(conf.get_json("connect/retry"))["period_init_ms"] == 2000

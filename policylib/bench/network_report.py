@@ -11,7 +11,10 @@ __all__ = ["bounds_markdown", "markdown", "write_docs"]
 
 
 def _ms(v: Any) -> str:
-    return "n/a" if v is None else f"{v:.1f}"
+    """A time in ms; ``n/a`` where it does not apply, ``none`` where no reply came in time (NaN)."""
+    if v is None:
+        return "n/a"
+    return "none" if v != v else f"{v:.1f}"
 
 
 def _audit_ok(r: dict[str, Any]) -> str:
