@@ -15,6 +15,7 @@ finds problems.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import json as _json
 import logging
@@ -29,6 +30,7 @@ from policylib.cli.common import (
     EXIT_FAILURE,
     FORCE_OPTION,
     JSON_OPTION,
+    adapter_family,
     check_adapter_task,
     check_task,
     emit_json,
@@ -54,11 +56,13 @@ _TARGET_HELP = (
 )
 
 
-def _open(store: Path | None, *, create: bool = False) -> Store:
+def _open(store: Path | None, *, create: bool = False, read_only: bool = False) -> Store:
     """The store at ``store`` (default: :func:`adapters_store.layout.default_root`).
 
     :param create: create a missing store (the commands that add objects); otherwise a
         missing store is refused and nothing is created.
+    :param read_only: open it without changing it (no temp sweep, no quarantine): the
+        read-only commands and dry runs.
     :raises typer.Exit: no store there and not ``create`` (exit 2).
     """
     from adapters_store.layout import default_root
@@ -69,7 +73,7 @@ def _open(store: Path | None, *, create: bool = False) -> Store:
             f"no store at {root}: `policylib library seed --store {root}` copies the shipped library into it, "
             "add-base and add-adapter create it"
         )
-    return Store(root)
+    return Store(root, read_only=read_only)
 
 
 def _target(st: Store, target: str) -> str:
@@ -98,17 +102,37 @@ def _table(rows: list[list[str]], header: list[str]) -> None:
         typer.echo("  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=False)).rstrip())
 
 
-def _signatures(st: Store, digest: str) -> list[dict[str, str]]:
-    """The statements of an adapter's stored signatures (not verified: that needs a trust set)."""
+def _signatures(st: Store, digest: str, trust: Any = None, base: str | None = None) -> list[dict[str, Any]]:
+    """The statements of an adapter's stored signatures. Without ``trust`` they are what each
+    statement declares (``verified`` is ``None``); with a :class:`~policylib.trust.TrustSet`
+    each is verified for the adapter and ``base``: ``verified`` is the trusted key's name (the
+    trust set's, not the statement's), or ``refused`` says why."""
     from policylib.cli.trust import describe_signature
+    from policylib.errors import UntrustedAdapterError
 
-    return [describe_signature(doc) for doc in st.signatures(digest)]
+    out = []
+    for doc in st.signatures(digest):
+        sig: dict[str, Any] = {**describe_signature(doc), "verified": None}
+        if trust is not None and "error" not in sig:
+            try:
+                signed = trust.verify(doc, adapter_digest=digest, task=None, base_digest=base or "")
+                sig["verified"] = trust.name_of(signed.statement.key_id)
+            except UntrustedAdapterError as e:
+                sig["refused"] = str(e)
+        out.append(sig)
+    return out
 
 
-def _signer_line(sig: dict[str, str]) -> str:
+def _signer_line(sig: dict[str, Any]) -> str:
     if "error" in sig:
         return f"unreadable signature ({sig['error']})"
-    return f"{sig['signer']} ({sig['key_id']}, task {sig['task']}, {sig['time']})"
+    if sig.get("verified"):
+        how = f"verified: trusted key {sig['verified']}"
+    elif "refused" in sig:
+        how = f"NOT trusted: {sig['refused']}"
+    else:
+        how = "declared, not verified (--trust verifies)"
+    return f"{sig['signer']} ({sig['key_id']}, task {sig['task']}, {sig['time']}; {how})"
 
 
 # ---------------------------------------------------------------------------- top-level commands
@@ -120,8 +144,8 @@ def add_adapter_cmd(
         ...,
         "--task",
         "-t",
-        help="Meta-World v3 task to point at the adapter (another name needs --force; any name follows the "
-        "pattern ^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$, no '..').",
+        help="Task to point at the adapter: a Meta-World v3 task, or a task of the adapter's base's family "
+        "(another name needs --force; any name follows the pattern ^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$, no '..').",
     ),
     store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
     dry_run: bool = typer.Option(False, "--dry-run", help="Validate only; write nothing."),
@@ -141,14 +165,15 @@ def add_adapter_cmd(
 ) -> None:
     """Validate an adapter, store it, and point TASK at it (atomically).
 
-    Refuses a task that is not a Meta-World v3 task and an adapter whose metadata names
-    another task (``--force`` accepts both, with a warning).
+    Refuses a task that is not a task of the adapter's family (Meta-World v3 for an adapter of
+    Meta-World's sizes, the task list of a ``--base`` that declares one) and an adapter whose
+    metadata names another task (``--force`` accepts both, with a warning).
     """
     from adapters_store.names import validate_task_name
     from policylib.cli.trust import adapter_facts, check_covers, read_signature
 
     with user_errors(catch_all=True):
-        check_task(validate_task_name(task), force=force, forceable=True)
+        _check_adapter_family(validate_task_name(task), file, base, force)
         data = read_input(file)
         check_adapter_task(data, str(file), task, force=force)
         base_bytes = read_input(base) if base is not None else None
@@ -194,7 +219,7 @@ def list_cmd(
 ) -> None:
     """List tasks and the objects they point at (or every object with --all)."""
     with user_errors(catch_all=True):
-        st = _open(store)
+        st = _open(store, read_only=True)
         refs = st.refs()
         if all_objects:
             by_digest: dict[str, list[str]] = {}
@@ -241,18 +266,30 @@ def list_cmd(
 def show_cmd(
     target: str = typer.Argument(..., metavar="TASK-or-DIGEST", help=_TARGET_HELP),
     store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
+    trust: list[Path] | None = typer.Option(
+        None, "--trust", help="Verify the signatures against these public keys (NAME.pub files or directories)."
+    ),
     json: bool = JSON_OPTION,
 ) -> None:
-    """Show one object: kind, size, metadata, tensors, base and tasks (verified read)."""
+    """Show one object: kind, size, metadata, tensors, base and tasks (verified read).
+
+    A signature's signer is what its statement declares unless ``--trust`` verifies it:
+    then a verified one is named by its trusted key (the key file's name).
+    """
+    from policylib.trust import TrustSet
+
     with user_errors(catch_all=True):
-        st = _open(store)
+        trust_set = TrustSet.from_paths(trust) if trust else None
+        st = _open(store, read_only=True)
         inf = st.info(_target(st, target))
         tasks = st.tasks_for(inf.digest)
-        signatures = _signatures(st, inf.digest) if inf.kind == "adapter" else []
+        signatures = _signatures(st, inf.digest, trust_set, inf.base_digest) if inf.kind == "adapter" else []
+        mark = _library_mark(str(inf.digest)) if inf.kind == "adapter" else None
         if json:
             d = inf.to_json()
             d["tasks"] = tasks
             d["signatures"] = signatures
+            d["library_mark"] = mark
             emit_json(d)
             return
         typer.echo(f"digest:  {inf.digest}")
@@ -264,12 +301,37 @@ def show_cmd(
         typer.echo(f"tasks:   {', '.join(tasks) or '-'}")
         if inf.kind == "adapter":
             typer.echo(f"signers: {', '.join(map(_signer_line, signatures)) or '- (unsigned)'}")
+            typer.echo(f"library: {mark['text'] if mark else '- (not an adapter of the shipped library)'}")
         typer.echo("meta:")
         for line in _json.dumps(inf.meta, indent=2, sort_keys=True).splitlines():
             typer.echo(f"  {line}")
         typer.echo(f"tensors: {len(inf.tensors)}")
         for name, shape in sorted(inf.tensors.items()):
             typer.echo(f"  {name} {list(shape)}")
+
+
+def _library_mark(digest: str) -> dict[str, Any] | None:
+    """The shipped library's mark of an adapter (``None`` if the library does not list it); a warning
+    on stderr names the figure of one below the bar."""
+    from policylib.library.marks import BELOW_BAR, adapter_marks
+
+    found = adapter_marks().get(digest)
+    if found is None:
+        return None
+    task, m = found
+    text = f"{task}: {m.text()}"
+    if m.verdict == BELOW_BAR:
+        typer.echo(f"warning: the shipped library's {text}; selecting it still works", err=True)
+    lo, hi = m.interval
+    return {
+        "task": task,
+        "verdict": m.verdict,
+        "successes": m.successes,
+        "episodes": m.episodes,
+        "wilson95": [lo, hi],
+        "bar": m.bar,
+        "text": text,
+    }
 
 
 @adapters_app.command("export")
@@ -288,7 +350,7 @@ def export_cmd(
     from adapters_store.fsio import atomic_write_bytes
 
     with user_errors(catch_all=True):
-        st = _open(store)
+        st = _open(store, read_only=True)
         if not out.parent.is_dir() or out.is_dir():
             fail(f"--out {out}: {'is a directory' if out.is_dir() else f'no such directory {out.parent}'}")
         digest = _export_digest(st, target, base)
@@ -325,7 +387,7 @@ def history_cmd(
 ) -> None:
     """Show the history of a task's ref, oldest first."""
     with user_errors(catch_all=True):
-        st = _open(store)
+        st = _open(store, read_only=True)
         entries = st.history(task)
         current = st.ref(task)
         if json:
@@ -388,20 +450,34 @@ def rm_cmd(
 def verify_cmd(
     store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
     quarantine: bool = typer.Option(False, "--quarantine", help="Move corrupt objects to quarantine/."),
+    repair: bool = typer.Option(
+        False, "--repair", help="First drop history lines whose change never took effect (as each ref's state says)."
+    ),
     json: bool = JSON_OPTION,
 ) -> None:
-    """Check every object, ref and history file; exit 1 if any problem is found."""
+    """Check every object, ref and history file; exit 1 if any problem is found.
+
+    Without ``--quarantine`` or ``--repair`` the store is not changed. Unconfirmed history
+    lines (a writer killed between a history line and its ref update) are warnings: the
+    exit code stays 0, and ``--repair`` settles them.
+    """
     with user_errors(catch_all=True):
-        rep = _open(store).verify_report(quarantine=quarantine)
+        st = _open(store, read_only=not (quarantine or repair))
+        settled = st.repair_history() if repair else {}
+        rep = st.verify_report(quarantine=quarantine)
         if json:
-            emit_json(rep.to_json())
+            emit_json({**rep.to_json(), "repaired": settled})
         else:
+            for task, n in settled.items():
+                typer.echo(f"repaired: dropped {n} unconfirmed history line(s) of task {task}")
             for p in rep.problems:
                 typer.echo(str(p))
+            for p in rep.warnings:
+                typer.echo(f"warning: {p}")
             mb = rep.bytes / 1e6
             typer.echo(
                 f"{'ok' if rep.ok else 'FAILED'}: {rep.objects} objects ({mb:.1f} MB), {rep.refs} refs, "
-                f"{len(rep.problems)} problem(s)"
+                f"{len(rep.problems)} problem(s), {len(rep.warnings)} warning(s)"
             )
         if not rep.ok:
             fail(f"store verification found {len(rep.problems)} problem(s)", EXIT_FAILURE)
@@ -421,7 +497,9 @@ def gc_cmd(
 ) -> None:
     """Remove unreferenced objects older than the grace period."""
     with user_errors(catch_all=True):
-        rep = _open(store).gc(grace, prune_history=prune_history, dry_run=dry_run)
+        st = _open(store, read_only=dry_run)
+        rep = st.gc(grace, prune_history=prune_history, dry_run=dry_run)
+        rep = dataclasses.replace(rep, swept_temp=rep.swept_temp + st.swept_on_open)  # the open's sweep counts too
         if json:
             emit_json(rep.to_json())
             return
@@ -433,3 +511,19 @@ def gc_cmd(
             f"{len(rep.removed)} object(s) {'to remove' if dry_run else 'removed'} "
             f"({rep.freed_bytes / 1e6:.1f} MB), {rep.kept} kept, {rep.swept_temp} temp file(s) swept"
         )
+
+
+def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool) -> None:
+    """Refuse ``task`` if it is not a task of the adapter's family (a Meta-World name needs no file read)."""
+    from policylib.family import METAWORLD_V3
+
+    family = METAWORLD_V3
+    if not METAWORLD_V3.knows(task):
+        try:
+            from adapters_store import formats
+
+            meta = formats.parse_object(read_input(base), source=str(base)).meta if base is not None else None
+            family = adapter_family(read_input(file), str(file), meta)
+        except Exception:  # an unreadable file: refused by name here, by its own error otherwise
+            family = METAWORLD_V3
+    check_task(task, force=force, forceable=True, family=family)
