@@ -93,7 +93,7 @@ def test_findings_table_states_how_each_verdict_is_decided():
 
     summary = {("window-open-v3", "lora-1"): _s(3, 3, [1e5, 2e5, 3e5])}
     md = "\n".join(render_findings(paper_findings(summary), summary))
-    assert "| paper | ours: solved/runs [95% interval] | decided by | verdict |" in md
+    assert "| paper | ours: solved/runs [95% interval] | decided by | since the last report | verdict |" in md
     assert "window-open-v3: lora-1 3/3 [44%, 100%]" in md and "**undecided**" in md and "**not run**" in md
     assert "3 to 3 finished runs" in md
 
