@@ -27,6 +27,9 @@ from policylib.trust import TrustSet
 
 logger = logging.getLogger(__name__)
 
+#: Largest ``--robots`` file read.
+MAX_ROBOTS_FILE = 1 << 20
+
 
 def _default_store():
     """The default store; on a fresh robot (no base yet) seeded from the shipped library, if any."""
@@ -61,6 +64,8 @@ def serve(
     trust: Sequence[Path | str] = (),
     insecure: bool = False,
     lowlatency: bool = False,
+    batch: bool | None = None,
+    fetch_deadline: float | None = None,
 ) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
@@ -72,10 +77,8 @@ def serve(
 
     :param cpu_latency_us: hold a Linux CPU latency request of this many µs while serving
         (``0``: idle CPUs poll instead of sleeping; see :mod:`policylib.serve.hostqos`).
-    :param cpus: pin the server process to these CPUs (``taskset -c`` syntax, e.g. ``"1"``)
-        before the session opens, so every thread inherits the mask.
-    :param poll_us: busy-poll window of the act thread (see :class:`PolicyServer`); ``None``:
-        :func:`policylib.serve.hostqos.auto_poll_us`.
+    :param cpus: pin the process to these CPUs (``taskset -c`` syntax) before the session opens.
+    :param poll_us: busy-poll window of the act thread (:class:`PolicyServer`); ``None``: :func:`.auto_poll_us`.
     :param trust: public key files (``NAME.pub``) and directories of them: with any, only
         adapters signed by one of these keys are selected or added. Without, a warning says
         that adapters are not verified.
@@ -89,10 +92,7 @@ def serve(
         or an unprotected session without ``insecure``.
     :return: the process exit code.
     """
-    if cpus is not None:
-        parse_cpu_list(cpus)  # a bad list is a start error before anything else happens
-    if poll_us is not None:
-        check_poll_us(poll_us)
+    _check_cpu_options(cpus, poll_us)  # a bad list is a start error before anything else happens
     conf = zconfig.server_config(
         listen=listen, connect=connect, mode=mode, config_file=zenoh_config, multicast=multicast, lowlatency=lowlatency
     )
@@ -119,8 +119,19 @@ def serve(
             merge=merge,
             poll_us=poll_us,
             trust=trust_set,
+            batch=batch,
+            registry=fetch_deadline is not None,
+            fetch_deadline=fetch_deadline,
         )
         return _run_until_signal(server)
+
+
+def _check_cpu_options(cpus: str | None, poll_us: float | None) -> None:
+    """Raise for a ``cpus`` list or a ``poll_us`` that cannot be used."""
+    if cpus is not None:
+        parse_cpu_list(cpus)
+    if poll_us is not None:
+        check_poll_us(poll_us)
 
 
 def read_robots_file(path: Path | str) -> list[str]:
@@ -133,10 +144,12 @@ def read_robots_file(path: Path | str) -> list[str]:
     """
     import yaml
 
+    from policylib.trust.keys import read_bounded
+
     try:
-        text = Path(path).read_text("utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"cannot read the robots file {path}: {getattr(e, 'strerror', None) or e}") from None
+        text = read_bounded(path, MAX_ROBOTS_FILE, "robots file").decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"cannot read the robots file {path}: {e}") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError:
@@ -154,12 +167,24 @@ def read_robots_file(path: Path | str) -> list[str]:
 
 
 def _trust_set(paths: Sequence[Path | str]) -> TrustSet:
-    """The trust policy of ``--trust`` (logs a warning when there is none)."""
+    """The trust policy of ``--trust`` (logs a warning when there is none, or when it trusts the DEMO key)."""
+    from policylib.library.signing import DEMO_PUBLIC_KEY
+    from policylib.trust import key_id, load_public_key
+
     trust = TrustSet.from_paths(paths)
     if not trust.enabled:
         logger.warning(
             "no trust policy: adapters are not verified (any adapter in the store or pushed is served); "
             "sign adapters with `policylib sign` and serve with --trust KEY.pub"
+        )
+        return trust
+    demo = key_id(load_public_key(DEMO_PUBLIC_KEY)) if DEMO_PUBLIC_KEY.is_file() else None
+    if demo in trust:
+        logger.warning(
+            "--trust includes the DEMO public key %s (%s): its private half is public, so anyone can sign an "
+            "adapter this robot accepts; trust only your own keys in production",
+            trust.name_of(demo),
+            demo,
         )
     return trust
 
@@ -186,3 +211,7 @@ def _run_until_signal(server: PolicyServer) -> int:
         for sig, h in old.items():
             signal.signal(sig, h)
     return 0
+
+
+#: Run anything served (a :class:`PolicyServer`, a registry) until SIGTERM or SIGINT.
+run_until_signal = _run_until_signal

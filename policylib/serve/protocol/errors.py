@@ -27,6 +27,7 @@ from policylib.errors import (
     RemoteIncompatibleAdapter,
     RemoteInternal,
     RemoteNoActiveTask,
+    RemoteRegistryUnreachable,
     RemoteStorageError,
     RemoteTaskMismatch,
     RemoteTooLarge,
@@ -46,6 +47,7 @@ __all__ = [
     "RemoteIncompatibleAdapter",
     "RemoteInternal",
     "RemoteNoActiveTask",
+    "RemoteRegistryUnreachable",
     "RemoteStorageError",
     "RemoteTaskMismatch",
     "RemoteTooLarge",
@@ -76,6 +78,7 @@ REMOTE_ERRORS: MappingProxyType[str, type[ServiceError]] = MappingProxyType(
             RemoteBadPolicy,
             RemoteStorageError,
             RemoteTooLarge,
+            RemoteRegistryUnreachable,
             RemoteInternal,
         )
     }
@@ -100,6 +103,8 @@ def foreign_codes() -> dict[type[BaseException], str]:
         se.IncompatibleAdapter: e.INCOMPATIBLE_ADAPTER.value,
         se.CorruptObject: e.CORRUPT_ADAPTER.value,
         se.InvalidObject: e.CORRUPT_ADAPTER.value,
+        se.StoreError: e.STORAGE_ERROR.value,  # a damaged entry (a bad ref), a lock timeout
+        OSError: e.STORAGE_ERROR.value,  # ENOSPC, EROFS, EDQUOT, EIO on a write: never internal
         ValidationError: e.BAD_REQUEST.value,
     }
 
