@@ -26,6 +26,7 @@ from typing import Any
 import typer
 
 from adapters_store import DEFAULT_GRACE_SECONDS, Store, StoreError
+from policylib.cli.adapter_info import library_mark, signatures_of, signer_line
 from policylib.cli.common import (
     EXIT_FAILURE,
     FORCE_OPTION,
@@ -100,39 +101,6 @@ def _table(rows: list[list[str]], header: list[str]) -> None:
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
     for r in [header, *rows]:
         typer.echo("  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=False)).rstrip())
-
-
-def _signatures(st: Store, digest: str, trust: Any = None, base: str | None = None) -> list[dict[str, Any]]:
-    """The statements of an adapter's stored signatures. Without ``trust`` they are what each
-    statement declares (``verified`` is ``None``); with a :class:`~policylib.trust.TrustSet`
-    each is verified for the adapter and ``base``: ``verified`` is the trusted key's name (the
-    trust set's, not the statement's), or ``refused`` says why."""
-    from policylib.cli.trust import describe_signature
-    from policylib.errors import UntrustedAdapterError
-
-    out = []
-    for doc in st.signatures(digest):
-        sig: dict[str, Any] = {**describe_signature(doc), "verified": None}
-        if trust is not None and "error" not in sig:
-            try:
-                signed = trust.verify(doc, adapter_digest=digest, task=None, base_digest=base or "")
-                sig["verified"] = trust.name_of(signed.statement.key_id)
-            except UntrustedAdapterError as e:
-                sig["refused"] = str(e)
-        out.append(sig)
-    return out
-
-
-def _signer_line(sig: dict[str, Any]) -> str:
-    if "error" in sig:
-        return f"unreadable signature ({sig['error']})"
-    if sig.get("verified"):
-        how = f"verified: trusted key {sig['verified']}"
-    elif "refused" in sig:
-        how = f"NOT trusted: {sig['refused']}"
-    else:
-        how = "declared, not verified (--trust verifies)"
-    return f"{sig['signer']} ({sig['key_id']}, task {sig['task']}, {sig['time']}; {how})"
 
 
 # ---------------------------------------------------------------------------- top-level commands
@@ -283,8 +251,8 @@ def show_cmd(
         st = _open(store, read_only=True)
         inf = st.info(_target(st, target))
         tasks = st.tasks_for(inf.digest)
-        signatures = _signatures(st, inf.digest, trust_set, inf.base_digest) if inf.kind == "adapter" else []
-        mark = _library_mark(str(inf.digest)) if inf.kind == "adapter" else None
+        signatures = signatures_of(st, inf.digest, trust_set, inf.base_digest) if inf.kind == "adapter" else []
+        mark = library_mark(str(inf.digest)) if inf.kind == "adapter" else None
         if json:
             d = inf.to_json()
             d["tasks"] = tasks
@@ -300,7 +268,7 @@ def show_cmd(
             typer.echo(f"base:    {inf.base_digest}")
         typer.echo(f"tasks:   {', '.join(tasks) or '-'}")
         if inf.kind == "adapter":
-            typer.echo(f"signers: {', '.join(map(_signer_line, signatures)) or '- (unsigned)'}")
+            typer.echo(f"signers: {', '.join(map(signer_line, signatures)) or '- (unsigned)'}")
             typer.echo(f"library: {mark['text'] if mark else '- (not an adapter of the shipped library)'}")
         typer.echo("meta:")
         for line in _json.dumps(inf.meta, indent=2, sort_keys=True).splitlines():
@@ -308,30 +276,6 @@ def show_cmd(
         typer.echo(f"tensors: {len(inf.tensors)}")
         for name, shape in sorted(inf.tensors.items()):
             typer.echo(f"  {name} {list(shape)}")
-
-
-def _library_mark(digest: str) -> dict[str, Any] | None:
-    """The shipped library's mark of an adapter (``None`` if the library does not list it); a warning
-    on stderr names the figure of one below the bar."""
-    from policylib.library.marks import BELOW_BAR, adapter_marks
-
-    found = adapter_marks().get(digest)
-    if found is None:
-        return None
-    task, m = found
-    text = f"{task}: {m.text()}"
-    if m.verdict == BELOW_BAR:
-        typer.echo(f"warning: the shipped library's {text}; selecting it still works", err=True)
-    lo, hi = m.interval
-    return {
-        "task": task,
-        "verdict": m.verdict,
-        "successes": m.successes,
-        "episodes": m.episodes,
-        "wilson95": [lo, hi],
-        "bar": m.bar,
-        "text": text,
-    }
 
 
 @adapters_app.command("export")

@@ -44,6 +44,15 @@ _ROLLOUT: Any = typer.Option(
     "numpy", help="How rollouts run the policy: numpy (the fast NumPy actor) or sb3 (SB3's own collect_rollouts)."
 )
 _EVAL_EVERY: Any = typer.Option(100_000, help="Steps between evaluations/checkpoints (at rollout boundaries).")
+_SIGN_KEY: Any = typer.Option(
+    None,
+    "--sign-key",
+    help="Sign the actor-only adapter with this private key (NAME.key): writes adapter.actor.sig beside it, "
+    "and --publish sends the signature along.",
+)
+_PUBLISH_FORCE: Any = typer.Option(
+    False, "--force", help="--publish even if the adapter's metadata names another task (a warning is logged)."
+)
 _PRESET: Any = typer.Option(
     None, help="A named recipe of policylib/train/presets.yml (e.g. lora-hi-lr); default: the paper's configuration."
 )
@@ -266,15 +275,8 @@ def finetune_cmd(
     zenoh_mode: str | None = zenoh_mode_option("--zenoh-mode"),
     zenoh_config: Path | None = ZENOH_CONFIG_OPTION,
     publish_timeout: float = typer.Option(60.0, help="Seconds to wait for the robot's acknowledgement (--publish)."),
-    sign_key: Path | None = typer.Option(
-        None,
-        "--sign-key",
-        help="Sign the actor-only adapter with this private key (NAME.key): writes adapter.actor.sig beside it, "
-        "and --publish sends the signature along.",
-    ),
-    force: bool = typer.Option(
-        False, "--force", help="--publish even if the adapter's metadata names another task (a warning is logged)."
-    ),
+    sign_key: Path | None = _SIGN_KEY,
+    force: bool = _PUBLISH_FORCE,
     env: str | None = _ENV,
     env_kwargs: list[str] | None = _ENV_KWARGS,
     success_key: list[str] | None = _SUCCESS_KEY,
@@ -285,17 +287,12 @@ def finetune_cmd(
 
     ``--env`` trains on any Gymnasium environment (``--env-kwargs``, ``--success-key``,
     ``--success-return``); give ``--hyperparams`` for its PPO settings (the network is the base's).
-
-    With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards (over
-    ``--connect``, ``--zenoh-mode``, ``--zenoh-config``); with ``--sign-key`` it is signed first.
+    ``--preset`` trains a named recipe instead of the paper's configuration. With ``--publish`` the
+    actor-only adapter is pushed to ``--robot`` afterwards; with ``--sign-key`` it is signed first.
     """
     setup_logging(verbose)
     _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config)
-    gym_env = env_spec(env, env_kwargs, success_key, success_return)
-    if gym_env is None:
-        run(check_task, task)
-    else:
-        check_env_task(task, base if mode != "scratch" else None)
+    gym_env = _finetune_env(task, base if mode != "scratch" else None, env, env_kwargs, success_key, success_return)
     _check_sign_key(sign_key, mode)
     from policylib.train.config import TrainConfig, check_backend, with_preset
 
@@ -326,9 +323,25 @@ def finetune_cmd(
     adapter = out / "adapter.actor.safetensors"
     document = _sign(adapter, sign_key, task) if sign_key is not None else None
     if publish:
-        _publish(
-            adapter, task, robot, client_config(connect, zenoh_mode, zenoh_config), publish_timeout, document, force
-        )
+        conf = client_config(connect, zenoh_mode, zenoh_config)
+        _publish(adapter, task, robot, conf, publish_timeout, document, force)
+
+
+def _finetune_env(
+    task: str,
+    base: Path | None,
+    env: str | None,
+    env_kwargs: list[str] | None,
+    success_key: list[str] | None,
+    success_return: float | None,
+) -> Any:
+    """The Gymnasium env of ``finetune --env`` (``None`` for a Meta-World task), with the task checked."""
+    gym_env = env_spec(env, env_kwargs, success_key, success_return)
+    if gym_env is None:
+        run(check_task, task)
+    else:
+        check_env_task(task, base)
+    return gym_env
 
 
 def _publish(
