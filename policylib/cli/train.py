@@ -44,15 +44,6 @@ _ROLLOUT: Any = typer.Option(
     "numpy", help="How rollouts run the policy: numpy (the fast NumPy actor) or sb3 (SB3's own collect_rollouts)."
 )
 _EVAL_EVERY: Any = typer.Option(100_000, help="Steps between evaluations/checkpoints (at rollout boundaries).")
-_SIGN_KEY: Any = typer.Option(
-    None,
-    "--sign-key",
-    help="Sign the actor-only adapter with this private key (NAME.key): writes adapter.actor.sig beside it, "
-    "and --publish sends the signature along.",
-)
-_PUBLISH_FORCE: Any = typer.Option(
-    False, "--force", help="--publish even if the adapter's metadata names another task (a warning is logged)."
-)
 _PRESET: Any = typer.Option(
     None, help="A named recipe of policylib/train/presets.yml (e.g. lora-hi-lr); default: the paper's configuration."
 )
@@ -190,7 +181,9 @@ def train_base_cmd(
     _train(cfg, resume)
 
 
-def _check_finetune(mode: str, rank: int | None, publish: bool, zenoh_mode: str | None, zenoh_config: Path | None):
+def _check_finetune(
+    mode: str, rank: int | None, publish: bool, zenoh_mode: str | None, zenoh_config: Path | None, sign_key: Path | None
+) -> None:
     check_zenoh_options(zenoh_mode, zenoh_config)
     if mode not in ("lora", "full", "scratch"):
         fail(f"--mode must be lora, full or scratch, got {mode!r}")
@@ -198,6 +191,7 @@ def _check_finetune(mode: str, rank: int | None, publish: bool, zenoh_mode: str 
         fail("--mode lora needs --rank")
     if publish and mode != "lora":
         fail("--publish pushes a LoRA adapter: it needs --mode lora")
+    _check_sign_key(sign_key, mode)
 
 
 def _check_sign_key(sign_key: Path | None, mode: str) -> None:
@@ -246,6 +240,17 @@ def _hidden_layers(base: Path) -> list[str]:
     return [n for n in formats.linear_layer_shapes(meta) if n not in HEAD_TARGETS]
 
 
+_SIGN_KEY = typer.Option(
+    None,
+    "--sign-key",
+    help="Sign the actor-only adapter with this private key (NAME.key): writes adapter.actor.sig beside it, "
+    "and --publish sends the signature along.",
+)
+_FORCE_PUBLISH = typer.Option(
+    False, "--force", help="--publish even if the adapter's metadata names another task (a warning is logged)."
+)
+
+
 def finetune_cmd(
     base: Path | None = typer.Option(None, help="Base policy file (base.safetensors); needed for lora/full."),
     task: str = typer.Option(..., help=TASK_HELP),
@@ -276,7 +281,7 @@ def finetune_cmd(
     zenoh_config: Path | None = ZENOH_CONFIG_OPTION,
     publish_timeout: float = typer.Option(60.0, help="Seconds to wait for the robot's acknowledgement (--publish)."),
     sign_key: Path | None = _SIGN_KEY,
-    force: bool = _PUBLISH_FORCE,
+    force: bool = _FORCE_PUBLISH,
     env: str | None = _ENV,
     env_kwargs: list[str] | None = _ENV_KWARGS,
     success_key: list[str] | None = _SUCCESS_KEY,
@@ -285,15 +290,15 @@ def finetune_cmd(
 ) -> None:
     """Fine-tune a base policy on a task with LoRA or fully, stopping early at >= 98% success.
 
-    ``--env`` trains on any Gymnasium environment (``--env-kwargs``, ``--success-key``,
-    ``--success-return``); give ``--hyperparams`` for its PPO settings (the network is the base's).
-    ``--preset`` trains a named recipe instead of the paper's configuration. With ``--publish`` the
-    actor-only adapter is pushed to ``--robot`` afterwards; with ``--sign-key`` it is signed first.
+    ``--env`` trains on any Gymnasium environment (``--env-kwargs``, ``--success-key``, ``--success-return``);
+    give ``--hyperparams`` for its PPO settings (the network is the base's).
+
+    With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards (over ``--connect``,
+    ``--zenoh-mode``, ``--zenoh-config``); with ``--sign-key`` it is signed first.
     """
     setup_logging(verbose)
-    _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config)
-    gym_env = _finetune_env(task, base if mode != "scratch" else None, env, env_kwargs, success_key, success_return)
-    _check_sign_key(sign_key, mode)
+    _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config, sign_key)
+    gym_env = _check_finetune_task(task, mode, base, env_spec(env, env_kwargs, success_key, success_return))
     from policylib.train.config import TrainConfig, check_backend, with_preset
 
     run(check_backend, rollout)
@@ -323,24 +328,17 @@ def finetune_cmd(
     adapter = out / "adapter.actor.safetensors"
     document = _sign(adapter, sign_key, task) if sign_key is not None else None
     if publish:
-        conf = client_config(connect, zenoh_mode, zenoh_config)
-        _publish(adapter, task, robot, conf, publish_timeout, document, force)
+        _publish(
+            adapter, task, robot, client_config(connect, zenoh_mode, zenoh_config), publish_timeout, document, force
+        )
 
 
-def _finetune_env(
-    task: str,
-    base: Path | None,
-    env: str | None,
-    env_kwargs: list[str] | None,
-    success_key: list[str] | None,
-    success_return: float | None,
-) -> Any:
-    """The Gymnasium env of ``finetune --env`` (``None`` for a Meta-World task), with the task checked."""
-    gym_env = env_spec(env, env_kwargs, success_key, success_return)
+def _check_finetune_task(task: str, mode: str, base: Path | None, gym_env: Any) -> Any:
+    """Check ``task`` (a Meta-World task, or one of the base's family with ``--env``); return ``gym_env``."""
     if gym_env is None:
         run(check_task, task)
     else:
-        check_env_task(task, base)
+        check_env_task(task, base if mode != "scratch" else None)
     return gym_env
 
 
