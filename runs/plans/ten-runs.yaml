@@ -9,9 +9,10 @@ defaults:
   threads: 1
   cpus: 1
 grid:
-  - {tasks: [drawer-open-v3], modes: [full, scratch], seeds: [0-9]}
   - tasks: [window-open-v3, button-press-topdown-wall-v3, hammer-v3, drawer-open-v3, basketball-v3, peg-unplug-side-v3]
     modes: [lora]
     r: [1]
     seeds: [0-9]
   - {tasks: [basketball-v3, peg-unplug-side-v3], modes: [lora], r: [2, 4, 8], seeds: [0-9]}
+  # last: a full or scratch run in progress keeps no checkpoint in git, a LoRA run does
+  - {tasks: [drawer-open-v3], modes: [full, scratch], seeds: [0-9]}
