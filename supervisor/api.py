@@ -10,7 +10,7 @@ first of: ``duration`` seconds elapsed, the controller reported a successful epi
       - task: reach-v3
         duration: 10         # seconds
       - task: push-v3
-        until: success       # the controller's {"event": "episode", "success": true} on events
+        until: success       # the controller's {"event": "episode", "success": true} on events/controller
         timeout: 120
       - task: pick-place-v3
         episodes: 5          # wait for 5 episode reports of this task
@@ -22,9 +22,10 @@ select was acknowledged.
 Zenoh gives a subscriber no authenticated identity of an event's publisher (a sample's
 ``source_info`` is whatever the publisher wrote), so the supervisor does not judge who
 sent an event: the deployment's access control does. With the configs of ``policylib
-secure init``, only the controller and operator roles (and the server) may publish on
-``events``, so a peer of another role, or without a certificate of the deployment's CA,
-cannot end a step (see docs/protocol.md, "events").
+secure init``, only the operator role and the server may publish on ``events`` and the
+controller only on ``events/controller`` (where server event kinds are ignored), so a peer
+of another role, or without a certificate of the deployment's CA, cannot end a step (see
+docs/protocol.md, "events").
 """
 
 from __future__ import annotations

@@ -132,7 +132,7 @@ def test_events_prints_one_line_per_event(server, client):
         [*cmd, "--count", "2", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO
     )
     try:
-        assert proc.stderr.readline().startswith(f"following policylib/{ROBOT}/events (peer, connecting to ")
+        assert proc.stderr.readline().startswith(f"following policylib/{ROBOT}/events/** (peer, connecting to ")
         tasks = ["hammer-v3", TASK]
 
         def switched() -> bool:  # the subscription reaches the server a moment after it is declared
