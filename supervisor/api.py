@@ -106,7 +106,7 @@ def load_plan(path: Path | str) -> Plan:
 
     p = Path(path)
     try:
-        raw = yaml.safe_load(read_input_file(p, MAX_PLAN_BYTES, what="the plan").decode("utf-8", "replace"))
+        raw = yaml.safe_load(read_input_file(p, MAX_PLAN_BYTES, what="it").decode("utf-8", "replace"))
     except BadInputFile as e:
         raise PlanError(f"cannot read plan {p}: {e.reason}") from None
     except yaml.YAMLError as e:

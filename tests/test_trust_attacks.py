@@ -335,3 +335,23 @@ def test_zenoh_config_file_errors_are_typed(tmp_path):
     with pytest.raises(ConfigError, match=r"root_ca_certificate file \(named by .*n.json5\) .*ca.pem does not exist"):
         zconfig.server_config(config_file=no_ca)
     assert zconfig.config_mode(zconfig.server_config(config_file=good_yaml)) == "client"
+
+
+def test_robots_plans_and_hyperparameter_files_are_read_bounded(tmp_path):
+    from policylib.errors import ConfigError
+    from policylib.serve.process import read_robots_file
+    from policylib.sweep.plan import load_plan as load_sweep_plan
+    from policylib.train.hyperparams import load_hyperparams
+    from supervisor.api import PlanError
+    from supervisor.api import load_plan as load_supervisor_plan
+
+    zero, fifo = _device_and_fifo(tmp_path, "f.yaml")
+    for path, what in ((zero, "a character device"), (fifo, "a FIFO")):
+        with pytest.raises(ConfigError, match=f"cannot read robots file {path}: it is {what}"):
+            read_robots_file(path)
+        with pytest.raises(ConfigError, match=f"cannot read hyperparameters file {path}: it is {what}"):
+            load_hyperparams("reach-v3", path)
+        with pytest.raises(ConfigError, match=f"cannot read plan file {path}: it is {what}"):
+            load_sweep_plan(path, tmp_path / "runs")
+        with pytest.raises(PlanError, match=f"cannot read plan {path}: it is {what}"):
+            load_supervisor_plan(path)

@@ -220,11 +220,14 @@ def check_task_name(task: str, known: list[str], where: str) -> None:
 
 
 def _read(path: Path) -> PlanFile:
+    from policylib.trust.keys import read_bounded
+
+    if not path.exists():
+        raise ConfigError(f"plan {path} not found")
+    text = read_bounded(path, 1 << 20, "plan file").decode("utf-8", "replace")  # a FIFO or a device: refused
     try:
-        doc = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"plan {path} not found") from None
-    except (OSError, yaml.YAMLError) as e:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as e:
         raise ConfigError(f"cannot read plan {path}: {e}") from None
     if not isinstance(doc, dict):
         raise ConfigError(f"plan {path} must be a mapping with `runs:` and/or `grid:`")

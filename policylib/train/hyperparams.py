@@ -118,10 +118,13 @@ def load_hyperparams(task: str, path: Path | None = None) -> PPOHyperparams:
     :raises ConfigError: unreadable YAML, no ``default`` entry, or invalid values.
     :return: the validated hyperparameters.
     """
+    from policylib.trust.keys import read_bounded
+
     path = Path(path) if path is not None else DEFAULT_HYPERPARAMS_FILE
+    text = read_bounded(path, 1 << 20, "hyperparameters file").decode("utf-8", "replace")  # a FIFO: refused
     try:
-        raw = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as e:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as e:
         raise ConfigError(f"cannot read hyperparameters {path}: {e}") from None
     if not isinstance(raw, dict) or not isinstance(raw.get("default"), dict):
         raise ConfigError(f"{path}: expected a mapping with a 'default' entry")
