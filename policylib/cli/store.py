@@ -30,6 +30,7 @@ from policylib.cli.common import (
     EXIT_FAILURE,
     FORCE_OPTION,
     JSON_OPTION,
+    adapter_family,
     check_adapter_task,
     check_task,
     emit_json,
@@ -143,8 +144,8 @@ def add_adapter_cmd(
         ...,
         "--task",
         "-t",
-        help="Meta-World v3 task to point at the adapter (another name needs --force; any name follows the "
-        "pattern ^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$, no '..').",
+        help="Task to point at the adapter: a Meta-World v3 task, or a task of the adapter's base's family "
+        "(another name needs --force; any name follows the pattern ^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$, no '..').",
     ),
     store: Path | None = typer.Option(None, "--store", help=_STORE_HELP, file_okay=False),
     dry_run: bool = typer.Option(False, "--dry-run", help="Validate only; write nothing."),
@@ -164,14 +165,15 @@ def add_adapter_cmd(
 ) -> None:
     """Validate an adapter, store it, and point TASK at it (atomically).
 
-    Refuses a task that is not a Meta-World v3 task and an adapter whose metadata names
-    another task (``--force`` accepts both, with a warning).
+    Refuses a task that is not a task of the adapter's family (Meta-World v3 for an adapter of
+    Meta-World's sizes, the task list of a ``--base`` that declares one) and an adapter whose
+    metadata names another task (``--force`` accepts both, with a warning).
     """
     from adapters_store.names import validate_task_name
     from policylib.cli.trust import adapter_facts, check_covers, read_signature
 
     with user_errors(catch_all=True):
-        check_task(validate_task_name(task), force=force, forceable=True)
+        _check_adapter_family(validate_task_name(task), file, base, force)
         data = read_input(file)
         check_adapter_task(data, str(file), task, force=force)
         base_bytes = read_input(base) if base is not None else None
@@ -282,10 +284,12 @@ def show_cmd(
         inf = st.info(_target(st, target))
         tasks = st.tasks_for(inf.digest)
         signatures = _signatures(st, inf.digest, trust_set, inf.base_digest) if inf.kind == "adapter" else []
+        mark = _library_mark(str(inf.digest)) if inf.kind == "adapter" else None
         if json:
             d = inf.to_json()
             d["tasks"] = tasks
             d["signatures"] = signatures
+            d["library_mark"] = mark
             emit_json(d)
             return
         typer.echo(f"digest:  {inf.digest}")
@@ -297,12 +301,37 @@ def show_cmd(
         typer.echo(f"tasks:   {', '.join(tasks) or '-'}")
         if inf.kind == "adapter":
             typer.echo(f"signers: {', '.join(map(_signer_line, signatures)) or '- (unsigned)'}")
+            typer.echo(f"library: {mark['text'] if mark else '- (not an adapter of the shipped library)'}")
         typer.echo("meta:")
         for line in _json.dumps(inf.meta, indent=2, sort_keys=True).splitlines():
             typer.echo(f"  {line}")
         typer.echo(f"tensors: {len(inf.tensors)}")
         for name, shape in sorted(inf.tensors.items()):
             typer.echo(f"  {name} {list(shape)}")
+
+
+def _library_mark(digest: str) -> dict[str, Any] | None:
+    """The shipped library's mark of an adapter (``None`` if the library does not list it); a warning
+    on stderr names the figure of one below the bar."""
+    from policylib.library.marks import BELOW_BAR, adapter_marks
+
+    found = adapter_marks().get(digest)
+    if found is None:
+        return None
+    task, m = found
+    text = f"{task}: {m.text()}"
+    if m.verdict == BELOW_BAR:
+        typer.echo(f"warning: the shipped library's {text}; selecting it still works", err=True)
+    lo, hi = m.interval
+    return {
+        "task": task,
+        "verdict": m.verdict,
+        "successes": m.successes,
+        "episodes": m.episodes,
+        "wilson95": [lo, hi],
+        "bar": m.bar,
+        "text": text,
+    }
 
 
 @adapters_app.command("export")
@@ -482,3 +511,19 @@ def gc_cmd(
             f"{len(rep.removed)} object(s) {'to remove' if dry_run else 'removed'} "
             f"({rep.freed_bytes / 1e6:.1f} MB), {rep.kept} kept, {rep.swept_temp} temp file(s) swept"
         )
+
+
+def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool) -> None:
+    """Refuse ``task`` if it is not a task of the adapter's family (a Meta-World name needs no file read)."""
+    from policylib.family import METAWORLD_V3
+
+    family = METAWORLD_V3
+    if not METAWORLD_V3.knows(task):
+        try:
+            from adapters_store import formats
+
+            meta = formats.parse_object(read_input(base), source=str(base)).meta if base is not None else None
+            family = adapter_family(read_input(file), str(file), meta)
+        except Exception:  # an unreadable file: refused by name here, by its own error otherwise
+            family = METAWORLD_V3
+    check_task(task, force=force, forceable=True, family=family)

@@ -64,6 +64,8 @@ def serve(
     trust: Sequence[Path | str] = (),
     insecure: bool = False,
     lowlatency: bool = False,
+    batch: bool | None = None,
+    fetch_deadline: float | None = None,
 ) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
@@ -75,10 +77,8 @@ def serve(
 
     :param cpu_latency_us: hold a Linux CPU latency request of this many µs while serving
         (``0``: idle CPUs poll instead of sleeping; see :mod:`policylib.serve.hostqos`).
-    :param cpus: pin the server process to these CPUs (``taskset -c`` syntax, e.g. ``"1"``)
-        before the session opens, so every thread inherits the mask.
-    :param poll_us: busy-poll window of the act thread (see :class:`PolicyServer`); ``None``:
-        :func:`policylib.serve.hostqos.auto_poll_us`.
+    :param cpus: pin the process to these CPUs (``taskset -c`` syntax) before the session opens.
+    :param poll_us: busy-poll window of the act thread (:class:`PolicyServer`); ``None``: :func:`.auto_poll_us`.
     :param trust: public key files (``NAME.pub``) and directories of them: with any, only
         adapters signed by one of these keys are selected or added. Without, a warning says
         that adapters are not verified.
@@ -92,10 +92,7 @@ def serve(
         or an unprotected session without ``insecure``.
     :return: the process exit code.
     """
-    if cpus is not None:
-        parse_cpu_list(cpus)  # a bad list is a start error before anything else happens
-    if poll_us is not None:
-        check_poll_us(poll_us)
+    _check_cpu_options(cpus, poll_us)  # a bad list is a start error before anything else happens
     conf = zconfig.server_config(
         listen=listen, connect=connect, mode=mode, config_file=zenoh_config, multicast=multicast, lowlatency=lowlatency
     )
@@ -122,8 +119,19 @@ def serve(
             merge=merge,
             poll_us=poll_us,
             trust=trust_set,
+            batch=batch,
+            registry=fetch_deadline is not None,
+            fetch_deadline=fetch_deadline,
         )
         return _run_until_signal(server)
+
+
+def _check_cpu_options(cpus: str | None, poll_us: float | None) -> None:
+    """Raise for a ``cpus`` list or a ``poll_us`` that cannot be used."""
+    if cpus is not None:
+        parse_cpu_list(cpus)
+    if poll_us is not None:
+        check_poll_us(poll_us)
 
 
 def read_robots_file(path: Path | str) -> list[str]:
@@ -203,3 +211,7 @@ def _run_until_signal(server: PolicyServer) -> int:
         for sig, h in old.items():
             signal.signal(sig, h)
     return 0
+
+
+#: Run anything served (a :class:`PolicyServer`, a registry) until SIGTERM or SIGINT.
+run_until_signal = _run_until_signal

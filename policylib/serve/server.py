@@ -7,10 +7,12 @@ once) and, for each robot, a :class:`~policylib.serve.robot.RobotService`: the r
 queryables of :mod:`policylib.serve.protocol` on ``policylib/<robot>/...``, its serving threads,
 events and counters. One zenoh session carries them all.
 
-- ``act`` runs on a dedicated thread per robot that drains the robot's FIFO channel, so its
-  acts are serialized and never wait behind a select or an upload, nor behind another
-  robot's acts (:class:`~policylib.serve.robot.RobotService`; one queryable per robot rather than
-  one wildcard queryable: docs/performance-notes.md, "Many robots per process").
+- ``act``: for one robot, a dedicated thread drains the robot's FIFO channel, so its acts are
+  serialized and never wait behind a select or an upload (:class:`~policylib.serve.robot.RobotService`).
+  For several robots, one act thread answers them all, the acts that arrive together computed
+  in one batched pass, at most one act per robot per pass (:mod:`policylib.serve.batched`);
+  each robot keeps a queryable of its own rather than one wildcard queryable
+  (docs/performance-notes.md, "Many robots per process").
 - ``select``, ``status`` and ``adapters/add`` each have their own thread per robot (off the hot
   path). A select prepares the new policy completely, then swaps one reference; an act
   in flight finishes with the policy it started with.
@@ -45,7 +47,9 @@ import zenoh
 
 from policylib import __version__
 from policylib.errors import BadRequest, ConfigError
+from policylib.library.marks import below_bar_adapters
 from policylib.serve import protocol, zconfig
+from policylib.serve.batched import BatchedActs
 from policylib.serve.hostqos import check_poll_us
 from policylib.serve.presence import Presence
 from policylib.serve.robot import ACT_TIMES, QUEUE_SIZE, QueryPoller, RobotService, state_file_for
@@ -113,6 +117,16 @@ class PolicyServer:
     :param trust: the trusted signing keys (a :class:`policylib.trust.TrustSet`); with any key,
         only adapters with a valid signature by one of them are selected or added
         (:mod:`policylib.serve.trustcheck`). ``None`` or empty: no trust policy.
+    :param batch: one act thread answers every robot's acts, and the acts that arrive together are
+        computed in one batched pass (:mod:`policylib.serve.batched`); ``False``: an act thread per
+        robot. Default: batched for several robots, an act thread of its own for one (``poll_us``
+        applies to it).
+    :param registry: resolve selects through the registry the session reaches
+        (:mod:`policylib.serve.registry_select`): a task the robot lacks, or holds at an older
+        adapter than the registry's ref, is fetched, verified and stored before the select.
+    :param fetch_deadline: seconds one fetch may take (default
+        :data:`policylib.serve.fetch.DEFAULT_FETCH_DEADLINE`). :func:`policylib.serve.process.serve`
+        takes ``fetch_deadline`` alone: a number turns the registry on.
     :raises policylib.errors.ConfigError: ``poll_us`` outside ``[0, 100000]``, no robot, an
         invalid or repeated robot id, or ``state_file`` with several robots.
 
@@ -136,6 +150,9 @@ class PolicyServer:
         queue_size: int = QUEUE_SIZE,
         poll_us: float = 0.0,
         trust: TrustSet | None = None,
+        batch: bool | None = None,
+        registry: bool = False,
+        fetch_deadline: float | None = None,
     ) -> None:
         from adapters_store import Store
         from policylib.serve.runtime import DEFAULT_CACHE_BYTES, Fleet, Runtime
@@ -154,12 +171,20 @@ class PolicyServer:
             rt = Runtime(fleet=self.fleet, state_file=sf, merge=merge, verify=verify)
             self._services[r] = RobotService(self, r, rt)
         self.config = config if config is not None else zconfig.server_config()
+        self.library_marks = below_bar_adapters()
         self.initial_task = task
         self.queue_size = int(queue_size)
         self._session: zenoh.Session | None = None
         self._stopped = threading.Event()
         self._started_at: float | None = None
         self._presence: Presence | None = None
+        # One act thread for every robot, the acts that arrive together computed together.
+        self.batch = len(self.robots) > 1 if batch is None else bool(batch)
+        self._acts = BatchedActs(self.queue_size) if self.batch else None
+        self.registry = bool(registry)
+        self.fetch_deadline = fetch_deadline
+        #: the registry step of selects (``registry=True``, once the session is open)
+        self.registry_select: Any = None
 
     # -- the robots --------------------------------------------------------------------
     def service(self, robot: str) -> RobotService:
@@ -192,6 +217,19 @@ class PolicyServer:
         """The (first) robot's status (what its ``status`` queryable replies)."""
         return self._first.status()
 
+    def bar_warning(self, task: str, digest: str) -> str | None:
+        """``<task> (adapter <digest>), which the shipped library marks below the 98% bar: held-out ...``,
+        or ``None`` for an adapter the library does not mark below its bar."""
+        found = self.library_marks.get(str(digest))
+        if found is None:
+            return None
+        return f"{task} (adapter {digest}), which the shipped library marks {found[1].text()}"
+
+    def below_bar(self, refs: dict[str, str]) -> dict[str, str]:
+        """The tasks of ``refs`` (task -> digest) whose adapter the shipped library marks below its bar,
+        task -> the mark's text."""
+        return {t: self.library_marks[d][1].text() for t, d in refs.items() if d in self.library_marks}
+
     def act_times_us(self) -> dict[str, float]:
         """p50/p99 (µs) of the (first) robot's recent server-side act times (:meth:`RobotService.act_times_us`)."""
         return self._first.act_times_us()
@@ -218,17 +256,23 @@ class PolicyServer:
             self.fleet.close()
             raise
         try:
+            acts = self._acts
             for svc in self._services.values():
-                svc.declare(s)
+                svc.declare(s, acts.handler(svc) if acts is not None else None)
             self._presence = Presence(s, self.robots, self.config).start()
+            if self.registry:
+                self.registry_select = _registry_select(s, self.fetch_deadline)
         except BaseException:
             s.close()
             self.fleet.close()
             raise
         self._started_at = time.time()
+        if self._acts is not None:
+            self._acts.start()
         for svc in self._services.values():
             for t in svc.threads:
                 t.start()
+        self._log_below_bar()
         links = zconfig.describe_links(self.config)
         for svc in self._services.values():
             active = svc.runtime.active
@@ -247,6 +291,16 @@ class PolicyServer:
                 links,
             )
         return self
+
+    def _log_below_bar(self) -> None:
+        """Warn once at start-up about each stored task whose adapter the shipped library marks below its bar."""
+        try:
+            refs = {t: str(d) for t, d in self.store.refs().items()}
+        except Exception as e:  # the status path reports a store that cannot list its tasks
+            logger.warning("cannot list the store's tasks: %s", e)
+            return
+        for task, text in sorted(self.below_bar(refs).items()):
+            logger.warning("task %s is %s; selecting it still works", task, text)
 
     def locators(self) -> list[str]:
         """The endpoints this server listens on (none in client mode: :func:`.zconfig.listen_endpoints`)."""
@@ -271,6 +325,8 @@ class PolicyServer:
             self._presence.close()  # the tokens go first: the robots are no longer listed as serving
         if self._session is not None:
             self._session.close()  # closes the channels: each loop's recv() raises and returns
+        if self._acts is not None:
+            self._acts.close()
         for svc in self._services.values():
             for t in svc.threads:
                 t.join(timeout=5)
@@ -292,3 +348,11 @@ class PolicyServer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def _registry_select(session: zenoh.Session, deadline: float | None) -> Any:
+    """The registry step of a ``registry=True`` server's selects (:mod:`policylib.serve.registry_select`)."""
+    from policylib.serve.fetch import DEFAULT_FETCH_DEADLINE
+    from policylib.serve.registry_select import RegistrySelect
+
+    return RegistrySelect(session, DEFAULT_FETCH_DEADLINE if deadline is None else deadline)

@@ -8,9 +8,21 @@ from pathlib import Path
 from typing import Any, Literal
 
 from policylib.errors import ConfigError
+from policylib.library.paths import portable_path
 from policylib.lora.config import LoraConfig
 from policylib.spec import EVAL_EPISODES, SUCCESS_THRESHOLD
 from policylib.train.envs import check_task
+from policylib.train.gymenv import EnvSpec
+
+
+def _check_task_name(task: str) -> None:
+    from adapters_store.names import validate_task_name
+
+    try:
+        validate_task_name(task)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
 
 Mode = Literal["base", "lora", "full", "scratch"]
 MODES: tuple[str, ...] = ("base", "lora", "full", "scratch")
@@ -34,6 +46,16 @@ def check_backend(backend: str) -> RolloutBackend:
 
 #: The output formats of SB3's logger (``stdout``: the rollout/train table on the terminal).
 LOG_FORMATS: tuple[str, ...] = ("stdout", "csv", "tensorboard", "json", "log")
+
+
+def _file_digest(path: Path | None) -> str | None:
+    """``sha256:<hex>`` of a file, or ``None`` (no path, or unreadable)."""
+    from adapters_store.names import digest_of
+
+    try:
+        return None if path is None else str(digest_of(Path(path).read_bytes()))
+    except OSError:
+        return None
 
 
 @dataclass
@@ -62,9 +84,14 @@ class TrainConfig:
     :param rollout: how rollouts run the policy (:data:`ROLLOUT_BACKENDS`).
     :param tensorboard_log: a TensorBoard log directory, or ``None``.
     :param progress_bar: show SB3's progress bar.
+    :param env: a Gymnasium environment to train and evaluate on (``finetune --env``); ``task`` is
+        then any valid task name, the adapter's name in the store. ``None``: Meta-World's ``task``.
     :param log_formats: SB3 logger formats (of :data:`LOG_FORMATS`) written into the run
         directory's ``logs/`` (``stdout``: the table on the terminal); empty: SB3's own logger
         (TensorBoard only with ``tensorboard_log``).
+    :param preset: a named recipe of :mod:`policylib.train.presets` (``None``: the paper's
+        configuration). Its LoRA settings and evaluation interval are already in
+        ``lora_config`` and ``eval_every`` (:func:`with_preset`); the session applies the rest.
     """
 
     task: str
@@ -86,15 +113,20 @@ class TrainConfig:
     tensorboard_log: Path | None = None
     progress_bar: bool = False
     log_formats: tuple[str, ...] = ()
+    preset: str | None = None
+    env: EnvSpec | None = None
 
     def validate(self) -> TrainConfig:
         """Check the configuration before anything is built.
 
-        :raises UnknownTaskError: if Meta-World does not know the task.
+        :raises UnknownTaskError: if Meta-World does not know the task (without ``env``).
         :raises ConfigError: on any other invalid value.
         :return: ``self``.
         """
-        check_task(self.task)
+        if self.env is None:
+            check_task(self.task)
+        else:
+            _check_task_name(self.task)
         if self.mode not in MODES:
             raise ConfigError(f"mode must be base, lora, full or scratch, got {self.mode!r}")
         if self.timesteps <= 0:
@@ -112,6 +144,13 @@ class TrainConfig:
         if self.threads <= 0:
             raise ConfigError("threads must be > 0")
         check_backend(self.rollout)
+        if self.preset is not None:
+            from policylib.train.presets import get_preset
+
+            if self.mode in ("base", "scratch"):
+                raise ConfigError(f"--preset applies to fine-tunes (lora, full); mode is {self.mode}")
+            if get_preset(self.preset).changes_lora and self.mode != "lora":
+                raise ConfigError(f"preset {self.preset} changes the LoRA settings: it needs --mode lora")
         bad = [f for f in self.log_formats if f not in LOG_FORMATS]
         if bad:
             raise ConfigError(f"unknown log format(s) {', '.join(bad)}; expected some of {', '.join(LOG_FORMATS)}")
@@ -129,13 +168,45 @@ class TrainConfig:
         return self.eval_seed if self.eval_seed is not None else 10_000 + self.seed
 
     def to_json(self) -> dict[str, Any]:
-        """The configuration as JSON (paths as strings, the LoRA settings as ``lora_config``)."""
+        """The configuration as JSON (the LoRA settings as ``lora_config``).
+
+        Paths are portable (:func:`policylib.library.paths.portable_path`): relative to the
+        repository that holds them, so a committed record names no directory of the machine
+        that wrote it; a base file outside any repository is named by its digest.
+        """
         d = dict(self.__dict__)
-        for k in ("out", "base_path", "hyperparams_file", "tensorboard_log"):
-            d[k] = None if d[k] is None else str(d[k])
+        for k in ("out", "hyperparams_file", "tensorboard_log"):
+            d[k] = portable_path(d[k])
+        d["base_path"] = portable_path(self.base_path, fallback="") or _file_digest(self.base_path)
         d["lora_config"] = None if self.lora_config is None else self.lora_config.to_meta()
         d["log_formats"] = list(self.log_formats)
+        d["env"] = None if self.env is None else self.env.to_json()
         return d
+
+
+def with_preset(cfg: TrainConfig, eval_every_given: bool = False) -> TrainConfig:
+    """``cfg`` with its preset's LoRA settings and evaluation interval (unchanged without a preset).
+
+    :param cfg: the run, with ``preset`` set.
+    :param eval_every_given: the command line set ``eval_every`` (it wins over the preset's).
+    :raises ConfigError: an unknown preset, or a LoRA preset for a run without LoRA settings.
+    :return: a new configuration.
+    """
+    import dataclasses
+
+    from policylib.train.presets import get_preset
+
+    if cfg.preset is None:
+        return cfg
+    p = get_preset(cfg.preset)
+    changes: dict[str, Any] = {}
+    if p.changes_lora:
+        if cfg.lora_config is None:
+            raise ConfigError(f"preset {cfg.preset} changes the LoRA settings: it needs --mode lora and --rank")
+        changes["lora_config"] = p.apply_lora(cfg.lora_config)
+    if p.eval_every is not None and not eval_every_given:
+        changes["eval_every"] = p.eval_every
+    return dataclasses.replace(cfg, **changes)
 
 
 @dataclass

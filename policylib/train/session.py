@@ -38,8 +38,9 @@ from policylib.train.checkpoint import (
 from policylib.train.config import RunState, TrainConfig
 from policylib.train.envs import make_vec_normalize
 from policylib.train.evaluate import evaluate, make_actor
-from policylib.train.hyperparams import PPOHyperparams, load_hyperparams
+from policylib.train.hyperparams import NetArch, PPOHyperparams, load_hyperparams
 from policylib.train.model import build_ppo, load_base_weights
+from policylib.train.presets import Preset, get_preset
 from policylib.train.rundir import CHECKPOINT_DIR, LIGHT_DIR, SB3_LOG_DIR, RunDir
 
 logger = logging.getLogger(__name__)
@@ -69,6 +70,21 @@ def _load_trainable(model: PPO, trainable: Mapping[str, torch.Tensor], run: RunD
     with torch.no_grad():
         for n, t in trainable.items():
             own[n].copy_(t)
+
+
+def _start_from_base(session: TrainingSession, preset: Preset | None) -> None:
+    """The first session of a fine-tune: observation statistics (and, with a preset, ``log_std``) from the base.
+
+    The base's inputs look familiar at step 0, and with the paper's warm start the task's own
+    statistics take over within a few rollouts (the base's count of millions would barely
+    move in 2M steps; preset ``obs_norm_count: base`` keeps it).
+    """
+    norm, hp = session.base.obs_norm, session.hp  # type: ignore[union-attr]
+    keep = preset is not None and preset.obs_norm_count == "base"
+    norm.to_vecnormalize(session.venv, count=norm.count if keep else min(norm.count, hp.rollout_size))
+    if preset is not None and preset.reset_log_std:
+        with torch.no_grad():
+            session.model.policy.log_std.fill_(hp.log_std_init)
 
 
 class _CurrentStdout:
@@ -139,9 +155,16 @@ class TrainingSession:
         run = RunDir(cfg.out)
         _check_resumable(run, resume)
         torch.set_num_threads(cfg.threads)
+        preset = get_preset(cfg.preset) if cfg.preset is not None else None
         hp = load_hyperparams(cfg.task, cfg.hyperparams_file)
+        if preset is not None:
+            hp = preset.apply_hyperparams(hp)
         base = _load_fine_tune_base(cfg)
-        venv = make_vec_normalize(cfg.task, hp, cfg.seed, lean=cfg.rollout == "numpy")
+        if base is not None and cfg.env is not None:  # any env: the network is the base's
+            hp = hp.model_copy(
+                update={"net_arch": NetArch(**base.meta["net_arch"]), "activation": base.meta["activation"]}
+            )
+        venv = make_vec_normalize(cfg.task, hp, cfg.seed, lean=cfg.rollout == "numpy", env=cfg.env)
         model = build_ppo(
             hp,
             venv,
@@ -156,10 +179,7 @@ class TrainingSession:
         if resume:
             session.restore()
         elif base is not None:
-            # the base's inputs look familiar at step 0, and the task's own statistics take
-            # over within a few rollouts (a count of millions would barely move in 2M steps)
-            norm = base.obs_norm
-            norm.to_vecnormalize(venv, count=min(norm.count, hp.rollout_size))
+            _start_from_base(session, preset)
         session.state.sessions += 1
         logger_ = sb3_logger(cfg, run, session.state.sessions, resume=resume)
         if logger_ is not None:
@@ -252,6 +272,7 @@ class TrainingSession:
             episodes=cfg.eval_episodes,
             seed=cfg.resolved_eval_seed,
             abort_below=cfg.success_threshold if screen else None,
+            gym_env=cfg.env,
         )
         dt = time.perf_counter() - t0
         state.eval_seconds += dt
@@ -261,6 +282,7 @@ class TrainingSession:
             "successes": int(sum(result.successes)),
             "episodes": result.episodes,
             "eval_seconds": round(dt, 2),
+            "mean_return": round(result.mean_return, 3),
         }
         if result.aborted:
             point["aborted"] = True  # the bar was out of reach after these episodes
