@@ -56,6 +56,7 @@ from policylib.serve.secure import (
     create_ca,
     issue_certificate,
 )
+from policylib.trust.keys import make_private_dir, read_bounded
 
 logger = logging.getLogger(__name__)
 
@@ -66,6 +67,8 @@ FLEET_ROLES: tuple[str, ...] = ("supervisor", "trainer", "operator", "registry")
 ROBOT_ROLES: tuple[str, ...] = ("server", "controller")
 ROUTER = "router"
 MANIFEST = "fleet.json"
+#: Largest manifest, certificate or key file of a fleet directory read.
+MAX_PKI_FILE = 1 << 20
 
 
 def _all(keys: Sequence[str]) -> list[Grant]:
@@ -88,8 +91,8 @@ def fleet_rules(name: str) -> list[Grant]:
     if name == "supervisor":
         star = f"{KEY_PREFIX}/*"  # robot ids are one chunk: * matches each
         grants = _query([f"{star}/select", f"{star}/status"])
-        grants += [Grant(("declare_subscriber",), "ingress", (f"{star}/events",))]
-        grants += [Grant(("put",), "egress", (f"{star}/events",))]
+        grants += [Grant(("declare_subscriber",), "ingress", (f"{star}/events/**",))]  # the server's and controller's
+        grants += [Grant(("put",), "egress", (f"{star}/events/**",))]
         grants += [
             Grant(("liveliness_query", "declare_liveliness_subscriber"), "ingress", (f"{star}/alive",)),
             Grant(("liveliness_token", "reply"), "egress", (f"{star}/alive",)),
@@ -101,8 +104,11 @@ def fleet_rules(name: str) -> list[Grant]:
     k = Keys(robot)
     if role == "server":
         return _all([f"{KEY_PREFIX}/{robot}/**"]) + _query(reads)
-    grants = _query([k.act, k.status])
-    return grants + [Grant(("put",), "ingress", (k.events,)), Grant(("declare_subscriber",), "egress", (k.events,))]
+    grants = _query([k.act, k.status])  # the controller publishes on events/controller only, never the server's events
+    return grants + [
+        Grant(("put",), "ingress", (k.controller_events,)),
+        Grant(("declare_subscriber",), "egress", (f"{k.events}/**",)),
+    ]
 
 
 def _names(robots: Sequence[str]) -> list[str]:
@@ -210,8 +216,7 @@ def init_fleet(
     ids = _check_robots(robots)
     if not hosts or not 0 < int(port) < 65536:
         raise ConfigError(f"a fleet needs a router host and a port in 1..65535; got {list(hosts)}, {port}")
-    out = Path(dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_private_dir(dir)
     if any((out / n).exists() for n in ("ca.pem", "ca.key", "router.json5", MANIFEST)):
         raise ConfigError(f"refusing to overwrite the fleet in {out}; use an empty directory")
     ref = Path(config_dir) if config_dir is not None else out.resolve()
@@ -239,11 +244,11 @@ def add_robot(dir: str | Path, robot: str) -> FleetLayout:
     :raises ConfigError: not a fleet directory, the robot is already in it, or an invalid id.
     """
     out = Path(dir)
-    try:
-        manifest = json.loads((out / MANIFEST).read_text())
-        ca_cert = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
-        ca_key = serialization.load_pem_private_key((out / "ca.key").read_bytes(), password=None)
-    except (OSError, ValueError) as e:
+    try:  # the one bounded reader: a FIFO or a device in the directory is refused, never read
+        manifest = json.loads(read_bounded(out / MANIFEST, MAX_PKI_FILE, "fleet manifest"))
+        ca_cert = x509.load_pem_x509_certificate(read_bounded(out / "ca.pem", MAX_PKI_FILE, "CA certificate"))
+        ca_key = serialization.load_pem_private_key(read_bounded(out / "ca.key", MAX_PKI_FILE, "CA key"), password=None)
+    except (ConfigError, ValueError) as e:
         raise ConfigError(
             f"{out} is not a fleet made by `policylib secure init --robot ... --robot ...`: {e}"
         ) from None
