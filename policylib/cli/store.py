@@ -102,39 +102,6 @@ def _table(rows: list[list[str]], header: list[str]) -> None:
         typer.echo("  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=False)).rstrip())
 
 
-def _signatures(st: Store, digest: str, trust: Any = None, base: str | None = None) -> list[dict[str, Any]]:
-    """The statements of an adapter's stored signatures. Without ``trust`` they are what each
-    statement declares (``verified`` is ``None``); with a :class:`~policylib.trust.TrustSet`
-    each is verified for the adapter and ``base``: ``verified`` is the trusted key's name (the
-    trust set's, not the statement's), or ``refused`` says why."""
-    from policylib.cli.trust import describe_signature
-    from policylib.errors import UntrustedAdapterError
-
-    out = []
-    for doc in st.signatures(digest):
-        sig: dict[str, Any] = {**describe_signature(doc), "verified": None}
-        if trust is not None and "error" not in sig:
-            try:
-                signed = trust.verify(doc, adapter_digest=digest, task=None, base_digest=base or "")
-                sig["verified"] = trust.name_of(signed.statement.key_id)
-            except UntrustedAdapterError as e:
-                sig["refused"] = str(e)
-        out.append(sig)
-    return out
-
-
-def _signer_line(sig: dict[str, Any]) -> str:
-    if "error" in sig:
-        return f"unreadable signature ({sig['error']})"
-    if sig.get("verified"):
-        how = f"verified: trusted key {sig['verified']}"
-    elif "refused" in sig:
-        how = f"NOT trusted: {sig['refused']}"
-    else:
-        how = "declared, not verified (--trust verifies)"
-    return f"{sig['signer']} ({sig['key_id']}, task {sig['task']}, {sig['time']}; {how})"
-
-
 # ---------------------------------------------------------------------------- top-level commands
 
 
@@ -276,6 +243,7 @@ def show_cmd(
     A signature's signer is what its statement declares unless ``--trust`` verifies it:
     then a verified one is named by its trusted key (the key file's name).
     """
+    from policylib.cli.trust import signer_line, stored_signatures
     from policylib.trust import TrustSet
 
     with user_errors(catch_all=True):
@@ -283,7 +251,7 @@ def show_cmd(
         st = _open(store, read_only=True)
         inf = st.info(_target(st, target))
         tasks = st.tasks_for(inf.digest)
-        signatures = _signatures(st, inf.digest, trust_set, inf.base_digest) if inf.kind == "adapter" else []
+        signatures = stored_signatures(st, inf.digest, trust_set, inf.base_digest) if inf.kind == "adapter" else []
         mark = _library_mark(str(inf.digest)) if inf.kind == "adapter" else None
         if json:
             d = inf.to_json()
@@ -300,7 +268,7 @@ def show_cmd(
             typer.echo(f"base:    {inf.base_digest}")
         typer.echo(f"tasks:   {', '.join(tasks) or '-'}")
         if inf.kind == "adapter":
-            typer.echo(f"signers: {', '.join(map(_signer_line, signatures)) or '- (unsigned)'}")
+            typer.echo(f"signers: {', '.join(map(signer_line, signatures)) or '- (unsigned)'}")
             typer.echo(f"library: {mark['text'] if mark else '- (not an adapter of the shipped library)'}")
         typer.echo("meta:")
         for line in _json.dumps(inf.meta, indent=2, sort_keys=True).splitlines():

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -31,6 +32,8 @@ __all__ = [
     "sign_adapter_file",
     "sign_cmd",
     "signature_path",
+    "signer_line",
+    "stored_signatures",
     "write_signature",
 ]
 
@@ -169,6 +172,38 @@ def describe_signature(document: bytes) -> dict[str, str]:
         return {k: str(v) for k, v in parse_signature(document).statement.to_dict().items()}
     except UntrustedAdapterError as e:
         return {"error": str(e)}
+
+
+def stored_signatures(st: Any, digest: str, trust: Any = None, base: str | None = None) -> list[dict[str, Any]]:
+    """The statements of an adapter's stored signatures. Without ``trust`` they are what each
+    statement declares (``verified`` is ``None``); with a :class:`~policylib.trust.TrustSet`
+    each is verified for the adapter and ``base``: ``verified`` is the trusted key's name (the
+    trust set's, not the statement's), or ``refused`` says why."""
+    from policylib.errors import UntrustedAdapterError
+
+    out = []
+    for doc in st.signatures(digest):
+        sig: dict[str, Any] = {**describe_signature(doc), "verified": None}
+        if trust is not None and "error" not in sig:
+            try:
+                signed = trust.verify(doc, adapter_digest=digest, task=None, base_digest=base or "")
+                sig["verified"] = trust.name_of(signed.statement.key_id)
+            except UntrustedAdapterError as e:
+                sig["refused"] = str(e)
+        out.append(sig)
+    return out
+
+
+def signer_line(sig: dict[str, Any]) -> str:
+    if "error" in sig:
+        return f"unreadable signature ({sig['error']})"
+    if sig.get("verified"):
+        how = f"verified: trusted key {sig['verified']}"
+    elif "refused" in sig:
+        how = f"NOT trusted: {sig['refused']}"
+    else:
+        how = "declared, not verified (--trust verifies)"
+    return f"{sig['signer']} ({sig['key_id']}, task {sig['task']}, {sig['time']}; {how})"
 
 
 def write_signature(path: Path, document: bytes) -> None:
