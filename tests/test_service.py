@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -422,7 +423,8 @@ def test_controller_example_with_supervisor_plan(lib, server, client):
         runner.join(timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert f"{task}: success 0/1" in proc.stdout and "act latency p50" in proc.stdout and "p99" in proc.stdout
-    assert "(300 acts)" in proc.stdout
+    acts = re.search(r"\((\d+) acts\)", proc.stdout)
+    assert acts and int(acts.group(1)) >= 300, proc.stdout  # one act a step; a missed reply is asked again
     assert len(results) == 1 and results[0].outcome == "episodes" and results[0].episodes == 1
     assert results[0].reports[0]["steps"] == 300
 
