@@ -132,7 +132,7 @@ def test_events_prints_one_line_per_event(server, client):
         [*cmd, "--count", "2", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO
     )
     try:
-        assert proc.stderr.readline().startswith(f"following policylib/{ROBOT}/events (peer, connecting to ")
+        assert proc.stderr.readline().startswith(f"following policylib/{ROBOT}/events/** (peer, connecting to ")
         tasks = ["hammer-v3", TASK]
 
         def switched() -> bool:  # the subscription reaches the server a moment after it is declared
@@ -304,9 +304,7 @@ def test_no_router_names_the_endpoint_tried():
 
 def test_a_timeout_says_how_long_it_waited(server):
     with PolicyClient("net-nobody", zconfig.client_config([server["endpoint"]]), timeout=3) as c:
-        ended_early = (
-            r"no reply on policylib/net-nobody/status within \d+\.\d\d s: the query ended before its 3 s timeout"
-        )
+        ended_early = r"no reply on policylib/net-nobody/status within 3 s \(\d+ queries, each ended without a reply\)"
         with pytest.raises(ServiceTimeout, match=ended_early):
             c.status()
         with pytest.raises(ServiceTimeout, match=r"the server for robot 'net-nobody' did not answer within 0\.3 s$"):
