@@ -182,11 +182,18 @@ def status(
     ),
     interval: float = typer.Option(1.0, "--interval", min=0.1, help="Seconds between two refreshes (--watch)."),
     count: int | None = typer.Option(None, "--count", min=1, help="Stop after this many refreshes (--watch)."),
+    every: bool = typer.Option(
+        False,
+        "--all",
+        help="Every serving robot, one line each (the view of --watch --robot '*'; once without --watch).",
+    ),
 ) -> None:
     """Print the robot's status: active task, adapter, base, cached tasks, counters (--watch: a live view)."""
     from supervisor.api import Supervisor
 
     conf = _config(connect, mode, zenoh_config, lowlatency)
+    if every:
+        robot, count, watch = "*", count if watch else 1, True
     if watch:
         _watch(robot, conf, timeout, interval, count, as_json)
         return

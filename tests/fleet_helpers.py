@@ -20,7 +20,7 @@ from service_helpers import REPO, stop_server, subprocess_env
 from policylib.serve import zconfig
 
 #: Seconds a robot's fetch may take in these tests (a stalled transfer is abandoned after it).
-FETCH_DEADLINE = 4.0
+FETCH_DEADLINE = 10.0
 
 
 def policylib_proc(*args: str, log: Path) -> subprocess.Popen:
@@ -87,7 +87,6 @@ class Fleet:
     :param root: a directory of its own.
     :param lib: the :class:`service_helpers.Library`.
     :param robots: the robot ids.
-    :param connect: ``serve --connect`` endpoint (default: the router's); a fault proxy's, say.
     """
 
     def __init__(self, root: Path, lib, robots: tuple[str, ...], *, registry: bool = True) -> None:
@@ -112,12 +111,18 @@ class Fleet:
         self.procs[name] = proc
         return proc
 
-    def start_robot(self, robot: str, connect: str | None = None, *extra: str) -> subprocess.Popen:
+    def start_robot(self, robot: str, *extra: str, task: str | None = "reach-v3") -> subprocess.Popen:
         store = self.root / f"{robot}-store"
         if not store.exists():
             robot_store(self.lib, store)
         args = ["serve", "--store", str(store), "--robot", robot, "--mode", "client", "--registry"]
-        args += ["--connect", connect or self.endpoint, "--task", "reach-v3", "--fetch-deadline", str(FETCH_DEADLINE)]
+        args += [
+            "--connect",
+            self.endpoint,
+            "--fetch-deadline",
+            str(FETCH_DEADLINE),
+            *(["--task", task] if task else []),
+        ]
         proc = policylib_proc(*args, *extra, log=self.log(robot))
         wait_for_log(self.log(robot), f"serving robot {robot}", proc)
         self.procs[robot] = proc

@@ -64,6 +64,11 @@ def test_select_on_every_robot_reports_fetched_then_cached(fleet):
     again = supervisor_run("select", "button-press-v3", "--robots", ",".join(ROBOTS), *sup_args(fleet))
     assert again.returncode == 0, again.stderr
     assert {(a["adapter"], a["source"]) for a in json.loads(again.stdout)["acks"]} == {(digest, "cached")}
+    status = supervisor_run("status", "--all", *sup_args(fleet))
+    assert status.returncode == 0, status.stderr
+    rows = [json.loads(line) for line in status.stdout.splitlines()]
+    assert sorted(r["robot"] for r in rows) == sorted(ROBOTS)
+    assert {(r["active_task"], r["adapter"]) for r in rows} == {("button-press-v3", digest)}, rows
 
 
 def test_a_failing_canary_is_restored_and_the_others_are_untouched(fleet):

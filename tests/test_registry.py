@@ -121,3 +121,36 @@ def test_registry_gone_serves_local_then_replica_answers(fleet, lib):
     finally:
         fleet.stop("replica")
         fleet.start_registry()
+
+
+def test_a_trusting_robot_fetches_only_what_a_trusted_key_signed(fleet, lib, tmp_path):
+    keys = tmp_path / "keys"
+    for name in ("alice", "mallory"):
+        assert policylib_run("keys", "generate", name, "--out", str(keys)).returncode == 0
+    fleet.start_robot("rt", "--trust", str(keys / "alice.pub"), task=None)
+    try:
+        signed = tmp_path / "signed.safetensors"
+        signed.write_bytes(_variant(lib.bundles[TASKS[0]], "bin-picking-v3", 1.4))
+        args = ["--connect", fleet.endpoint, "--mode", "client", "--force"]
+        proc = policylib_run(
+            "publish", str(signed), "--task", "bin-picking-v3", "--sign-key", str(keys / "alice.key"), *args
+        )
+        assert proc.returncode == 0, proc.stderr
+        other = tmp_path / "other.safetensors"
+        other.write_bytes(_variant(lib.bundles[TASKS[0]], "box-close-v3", 1.5))
+        proc = policylib_run(
+            "publish", str(other), "--task", "box-close-v3", "--sign-key", str(keys / "mallory.key"), *args
+        )
+        assert proc.returncode == 0, proc.stderr
+        both = policylib_run("publish", str(other), "--task", "box-close-v3", "--signature", "x", "--sign-key", "y")
+        assert both.returncode == 2 and "not both" in both.stderr
+        with client(fleet, "rt") as c:
+            ack = c.select("bin-picking-v3")
+            assert ack.fetched and c.status().signer == "alice"
+            with pytest.raises(protocol.RemoteUntrustedAdapter, match="mallory"):
+                c.select("box-close-v3")
+            assert c.act(OBS, task="bin-picking-v3").adapter == ack.adapter  # the previous task serves
+        store = Store(fleet.root / "rt-store")
+        assert store.ref("box-close-v3") is None and len(store.signatures(ack.adapter)) == 1
+    finally:
+        fleet.stop("rt")

@@ -227,7 +227,7 @@ def markdown(r: dict[str, Any]) -> str:
         "per-robot ACL of `secure init`; every robot reaches the router through a fault proxy set to the link "
         "condition. A trial publishes a new adapter (67 KB, one chunk) with the trainer's certificate, then "
         "selects it on every robot at once with the supervisor's: each select fetches, checks, stores and swaps. "
-        "*all acked*: from the publish to the last robot's ack.",
+        "*publish*: `publish_adapter`, opening its TLS session included; *all acked*: from the publish to the last robot's ack.",
         "",
         *md_table(HEADER, _rows(r["results"]), align="rl" + "r" * (len(HEADER) - 2)),
     ]
