@@ -11,13 +11,15 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import zenoh
 from service_helpers import REPO, stop_server, subprocess_env
 
-from policylib.serve import zconfig
+from policylib.serve import protocol, zconfig
+from policylib.serve.protocol import registry as rp
 
 #: Seconds a robot's fetch may take in these tests (a stalled transfer is abandoned after it).
 FETCH_DEADLINE = 10.0
@@ -137,3 +139,68 @@ class Fleet:
         for name in list(self.procs):
             self.stop(name)
         self.router.close()
+
+
+class HostileRegistry:
+    """Answers ``ref``/``object``/``signatures`` about ``bundle`` the way ``mode`` says.
+
+    :param endpoint: the router to connect to (a plain client), or ``None`` with ``config``.
+    :param mode: ``corrupt`` (one byte flipped), ``truncate`` (chunks announce a shorter object),
+        ``oversize`` (a ref above the bound), ``long`` (more bytes than asked), ``short`` (an
+        empty chunk), ``stall`` (object queries never answered), ``vanish`` (the session closes
+        at the second chunk), ``honest``.
+    """
+
+    def __init__(
+        self, endpoint: str | None, bundle: bytes, mode: str, chunk: int = 16 * 1024, config: zenoh.Config | None = None
+    ) -> None:
+        self.bundle, self.mode, self.chunk = bundle, mode, chunk
+        self.digest = protocol.bundle_digest(bundle)
+        self.held: list[zenoh.Query] = []  # stalled queries, kept so zenoh does not finish them
+        self.object_queries = 0
+        self.session = zenoh.open(config or zconfig.client_config([endpoint], mode="client"))
+        self.queryables = [
+            self.session.declare_queryable(rp.registry_key(rp.REF), self._ref),
+            self.session.declare_queryable(rp.registry_key(rp.OBJECT), self._object),
+            self.session.declare_queryable(rp.registry_key(rp.SIGNATURES), self._signatures),
+        ]
+
+    def _reply(self, query: zenoh.Query, endpoint: str, message) -> None:
+        query.reply(rp.registry_key(endpoint), rp.encode_message(message))
+
+    def _ref(self, query: zenoh.Query) -> None:
+        size = rp.MAX_OBJECT + 1 if self.mode == "oversize" else len(self.bundle)
+        task = rp.decode_registry_request(rp.REF, query.payload.to_bytes()).task
+        self._reply(query, rp.REF, rp.RefReply(task=task, digest=self.digest, size=size))
+
+    def _signatures(self, query: zenoh.Query) -> None:
+        self._reply(query, rp.SIGNATURES, rp.SignaturesReply(digest=self.digest))
+
+    def _object(self, query: zenoh.Query) -> None:
+        req = rp.decode_registry_request(rp.OBJECT, query.payload.to_bytes())
+        self.object_queries += 1
+        if self.mode == "stall":
+            self.held.append(query)
+            return
+        if self.mode == "vanish" and self.object_queries > 1:
+            threading.Thread(target=self.session.close, daemon=True).start()
+            self.held.append(query)
+            return
+        n = min(req.length, self.chunk)
+        data = bytearray(self.bundle[req.offset : req.offset + n])
+        size = len(self.bundle)
+        if self.mode == "corrupt" and req.offset == 0:
+            data[100] ^= 0x01
+        elif self.mode == "truncate":
+            size = len(self.bundle) - 1000
+        elif self.mode == "long":
+            data += b"\0" * (req.length - n + 1)
+        elif self.mode == "short":
+            data = bytearray()
+        reply = rp.ChunkReply(digest=self.digest, size=size, offset=req.offset, data=bytes(data))
+        self._reply(query, rp.OBJECT, reply)
+
+    def close(self) -> None:
+        self.held.clear()
+        if not self.session.is_closed():
+            self.session.close()

@@ -19,10 +19,9 @@ import time
 from pathlib import Path
 
 import pytest
-from fleet_helpers import FETCH_DEADLINE, robot_store
+from fleet_helpers import FETCH_DEADLINE, HostileRegistry, robot_store
 from netlab import FaultProxy, Lab, LinkFaults, require_lab
 from service_helpers import EXTRA_TASK, REPO, TASKS, _variant, build_library, subprocess_env
-from test_registry_hostile import HostileRegistry
 
 from adapters_store import Store
 from policylib.errors import RemoteCorruptAdapter, RemoteRegistryUnreachable, ServiceTimeout

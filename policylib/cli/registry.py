@@ -17,8 +17,6 @@ from policylib.cli.common import (
     VERBOSE_OPTION,
     ZENOH_CONFIG_OPTION,
     ZENOH_MODE_OPTION,
-    check_adapter_task,
-    check_task,
     check_zenoh_options,
     client_config,
     emit_json,
@@ -81,21 +79,14 @@ def publish_cmd(
 
     Robots started with ``serve --registry`` fetch it at their next select of the task.
     """
-    from policylib.cli.common import fail, read_input
-    from policylib.cli.trust import read_signature, sign_adapter_file
+    from policylib.cli.common import fail
+    from policylib.cli.serve import checked_adapter
     from policylib.serve.registry import publish_adapter
 
     if sign_key is not None and signature is not None:
         fail("give --sign-key or --signature, not both")
     conf = client_config(connect, mode, zenoh_config, mode_flag="--mode")
-    run(check_task, task, force=force, forceable=True)
-    data = run(read_input, file)
-    run(check_adapter_task, data, str(file), task, force=force)
-    document = None
-    if sign_key is not None:
-        document = run(sign_adapter_file, file, sign_key, task=task)[0]
-    elif signature is not None:
-        document = run(read_signature, signature)
+    data, document = checked_adapter(file, task, force, sign_key, signature)
     reply = run(publish_adapter, data, task, conf, signature=document, timeout=timeout)
     if json:
         emit_json(reply.model_dump())

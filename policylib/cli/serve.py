@@ -217,22 +217,32 @@ def push_cmd(
     transport does not fragment, and a bundle is larger than its message limit; a
     ``serve --lowlatency`` robot accepts a push over zenoh's default transport.
     """
-    from policylib.cli.trust import read_signature, sign_adapter_file
     from policylib.serve.client import push_adapter
 
     if sign_key is not None and signature is not None:
         fail("give --sign-key or --signature, not both")
     conf = client_config(connect, mode, zenoh_config, mode_flag="--mode")
-    data = run(read_input, file)
-    run(check_task, task, force=force, forceable=True, family=run(adapter_family, data, str(file)))
-    run(check_adapter_task, data, str(file), task, force=force)
-    document = None
-    if sign_key is not None:
-        document = run(sign_adapter_file, file, sign_key, task=task)[0]
-    elif signature is not None:
-        document = run(read_signature, signature)
+    document = checked_adapter(file, task, force, sign_key, signature)[1]
     digest = run(push_adapter, file, task, robot, conf, timeout=timeout, signature=document)
     if json:
         emit_json({"task": task, "robot": robot, "digest": digest})
         return
     typer.echo(digest)
+
+
+def checked_adapter(
+    file: Path, task: str, force: bool, sign_key: Path | None, signature: Path | None
+) -> tuple[bytes, bytes | None]:
+    """What ``push`` and ``publish`` send: the adapter file's bytes, checked against ``task``, and its
+    signature document (made with ``sign_key``, or read from ``signature``; ``None`` without either).
+
+    Exits with the error line on a task or adapter that does not fit (``--force`` lets it pass).
+    """
+    from policylib.cli.trust import read_signature, sign_adapter_file
+
+    data = run(read_input, file)
+    run(check_task, task, force=force, forceable=True, family=run(adapter_family, data, str(file)))
+    run(check_adapter_task, data, str(file), task, force=force)
+    if sign_key is not None:
+        return data, run(sign_adapter_file, file, sign_key, task=task)[0]
+    return data, run(read_signature, signature) if signature is not None else None

@@ -189,7 +189,7 @@ def publish_adapter(
     :raises RegistryUnreachable: no registry answered within ``timeout`` (a query that nothing
         serves is retried until then: a registry may be starting), or the registry stalled.
     """
-    from policylib.serve.fetch import RegistryClient
+    from policylib.serve.fetch import EMPTY_ANSWER_GRACE, RegistryClient
 
     if len(bundle) > rp.MAX_OBJECT:
         raise protocol.TooLarge(f"the adapter is {len(bundle)} bytes, above the registry's {rp.MAX_OBJECT}")
@@ -203,7 +203,7 @@ def publish_adapter(
                 data = client.request(PUBLISH, payload, end - t0)
                 break
             except RegistryUnreachable:
-                if time.monotonic() - t0 > 1.0 or time.monotonic() + 0.25 >= end:
+                if time.monotonic() - t0 > EMPTY_ANSWER_GRACE + 1.0 or time.monotonic() + 0.25 >= end:  # a stall
                     raise
                 time.sleep(0.25)
     reply = rp.decode_registry_reply(PUBLISH, data)

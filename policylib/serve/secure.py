@@ -27,7 +27,7 @@ import ipaddress
 import json
 import logging
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -143,13 +143,22 @@ def access_control(robot: str, roles: Sequence[str]) -> dict[str, Any]:
     :param roles: the roles given certificates (the server's own grant is always added).
     :return: the section, ready for JSON.
     """
+    return acl_section((role, common_name(robot, role), role_rules(robot, role)) for role in (*roles, SERVER))
+
+
+def acl_section(subjects: Iterable[tuple[str, str, Sequence[Grant]]]) -> dict[str, Any]:
+    """A Zenoh ``access_control`` section, deny by default, from ``(subject id, common name, grants)``.
+
+    :param subjects: each subject's id, its certificate common name and what it may do.
+    :return: the section, ready for JSON.
+    """
     rules: list[dict[str, Any]] = []
-    subjects: list[dict[str, Any]] = []
+    subjects_out: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    for role in (*roles, SERVER):
+    for sid, cn, grants in subjects:
         ids = []
-        for i, grant in enumerate(role_rules(robot, role)):
-            ids.append(f"{role}-{i}")
+        for i, grant in enumerate(grants):
+            ids.append(f"{sid}-{i}")
             rules.append(
                 {
                     "id": ids[-1],
@@ -159,13 +168,13 @@ def access_control(robot: str, roles: Sequence[str]) -> dict[str, Any]:
                     "key_exprs": list(grant.key_exprs),
                 }
             )
-        subjects.append({"id": role, "cert_common_names": [common_name(robot, role)]})
-        policies.append({"id": f"{role}-policy", "rules": ids, "subjects": [role]})
+        subjects_out.append({"id": sid, "cert_common_names": [cn]})
+        policies.append({"id": f"{sid}-policy", "rules": ids, "subjects": [sid]})
     return {
         "enabled": True,
         "default_permission": "deny",
         "rules": rules,
-        "subjects": subjects,
+        "subjects": subjects_out,
         "policies": policies,
     }
 

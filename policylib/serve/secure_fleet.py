@@ -52,6 +52,7 @@ from policylib.serve.secure import (
     _query,
     _tls,
     _write_file,
+    acl_section,
     client_zenoh_config,
     create_ca,
     issue_certificate,
@@ -111,25 +112,7 @@ def _names(robots: Sequence[str]) -> list[str]:
 
 def fleet_access_control(robots: Sequence[str]) -> dict[str, Any]:
     """The router's ``access_control`` section for a fleet of ``robots``: deny by default, each name its grants."""
-    rules: list[dict[str, Any]] = []
-    subjects: list[dict[str, Any]] = []
-    policies: list[dict[str, Any]] = []
-    for name in _names(robots):
-        ids = []
-        for i, grant in enumerate(fleet_rules(name)):
-            ids.append(f"{name}-{i}")
-            rules.append(
-                {
-                    "id": ids[-1],
-                    "messages": list(grant.messages),
-                    "flows": [grant.flow],
-                    "permission": "allow",
-                    "key_exprs": list(grant.key_exprs),
-                }
-            )
-        subjects.append({"id": name, "cert_common_names": [name]})
-        policies.append({"id": f"{name}-policy", "rules": ids, "subjects": [name]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+    return acl_section((name, name, fleet_rules(name)) for name in _names(robots))
 
 
 @dataclass
