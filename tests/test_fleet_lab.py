@@ -31,8 +31,6 @@ from policylib.serve.registry import publish_adapter
 from policylib.serve.secure_fleet import init_fleet
 from supervisor.rollout import FleetSupervisor
 
-pytestmark = pytest.mark.slow
-
 ROBOTS = ("r1", "r2", "r3")
 PORT = 7447
 REGISTRY_PORT, R3_PORT = 7448, 7449  # the proxies in the router's namespace
@@ -44,7 +42,7 @@ class FleetLab:
 
     def __init__(self, root: Path, lib) -> None:
         self.root, self.lib = root, lib
-        self.lab = Lab(tag="p26").__enter__()
+        self.lab = Lab().__enter__()  # tag: $POLICYLIB_NETLAB_TAG
         try:
             self._start()
         except BaseException:

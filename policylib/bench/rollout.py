@@ -71,7 +71,7 @@ class _LabFleet:
         self.robots = [f"r{i + 1}" for i in range(n)]
         lib = build_placeholder_library(root / "lib", ("reach-v3",))
         self.store, self.bundle = root / "lib" / "store", (root / "lib" / "files" / "reach-v3.safetensors").read_bytes()
-        self.lab = netlab.Lab(tag="p26b").__enter__()
+        self.lab = netlab.Lab().__enter__()  # tag: $POLICYLIB_NETLAB_TAG
         self.procs: list[subprocess.Popen] = []
         self.lib = lib
         router = self.router = self.lab.add_host("router")
