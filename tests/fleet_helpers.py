@@ -102,6 +102,12 @@ class Fleet:
             self.start_registry()
         for r in robots:
             self.start_robot(r)
+        for r in robots if registry else ():
+            from policylib.serve.client import PolicyClient
+
+            with PolicyClient(r, zconfig.client_config([self.endpoint], mode="client"), timeout=15) as c:
+                c.wait_ready(timeout=30)
+                wait_for_registry(c)
 
     def log(self, name: str) -> Path:
         return self.root / f"{name}.log"
@@ -204,3 +210,15 @@ class HostileRegistry:
         self.held.clear()
         if not self.session.is_closed():
             self.session.close()
+
+
+def wait_for_registry(client, task: str = "reach-v3", timeout: float = 60.0) -> None:
+    """Wait until ``client``'s robot reaches a registry: a select of ``task`` (which it holds) says ``current``.
+
+    Right after the processes start, zenoh may still be setting the routes up; a select then
+    serves the robot's own adapter and says ``unreachable``, as it should.
+    """
+    deadline = time.monotonic() + timeout
+    while client.select(task).registry != "current":
+        assert time.monotonic() < deadline, f"robot {client.robot} reaches no registry"
+        time.sleep(0.5)

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
-from fleet_helpers import FETCH_DEADLINE, HostileRegistry, robot_store
+from fleet_helpers import FETCH_DEADLINE, HostileRegistry, robot_store, wait_for_registry
 from netlab import FaultProxy, Lab, LinkFaults, require_lab
 from service_helpers import EXTRA_TASK, REPO, TASKS, _variant, build_library, subprocess_env
 
@@ -70,8 +70,9 @@ class FleetLab:
             self.popen(r, r, "serve", "--store", str(store), "--robot", r, "--registry", "--task", TASKS[0],
                        "--fetch-deadline", str(FETCH_DEADLINE), *self.via(f"{r}-server", port))  # fmt: skip
         for r in ROBOTS:
-            with self.client(r, f"{r}-controller", timeout=30) as c:
+            with self.client(r, "operator", timeout=30) as c:
                 c.wait_ready(timeout=60)
+                wait_for_registry(c, TASKS[0])
 
     def via(self, name: str, port: int) -> list[str]:
         """``--zenoh-config`` of ``name``, connecting to ``port`` of the router's address."""
@@ -134,7 +135,7 @@ def test_publish_once_then_three_robots_in_namespaces_fetch_it(lab):
         first = sup.select(EXTRA_TASK, ROBOTS)
         second = sup.select(EXTRA_TASK, ROBOTS)
     assert [(a.ok, a.adapter, a.source) for a in first] == [(True, reply.adapter, "fetched")] * 3, first
-    assert [(a.adapter, a.source) for a in second] == [(reply.adapter, "cached")] * 3
+    assert [(a.adapter, a.source) for a in second] == [(reply.adapter, "cached")] * 3, second
     for r in ROBOTS:  # an independent client, with each robot's own controller certificate
         with lab.client(r, f"{r}-controller") as c:
             assert c.act(OBS, task=EXTRA_TASK).adapter == reply.adapter

@@ -14,7 +14,7 @@ import json
 import subprocess
 
 import pytest
-from fleet_helpers import FETCH_DEADLINE, policylib_proc, policylib_run, robot_store, wait_for_log
+from fleet_helpers import FETCH_DEADLINE, policylib_proc, policylib_run, robot_store, wait_for_log, wait_for_registry
 from service_helpers import EXTRA_TASK, TASKS, build_library, stop_server
 
 from policylib.errors import ConfigError, RegistryUnreachable, RemoteCorruptAdapter, ServiceTimeout
@@ -46,6 +46,10 @@ class World:
                    "--zenoh-config", self.config("registry"), ready="registry serving store")  # fmt: skip
         for r in ROBOTS:
             self.start_robot(r)
+        for r in ROBOTS:
+            with PolicyClient(r, self.conf("operator"), timeout=15) as c:
+                c.wait_ready(timeout=30)
+                wait_for_registry(c, TASKS[0])
 
     def config(self, name: str) -> str:
         return str(self.pki / f"{name}.json5")
@@ -91,7 +95,7 @@ def test_publish_once_with_the_trainer_then_the_supervisor_selects_everywhere(wo
         first = sup.select(EXTRA_TASK, ROBOTS)
         second = sup.select(EXTRA_TASK, ROBOTS)
     assert [(a.ok, a.adapter, a.source) for a in first] == [(True, reply.adapter, "fetched")] * 3, first
-    assert [(a.adapter, a.source) for a in second] == [(reply.adapter, "cached")] * 3
+    assert [(a.adapter, a.source) for a in second] == [(reply.adapter, "cached")] * 3, second
     for r in ROBOTS:
         with client(world, r, f"{r}-controller") as c:
             assert c.act(OBS, task=EXTRA_TASK).adapter == reply.adapter
