@@ -71,7 +71,7 @@ class _LabFleet:
         self.robots = [f"r{i + 1}" for i in range(n)]
         lib = build_placeholder_library(root / "lib", ("reach-v3",))
         self.store, self.bundle = root / "lib" / "store", (root / "lib" / "files" / "reach-v3.safetensors").read_bytes()
-        self.lab = netlab.Lab(tag="p26b").__enter__()
+        self.lab = netlab.Lab().__enter__()  # tag: $POLICYLIB_NETLAB_TAG
         self.procs: list[subprocess.Popen] = []
         self.lib = lib
         router = self.router = self.lab.add_host("router")
@@ -227,7 +227,7 @@ def markdown(r: dict[str, Any]) -> str:
         "per-robot ACL of `secure init`; every robot reaches the router through a fault proxy set to the link "
         "condition. A trial publishes a new adapter (67 KB, one chunk) with the trainer's certificate, then "
         "selects it on every robot at once with the supervisor's: each select fetches, checks, stores and swaps. "
-        "*all acked*: from the publish to the last robot's ack.",
+        "*publish*: `publish_adapter`, opening its TLS session included; *all acked*: from the publish to the last robot's ack.",
         "",
         *md_table(HEADER, _rows(r["results"]), align="rl" + "r" * (len(HEADER) - 2)),
     ]
