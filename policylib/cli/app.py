@@ -52,6 +52,7 @@ def _register() -> None:
     app.command("eval")(train.eval_cmd)
     app.command("import-base")(interop.import_base_cmd)
     app.command("export")(interop.export_cmd)
+    app.command("import-peft")(interop.import_peft_cmd)
     app.command("add-adapter")(store.add_adapter_cmd)
     app.command("add-base")(store.add_base_cmd)
     app.add_typer(store.adapters_app, name="adapters")

@@ -37,7 +37,7 @@ from policylib.cli.common import (
     user_errors,
 )
 
-__all__ = ["adapters_app", "add_adapter_cmd", "add_base_cmd"]
+__all__ = ["adapters_app", "add_adapter_cmd", "add_base_cmd", "store_adapter"]
 
 log = logging.getLogger(__name__)
 
@@ -145,27 +145,50 @@ def add_adapter_cmd(
     another task (``--force`` accepts both, with a warning).
     """
     from adapters_store.names import validate_task_name
-    from policylib.cli.trust import adapter_facts, check_covers, read_signature
+    from policylib.cli.trust import read_signature
 
     with user_errors(catch_all=True):
         check_task(validate_task_name(task), force=force, forceable=True)
         data = read_input(file)
-        check_adapter_task(data, str(file), task, force=force)
         base_bytes = read_input(base) if base is not None else None
         document = read_signature(signature) if signature is not None else None
-        if document is not None:
-            check_covers(document, adapter_facts(data, source=str(file)), task)
-        st = _open(store, create=True)
-        res = st.add_adapter(data, task, dry_run=dry_run, base=base_bytes, source=str(file))
-        if document is not None and not dry_run:
-            st.add_signature(res.digest, document)
-        if json:
-            emit_json(res.to_json())
-            return
-        verb = "would point" if dry_run else "pointed"
-        note = " (already stored)" if res.existed else ""
-        typer.echo(f"{'valid adapter' if dry_run else 'stored adapter'} {res.digest}{note}")
-        typer.echo(f"{verb} task {task} -> {res.digest.short} (was {res.previous or 'unset'})")
+        store_adapter(data, str(file), task, store, base_bytes, document, dry_run=dry_run, json=json, force=force)
+
+
+def store_adapter(
+    data: bytes,
+    source: str,
+    task: str,
+    store: Path | None,
+    base_bytes: bytes | None,
+    document: bytes | None,
+    *,
+    dry_run: bool,
+    json: bool,
+    force: bool,
+) -> None:
+    """What ``add-adapter`` does with an adapter's bytes (``import-peft`` too): check its task and
+    signature, store it and point ``task`` at it, and print the result.
+
+    :raises adapters_store.StoreError: invalid or incompatible adapter (nothing is stored).
+    :raises policylib.errors.UntrustedAdapterError: a signature that does not cover it.
+    """
+    from policylib.cli.trust import adapter_facts, check_covers
+
+    check_adapter_task(data, source, task, force=force)
+    if document is not None:
+        check_covers(document, adapter_facts(data, source=source), task)
+    st = _open(store, create=True)
+    res = st.add_adapter(data, task, dry_run=dry_run, base=base_bytes, source=source)
+    if document is not None and not dry_run:
+        st.add_signature(res.digest, document)
+    if json:
+        emit_json(res.to_json())
+        return
+    verb = "would point" if dry_run else "pointed"
+    note = " (already stored)" if res.existed else ""
+    typer.echo(f"{'valid adapter' if dry_run else 'stored adapter'} {res.digest}{note}")
+    typer.echo(f"{verb} task {task} -> {res.digest.short} (was {res.previous or 'unset'})")
 
 
 def add_base_cmd(

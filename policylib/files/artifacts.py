@@ -161,14 +161,20 @@ class AdapterArtifact:
 
 # ---------------------------------------------------------------------------------------
 # writing
-def _write(path: Path, tensors: Mapping[str, torch.Tensor], kind: str, meta: Mapping[str, Any]) -> str:
-    """Write a safetensors file of ``kind`` atomically; return its digest."""
+def encode_object(tensors: Mapping[str, torch.Tensor], kind: str, meta: Mapping[str, Any]) -> bytes:
+    """The safetensors bytes of an object of ``kind`` (float32 tensors, ``meta`` stamped by
+    :func:`adapters_store.formats.make_metadata`); not validated."""
     from safetensors.torch import save
 
-    data = save(
+    return save(
         {k: v.detach().to(torch.float32).contiguous() for k, v in tensors.items()},
         metadata=formats.make_metadata(kind, meta),
     )
+
+
+def _write(path: Path, tensors: Mapping[str, torch.Tensor], kind: str, meta: Mapping[str, Any]) -> str:
+    """Write a safetensors file of ``kind`` atomically; return its digest."""
+    data = encode_object(tensors, kind, meta)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, data)
