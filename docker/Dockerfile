@@ -57,10 +57,10 @@ COPY examples /app/examples
 WORKDIR /app
 USER robot
 VOLUME ["/data"]
-EXPOSE 7447
+EXPOSE 7447 9464
 ENTRYPOINT ["policylib"]
 # TLS with mTLS and ACLs: mount a server config and its certificates at /certs (see
-# docker/README.md, "Without compose"); plain TCP beyond loopback needs `serve --insecure`
+# docker/README.md, "Add a robot on another machine"); plain TCP beyond loopback needs `serve --insecure`
 CMD ["serve", "--zenoh-config", "/certs/server.json5"]
 
 # --------------------------------------------------------------------------- full

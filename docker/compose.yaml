@@ -1,6 +1,7 @@
 # policylib on one Docker host, with mutual TLS and access control: a Zenoh router, the
 # policy server (a Zenoh client of the router), a robot controller, the supervisor running a
-# task plan, and (opt-in, profile `train`) a trainer that fine-tunes an adapter and pushes it.
+# task plan, Prometheus scraping the server's metrics, and (opt-in, profile `train`) a trainer
+# that fine-tunes an adapter and pushes it.
 #
 #   docker compose -f docker/compose.yaml up --build              # certs, store, router, server, controller, supervisor
 #   docker compose -f docker/compose.yaml --profile train up trainer
@@ -165,7 +166,7 @@ services:
   policy-server:
     <<: *robot-image
     command: ["serve", "--zenoh-config", "/certs/server.json5", "--robot", "${ROBOT:-robot0}",
-              "--store", "/data/store", "--task", "${START_TASK:-window-open-v3}"]
+              "--store", "/data/store", "--task", "${START_TASK:-window-open-v3}", "--metrics-port", "9464"]
     environment:
       POLICYLIB_STORE: /data/store
     volumes:
@@ -193,6 +194,24 @@ services:
       timeout: 10s
       retries: 6
       start_period: 20s
+
+  # Scrapes the policy server's metrics (serve --metrics-port 9464, on the compose network
+  # only) every 5 s; its UI and API on 127.0.0.1:9090. docker/grafana-dashboard.json is a
+  # Grafana dashboard of these metrics (import it with this Prometheus as the data source).
+  prometheus:
+    image: prom/prometheus:${PROMETHEUS_VERSION:-v3.5.0}
+    init: true
+    volumes:
+      - type: bind
+        source: ./prometheus.yml
+        target: /etc/prometheus/prometheus.yml
+        read_only: true
+    ports:
+      - "${PUBLISH_ADDR:-127.0.0.1}:9090:9090"
+    depends_on:
+      policy-server:
+        condition: service_started
+    restart: unless-stopped
 
   controller:
     <<: *full-image

@@ -102,6 +102,14 @@ def serve_cmd(
     trust: list[Path] | None = typer.Option(None, "--trust", help=TRUST_HELP),
     insecure: bool = typer.Option(False, "--insecure", help=INSECURE_HELP),
     lowlatency: bool = LOWLATENCY_OPTION,
+    metrics_port: int | None = typer.Option(
+        None,
+        "--metrics-port",
+        min=0,
+        max=65535,
+        help="Serve Prometheus metrics on http://0.0.0.0:PORT/metrics (act latency, requests and errors, "
+        "adapter cache, active task; per robot).",
+    ),
     verbose: bool = VERBOSE_OPTION,
 ) -> None:
     """Serve the policy library over Zenoh to one robot or several (one process) until SIGTERM/SIGINT."""
@@ -137,6 +145,7 @@ def serve_cmd(
         trust=trust or (),
         insecure=insecure,
         lowlatency=lowlatency,
+        metrics_port=metrics_port,
     )
     raise typer.Exit(code)
 

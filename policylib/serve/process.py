@@ -61,6 +61,7 @@ def serve(
     trust: Sequence[Path | str] = (),
     insecure: bool = False,
     lowlatency: bool = False,
+    metrics_port: int | None = None,
 ) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
@@ -83,6 +84,7 @@ def serve(
         (logged as a warning); otherwise that is refused (:func:`~policylib.serve.protection.check_protected`).
     :param lowlatency: zenoh's low-latency unicast transport, QoS off
         (:data:`policylib.serve.zconfig.LOWLATENCY`); the clients must set it too.
+    :param metrics_port: serve Prometheus metrics on this TCP port (:mod:`policylib.serve.metrics`).
     :raises policylib.errors.LatencyQosError: the request cannot be made, or the CPUs are
         not a valid, available list.
     :raises policylib.errors.ConfigError: ``poll_us`` out of range, an unreadable trust key,
@@ -120,6 +122,11 @@ def serve(
             poll_us=poll_us,
             trust=trust_set,
         )
+        if metrics_port is not None:
+            from policylib.serve.metrics import ServerMetrics
+
+            server.metrics = ServerMetrics(server, metrics_port).start()
+            stack.callback(server.metrics.close)
         return _run_until_signal(server)
 
 

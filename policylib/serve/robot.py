@@ -200,7 +200,10 @@ class RobotService:
 
     # -- events ------------------------------------------------------------------------
     def publish(self, event: str, **fields: Any) -> None:
-        """Publish one event on ``policylib/<robot>/events`` (never raises)."""
+        """Publish one event on ``policylib/<robot>/events`` (never raises); the server's metrics see it too."""
+        metrics = self.server.metrics
+        if metrics is not None:
+            metrics.observe_event(self.robot, event, fields)
         pub = self._publisher
         if pub is None:
             return

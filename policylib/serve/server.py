@@ -160,6 +160,8 @@ class PolicyServer:
         self._stopped = threading.Event()
         self._started_at: float | None = None
         self._presence: Presence | None = None
+        #: The Prometheus metrics (a :class:`policylib.serve.metrics.ServerMetrics`), when served.
+        self.metrics: Any = None
 
     # -- the robots --------------------------------------------------------------------
     def service(self, robot: str) -> RobotService:
