@@ -3,16 +3,18 @@ and read with prometheus_client's own parser."""
 
 from __future__ import annotations
 
+import json
 import socket
 import time
 import urllib.request
 
 import numpy as np
 import pytest
-from service_helpers import EXTRA_TASK, TASKS, build_library, client_for, start_server, stop_server
+from service_helpers import EXTRA_TASK, TASKS, _variant, build_library, client_for, start_server, stop_server
 
 from policylib.errors import NetworkError
 from policylib.serve import zconfig
+from tests.conftest import run_cli
 
 
 def _scrape(port: int) -> dict[str, list]:
@@ -62,7 +64,16 @@ def test_metrics_per_robot_after_acts_selects_errors_and_a_push(lib, tmp_path):
             c.select(TASKS[0])  # cached by now: a hit
             with pytest.raises(Exception, match="unknown_task|not in the store|no adapter"):
                 c.select("reach-v2")
-            c.add_adapter(EXTRA_TASK, lib.extra_bundle)
+            first = c.add_adapter(EXTRA_TASK, lib.extra_bundle)
+        assert first.previous is None  # a new task
+        # a trainer's push says what it replaced
+        variant = tmp_path / "variant.safetensors"
+        variant.write_bytes(_variant(lib.extra_bundle, EXTRA_TASK, 5.0))
+        push = ("push", str(variant), "--task", EXTRA_TASK, "--robot", "m1", "--connect", endpoint)
+        p = run_cli(*push)
+        assert p.stderr.strip().endswith(f"task {EXTRA_TASK} on robot m1: replaced {first.adapter}"), p.stderr
+        again = json.loads(run_cli(*push, "--json").stdout)
+        assert again["previous"] == again["digest"] == p.stdout.strip()
         fams = _scrape_until(
             port,
             lambda f: (
@@ -80,7 +91,7 @@ def test_metrics_per_robot_after_acts_selects_errors_and_a_push(lib, tmp_path):
     assert _value(fams, req, req + "_total", robot="m1", endpoint="act", outcome="ok") == 40
     assert _value(fams, req, req + "_total", robot="m1", endpoint="select", outcome="ok") == 2
     assert _value(fams, req, req + "_total", robot="m1", endpoint="select", outcome="error") == 1
-    assert _value(fams, req, req + "_total", robot="m1", endpoint="adapters/add", outcome="ok") == 1
+    assert _value(fams, req, req + "_total", robot="m1", endpoint="adapters/add", outcome="ok") == 3
     assert _value(fams, req, req + "_total", robot="m2", endpoint="act", outcome="ok") == 0
     codes = {s.labels["code"]: s.value for s in fams["policylib_errors"] if s.labels["robot"] == "m1"}
     assert sum(codes.values()) == 1 and "unknown_task" in codes, codes

@@ -153,7 +153,7 @@ def test_sigint_then_resume(tiny_base, tiny_hp, tmp_path):
     assert 512 <= stopped_at < 4096
     # without --resume the run directory is protected
     p = run_cli(*args[3:], check=False)
-    assert p.returncode != 0 and "pass --resume" in p.stderr
+    assert p.returncode != 0 and "--resume continues it" in p.stderr
     # a fresh machine has only what git carries: drop the full checkpoint, resume from the light one
     import shutil
 

@@ -221,8 +221,18 @@ def push_cmd(
         document = run(sign_adapter_file, file, sign_key, task=task)[0]
     elif signature is not None:
         document = run(read_signature, signature)
-    digest = run(push_adapter, file, task, robot, conf, timeout=timeout, signature=document)
+    ack = run(push_adapter, file, task, robot, conf, timeout=timeout, signature=document, reply=True)
     if json:
-        emit_json({"task": task, "robot": robot, "digest": digest})
+        emit_json({"task": task, "robot": robot, "digest": ack.adapter, "previous": ack.previous})
         return
-    typer.echo(digest)
+    typer.echo(ack.adapter)
+    typer.echo(f"task {task} on robot {robot}:{replaced(ack)}", err=True)
+
+
+def replaced(ack: Any) -> str:
+    """What a push replaced, for the line after it: the task's previous adapter, or that it is new."""
+    if ack.previous is None:
+        return " a new task"
+    if ack.previous == ack.adapter:
+        return " unchanged (already this adapter)"
+    return f" replaced {ack.previous}"

@@ -17,6 +17,7 @@ import typer
 
 from policylib.cli.common import (
     CONNECT_OPTION,
+    EXIT_FAILURE,
     JSON_OPTION,
     ROBOT_OPTION,
     VERBOSE_OPTION,
@@ -30,6 +31,7 @@ from policylib.cli.common import (
     read_input,
     run,
     setup_logging,
+    warn,
     zenoh_mode_option,
 )
 from policylib.spec import EVAL_EPISODES, METAWORLD_V3_TASKS, SUCCESS_THRESHOLD
@@ -40,6 +42,15 @@ _RECORD_KEYS = ("status", "task", "mode", "timesteps", "timesteps_to_success", "
 # Options shared by train-base and finetune.
 _SEED: Any = typer.Option(0, help="Seed of the training envs and PPO.")
 _RESUME: Any = typer.Option(False, help="Continue the run in --out from its last checkpoint.")
+_PUBLISH_FORCE: Any = typer.Option(
+    False,
+    "--force",
+    help="--publish even if the adapter is below --success-threshold or its metadata names another task "
+    "(a warning is logged).",
+)
+_OVERWRITE: Any = typer.Option(
+    False, help="Replace the run --out holds (its run.json and checkpoints); without it such a directory is refused."
+)
 _ROLLOUT: Any = typer.Option(
     "numpy", help="How rollouts run the policy: numpy (the fast NumPy actor) or sb3 (SB3's own collect_rollouts)."
 )
@@ -77,16 +88,26 @@ def tasks_cmd() -> None:
         typer.echo(t)
 
 
-def _train(cfg: Any, resume: bool) -> None:
+def _train(cfg: Any, resume: bool, overwrite: bool = False) -> dict[str, Any]:
+    """Run the training, print its summary; exit 128 + N after signal N (saying how to go on).
+
+    :return: the run record.
+    """
     from policylib.train.loop import train
 
-    result = run(train, cfg, resume=resume)
+    result = run(train, cfg, resume=resume, overwrite=overwrite)
     rec = result.record
     fe = rec["final_eval"] or {}
     summary = {k: rec[k] for k in (*_RECORD_KEYS, "artifacts")} | {"final_success": fe.get("success_rate")}
     typer.echo(json.dumps(summary, indent=1))
     if result.interrupted_by is not None:
+        typer.echo(
+            f"interrupted at {rec.get('timesteps')} steps; the checkpoint is saved: run the same command with "
+            f"--resume to continue (--out {cfg.out})",
+            err=True,
+        )
         raise typer.Exit(128 + int(result.interrupted_by))
+    return rec
 
 
 def train_base_cmd(
@@ -95,6 +116,7 @@ def train_base_cmd(
     out: Path = typer.Option(..., help="Run directory (checkpoints, base.safetensors, run.json)."),
     seed: int = _SEED,
     resume: bool = _RESUME,
+    overwrite: bool = _OVERWRITE,
     eval_every: int = _EVAL_EVERY,
     eval_episodes: int = _EVAL_EPISODES,
     eval_screen: bool = _EVAL_SCREEN,
@@ -129,7 +151,7 @@ def train_base_cmd(
         progress_bar=progress,
         log_formats=log_formats(log_format, verbose),
     )
-    _train(cfg, resume)
+    _train(cfg, resume, overwrite)
 
 
 def _check_finetune(mode: str, rank: int | None, publish: bool, zenoh_mode: str | None, zenoh_config: Path | None):
@@ -192,6 +214,7 @@ def finetune_cmd(
     seed: int = _SEED,
     out: Path = typer.Option(..., help="Run directory."),
     resume: bool = _RESUME,
+    overwrite: bool = _OVERWRITE,
     hyperparams: Path | None = _HYPERPARAMS,
     threads: int = typer.Option(1, help="torch threads."),
     rollout: str = _ROLLOUT,
@@ -210,15 +233,13 @@ def finetune_cmd(
         help="Sign the actor-only adapter with this private key (NAME.key): writes adapter.actor.sig beside it, "
         "and --publish sends the signature along.",
     ),
-    force: bool = typer.Option(
-        False, "--force", help="--publish even if the adapter's metadata names another task (a warning is logged)."
-    ),
+    force: bool = _PUBLISH_FORCE,
     verbose: bool = VERBOSE_OPTION,
 ) -> None:
     """Fine-tune a base policy on a task with LoRA or fully, stopping early at >= 98% success.
 
-    With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards (over
-    ``--connect``, ``--zenoh-mode``, ``--zenoh-config``); with ``--sign-key`` it is signed first.
+    With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards if it reached the bar
+    (``--force``: anyway); with ``--sign-key`` it is signed first.
     """
     setup_logging(verbose)
     _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config)
@@ -249,23 +270,41 @@ def finetune_cmd(
         progress_bar=progress,
         log_formats=log_formats(log_format, verbose),
     )
-    _train(cfg, resume)
+    rec = _train(cfg, resume, overwrite)
     adapter = out / "adapter.actor.safetensors"
     document = _sign(adapter, sign_key, task) if sign_key is not None else None
     if publish:
-        conf = client_config(connect, zenoh_mode, zenoh_config)
-        _publish(adapter, task, robot, conf, publish_timeout, document, force)
+        _check_bar(rec, success_threshold, force, adapter, task)
+        _publish(
+            adapter, task, robot, client_config(connect, zenoh_mode, zenoh_config), publish_timeout, document, force
+        )
+
+
+def _check_bar(rec: dict[str, Any], threshold: float, force: bool, adapter: Path, task: str) -> None:
+    """Refuse to publish an adapter whose final evaluation is below the success bar (``--force`` warns instead)."""
+    success = (rec.get("final_eval") or {}).get("success_rate")
+    if success is not None and success >= threshold:
+        return
+    what = "has no final evaluation" if success is None else f"reached {success:.0%}, below the {threshold:.0%} bar"
+    if not force:
+        fail(
+            f"not published: the adapter {what}; --force publishes it anyway, or push it later with "
+            f"`policylib push {adapter} --task {task}`",
+            code=EXIT_FAILURE,
+        )
+    warn(f"publishing an adapter that {what} (--force)")
 
 
 def _publish(
     adapter: Path, task: str, robot: str, conf: Any, timeout: float, document: bytes | None, force: bool
 ) -> None:
     """Push the fine-tune's actor-only adapter to ``robot`` (``finetune --publish``)."""
+    from policylib.cli.serve import replaced
     from policylib.serve.client import push_adapter
 
     run(check_adapter_task, run(read_input, adapter), str(adapter), task, force=force)
-    digest = run(push_adapter, adapter, task, robot=robot, config=conf, timeout=timeout, signature=document)
-    typer.echo(f"published {task} -> {digest} on robot {robot}")
+    reply = run(push_adapter, adapter, task, robot=robot, config=conf, timeout=timeout, signature=document, reply=True)
+    typer.echo(f"published {task} -> {reply.adapter} on robot {robot}:{replaced(reply)}")
 
 
 def _check_eval_policy(policy: Path, task: str, force: bool) -> None:

@@ -319,8 +319,10 @@ def push_adapter(
     config: zenoh.Config | None = None,
     timeout: float = ADD_TIMEOUT,
     signature: bytes | None = None,
-) -> str:
-    """Send an adapter file to ``policylib/<robot>/adapters/add``; return the acknowledged digest.
+    reply: bool = False,
+) -> Any:
+    """Send an adapter file to ``policylib/<robot>/adapters/add``; return the acknowledged digest
+    (with ``reply``: the whole :class:`~policylib.serve.protocol.AddReply`, ``previous`` included).
 
     This is what ``policylib push`` and ``policylib finetune --publish`` call.
 
@@ -334,7 +336,7 @@ def push_adapter(
     data = Path(path).read_bytes()
     with PolicyClient(robot, config, timeout=timeout) as client:
         client.wait_ready(timeout=min(timeout, 10.0))
-        reply = client.add_adapter(task, data, timeout=timeout, signature=signature)
-    if reply.adapter != protocol.bundle_digest(data):
-        raise BadReply(f"the robot acknowledged {reply.adapter}, but the file hashes to {protocol.bundle_digest(data)}")
-    return reply.adapter
+        ack = client.add_adapter(task, data, timeout=timeout, signature=signature)
+    if ack.adapter != protocol.bundle_digest(data):
+        raise BadReply(f"the robot acknowledged {ack.adapter}, but the file hashes to {protocol.bundle_digest(data)}")
+    return ack if reply else ack.adapter

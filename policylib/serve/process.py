@@ -73,8 +73,7 @@ def serve(
 
     :param cpu_latency_us: hold a Linux CPU latency request of this many µs while serving
         (``0``: idle CPUs poll instead of sleeping; see :mod:`policylib.serve.hostqos`).
-    :param cpus: pin the server process to these CPUs (``taskset -c`` syntax, e.g. ``"1"``)
-        before the session opens, so every thread inherits the mask.
+    :param cpus: pin the server process to these CPUs (``taskset -c`` syntax, e.g. ``"1"``; every thread).
     :param poll_us: busy-poll window of the act thread (see :class:`PolicyServer`); ``None``:
         :func:`policylib.serve.hostqos.auto_poll_us`.
     :param trust: public key files (``NAME.pub``) and directories of them: with any, only
@@ -82,11 +81,9 @@ def serve(
         that adapters are not verified.
     :param insecure: serve even if the session is reachable from the network without TLS
         (logged as a warning); otherwise that is refused (:func:`~policylib.serve.protection.check_protected`).
-    :param lowlatency: zenoh's low-latency unicast transport, QoS off
-        (:data:`policylib.serve.zconfig.LOWLATENCY`); the clients must set it too.
+    :param lowlatency: zenoh's low-latency unicast transport, QoS off (:data:`.zconfig.LOWLATENCY`); clients too.
     :param metrics_port: serve Prometheus metrics on this TCP port (:mod:`policylib.serve.metrics`).
-    :raises policylib.errors.LatencyQosError: the request cannot be made, or the CPUs are
-        not a valid, available list.
+    :raises policylib.errors.LatencyQosError: the request cannot be made, or the CPUs are not available.
     :raises policylib.errors.ConfigError: ``poll_us`` out of range, an unreadable trust key,
         or an unprotected session without ``insecure``.
     :return: the process exit code.
@@ -122,12 +119,18 @@ def serve(
             poll_us=poll_us,
             trust=trust_set,
         )
-        if metrics_port is not None:
-            from policylib.serve.metrics import ServerMetrics
-
-            server.metrics = ServerMetrics(server, metrics_port).start()
-            stack.callback(server.metrics.close)
+        _start_metrics(server, metrics_port, stack)
         return _run_until_signal(server)
+
+
+def _start_metrics(server: PolicyServer, port: int | None, stack: contextlib.ExitStack) -> None:
+    """Serve ``server``'s Prometheus metrics on ``port`` (none for ``None``) until ``stack`` closes."""
+    if port is None:
+        return
+    from policylib.serve.metrics import ServerMetrics
+
+    server.metrics = ServerMetrics(server, port).start()
+    stack.callback(server.metrics.close)
 
 
 def read_robots_file(path: Path | str) -> list[str]:

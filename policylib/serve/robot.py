@@ -420,7 +420,8 @@ class RobotService:
             ", already stored" if res.existed else "",
         )
         self.publish("adapter_added", task=task, adapter=str(res.digest), previous=res.previous, size=len(bundle))
-        return protocol.AddReply(task=task, adapter=str(res.digest), existed=bool(res.existed))
+        previous = str(res.previous) if res.previous else None
+        return protocol.AddReply(task=task, adapter=str(res.digest), existed=bool(res.existed), previous=previous)
 
     def _handle_add(self, data: bytes | None) -> bytes:
         if data is None:

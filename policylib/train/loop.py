@@ -41,7 +41,7 @@ class RunResult:
     interrupted_by: int | None = None
 
 
-def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
+def train(cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False) -> RunResult:
     """Run (or resume) one training run; see the module docstring for the steps.
 
     The run directory is locked for the duration (:meth:`RunDir.lock`): a second training
@@ -49,13 +49,14 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
 
     :param cfg: the run.
     :param resume: continue the run in ``cfg.out`` from its last checkpoint.
+    :param overwrite: replace a run that ``cfg.out`` holds (without it, one is refused).
     :raises PolicylibError: (a subclass) on an invalid configuration, base or checkpoint.
     :return: the run record and how it ended.
     """
     cfg.validate()
     run = RunDir(cfg.out)
     with run.lock():
-        session = TrainingSession.start(cfg, resume=resume)
+        session = TrainingSession.start(cfg, resume=resume, overwrite=overwrite)
         interrupted_by = _learn(session, resume=resume)
         return _finish(session, interrupted_by)
 

@@ -91,6 +91,14 @@ class RunDir:
         """Whether ``--resume`` has something to continue from (either kind of checkpoint)."""
         return self.has_full_checkpoint() or self.has_light_checkpoint()
 
+    def clear(self) -> None:
+        """Remove the run record and both kinds of checkpoint (what ``--overwrite`` replaces)."""
+        import shutil
+
+        self.record.unlink(missing_ok=True)
+        for d in (self.checkpoints, self.light):
+            shutil.rmtree(d, ignore_errors=True)
+
     def read_record(self) -> dict[str, Any] | None:
         """The run record, or ``None`` if there is none (or it is unreadable)."""
         try:

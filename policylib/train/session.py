@@ -45,9 +45,18 @@ from policylib.train.rundir import CHECKPOINT_DIR, LIGHT_DIR, SB3_LOG_DIR, RunDi
 logger = logging.getLogger(__name__)
 
 
-def _check_resumable(run: RunDir, resume: bool) -> None:
-    if run.is_resumable() and not resume:
-        raise CheckpointError(f"{run.path} already holds a run; pass --resume to continue it or choose another --out")
+def _check_resumable(run: RunDir, resume: bool, overwrite: bool = False) -> None:
+    if resume and overwrite:
+        raise ConfigError("--resume continues the run in --out and --overwrite replaces it: give one of them")
+    if overwrite:
+        run.clear()
+        return
+    if (run.is_resumable() or run.record.exists()) and not resume:
+        status = (run.read_record() or {}).get("status", "a checkpoint")
+        raise CheckpointError(
+            f"{run.path} already holds a run ({status}): --resume continues it, --overwrite replaces it, "
+            "or choose another --out"
+        )
     if resume and not run.is_resumable():
         raise CheckpointError(f"nothing to resume in {run.path} (no {CHECKPOINT_DIR}/latest.json or {LIGHT_DIR}/)")
 
@@ -127,17 +136,19 @@ class TrainingSession:
     state: RunState
 
     @classmethod
-    def start(cls, cfg: TrainConfig, *, resume: bool = False) -> TrainingSession:
+    def start(cls, cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False) -> TrainingSession:
         """Set up a session of the (validated) run ``cfg``.
 
         :param cfg: the run.
         :param resume: continue from the run directory's last checkpoint.
-        :raises CheckpointError: a run exists and ``resume`` is off, or there is nothing to resume.
+        :param overwrite: replace a run the directory holds (its record and checkpoints are removed).
+        :raises CheckpointError: a run (record or checkpoint) exists and neither ``resume`` nor
+            ``overwrite`` is given, or there is nothing to resume.
         :raises ConfigError: the base does not suit a fine-tune.
         :return: the session, ready to learn.
         """
         run = RunDir(cfg.out)
-        _check_resumable(run, resume)
+        _check_resumable(run, resume, overwrite)
         torch.set_num_threads(cfg.threads)
         hp = load_hyperparams(cfg.task, cfg.hyperparams_file)
         base = _load_fine_tune_base(cfg)
@@ -164,7 +175,30 @@ class TrainingSession:
         logger_ = sb3_logger(cfg, run, session.state.sessions, resume=resume)
         if logger_ is not None:
             model.set_logger(logger_)
+        session.banner()
         return session
+
+    def banner(self) -> None:
+        """Log what this session trains: task, mode, ``r``, trainable parameters, budget and output."""
+        cfg, model = self.cfg, self.model
+        trainable = sum(p.numel() for p in model.policy.parameters() if p.requires_grad)
+        rank = f" r={cfg.lora_config.r}" if cfg.mode == "lora" and cfg.lora_config is not None else ""
+        rollout = self.hp.rollout_size
+        budget = -(-cfg.timesteps // rollout) * rollout
+        logger.info(
+            "%s %s%s: %s trainable parameters, budget %d steps (%d rollouts of %d; --timesteps rounds up to a "
+            "whole rollout), evaluation every %d steps, from step %d, into %s",
+            "resuming" if model.num_timesteps else "training",
+            cfg.task,
+            f" {cfg.mode}{rank}",
+            f"{trainable:,}",
+            budget,
+            budget // rollout,
+            rollout,
+            cfg.eval_every,
+            model.num_timesteps,
+            self.run.path,
+        )
 
     @property
     def solved(self) -> bool:

@@ -229,6 +229,8 @@ class AddReply(Message):
     task: str
     adapter: _Digest
     existed: bool = False
+    #: the adapter the task pointed at before (``None``: a new task; the same digest: no change)
+    previous: _Digest | None = None
 
 
 class ErrorReply(Message):
