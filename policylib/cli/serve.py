@@ -24,6 +24,7 @@ from policylib.cli.common import (
     VERBOSE_OPTION,
     ZENOH_CONFIG_OPTION,
     ZENOH_MODE_OPTION,
+    adapter_family,
     check_adapter_task,
     check_task,
     check_zenoh_options,
@@ -68,9 +69,30 @@ SERVE_ROBOT_HELP = (
     f"serves every robot given, the base in memory once, each with its own task and state. Default: {DEFAULT_ROBOT}."
 )
 ROBOTS_FILE_HELP = "Also serve the robot ids of this file: a YAML list, or one id per line."
+BATCH_HELP = (
+    "One act thread answers every robot's acts, and the acts that arrive together are computed in one batched "
+    "pass; --no-batch: an act thread per robot. Default: batched with several robots, not with one."
+)
+REGISTRY_HELP = (
+    "Resolve a select through the registry this server's session reaches (`policylib registry serve`): "
+    "a task the robot lacks, or holds at an older adapter than the registry's ref, is fetched, verified "
+    "(as add-adapter, and --trust) and stored before the swap. Without a reachable registry, tasks held "
+    "locally serve and the select reply says so."
+)
 INSECURE_HELP = (
     "Serve even when reachable from the network without mutual TLS (a warning at every start). "
     "Without it, listening beyond loopback needs TLS: see `policylib secure init`."
+)
+
+_METRICS_PORT: Any = (
+    typer.Option(
+        None,
+        "--metrics-port",
+        min=0,
+        max=65535,
+        help="Serve Prometheus metrics on http://0.0.0.0:PORT/metrics (act latency, requests and errors, "
+        "adapter cache, active task; per robot).",
+    ),
 )
 
 
@@ -102,13 +124,11 @@ def serve_cmd(
     trust: list[Path] | None = typer.Option(None, "--trust", help=TRUST_HELP),
     insecure: bool = typer.Option(False, "--insecure", help=INSECURE_HELP),
     lowlatency: bool = LOWLATENCY_OPTION,
-    metrics_port: int | None = typer.Option(
-        None,
-        "--metrics-port",
-        min=0,
-        max=65535,
-        help="Serve Prometheus metrics on http://0.0.0.0:PORT/metrics (act latency, requests and errors, "
-        "adapter cache, active task; per robot).",
+    metrics_port: int | None = _METRICS_PORT,
+    batch: bool | None = typer.Option(None, "--batch/--no-batch", help=BATCH_HELP),
+    registry: bool = typer.Option(False, "--registry", help=REGISTRY_HELP),
+    fetch_deadline: float = typer.Option(
+        30.0, "--fetch-deadline", min=0.1, help="Seconds one registry fetch may take."
     ),
     verbose: bool = VERBOSE_OPTION,
 ) -> None:
@@ -146,6 +166,8 @@ def serve_cmd(
         insecure=insecure,
         lowlatency=lowlatency,
         metrics_port=metrics_port,
+        batch=batch,
+        fetch_deadline=fetch_deadline if registry else None,
     )
     raise typer.Exit(code)
 
@@ -214,8 +236,9 @@ def push_cmd(
     if sign_key is not None and signature is not None:
         fail("give --sign-key or --signature, not both")
     conf = client_config(connect, mode, zenoh_config, mode_flag="--mode")
-    run(check_task, task, force=force, forceable=True)
-    run(check_adapter_task, run(read_input, file), str(file), task, force=force)
+    data = run(read_input, file)
+    run(check_task, task, force=force, forceable=True, family=run(adapter_family, data, str(file)))
+    run(check_adapter_task, data, str(file), task, force=force)
     document = None
     if sign_key is not None:
         document = run(sign_adapter_file, file, sign_key, task=task)[0]

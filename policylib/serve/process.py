@@ -27,6 +27,9 @@ from policylib.trust import TrustSet
 
 logger = logging.getLogger(__name__)
 
+#: Largest ``--robots`` file read.
+MAX_ROBOTS_FILE = 1 << 20
+
 
 def _default_store():
     """The default store; on a fresh robot (no base yet) seeded from the shipped library, if any."""
@@ -62,6 +65,8 @@ def serve(
     insecure: bool = False,
     lowlatency: bool = False,
     metrics_port: int | None = None,
+    batch: bool | None = None,
+    fetch_deadline: float | None = None,
 ) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
@@ -73,14 +78,12 @@ def serve(
 
     :param cpu_latency_us: hold a Linux CPU latency request of this many µs while serving
         (``0``: idle CPUs poll instead of sleeping; see :mod:`policylib.serve.hostqos`).
-    :param cpus: pin the server process to these CPUs (``taskset -c`` syntax, e.g. ``"1"``; every thread).
-    :param poll_us: busy-poll window of the act thread (see :class:`PolicyServer`); ``None``:
-        :func:`policylib.serve.hostqos.auto_poll_us`.
+    :param cpus: pin the process to these CPUs (``taskset -c`` syntax) before the session opens.
+    :param poll_us: busy-poll window of the act thread (:class:`PolicyServer`); ``None``: :func:`.auto_poll_us`.
     :param trust: public key files (``NAME.pub``) and directories of them: with any, only
         adapters signed by one of these keys are selected or added. Without, a warning says
         that adapters are not verified.
-    :param insecure: serve even if the session is reachable from the network without TLS
-        (logged as a warning); otherwise that is refused (:func:`~policylib.serve.protection.check_protected`).
+    :param insecure: serve even if reachable from the network without TLS (a warning); else refused (:func:`.check_protected`).
     :param lowlatency: zenoh's low-latency unicast transport, QoS off (:data:`.zconfig.LOWLATENCY`); clients too.
     :param metrics_port: serve Prometheus metrics on this TCP port (:mod:`policylib.serve.metrics`).
     :raises policylib.errors.LatencyQosError: the request cannot be made, or the CPUs are not available.
@@ -88,10 +91,7 @@ def serve(
         or an unprotected session without ``insecure``.
     :return: the process exit code.
     """
-    if cpus is not None:
-        parse_cpu_list(cpus)  # a bad list is a start error before anything else happens
-    if poll_us is not None:
-        check_poll_us(poll_us)
+    _check_cpu_options(cpus, poll_us)  # a bad list is a start error before anything else happens
     conf = zconfig.server_config(
         listen=listen, connect=connect, mode=mode, config_file=zenoh_config, multicast=multicast, lowlatency=lowlatency
     )
@@ -118,6 +118,9 @@ def serve(
             merge=merge,
             poll_us=poll_us,
             trust=trust_set,
+            batch=batch,
+            registry=fetch_deadline is not None,
+            fetch_deadline=fetch_deadline,
         )
         _start_metrics(server, metrics_port, stack)
         return _run_until_signal(server)
@@ -133,6 +136,14 @@ def _start_metrics(server: PolicyServer, port: int | None, stack: contextlib.Exi
     stack.callback(server.metrics.close)
 
 
+def _check_cpu_options(cpus: str | None, poll_us: float | None) -> None:
+    """Raise for a ``cpus`` list or a ``poll_us`` that cannot be used."""
+    if cpus is not None:
+        parse_cpu_list(cpus)
+    if poll_us is not None:
+        check_poll_us(poll_us)
+
+
 def read_robots_file(path: Path | str) -> list[str]:
     """The robot ids of a ``--robots`` file: a YAML list (``[r1, r2]`` or ``- r1`` lines), or one id
     per line (blank lines and ``#`` comments ignored).
@@ -143,10 +154,12 @@ def read_robots_file(path: Path | str) -> list[str]:
     """
     import yaml
 
+    from policylib.trust.keys import read_bounded
+
     try:
-        text = Path(path).read_text("utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"cannot read the robots file {path}: {getattr(e, 'strerror', None) or e}") from None
+        text = read_bounded(path, MAX_ROBOTS_FILE, "robots file").decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"cannot read the robots file {path}: {e}") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError:
@@ -164,12 +177,24 @@ def read_robots_file(path: Path | str) -> list[str]:
 
 
 def _trust_set(paths: Sequence[Path | str]) -> TrustSet:
-    """The trust policy of ``--trust`` (logs a warning when there is none)."""
+    """The trust policy of ``--trust`` (logs a warning when there is none, or when it trusts the DEMO key)."""
+    from policylib.library.signing import DEMO_PUBLIC_KEY
+    from policylib.trust import key_id, load_public_key
+
     trust = TrustSet.from_paths(paths)
     if not trust.enabled:
         logger.warning(
             "no trust policy: adapters are not verified (any adapter in the store or pushed is served); "
             "sign adapters with `policylib sign` and serve with --trust KEY.pub"
+        )
+        return trust
+    demo = key_id(load_public_key(DEMO_PUBLIC_KEY)) if DEMO_PUBLIC_KEY.is_file() else None
+    if demo in trust:
+        logger.warning(
+            "--trust includes the DEMO public key %s (%s): its private half is public, so anyone can sign an "
+            "adapter this robot accepts; trust only your own keys in production",
+            trust.name_of(demo),
+            demo,
         )
     return trust
 
@@ -196,3 +221,7 @@ def _run_until_signal(server: PolicyServer) -> int:
         for sig, h in old.items():
             signal.signal(sig, h)
     return 0
+
+
+#: Run anything served (a :class:`PolicyServer`, a registry) until SIGTERM or SIGINT.
+run_until_signal = _run_until_signal
