@@ -9,7 +9,9 @@ This module needs typer (and rich on a terminal) only: the supervisor and the ro
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,10 @@ __all__ = [
     "VERBOSE_OPTION",
     "JSON_OPTION",
     "LOWLATENCY_OPTION",
+    "LOG_FORMAT_OPTION",
+    "LOG_FORMAT_ENV",
+    "JsonFormatter",
+    "log_format",
     "zenoh_mode_option",
     "check_zenoh_options",
     "setup_logging",
@@ -60,6 +66,46 @@ ZENOH_MODE_OPTION: Any = typer.Option(None, "--zenoh-mode", "--mode", help=ZENOH
 ZENOH_CONFIG_OPTION: Any = typer.Option(None, "--zenoh-config", help=ZENOH_CONFIG_HELP)
 #: ``-v/--verbose``.
 VERBOSE_OPTION: Any = typer.Option(False, "--verbose", "-v", help="Debug logging.")
+#: Environment variable that selects the log format of every command (``text`` or ``json``).
+LOG_FORMAT_ENV = "POLICYLIB_LOG_FORMAT"
+LOG_FORMATS = ("text", "json")
+LOG_FORMAT_OPTION: Any = typer.Option(
+    None,
+    "--log-format",
+    help=f"Log lines on stderr: text, or json (one JSON object a line: time, level, logger, message). "
+    f"Default: ${LOG_FORMAT_ENV}, else text.",
+)
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object a line: ``time`` (ISO 8601, UTC), ``level``, ``logger``, ``message`` (and ``exception``)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        import datetime as _dt
+
+        doc = {
+            "time": _dt.datetime.fromtimestamp(record.created, _dt.timezone.utc).isoformat(timespec="milliseconds"),
+            "level": record.levelname,
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
+        if record.exc_info:
+            doc["exception"] = self.formatException(record.exc_info)
+        return json.dumps(doc, ensure_ascii=False)
+
+
+def log_format(value: str | None = None) -> str:
+    """The log format: ``value``, else ``$POLICYLIB_LOG_FORMAT``, else ``text``.
+
+    :raises typer.Exit: not one of :data:`LOG_FORMATS` (exit 2, one ``error:`` line).
+    """
+    chosen = (value or os.environ.get(LOG_FORMAT_ENV) or "text").strip().lower()
+    if chosen not in LOG_FORMATS:
+        source = "--log-format" if value else f"${LOG_FORMAT_ENV}"
+        fail(f"{source} must be text or json, got {chosen!r}")
+    return chosen
+
+
 #: ``--json``.
 JSON_OPTION: Any = typer.Option(False, "--json", help=JSON_HELP)
 #: ``--lowlatency``.
@@ -90,21 +136,26 @@ def check_zenoh_options(mode: str | None, config_file: Path | None, *, mode_flag
         fail(f"--zenoh-config {config_file}: no such file")
 
 
-def setup_logging(verbose: bool = False, level: int = logging.INFO) -> None:
+def setup_logging(verbose: bool = False, level: int = logging.INFO, fmt: str | None = None) -> None:
     """Configure the root logger once (later calls change nothing).
 
-    On a terminal the records go through rich's ``RichHandler`` on stderr, which keeps
-    progress bars intact; otherwise (a log file, a pipe) one plain line per record:
-    ``<time> <LEVEL> <logger>: <message>``.
+    With the ``json`` format (``fmt``, else ``$POLICYLIB_LOG_FORMAT``) every record is one JSON
+    object a line on stderr (:class:`JsonFormatter`). Else, on a terminal the records go through
+    rich's ``RichHandler`` on stderr, which keeps progress bars intact; otherwise (a log file, a
+    pipe) one plain line per record: ``<time> <LEVEL> <logger>: <message>``.
 
     :param verbose: log at DEBUG level.
     :param level: the level without ``verbose``.
+    :param fmt: ``text`` or ``json`` (default: :func:`log_format`).
     """
-    if sys.stderr.isatty():
+    if log_format(fmt) == "json":
+        handler: logging.Handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(JsonFormatter())
+    elif sys.stderr.isatty():
         from rich.console import Console
         from rich.logging import RichHandler
 
-        handler: logging.Handler = RichHandler(console=Console(stderr=True), show_path=False)
+        handler = RichHandler(console=Console(stderr=True), show_path=False)
         handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
     else:
         handler = logging.StreamHandler(sys.stderr)

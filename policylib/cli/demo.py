@@ -25,6 +25,7 @@ from policylib.cli.common import (
     setup_logging,
     user_errors,
 )
+from policylib.cliopts import LOG_FORMAT_OPTION
 from policylib.errors import ArtifactError
 from policylib.spec import EPISODE_STEPS
 from policylib.stats import percentiles
@@ -48,6 +49,7 @@ def demo_cmd(
     port: int | None = typer.Option(None, help="Loopback port (default 7447, or a free one if it is busy)."),
     seed: int = typer.Option(1000, help="Seed of the evaluation envs."),
     step_timeout: float = typer.Option(600.0, help="Seconds the supervisor waits for a task's episodes."),
+    log_format: str | None = LOG_FORMAT_OPTION,
     verbose: bool = VERBOSE_OPTION,
 ) -> None:
     """The embedded demo: server + Meta-World controller + supervisor over Zenoh on loopback.
@@ -59,7 +61,7 @@ def demo_cmd(
     """
     from rich.console import Console
 
-    setup_logging(verbose, level=logging.WARNING)
+    setup_logging(verbose, level=logging.WARNING, fmt=log_format)
     console = Console(width=None if sys.stdout.isatty() else 120)  # full table when piped to a log
     with user_errors(), tempfile.TemporaryDirectory(prefix="policylib-demo-") as tmp:
         lib_dir = _library_dir(console, Path(tmp), placeholder, library)

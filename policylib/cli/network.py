@@ -29,6 +29,7 @@ from policylib.cli.common import (
     setup_logging,
     user_errors,
 )
+from policylib.cliopts import LOG_FORMAT_OPTION
 
 #: Hex digits of a digest that the text output shows (``sha256:`` + 12).
 SHORT_DIGEST = 12
@@ -168,10 +169,11 @@ def events_cmd(
     zenoh_config: Path | None = ZENOH_CONFIG_OPTION,
     count: int | None = typer.Option(None, "--count", "-n", min=1, help="Stop after this many events."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object per event (one per line)."),
+    log_format: str | None = LOG_FORMAT_OPTION,
     verbose: bool = VERBOSE_OPTION,
 ) -> None:
     """Print the events stream (policylib/<robot>/events), one line per event, until Ctrl-C."""
-    setup_logging(verbose)
+    setup_logging(verbose, fmt=log_format)
     conf = client_config(connect, mode, zenoh_config)
     from policylib.serve import zconfig
     from policylib.serve.client import events_key, subscribe_events

@@ -26,6 +26,7 @@ from policylib.cli.common import (
     setup_logging,
 )
 from policylib.cli.serve import INSECURE_HELP, LISTEN_HELP
+from policylib.cliopts import LOG_FORMAT_OPTION
 
 registry_app = typer.Typer(
     no_args_is_help=True, help="The registry: a store served read-only to many robots over Zenoh."
@@ -41,6 +42,7 @@ def registry_serve_cmd(
     zenoh_config: Path | None = ZENOH_CONFIG_OPTION,
     read_only: bool = typer.Option(False, "--read-only", help="Do not accept publishes (a mirror)."),
     insecure: bool = typer.Option(False, "--insecure", help=INSECURE_HELP),
+    log_format: str | None = LOG_FORMAT_OPTION,
     verbose: bool = VERBOSE_OPTION,
 ) -> None:
     """Serve a store under policylib/registry/... (refs, objects in chunks, signatures) until SIGTERM/SIGINT.
@@ -53,7 +55,7 @@ def registry_serve_cmd(
     from policylib.serve.protection import check_protected
     from policylib.serve.registry import RegistryServer
 
-    setup_logging(verbose)
+    setup_logging(verbose, fmt=log_format)
     check_zenoh_options(mode, zenoh_config, mode_flag="--mode")
     conf = run(zconfig.server_config, listen or None, connect or None, mode, zenoh_config)
     run(check_protected, conf, insecure=insecure)

@@ -35,7 +35,7 @@ from policylib.cli.common import (
     run,
     setup_logging,
 )
-from policylib.cliopts import LOWLATENCY_OPTION
+from policylib.cliopts import LOG_FORMAT_OPTION, LOWLATENCY_OPTION
 from policylib.serve.hostqos import MAX_POLL_US, SERVE_POLL_US
 
 LISTEN_HELP = "Zenoh endpoint to listen on (repeatable). Default for a peer: tcp/127.0.0.1:7447."
@@ -84,15 +84,13 @@ INSECURE_HELP = (
     "Without it, listening beyond loopback needs TLS: see `policylib secure init`."
 )
 
-_METRICS_PORT: Any = (
-    typer.Option(
-        None,
-        "--metrics-port",
-        min=0,
-        max=65535,
-        help="Serve Prometheus metrics on http://0.0.0.0:PORT/metrics (act latency, requests and errors, "
-        "adapter cache, active task; per robot).",
-    ),
+_METRICS_PORT: Any = typer.Option(
+    None,
+    "--metrics-port",
+    min=0,
+    max=65535,
+    help="Serve Prometheus metrics on http://0.0.0.0:PORT/metrics (act latency, requests and errors, "
+    "adapter cache, active task; per robot).",
 )
 
 
@@ -125,6 +123,7 @@ def serve_cmd(
     insecure: bool = typer.Option(False, "--insecure", help=INSECURE_HELP),
     lowlatency: bool = LOWLATENCY_OPTION,
     metrics_port: int | None = _METRICS_PORT,
+    log_format: str | None = LOG_FORMAT_OPTION,
     batch: bool | None = typer.Option(None, "--batch/--no-batch", help=BATCH_HELP),
     registry: bool = typer.Option(False, "--registry", help=REGISTRY_HELP),
     fetch_deadline: float = typer.Option(
@@ -136,7 +135,7 @@ def serve_cmd(
     from policylib.serve.process import read_robots_file, serve
     from policylib.serve.server import check_robots
 
-    setup_logging(verbose)
+    setup_logging(verbose, fmt=log_format)
     robots = [*(robot or ()), *(run(read_robots_file, robots_file) if robots_file else ())] or [DEFAULT_ROBOT]
     run(check_robots, robots)
     check_zenoh_options(mode, zenoh_config, mode_flag="--mode")

@@ -200,7 +200,10 @@ def _trust_set(paths: Sequence[Path | str]) -> TrustSet:
 
 
 def _run_until_signal(server: PolicyServer) -> int:
-    """Run ``server`` until SIGTERM or SIGINT (handlers installed from the main thread only)."""
+    """Run ``server`` until SIGTERM or SIGINT (handlers installed from the main thread only); tell
+    systemd when it serves and when it stops (:func:`policylib.serve.sdnotify.notify`)."""
+    from policylib.serve.sdnotify import notify
+
     stop = threading.Event()
     received: list[int] = []
 
@@ -214,9 +217,11 @@ def _run_until_signal(server: PolicyServer) -> int:
             old[sig] = signal.signal(sig, _on_signal)
     try:
         with server:
+            notify("READY=1", f"STATUS=serving {', '.join(getattr(server, 'robots', ()) or ['the registry'])}")
             while not stop.wait(0.25):
                 pass
             logger.info("received %s, shutting down", signal.Signals(received[0]).name if received else "stop")
+            notify("STOPPING=1")
     finally:
         for sig, h in old.items():
             signal.signal(sig, h)
