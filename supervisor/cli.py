@@ -43,6 +43,23 @@ app = typer.Typer(
 _TIMEOUT: Any = typer.Option(10.0, "--timeout", help="Seconds to wait for the robot's reply.")
 
 
+def _version(value: bool) -> None:
+    if value:
+        from policylib import __version__
+
+        typer.echo(f"policylib-supervisor {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
+    """Supervise a policylib robot over Zenoh: select tasks, read status, run task plans."""
+
+
 def _config(connect: list[str] | None, mode: str | None, zenoh_config: Path | None, lowlatency: bool) -> Any:
     check_zenoh_options(mode, zenoh_config, mode_flag="--mode")
     from policylib.serve import zconfig

@@ -67,3 +67,28 @@ def test_the_deploy_unit_parses_with_systemd_analyze(tmp_path):
     problems = [ln for ln in p.stderr.splitlines() if unit.name in ln or "policylib" in ln]
     assert p.returncode == 0 and not problems, p.stderr
     assert "Type=notify" in text and "NotifyAccess=main" in text
+
+
+def test_a_timeout_under_access_control_says_the_role_may_not_be_allowed():
+    """Under a config with access control a denied query looks like no server: the message says both."""
+    from policylib.errors import ServiceTimeout
+    from policylib.serve.client import PolicyClient
+
+    acl = {"enabled": True, "default_permission": "allow", "rules": [], "subjects": [], "policies": []}
+    plain = zconfig.client_config([zconfig.tcp_endpoint(zconfig.free_port())])
+    guarded = zconfig.client_config([zconfig.tcp_endpoint(zconfig.free_port())])
+    guarded.insert_json5("access_control", json.dumps(acl))
+    with PolicyClient("robot0", guarded, timeout=0.5) as c:
+        with pytest.raises(ServiceTimeout, match="under access control a query the role may not make gets no reply"):
+            c.status()
+    with PolicyClient("robot0", plain, timeout=0.5) as c:
+        with pytest.raises(ServiceTimeout, match=r"running and reachable\?\)$"):
+            c.status()
+
+
+def test_supervisor_version():
+    from policylib import __version__
+
+    p = subprocess.run([sys.executable, "-m", "supervisor", "--version"], cwd=REPO, capture_output=True, text=True,
+                       env=subprocess_env())  # fmt: skip
+    assert p.returncode == 0 and p.stdout == f"policylib-supervisor {__version__}\n", p.stderr

@@ -126,6 +126,8 @@ class PolicyClient:
             lowlatency = self._own and config is not None and zconfig.is_lowlatency(config)
         #: Whether requests are held to :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD`.
         self.lowlatency = bool(lowlatency)
+        #: the config turns on mutual TLS or access control: a timeout may be a denial
+        self.guarded = config is not None and (zconfig.mtls_enabled(config) or zconfig.acl_enabled(config))
         self.session = session if session is not None else zconfig.open_session(config)
         self._act_querier = self.session.declare_querier(self.keys.act, timeout=self.timeout)
         self._publisher: Any = None
@@ -155,9 +157,15 @@ class PolicyClient:
             err = reply.err.payload.to_bytes()
             if err != _ZENOH_TIMEOUT:  # zenoh's own error reply when a reached queryable did not answer in time
                 raise protocol.decode_error(err)
+        hint = (
+            "; under access control a query the role may not make gets no reply either: check that this "
+            "program has the config of a role allowed to use it (docs/security.md)"
+            if self.guarded
+            else ""
+        )
         raise ServiceTimeout(
             f"no reply on {key} {waited_phrase(t0, timeout)} "
-            f"(is `policylib serve --robot {self.robot}` running and reachable?)"
+            f"(is `policylib serve --robot {self.robot}` running and reachable?{hint})"
         )
 
     def request(self, endpoint: str, payload: bytes | None, timeout: float | None = None) -> bytes:

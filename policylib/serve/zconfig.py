@@ -342,6 +342,11 @@ def mtls_enabled(config: Any) -> bool:
     return _get(config, "transport/link/tls/enable_mtls") is True
 
 
+def acl_enabled(config: Any) -> bool:
+    """Whether ``config`` turns zenoh's access control on (``access_control/enabled``)."""
+    return _get(config, "access_control/enabled") is True
+
+
 def config_mode(config: Any) -> str:
     """The mode of a ``zenoh.Config`` (``peer`` when it names none)."""
     mode = _get(config, "mode")

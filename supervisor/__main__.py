@@ -1,0 +1,5 @@
+"""``python -m supervisor``: the ``policylib-supervisor`` command."""
+
+from supervisor.cli import main
+
+main()
