@@ -141,7 +141,7 @@ def import_peft_cmd(
     """Store a PEFT LoRA adapter: rebuilt as a policylib adapter, then checked and stored as `add-adapter` does."""
     from adapters_store import formats
     from adapters_store.names import validate_task_name
-    from policylib.cli.storeadd import store_adapter
+    from policylib.cli.add import store_adapter
     from policylib.cli.trust import adapter_facts, check_covers, read_signature
     from policylib.errors import UntrustedAdapterError
     from policylib.files.peft import SIGNATURE, read_peft

@@ -203,7 +203,9 @@ def train_base_cmd(
     _train(cfg, resume, overwrite)
 
 
-def _check_finetune(mode: str, rank: int | None, publish: bool, zenoh_mode: str | None, zenoh_config: Path | None):
+def _check_finetune(
+    mode: str, rank: int | None, publish: bool, zenoh_mode: str | None, zenoh_config: Path | None, sign_key: Path | None
+) -> None:
     check_zenoh_options(zenoh_mode, zenoh_config)
     if mode not in ("lora", "full", "scratch"):
         fail(f"--mode must be lora, full or scratch, got {mode!r}")
@@ -211,6 +213,7 @@ def _check_finetune(mode: str, rank: int | None, publish: bool, zenoh_mode: str 
         fail("--mode lora needs --rank")
     if publish and mode != "lora":
         fail("--publish pushes a LoRA adapter: it needs --mode lora")
+    _check_sign_key(sign_key, mode)
 
 
 def _check_sign_key(sign_key: Path | None, mode: str) -> None:
@@ -259,6 +262,14 @@ def _hidden_layers(base: Path) -> list[str]:
     return [n for n in formats.linear_layer_shapes(meta) if n not in HEAD_TARGETS]
 
 
+_SIGN_KEY = typer.Option(
+    None,
+    "--sign-key",
+    help="Sign the actor-only adapter with this private key (NAME.key): writes adapter.actor.sig beside it, "
+    "and --publish sends the signature along.",
+)
+
+
 def finetune_cmd(
     base: Path | None = typer.Option(None, help="Base policy file (base.safetensors); needed for lora/full."),
     task: str = typer.Option(..., help=TASK_HELP),
@@ -289,12 +300,7 @@ def finetune_cmd(
     zenoh_mode: str | None = zenoh_mode_option("--zenoh-mode"),
     zenoh_config: Path | None = ZENOH_CONFIG_OPTION,
     publish_timeout: float = typer.Option(60.0, help="Seconds to wait for the robot's acknowledgement (--publish)."),
-    sign_key: Path | None = typer.Option(
-        None,
-        "--sign-key",
-        help="Sign the actor-only adapter with this private key (NAME.key): writes adapter.actor.sig beside it, "
-        "and --publish sends the signature along.",
-    ),
+    sign_key: Path | None = _SIGN_KEY,
     force: bool = _PUBLISH_FORCE,
     env: str | None = _ENV,
     env_kwargs: list[str] | None = _ENV_KWARGS,
@@ -304,20 +310,13 @@ def finetune_cmd(
 ) -> None:
     """Fine-tune a base policy on a task with LoRA or fully, stopping early at >= 98% success.
 
-    ``--env`` trains on any Gymnasium environment (``--env-kwargs``, ``--success-key``,
-    ``--success-return``); give ``--hyperparams`` for its PPO settings (the network is the base's).
-
-    With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards if it reached the bar
-    (``--force``: anyway); with ``--sign-key`` it is signed first.
+    ``--env`` trains on any Gymnasium environment (``--env-kwargs``, ``--success-key``, ``--success-return``);
+    give ``--hyperparams`` for its PPO settings (the network is the base's). ``--publish`` pushes the
+    adapter to ``--robot`` if it reached the bar (``--force``: anyway), signed with ``--sign-key``.
     """
     setup_logging(verbose)
-    _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config)
-    gym_env = env_spec(env, env_kwargs, success_key, success_return)
-    if gym_env is None:
-        run(check_task, task)
-    else:
-        check_env_task(task, base if mode != "scratch" else None)
-    _check_sign_key(sign_key, mode)
+    _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config, sign_key)
+    gym_env = _check_finetune_task(task, mode, base, env_spec(env, env_kwargs, success_key, success_return))
     from policylib.train.config import TrainConfig, check_backend, with_preset
 
     run(check_backend, rollout)
@@ -366,6 +365,15 @@ def _check_bar(rec: dict[str, Any], threshold: float, force: bool, adapter: Path
             code=EXIT_FAILURE,
         )
     warn(f"publishing an adapter that {what} (--force)")
+
+
+def _check_finetune_task(task: str, mode: str, base: Path | None, gym_env: Any) -> Any:
+    """Check ``task`` (a Meta-World task, or one of the base's family with ``--env``); return ``gym_env``."""
+    if gym_env is None:
+        run(check_task, task)
+    else:
+        check_env_task(task, base if mode != "scratch" else None)
+    return gym_env
 
 
 def _publish(
