@@ -59,27 +59,14 @@ def add_adapter_cmd(
     metadata names another task (``--force`` accepts both, with a warning).
     """
     from adapters_store.names import validate_task_name
-    from policylib.cli.trust import adapter_facts, check_covers, read_signature
+    from policylib.cli.trust import read_signature
 
     with user_errors(catch_all=True):
         _check_adapter_family(validate_task_name(task), file, base, force, store)
         data = read_input(file)
-        check_adapter_task(data, str(file), task, force=force)
         base_bytes = read_input(base) if base is not None else None
         document = read_signature(signature) if signature is not None else None
-        if document is not None:
-            check_covers(document, adapter_facts(data, source=str(file)), task)
-        st = open_store(store, create=True)
-        res = st.add_adapter(data, task, dry_run=dry_run, base=base_bytes, source=str(file))
-        if document is not None and not dry_run:
-            st.add_signature(res.digest, document)
-        if json:
-            emit_json(res.to_json())
-            return
-        verb = "would point" if dry_run else "pointed"
-        note = " (already stored)" if res.existed else ""
-        typer.echo(f"{'valid adapter' if dry_run else 'stored adapter'} {res.digest}{note}")
-        typer.echo(f"{verb} task {task} -> {res.digest.short} (was {res.previous or 'unset'})")
+        store_adapter(data, str(file), task, store, base_bytes, document, dry_run=dry_run, json=json, force=force)
 
 
 def add_base_cmd(
@@ -125,3 +112,39 @@ def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool,
         except Exception:  # an unreadable file: refused by name here, by its own error otherwise
             family = METAWORLD_V3
     check_task(task, force=force, forceable=True, family=family)
+
+
+def store_adapter(
+    data: bytes,
+    source: str,
+    task: str,
+    store: Path | None,
+    base_bytes: bytes | None,
+    document: bytes | None,
+    *,
+    dry_run: bool,
+    json: bool,
+    force: bool,
+) -> None:
+    """What ``add-adapter`` does with an adapter's bytes (``import-peft`` too): check its task and
+    signature, store it and point ``task`` at it, and print the result.
+
+    :raises adapters_store.StoreError: invalid or incompatible adapter (nothing is stored).
+    :raises policylib.errors.UntrustedAdapterError: a signature that does not cover it.
+    """
+    from policylib.cli.trust import adapter_facts, check_covers
+
+    check_adapter_task(data, source, task, force=force)
+    if document is not None:
+        check_covers(document, adapter_facts(data, source=source), task)
+    st = open_store(store, create=True)
+    res = st.add_adapter(data, task, dry_run=dry_run, base=base_bytes, source=source)
+    if document is not None and not dry_run:
+        st.add_signature(res.digest, document)
+    if json:
+        emit_json(res.to_json())
+        return
+    verb = "would point" if dry_run else "pointed"
+    note = " (already stored)" if res.existed else ""
+    typer.echo(f"{'valid adapter' if dry_run else 'stored adapter'} {res.digest}{note}")
+    typer.echo(f"{verb} task {task} -> {res.digest.short} (was {res.previous or 'unset'})")

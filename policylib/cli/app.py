@@ -54,6 +54,7 @@ def _register() -> None:
     app.command("export")(interop.export_cmd)
     app.command("add-adapter")(add.add_adapter_cmd)
     app.command("add-base")(add.add_base_cmd)
+    app.command("import-peft")(interop.import_peft_cmd)
     app.add_typer(store.adapters_app, name="adapters")
     app.command("serve")(serve.serve_cmd)
     app.command("push")(serve.push_cmd)

@@ -35,7 +35,7 @@ from policylib.cli.common import (
     run,
     setup_logging,
 )
-from policylib.cliopts import LOWLATENCY_OPTION
+from policylib.cliopts import LOG_FORMAT_OPTION, LOWLATENCY_OPTION
 from policylib.serve.hostqos import MAX_POLL_US, SERVE_POLL_US
 
 LISTEN_HELP = "Zenoh endpoint to listen on (repeatable). Default for a peer: tcp/127.0.0.1:7447."
@@ -84,6 +84,15 @@ INSECURE_HELP = (
     "Without it, listening beyond loopback needs TLS: see `policylib secure init`."
 )
 
+_METRICS_PORT: Any = typer.Option(
+    None,
+    "--metrics-port",
+    min=0,
+    max=65535,
+    help="Serve Prometheus metrics on http://0.0.0.0:PORT/metrics (act latency, requests and errors, "
+    "adapter cache, active task; per robot).",
+)
+
 
 def serve_cmd(
     robot: list[str] | None = typer.Option(None, "--robot", "-r", help=SERVE_ROBOT_HELP),
@@ -113,6 +122,8 @@ def serve_cmd(
     trust: list[Path] | None = typer.Option(None, "--trust", help=TRUST_HELP),
     insecure: bool = typer.Option(False, "--insecure", help=INSECURE_HELP),
     lowlatency: bool = LOWLATENCY_OPTION,
+    metrics_port: int | None = _METRICS_PORT,
+    log_format: str | None = LOG_FORMAT_OPTION,
     batch: bool | None = typer.Option(None, "--batch/--no-batch", help=BATCH_HELP),
     registry: bool = typer.Option(False, "--registry", help=REGISTRY_HELP),
     fetch_deadline: float = typer.Option(
@@ -124,7 +135,7 @@ def serve_cmd(
     from policylib.serve.process import read_robots_file, serve
     from policylib.serve.server import check_robots
 
-    setup_logging(verbose)
+    setup_logging(verbose, fmt=log_format)
     robots = [*(robot or ()), *(run(read_robots_file, robots_file) if robots_file else ())] or [DEFAULT_ROBOT]
     run(check_robots, robots)
     check_zenoh_options(mode, zenoh_config, mode_flag="--mode")
@@ -153,6 +164,7 @@ def serve_cmd(
         trust=trust or (),
         insecure=insecure,
         lowlatency=lowlatency,
+        metrics_port=metrics_port,
         batch=batch,
         fetch_deadline=fetch_deadline if registry else None,
     )
@@ -223,11 +235,21 @@ def push_cmd(
         fail("give --sign-key or --signature, not both")
     conf = client_config(connect, mode, zenoh_config, mode_flag="--mode")
     document = checked_adapter(file, task, force, sign_key, signature)[1]
-    digest = run(push_adapter, file, task, robot, conf, timeout=timeout, signature=document)
+    ack = run(push_adapter, file, task, robot, conf, timeout=timeout, signature=document, reply=True)
     if json:
-        emit_json({"task": task, "robot": robot, "digest": digest})
+        emit_json({"task": task, "robot": robot, "digest": ack.adapter, "previous": ack.previous})
         return
-    typer.echo(digest)
+    typer.echo(ack.adapter)
+    typer.echo(f"task {task} on robot {robot}:{replaced(ack)}", err=True)
+
+
+def replaced(ack: Any) -> str:
+    """What a push replaced, for the line after it: the task's previous adapter, or that it is new."""
+    if ack.previous is None:
+        return " a new task"
+    if ack.previous == ack.adapter:
+        return " unchanged (already this adapter)"
+    return f" replaced {ack.previous}"
 
 
 def checked_adapter(

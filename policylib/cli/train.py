@@ -17,6 +17,7 @@ import typer
 
 from policylib.cli.common import (
     CONNECT_OPTION,
+    EXIT_FAILURE,
     JSON_OPTION,
     ROBOT_OPTION,
     VERBOSE_OPTION,
@@ -30,6 +31,7 @@ from policylib.cli.common import (
     read_input,
     run,
     setup_logging,
+    warn,
     zenoh_mode_option,
 )
 from policylib.spec import EVAL_EPISODES, METAWORLD_V3_TASKS, SUCCESS_THRESHOLD
@@ -40,6 +42,15 @@ _RECORD_KEYS = ("status", "task", "mode", "timesteps", "timesteps_to_success", "
 # Options shared by train-base and finetune.
 _SEED: Any = typer.Option(0, help="Seed of the training envs and PPO.")
 _RESUME: Any = typer.Option(False, help="Continue the run in --out from its last checkpoint.")
+_PUBLISH_FORCE: Any = typer.Option(
+    False,
+    "--force",
+    help="--publish even if the adapter is below --success-threshold or its metadata names another task "
+    "(a warning is logged).",
+)
+_OVERWRITE: Any = typer.Option(
+    False, help="Replace the run --out holds (its run.json and checkpoints); without it such a directory is refused."
+)
 _ROLLOUT: Any = typer.Option(
     "numpy", help="How rollouts run the policy: numpy (the fast NumPy actor) or sb3 (SB3's own collect_rollouts)."
 )
@@ -126,16 +137,26 @@ def tasks_cmd() -> None:
         typer.echo(t)
 
 
-def _train(cfg: Any, resume: bool) -> None:
+def _train(cfg: Any, resume: bool, overwrite: bool = False) -> dict[str, Any]:
+    """Run the training, print its summary; exit 128 + N after signal N (saying how to go on).
+
+    :return: the run record.
+    """
     from policylib.train.loop import train
 
-    result = run(train, cfg, resume=resume)
+    result = run(train, cfg, resume=resume, overwrite=overwrite)
     rec = result.record
     fe = rec["final_eval"] or {}
     summary = {k: rec[k] for k in (*_RECORD_KEYS, "artifacts")} | {"final_success": fe.get("success_rate")}
     typer.echo(json.dumps(summary, indent=1))
     if result.interrupted_by is not None:
+        typer.echo(
+            f"interrupted at {rec.get('timesteps')} steps; the checkpoint is saved: run the same command with "
+            f"--resume to continue (--out {cfg.out})",
+            err=True,
+        )
         raise typer.Exit(128 + int(result.interrupted_by))
+    return rec
 
 
 def train_base_cmd(
@@ -144,6 +165,7 @@ def train_base_cmd(
     out: Path = typer.Option(..., help="Run directory (checkpoints, base.safetensors, run.json)."),
     seed: int = _SEED,
     resume: bool = _RESUME,
+    overwrite: bool = _OVERWRITE,
     eval_every: int = _EVAL_EVERY,
     eval_episodes: int = _EVAL_EPISODES,
     eval_screen: bool = _EVAL_SCREEN,
@@ -178,7 +200,7 @@ def train_base_cmd(
         progress_bar=progress,
         log_formats=log_formats(log_format, verbose),
     )
-    _train(cfg, resume)
+    _train(cfg, resume, overwrite)
 
 
 def _check_finetune(
@@ -247,9 +269,6 @@ _SIGN_KEY = typer.Option(
     help="Sign the actor-only adapter with this private key (NAME.key): writes adapter.actor.sig beside it, "
     "and --publish sends the signature along.",
 )
-_FORCE_PUBLISH = typer.Option(
-    False, "--force", help="--publish even if the adapter's metadata names another task (a warning is logged)."
-)
 
 
 def finetune_cmd(
@@ -269,6 +288,7 @@ def finetune_cmd(
     seed: int = _SEED,
     out: Path = typer.Option(..., help="Run directory."),
     resume: bool = _RESUME,
+    overwrite: bool = _OVERWRITE,
     hyperparams: Path | None = _HYPERPARAMS,
     threads: int = typer.Option(1, help="torch threads."),
     rollout: str = _ROLLOUT,
@@ -282,7 +302,7 @@ def finetune_cmd(
     zenoh_config: Path | None = ZENOH_CONFIG_OPTION,
     publish_timeout: float = typer.Option(60.0, help="Seconds to wait for the robot's acknowledgement (--publish)."),
     sign_key: Path | None = _SIGN_KEY,
-    force: bool = _FORCE_PUBLISH,
+    force: bool = _PUBLISH_FORCE,
     env: str | None = _ENV,
     env_kwargs: list[str] | None = _ENV_KWARGS,
     success_key: list[str] | None = _SUCCESS_KEY,
@@ -292,10 +312,8 @@ def finetune_cmd(
     """Fine-tune a base policy on a task with LoRA or fully, stopping early at >= 98% success.
 
     ``--env`` trains on any Gymnasium environment (``--env-kwargs``, ``--success-key``, ``--success-return``);
-    give ``--hyperparams`` for its PPO settings (the network is the base's).
-
-    With ``--publish`` the actor-only adapter is pushed to ``--robot`` afterwards (over ``--connect``,
-    ``--zenoh-mode``, ``--zenoh-config``); with ``--sign-key`` it is signed first.
+    give ``--hyperparams`` for its PPO settings (the network is the base's). ``--publish`` pushes the
+    adapter to ``--robot`` if it reached the bar (``--force``: anyway), signed with ``--sign-key``.
     """
     setup_logging(verbose)
     _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config, sign_key)
@@ -325,13 +343,29 @@ def finetune_cmd(
         preset=preset,
         env=gym_env,
     )
-    _train(run(with_preset, cfg, eval_every is not None), resume)
+    rec = _train(run(with_preset, cfg, eval_every is not None), resume, overwrite)
     adapter = out / "adapter.actor.safetensors"
     document = _sign(adapter, sign_key, task) if sign_key is not None else None
     if publish:
+        _check_bar(rec, success_threshold, force, adapter, task)
         _publish(
             adapter, task, robot, client_config(connect, zenoh_mode, zenoh_config), publish_timeout, document, force
         )
+
+
+def _check_bar(rec: dict[str, Any], threshold: float, force: bool, adapter: Path, task: str) -> None:
+    """Refuse to publish an adapter whose final evaluation is below the success bar (``--force`` warns instead)."""
+    success = (rec.get("final_eval") or {}).get("success_rate")
+    if success is not None and success >= threshold:
+        return
+    what = "has no final evaluation" if success is None else f"reached {success:.0%}, below the {threshold:.0%} bar"
+    if not force:
+        fail(
+            f"not published: the adapter {what}; --force publishes it anyway, or push it later with "
+            f"`policylib push {adapter} --task {task}`",
+            code=EXIT_FAILURE,
+        )
+    warn(f"publishing an adapter that {what} (--force)")
 
 
 def _check_finetune_task(task: str, mode: str, base: Path | None, gym_env: Any) -> Any:
@@ -347,11 +381,12 @@ def _publish(
     adapter: Path, task: str, robot: str, conf: Any, timeout: float, document: bytes | None, force: bool
 ) -> None:
     """Push the fine-tune's actor-only adapter to ``robot`` (``finetune --publish``)."""
+    from policylib.cli.serve import replaced
     from policylib.serve.client import push_adapter
 
     run(check_adapter_task, run(read_input, adapter), str(adapter), task, force=force)
-    digest = run(push_adapter, adapter, task, robot=robot, config=conf, timeout=timeout, signature=document)
-    typer.echo(f"published {task} -> {digest} on robot {robot}")
+    reply = run(push_adapter, adapter, task, robot=robot, config=conf, timeout=timeout, signature=document, reply=True)
+    typer.echo(f"published {task} -> {reply.adapter} on robot {robot}:{replaced(reply)}")
 
 
 def _check_eval_policy(policy: Path, task: str, force: bool) -> None:

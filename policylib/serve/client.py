@@ -130,6 +130,8 @@ class PolicyClient:
             lowlatency = self._own and config is not None and zconfig.is_lowlatency(config)
         #: Whether requests are held to :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD`.
         self.lowlatency = bool(lowlatency)
+        #: the config turns on mutual TLS or access control: a timeout may be a denial
+        self.guarded = config is not None and (zconfig.mtls_enabled(config) or zconfig.acl_enabled(config))
         self.session = session if session is not None else zconfig.open_session(config)
         self._act_querier = self.session.declare_querier(self.keys.act, timeout=self.timeout)
         self._publisher: Any = None
@@ -172,8 +174,14 @@ class PolicyClient:
             if tries == 1
             else f"within {timeout:g} s ({tries} queries, each ended without a reply)"
         )
+        hint = (
+            "; under access control a query the role may not make gets no reply either: check that this "
+            "program has the config of a role allowed to use it (docs/security.md)"
+            if self.guarded
+            else ""
+        )
         return ServiceTimeout(
-            f"no reply on {key} {waited} (is `policylib serve --robot {self.robot}` running and reachable?)"
+            f"no reply on {key} {waited} (is `policylib serve --robot {self.robot}` running and reachable?{hint})"
         )
 
     def _first_reply(self, replies, key: str, timeout: float, t0: float, spin_s: float = 0.0) -> bytes:
@@ -387,8 +395,10 @@ def push_adapter(
     config: zenoh.Config | None = None,
     timeout: float = ADD_TIMEOUT,
     signature: bytes | None = None,
-) -> str:
-    """Send an adapter file to ``policylib/<robot>/adapters/add``; return the acknowledged digest.
+    reply: bool = False,
+) -> Any:
+    """Send an adapter file to ``policylib/<robot>/adapters/add``; return the acknowledged digest
+    (with ``reply``: the whole :class:`~policylib.serve.protocol.AddReply`, ``previous`` included).
 
     This is what ``policylib push`` and ``policylib finetune --publish`` call.
 
@@ -402,7 +412,7 @@ def push_adapter(
     data = read_adapter_file(path)
     with PolicyClient(robot, config, timeout=timeout) as client:
         client.wait_ready(timeout=min(timeout, 10.0))
-        reply = client.add_adapter(task, data, timeout=timeout, signature=signature)
-    if reply.adapter != protocol.bundle_digest(data):
-        raise BadReply(f"the robot acknowledged {reply.adapter}, but the file hashes to {protocol.bundle_digest(data)}")
-    return reply.adapter
+        ack = client.add_adapter(task, data, timeout=timeout, signature=signature)
+    if ack.adapter != protocol.bundle_digest(data):
+        raise BadReply(f"the robot acknowledged {ack.adapter}, but the file hashes to {protocol.bundle_digest(data)}")
+    return ack if reply else ack.adapter

@@ -64,6 +64,7 @@ def serve(
     trust: Sequence[Path | str] = (),
     insecure: bool = False,
     lowlatency: bool = False,
+    metrics_port: int | None = None,
     batch: bool | None = None,
     fetch_deadline: float | None = None,
 ) -> int:
@@ -82,12 +83,10 @@ def serve(
     :param trust: public key files (``NAME.pub``) and directories of them: with any, only
         adapters signed by one of these keys are selected or added. Without, a warning says
         that adapters are not verified.
-    :param insecure: serve even if the session is reachable from the network without TLS
-        (logged as a warning); otherwise that is refused (:func:`~policylib.serve.protection.check_protected`).
-    :param lowlatency: zenoh's low-latency unicast transport, QoS off
-        (:data:`policylib.serve.zconfig.LOWLATENCY`); the clients must set it too.
-    :raises policylib.errors.LatencyQosError: the request cannot be made, or the CPUs are
-        not a valid, available list.
+    :param insecure: serve even if reachable from the network without TLS (a warning); else refused (:func:`.check_protected`).
+    :param lowlatency: zenoh's low-latency unicast transport, QoS off (:data:`.zconfig.LOWLATENCY`); clients too.
+    :param metrics_port: serve Prometheus metrics on this TCP port (:mod:`policylib.serve.metrics`).
+    :raises policylib.errors.LatencyQosError: the request cannot be made, or the CPUs are not available.
     :raises policylib.errors.ConfigError: ``poll_us`` out of range, an unreadable trust key,
         or an unprotected session without ``insecure``.
     :return: the process exit code.
@@ -123,7 +122,18 @@ def serve(
             registry=fetch_deadline is not None,
             fetch_deadline=fetch_deadline,
         )
+        _start_metrics(server, metrics_port, stack)
         return _run_until_signal(server)
+
+
+def _start_metrics(server: PolicyServer, port: int | None, stack: contextlib.ExitStack) -> None:
+    """Serve ``server``'s Prometheus metrics on ``port`` (none for ``None``) until ``stack`` closes."""
+    if port is None:
+        return
+    from policylib.serve.metrics import ServerMetrics
+
+    server.metrics = ServerMetrics(server, port).start()
+    stack.callback(server.metrics.close)
 
 
 def _check_cpu_options(cpus: str | None, poll_us: float | None) -> None:
@@ -190,7 +200,10 @@ def _trust_set(paths: Sequence[Path | str]) -> TrustSet:
 
 
 def _run_until_signal(server: PolicyServer) -> int:
-    """Run ``server`` until SIGTERM or SIGINT (handlers installed from the main thread only)."""
+    """Run ``server`` until SIGTERM or SIGINT (handlers installed from the main thread only); tell
+    systemd when it serves and when it stops (:func:`policylib.serve.sdnotify.notify`)."""
+    from policylib.serve.sdnotify import notify
+
     stop = threading.Event()
     received: list[int] = []
 
@@ -204,9 +217,11 @@ def _run_until_signal(server: PolicyServer) -> int:
             old[sig] = signal.signal(sig, _on_signal)
     try:
         with server:
+            notify("READY=1", f"STATUS=serving {', '.join(getattr(server, 'robots', ()) or ['the registry'])}")
             while not stop.wait(0.25):
                 pass
             logger.info("received %s, shutting down", signal.Signals(received[0]).name if received else "stop")
+            notify("STOPPING=1")
     finally:
         for sig, h in old.items():
             signal.signal(sig, h)

@@ -216,7 +216,10 @@ class RobotService:
 
     # -- events ------------------------------------------------------------------------
     def publish(self, event: str, **fields: Any) -> None:
-        """Publish one event on ``policylib/<robot>/events`` (never raises)."""
+        """Publish one event on ``policylib/<robot>/events`` (never raises); the server's metrics see it too."""
+        metrics = self.server.metrics
+        if metrics is not None:
+            metrics.observe_event(self.robot, event, fields)
         pub = self._publisher
         if pub is None:
             return
@@ -459,7 +462,8 @@ class RobotService:
             ", already stored" if res.existed else "",
         )
         self.publish("adapter_added", task=task, adapter=str(res.digest), previous=res.previous, size=len(bundle))
-        return protocol.AddReply(task=task, adapter=str(res.digest), existed=bool(res.existed))
+        previous = str(res.previous) if res.previous else None
+        return protocol.AddReply(task=task, adapter=str(res.digest), existed=bool(res.existed), previous=previous)
 
     def _handle_add(self, data: bytes | None) -> bytes:
         if data is None:

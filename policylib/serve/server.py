@@ -178,6 +178,8 @@ class PolicyServer:
         self._stopped = threading.Event()
         self._started_at: float | None = None
         self._presence: Presence | None = None
+        #: The Prometheus metrics (a :class:`policylib.serve.metrics.ServerMetrics`), when served.
+        self.metrics: Any = None
         # One act thread for every robot, the acts that arrive together computed together.
         self.batch = len(self.robots) > 1 if batch is None else bool(batch)
         self._acts = BatchedActs(self.queue_size) if self.batch else None
