@@ -13,7 +13,7 @@ cheap and the serving side never loads torch::
 Rooms: :mod:`policylib.lora` (the LoRA layer and SB3 policy), :mod:`policylib.train`
 (training and evaluation), :mod:`policylib.files` (base and adapter files),
 :mod:`policylib.serve` (runtime, server, client, wire protocol), :mod:`policylib.library`
-(the shipped library), :mod:`policylib.cli`, :mod:`policylib.report`, :mod:`policylib.bench`.
+(the shipped library), :mod:`policylib.cli`, :mod:`policylib.report`, :mod:`benchmarks`.
 """
 
 from __future__ import annotations

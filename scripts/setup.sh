@@ -14,6 +14,8 @@ fi
 python -m pip install -q --upgrade pip
 python -m pip install -q torch==2.13.0
 python -m pip install -q -e ".[train,sweep,bench,test]"
+# the benchmarks: a distribution of their own, never in the robot wheel (`policylib bench ...`)
+python -m pip install -q -e ./benchmarks
 # git does not keep file modes: restore the store's read-only objects in the shipped library
 find policylib/library/data/store/objects -type f -exec chmod a-w {} + 2>/dev/null || true
 python -c "import torch, metaworld, zenoh, stable_baselines3; print('setup ok: torch', torch.__version__)"

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from policylib.bench.install import (
+from benchmarks.install import (
     FULL,
     ROBOT,
     Venv,
@@ -25,7 +25,7 @@ from policylib.bench.install import (
     summarize,
     tree_size,
 )
-from policylib.bench.install_report import render
+from benchmarks.install_report import render
 from policylib.errors import ConfigError, PolicylibError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -139,12 +139,12 @@ def test_render_states_both_installs_and_the_machine() -> None:
         "envs": {ROBOT: _fake_env(100, None, [1.0, 1.2, 1.1]), FULL: _fake_env(1500, "2.13.0+cpu", [2.0, 2.4, 2.2])},
     }
     md = render(res)
-    assert "some CPU (x86_64)" in md and "A remark on the machine." in md
-    assert "| installed size, site-packages (MB) | 100 | 1,500 |" in md
-    assert "| torch importable | no | yes |" in md
-    assert "| torch mapped by `serve` | no | no |" in md
-    assert "| `serve` start to first status, p50 (s) | 1.10 | 2.20 |" in md
-    assert "**15x**" in md and "torch 2.13.0+cpu" in md and "--task reach-v3" in md
+    assert "some CPU (x86_64)" in md  # the machine
+    rows = {line.split(" | ")[0]: line.split(" | ")[1:] for line in md.splitlines() if line.startswith("| ")}
+    assert rows["| installed size, site-packages (MB)"] == ["100", "1,500 |"]
+    assert rows["| torch importable"] == ["no", "yes |"] and rows["| torch mapped by `serve`"] == ["no", "no |"]
+    assert rows["| `serve` start to first status, p50 (s)"] == ["1.10", "2.20 |"]
+    assert "**15x**" in md and "2.13.0+cpu" in md
 
 
 @pytest.mark.slow

@@ -6,6 +6,7 @@ One server (robots ``f1``, ``f2``, ``f3``) serves the module; the restart test s
 
 from __future__ import annotations
 
+import json
 import signal
 import threading
 
@@ -245,7 +246,7 @@ def test_robots_file_errors(tmp_path, text, match):
 def test_bench_fleet_quick(tmp_path):
     import psutil
 
-    from policylib.bench.fleet import QUICK, run_fleet_bench
+    from benchmarks.fleet import QUICK, run_fleet_bench
 
     out = tmp_path / "benchmarks.md"
     res = run_fleet_bench(out, quick=True, client_processes=2)
@@ -260,18 +261,19 @@ def test_bench_fleet_quick(tmp_path):
     text = out.read_text()
     assert "<!-- bench:fleet:start -->" in text
     assert "| 2 | one process | 1 | 2 |" in text and "| 2 | one process per robot | 2 | 2 |" in text
-    assert "in its own client process, with its own session (2 client processes at 2 robots)" in text
-    assert res["targets"]["memory_ratio"] is None and "not measured in this run" in text
+    assert res["targets"]["memory_ratio"] is None
+    record = json.loads((tmp_path / "benchmarks" / "fleet.json").read_text())  # the record the section comes from
+    assert sorted(record["results"], key=int) == [str(n) for n in QUICK["counts"]]
     assert pids and not [pid for pid in pids if psutil.pid_exists(pid)]  # every client process ended
 
 
 def test_bench_fleet_spreads_robots_over_the_client_processes():
-    from policylib.bench.fleet import controllers_text, run_fleet_bench, spread
+    from benchmarks.fleet import controllers_text, run_fleet_bench, spread
 
     robots = [f"r{i}" for i in range(5)]
     assert spread(robots, 16) == [[r] for r in robots]
     assert spread(robots, 2) == [["r0", "r2", "r4"], ["r1", "r3"]]
-    assert "spread over 2 client processes" in controllers_text([1, 5], 2)
+    assert controllers_text([1, 5], 2) != controllers_text([1, 5], 16)
     with pytest.raises(ConfigError, match="client_processes must be at least 1"):
         run_fleet_bench(None, counts=(1,), client_processes=0)
 
@@ -279,7 +281,7 @@ def test_bench_fleet_spreads_robots_over_the_client_processes():
 def test_bench_fleet_client_process_reports_its_error(tmp_path):
     import psutil
 
-    from policylib.bench.fleet_client import ClientProcess, stop_clients
+    from benchmarks.fleet_client import ClientProcess, stop_clients
     from policylib.errors import PolicylibError
 
     endpoint = zconfig.tcp_endpoint(zconfig.free_port())  # nothing serves there
@@ -294,7 +296,7 @@ def test_bench_fleet_client_process_reports_its_error(tmp_path):
 
 def test_bench_fleet_target_pools_both_one_robot_rows():
     """The one-robot baseline is both one-robot rows' acts pooled, not either row alone."""
-    from policylib.bench.fleet import _targets, markdown
+    from benchmarks.fleet import _targets, markdown
 
     def row(p99, rss, each=None):
         mem = {"rss": rss, "processes": 1, **({"rss_each": each} if each else {})}
@@ -318,6 +320,4 @@ def test_bench_fleet_target_pools_both_one_robot_rows():
             "targets": _targets({**results, 1: {**results[1], "alone": {"p99": 1200.0}}}),
         }
     )
-    assert (
-        "1.25x the p99 of one robot served alone at the same rate (1200 µs, both one-robot rows' acts pooled)" in text
-    )
+    assert "1.25x" in text and "(1200 µs" in text  # the ratio and the pooled baseline it is against

@@ -14,7 +14,7 @@ import networkx as nx
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("policylib", "adapters_store", "supervisor")
+PACKAGES = ("policylib", "adapters_store", "supervisor", "benchmarks")
 MAX_MODULE_LINES = 500
 MAX_FUNCTION_LINES = 80
 

@@ -348,7 +348,7 @@ def test_poller_answers_beside_busy_loops(queryable_pair):
     """One busy-loop process per CPU beside a fast client: the backing-off poller answers every
     query right. Whether a spin loses its CPU here is the scheduler's choice, so the stall logic
     itself is checked with a fake clock above, not here."""
-    from policylib.bench.load import CpuLoad
+    from benchmarks.load import CpuLoad
 
     _srv, cli, q = queryable_pair
     poller = QueryPoller(q, MAX_POLL_US)  # a 100 ms window: the poller stays hot however slow the client

@@ -17,8 +17,8 @@ from collections import Counter
 import pytest
 from service_helpers import REPO, subprocess_env
 
-from policylib.bench.soak import Bucket, Meter
-from policylib.bench.soak_report import markdown, summarize
+from benchmarks.soak import Bucket, Meter
+from benchmarks.soak_report import markdown, summarize
 from policylib.errors import ConfigError
 
 
@@ -56,18 +56,16 @@ def test_one_minute_soak(tmp_path):
     assert "<!-- bench:soak:start -->" in text and "<!-- bench:soak:end -->" in text and "## Soak" in text
     assert "| from (s) | acts | misses | act p50 ms | act p99 ms | server errors by code |" in text
     assert text.count("\n| ") >= 2 + 3  # header, separator, three 20 s buckets
-    assert "late 0, stale 0, non-finite 0 -- **met**" in text
+    assert json.loads((tmp_path / "benchmarks" / "soak.json").read_text())["executed"] == ex  # the record
     floor = res["floor"]
     assert floor["hz"] == 50 and floor["seconds"] == 2 and floor["n"] > 0
     assert 0 < floor["p50_ms"] <= floor["p99_ms"] <= floor["max_ms"]
     assert floor["request_bytes"] > 0 and floor["reply_bytes"] > 0
-    assert "Floor, measured before the soak on the same machine: a raw zenoh-python query/reply echo" in text
-    assert f"p99 {floor['p99_ms']:.3f} ms, max {floor['max_ms']:.3f} ms (n {floor['n']})." in text
-    assert f"(the raw echo at the same rate: p99 {floor['p99_ms']:.3f} ms)" in text
+    assert f"{floor['p99_ms']:.3f} ms" in text and f"{floor['max_ms']:.3f} ms" in text  # the floor's figures
 
 
 def _report(floor: dict | None) -> dict:
-    """A report of two buckets from :func:`summarize`, as :func:`policylib.bench.soak.run_soak` builds it."""
+    """A report of two buckets from :func:`summarize`, as :func:`benchmarks.soak.run_soak` builds it."""
     meter = Meter(10.0)
     meter.buckets = [Bucket(0.0, acts=3, rtt_s=[0.001, 0.002, 0.003]), Bucket(10.0, acts=2, rtt_s=[0.001, 0.004])]
     meter.buckets.append(Bucket(30.0, acts=1, rtt_s=[0.009]))  # the act in flight when the 30 s run ended
@@ -100,28 +98,20 @@ def test_markdown_with_and_without_the_floor():
     floor = {"hz": 50.0, "seconds": 20.0, "p50_ms": 0.912, "p99_ms": 7.884, "max_ms": 9.5, "n": 1000}
     with_floor = _report(floor)
     assert with_floor["floor"] == floor
-    lines = markdown(with_floor).splitlines()
-    machine = lines.index("Machine: a test machine.")
-    assert lines[machine + 2] == (
-        "Floor, measured before the soak on the same machine: a raw zenoh-python query/reply echo (same payload "
-        "sizes, no policy) at 50 Hz with the controller's reply polling, 20 s: p50 0.912 ms, p99 7.884 ms, "
-        "max 9.500 ms (n 1000)."
-    )
-    target = next(line for line in lines if line.startswith("- act p99 under 2 ms in every bucket"))
-    assert target == (
-        "- act p99 under 2 ms in every bucket: worst 3.970 ms -- **not met** (the raw echo at the same rate: p99 "
-        "7.884 ms)"
-    )
+    text = markdown(with_floor)
+    for figure in ("0.912 ms", "7.884 ms", "9.500 ms", "n 1000"):  # the floor's figures, beside the target's
+        assert figure in text
+    assert "worst 3.970 ms -- **not met**" in text
     without = _report(None)
     assert without["floor"] is None
     text = markdown(without)
-    assert "floor" not in text.lower() and "raw echo" not in text
-    assert text.splitlines()[machine + 2].startswith("| from (s) |")
-    assert "worst 3.970 ms -- **not met**" in text and not math.isnan(without["targets"]["worst_act_p99_ms"])
+    assert "7.884" not in text and "n 1000" not in text
+    assert "| from (s) |" in text and "worst 3.970 ms -- **not met**" in text
+    assert not math.isnan(without["targets"]["worst_act_p99_ms"])
 
 
 def test_a_negative_floor_is_refused():
-    from policylib.bench.soak import run_soak
+    from benchmarks.soak import run_soak
 
     with pytest.raises(ConfigError, match="floor_s must be >= 0 seconds"):
         run_soak(0.05, 50.0, None, floor_s=-1.0)

@@ -270,7 +270,7 @@ def test_real_process_exit_codes(env: dict[str, Path], tmp_path: Path) -> None:
 
 
 def test_bench_store_smoke(tmp_path: Path) -> None:
-    from policylib.bench.store import run_store_bench
+    from benchmarks.store import run_store_bench
 
     md = tmp_path / "benchmarks.md"
     md.write_text("# Benchmarks\n\n## Train\n\n<!-- bench:train:start -->\nkeep me\n<!-- bench:train:end -->\n")

@@ -3,9 +3,10 @@
 Commands parse arguments and call library functions; they hold no logic of their own.
 Each group lives in its own module (:mod:`~policylib.cli.train`, :mod:`~policylib.cli.store`,
 :mod:`~policylib.cli.serve`, :mod:`~policylib.cli.demo`, :mod:`~policylib.cli.report`,
-:mod:`~policylib.cli.bench`, :mod:`~policylib.cli.library`, :mod:`~policylib.cli.interop`,
+:mod:`~policylib.cli.library`, :mod:`~policylib.cli.interop`,
 :mod:`~policylib.cli.network`, :mod:`~policylib.cli.trust`,
-and ``policylib.cli.sweep`` when installed); exit codes and the error line are those of
+and ``policylib.cli.sweep`` when installed); ``policylib bench`` is the group of the
+``benchmarks`` distribution (a checkout's ``benchmarks/``, not in the robot wheel); exit codes and the error line are those of
 :mod:`policylib.cli.common`.
 """
 
@@ -15,8 +16,13 @@ import importlib.util
 
 import typer
 
-from policylib.cli import bench, demo, interop, library, network, report, serve, store, train, trust
+from policylib.cli import demo, interop, library, network, report, serve, store, train, trust
 
+#: What ``policylib bench`` says where the benchmarks are not installed.
+BENCH_MISSING = (
+    "the benchmarks are not installed: they live in a policylib checkout, "
+    "`pip install -e ./benchmarks` there (scripts/setup.sh does)"
+)
 HELP = "LoRA policy libraries for Meta-World robots: train, store, serve."
 
 app = typer.Typer(
@@ -45,6 +51,26 @@ def _main(
     """LoRA policy libraries for Meta-World robots: train, store, serve."""
 
 
+def _add_bench() -> None:
+    """Add the ``bench`` group of the ``benchmarks`` distribution, or a command that says how to get it.
+
+    Imported by name: no room of policylib imports the benchmarks.
+    """
+    try:
+        bench_app = importlib.import_module("benchmarks.cli").bench_app
+    except ImportError:
+        settings = {"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []}
+
+        @app.command("bench", context_settings=settings, help="Benchmarks (not installed here).")
+        def _missing() -> None:
+            from policylib.cli.common import fail
+
+            fail(BENCH_MISSING)
+
+        return
+    app.add_typer(bench_app, name="bench")
+
+
 def _register() -> None:
     app.command("tasks")(train.tasks_cmd)
     app.command("train-base")(train.train_base_cmd)
@@ -64,7 +90,7 @@ def _register() -> None:
     app.add_typer(trust.secure_app, name="secure")
     app.command("demo")(demo.demo_cmd)
     app.add_typer(report.report_app, name="report")
-    app.add_typer(bench.bench_app, name="bench")
+    _add_bench()
     app.add_typer(library.library_app, name="library")
     if importlib.util.find_spec("policylib.cli.sweep") is not None:  # an optional command group
         from policylib.cli.sweep import sweep_cmd

@@ -48,9 +48,6 @@ STALL_STREAK = 4
 BACKOFF_MIN_S = 0.01
 #: the longest back-off, in s
 BACKOFF_MAX_S = 1.0
-#: whether :class:`~policylib.serve.robot.QueryPoller` backs off under contention unless told
-#: (a process-wide default; the benchmark's plain-spin lever turns it off in its own server process)
-SPIN_BACKOFF = True
 
 
 class SpinBackoff:

@@ -58,17 +58,17 @@ def serve(
     cpu_latency_us: int | None = None,
     cpus: str | None = None,
     poll_us: float | None = None,
+    spin_backoff: bool = True,
     trust: Sequence[Path | str] = (),
     insecure: bool = False,
     lowlatency: bool = False,
 ) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
-    With no ``listen``/``connect``/``zenoh_config`` this is the embedded default: a peer
-    listening on ``tcp/127.0.0.1:7447`` with multicast scouting off. With no ``store``, the
-    default store is used, seeded from the shipped library on a fresh robot. The other
-    parameters are those of :class:`PolicyServer` (``robots``: several robots in this one
-    process) and :func:`policylib.serve.zconfig.server_config`, and:
+    With no ``listen``/``connect``/``zenoh_config`` this is the embedded default: a peer listening on
+    ``tcp/127.0.0.1:7447``, multicast scouting off. With no ``store``, the default store is used,
+    seeded from the shipped library on a fresh robot. The other parameters are those of
+    :class:`PolicyServer` and :func:`policylib.serve.zconfig.server_config`, and:
 
     :param cpu_latency_us: hold a Linux CPU latency request of this many µs while serving
         (``0``: idle CPUs poll instead of sleeping; see :mod:`policylib.serve.hostqos`).
@@ -79,15 +79,14 @@ def serve(
     :param trust: public key files (``NAME.pub``) and directories of them: with any, only
         adapters signed by one of these keys are selected or added. Without, a warning says
         that adapters are not verified.
-    :param insecure: serve even if the session is reachable from the network without TLS
-        (logged as a warning); otherwise that is refused (:func:`~policylib.serve.protection.check_protected`).
+    :param insecure: serve even if the session is reachable from the network without TLS (a
+        warning); otherwise that is refused (:func:`~policylib.serve.protection.check_protected`).
     :param lowlatency: zenoh's low-latency unicast transport, QoS off
         (:data:`policylib.serve.zconfig.LOWLATENCY`); the clients must set it too.
     :raises policylib.errors.LatencyQosError: the request cannot be made, or the CPUs are
         not a valid, available list.
     :raises policylib.errors.ConfigError: ``poll_us`` out of range, an unreadable trust key,
         or an unprotected session without ``insecure``.
-    :return: the process exit code.
     """
     if cpus is not None:
         parse_cpu_list(cpus)  # a bad list is a start error before anything else happens
@@ -118,6 +117,7 @@ def serve(
             cache_bytes=cache_bytes,
             merge=merge,
             poll_us=poll_us,
+            spin_backoff=spin_backoff,
             trust=trust_set,
         )
         return _run_until_signal(server)

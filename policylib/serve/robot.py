@@ -31,7 +31,7 @@ import zenoh
 
 from policylib import __version__
 from policylib.errors import BadRequest
-from policylib.serve import hostqos, protocol, zconfig
+from policylib.serve import protocol, zconfig
 from policylib.serve.hostqos import SpinBackoff, poll
 from policylib.serve.intake import check_bundle
 from policylib.serve.protocol import ACT, ADD, SELECT, STATUS, Keys
@@ -96,16 +96,15 @@ class QueryPoller:
 
     :param queryable: a zenoh queryable with a FIFO channel handler.
     :param poll_us: the polling window, in µs.
-    :param backoff: back off under contention (``None``: :data:`policylib.serve.hostqos.SPIN_BACKOFF`).
+    :param backoff: back off under contention (``False``: spin the whole window even then).
     """
 
     __slots__ = ("queryable", "window", "backoff", "_answered", "_hot")
 
-    def __init__(self, queryable, poll_us: float, backoff: bool | None = None) -> None:
+    def __init__(self, queryable, poll_us: float, backoff: bool = True) -> None:
         self.queryable = queryable
         self.window = float(poll_us) * 1e-6
-        on = hostqos.SPIN_BACKOFF if backoff is None else backoff
-        self.backoff: SpinBackoff | None = SpinBackoff() if on and self.window else None
+        self.backoff: SpinBackoff | None = SpinBackoff() if backoff and self.window else None
         self._answered = 0.0  # perf_counter when the previous query was answered
         self._hot = False
 
@@ -247,7 +246,7 @@ class RobotService:
         served = self.served
         encode = protocol.ActReplyEncoder("", "")  # replaced on the first act of each adapter
         ring, mask, clock = self._act_times, len(self._act_times) - 1, time.perf_counter
-        poller = QueryPoller(queryable, self.server.poll_us)
+        poller = QueryPoller(queryable, self.server.poll_us, self.server.spin_backoff)
         while True:
             try:
                 query = poller.next()

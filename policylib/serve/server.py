@@ -110,6 +110,8 @@ class PolicyServer:
         weights in its core's cache (docs/benchmarks.md). ``0`` (the default here) never
         polls: an in-process server shares the GIL with its host's threads. ``policylib
         serve`` runs alone and defaults to :func:`policylib.serve.hostqos.auto_poll_us`.
+    :param spin_backoff: the act threads' polling backs off while the CPU is contended
+        (:class:`~policylib.serve.hostqos.SpinBackoff`); ``False`` spins the whole window even then.
     :param trust: the trusted signing keys (a :class:`policylib.trust.TrustSet`); with any key,
         only adapters with a valid signature by one of them are selected or added
         (:mod:`policylib.serve.trustcheck`). ``None`` or empty: no trust policy.
@@ -135,12 +137,14 @@ class PolicyServer:
         state_file: Path | None = None,
         queue_size: int = QUEUE_SIZE,
         poll_us: float = 0.0,
+        spin_backoff: bool = True,
         trust: TrustSet | None = None,
     ) -> None:
         from adapters_store import Store
         from policylib.serve.runtime import DEFAULT_CACHE_BYTES, Fleet, Runtime
 
         self.poll_us = check_poll_us(poll_us)
+        self.spin_backoff = bool(spin_backoff)
         self.robots = check_robots([robot] if robots is None else robots)
         if state_file is not None and len(self.robots) > 1:
             raise ConfigError("state_file names one robot's state; a server of several robots keeps one per robot")

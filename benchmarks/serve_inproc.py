@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import sb3_predict
+from benchmarks.common import sb3_predict
 from policylib.errors import ServingError
 from policylib.serve.runtime import ActResult, Runtime
 from policylib.stats import percentiles

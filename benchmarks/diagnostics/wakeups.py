@@ -9,7 +9,7 @@ of this client process before and after. A voluntary switch is a thread going to
 wait (each is later one wake-up); involuntary ones are preemptions. Counts are per round
 trip, by thread name; threads under 0.05 switches per round trip are left out.
 
-Usage: ``python scripts/wakeups.py [--n 3000] [--zenoh-runtime RON]``. The counts do not depend on timing, so the
+Usage: ``python -m benchmarks.diagnostics.wakeups [--n 3000] [--zenoh-runtime RON]``. The counts do not depend on timing, so the
 machine need not be idle.
 """
 
@@ -19,20 +19,16 @@ import argparse
 import contextlib
 import dataclasses
 import os
-import sys
 import tempfile
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-# after the path insert: runs from a checkout
-from policylib.bench import serve_load as sl  # noqa: E402
-from policylib.bench.serve import _library_with_mem_tasks  # noqa: E402
-from policylib.serve import protocol  # noqa: E402
-from policylib.spec import ACT_DIM, OBS_DIM  # noqa: E402
+from benchmarks import serve_load as sl
+from benchmarks.serve import library_with_mem_tasks
+from policylib.serve import protocol
+from policylib.spec import ACT_DIM, OBS_DIM
 
 ROWS = ("echo", "websocket_echo", "act", "act_lowlatency", "websocket")
 
@@ -80,7 +76,7 @@ def main() -> None:
     obs = np.random.default_rng(0).normal(0.0, 1.0, (100, OBS_DIM)).astype(np.float32)
     reply_size = len(protocol.encode_act_reply(np.zeros(ACT_DIM, np.float32), sl.TASK, "sha256:" + "0" * 64))
     with tempfile.TemporaryDirectory(prefix="policylib-wakeups-") as tmp:
-        store_dir, _ = _library_with_mem_tasks(Path(tmp) / "lib", 0)
+        store_dir, _ = library_with_mem_tasks(Path(tmp) / "lib", 0)
         servers = sl._Servers({}, {}, {}, {})
         try:
             sl._start(servers, rows, store_dir, Path(tmp), reply_size)

@@ -12,7 +12,7 @@ Everything at once, on loopback:
 - a low-rate stream of malformed requests on every endpoint (``malformed_every_s``);
 - before the clock starts (the server up, the clients ready), for ``floor_s`` seconds, the
   floor: a raw zenoh-python query/reply echo in its own process, with the act's payload sizes,
-  at the controller's rate and with its client's reply polling (:mod:`policylib.bench.soak_floor`),
+  at the controller's rate and with its client's reply polling (:mod:`benchmarks.soak_floor`),
   so the act p99 can be read against what the machine itself costs at that rate.
 
 Per bucket (a minute by default) it reports acts, misses, act p50/p99 (the controller's
@@ -36,9 +36,10 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import BENCH_MD, machine_info, machine_note, repo_env, stop_processes, write_section
-from policylib.bench.soak_floor import measure_floor
-from policylib.bench.soak_report import markdown, summarize
+from benchmarks.common import BENCH_MD, machine_info, machine_note, repo_env, stop_processes
+from benchmarks.render import publish
+from benchmarks.soak_floor import measure_floor
+from benchmarks.soak_report import summarize
 from policylib.spec import EPISODE_STEPS
 from policylib.stats import percentiles
 
@@ -370,7 +371,7 @@ def run_soak(
     :param switch_every_s, push_every_s, malformed_every_s: the disturbers' periods.
     :param warmup_s: RSS growth is measured from then (default: 5 minutes, or a fifth of a shorter run).
     :param seed: seed of the Meta-World envs.
-    :param floor_s: seconds of the floor measured before the soak (:mod:`policylib.bench.soak_floor`); 0 skips it.
+    :param floor_s: seconds of the floor measured before the soak (:mod:`benchmarks.soak_floor`); 0 skips it.
     :raises ArtifactError: no library, or one with fewer than two Meta-World tasks.
     :raises ConfigError: a negative ``floor_s``.
     :return: the report (``buckets``, ``executed``, ``rss``, ``totals``, ``targets``, ``floor``, ...).
@@ -414,5 +415,5 @@ def run_soak(
     res = summarize(raw, cfg, tasks)
     res["machine"], res["machine_info"] = machine_note(info), info
     if out_md is not None:
-        write_section(out_md, "soak", markdown(res), heading="## Soak")
+        publish(out_md, "soak", res)
     return res

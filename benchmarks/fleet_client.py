@@ -2,10 +2,10 @@
 
 Each robot's controller acts at ``hz`` in a closed loop with think time: it sends an act, waits
 for the reply, then sleeps until its next tick (a late reply moves the next tick, it never
-bursts). :mod:`policylib.bench.fleet` starts these processes with :class:`ClientProcess`, once
+bursts). :mod:`benchmarks.fleet` starts these processes with :class:`ClientProcess`, once
 per layout and robot count, and drives them in blocks::
 
-    python -m policylib.bench.fleet_client --connect tcp/127.0.0.1:PORT --robot R --task T [...]
+    python -m benchmarks.fleet_client --connect tcp/127.0.0.1:PORT --robot R --task T [...]
 
 The process opens one session to the endpoints and a
 :class:`~policylib.serve.client.PolicyClient` per robot, waits until each robot answers
@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import stop_processes
+from benchmarks.common import stop_processes
 from policylib.errors import PolicylibError
 from policylib.spec import OBS_DIM
 
@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
 
     :return: the exit code (0 at the end of stdin, 1 after an error).
     """
-    p = argparse.ArgumentParser(prog="python -m policylib.bench.fleet_client", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m benchmarks.fleet_client", description=__doc__.splitlines()[0])
     p.add_argument("--connect", action="append", required=True, help="An endpoint of the robots' servers.")
     p.add_argument("--robot", action="append", required=True, help="A robot to drive (repeat).")
     p.add_argument("--task", action="append", required=True, help="The task of each --robot, in order.")
@@ -171,9 +171,9 @@ class ClientProcess:
     def __init__(
         self, robots: Sequence[str], tasks: Sequence[str], endpoints: Sequence[str], log: Path, timeout: float
     ) -> None:
-        from policylib.bench.common import repo_env
+        from benchmarks.common import repo_env
 
-        cmd = [sys.executable, "-m", "policylib.bench.fleet_client", "--timeout", f"{timeout:g}"]
+        cmd = [sys.executable, "-m", "benchmarks.fleet_client", "--timeout", f"{timeout:g}"]
         cmd += [a for e in endpoints for a in ("--connect", e)]
         cmd += [a for r, t in zip(robots, tasks, strict=True) for a in ("--robot", r, "--task", t)]
         self.robots, self.log, self.timeout = list(robots), log, float(timeout)

@@ -30,7 +30,8 @@ from typing import Any
 import numpy as np
 
 from adapters_store import Store, digest_of, formats
-from policylib.bench.common import machine_info, machine_note, md_table, print_table, sb3_switch, write_section
+from benchmarks.common import machine_info, machine_note, md_table, print_table, sb3_switch
+from benchmarks.render import publish
 from policylib.spec import ACT_DIM, ACTIVATION, NET_ARCH, OBS_DIM
 from policylib.stats import percentiles
 
@@ -110,7 +111,7 @@ OPERATIONS = (
 )
 
 
-def _markdown(r: dict[str, Any]) -> str:
+def markdown(r: dict[str, Any]) -> str:
     """The markdown of the ``store`` section from the figures of :func:`run_store_bench`."""
     rows = [(label, f"{r[k]['p50_ms']:.3f}", f"{r[k]['p99_ms']:.3f}") for k, label, _ in OPERATIONS]
     v = r["verify"]
@@ -228,7 +229,7 @@ def run_store_bench(out_md: Path = Path("docs/benchmarks.md"), n: int = 2000, *,
     res["speedup_get_vs_sb3_p50"] = res["sb3_load"]["p50_ms"] / res["get_verified"]["p50_ms"]
     if show:
         print_summary(res)
-    write_section(out_md, "store", _markdown(res), heading="## Store")
+    publish(out_md, "store", res)
     log.info("wrote the store benchmark to %s", out_md)
     return res
 

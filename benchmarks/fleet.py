@@ -9,7 +9,7 @@ For each robot count (1, 4, 16, 64 by default) two layouts run side by side, on 
 
 Both serve the shipped library (its tasks given round-robin to the robots); both stay up while
 the other is measured. Each robot's controller runs in its own client process, as a real
-robot's does (:mod:`policylib.bench.fleet_client`, one session per process), up to
+robot's does (:mod:`benchmarks.fleet_client`, one session per process), up to
 ``client_processes`` per layout (default: one per CPU, :data:`CLIENT_PROCESSES`); beyond it the robots are spread round-robin over that many
 processes, each running its robots' controllers as threads on its one session. The client
 processes start once per layout and robot count and, like the servers, stay up (idle) while the
@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import (
+from benchmarks.common import (
     BENCH_MD,
     machine_info,
     machine_note,
@@ -47,7 +47,7 @@ from policylib.bench.common import (
     repo_env,
     stop_processes,
 )
-from policylib.bench.fleet_client import READY_TIMEOUT, ClientProcess, stop_clients
+from benchmarks.fleet_client import READY_TIMEOUT, ClientProcess, stop_clients
 from policylib.stats import percentiles
 
 logger = logging.getLogger(__name__)
@@ -251,9 +251,9 @@ def _targets(results: dict[int, dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _rows(results: dict[int, dict[str, Any]]) -> list[list[str]]:
+def _rows(results: dict[Any, dict[str, Any]]) -> list[list[str]]:
     rows = []
-    for n, res in sorted(results.items()):
+    for n, res in sorted(results.items(), key=lambda kv: int(kv[0])):  # int keys, or str from a record
         for name, label in LAYOUTS.items():
             r = res.get(name)
             if r is None:
@@ -323,7 +323,11 @@ def markdown(r: dict[str, Any]) -> str:
         *md_table(HEADER, _rows(r["results"]), align="ll" + "r" * (len(HEADER) - 2)),
         "",
     ]
-    lines += [f"- {res['skipped']}." for _, res in sorted(r["results"].items()) if res.get("skipped")]
+    lines += [
+        f"- {res['skipped']}."
+        for _, res in sorted(r["results"].items(), key=lambda kv: int(kv[0]))
+        if res.get("skipped")
+    ]
     if t["memory_ratio"] is None:
         lines.append(f"- Targets at {TARGET_ROBOTS} robots: not measured in this run.")
     else:
@@ -362,7 +366,7 @@ def run_fleet_bench(
     :return: the results, settings and targets (each layout's ``client_pids``: its client processes, all ended).
     :raises ConfigError: ``client_processes`` below 1.
     """
-    from policylib.bench.common import write_section
+    from benchmarks.render import publish
     from policylib.errors import ConfigError
 
     if client_processes < 1:
@@ -390,5 +394,5 @@ def run_fleet_bench(
     r["targets"] = _targets(results)
     print_table("policylib bench fleet", HEADER, _rows(results), align="ll" + "r" * (len(HEADER) - 2))
     if out_md is not None:
-        write_section(Path(out_md), "fleet", markdown(r), heading="## Fleet: many robots per process")
+        publish(Path(out_md), "fleet", r)
     return r

@@ -7,22 +7,22 @@ In one run, side by side:
   and the same server threading (the floor), ``act`` over Zenoh (client -> server
   subprocess -> client), the same act over mutual TLS with access control, the in-process
   :meth:`Runtime.act` (with and without its finite-action check), and SB3's
-  ``policy.predict`` (:mod:`policylib.bench.serve_wire` runs the Zenoh rows,
-  :mod:`policylib.bench.serve_inproc` the in-process ones);
+  ``policy.predict`` (:mod:`benchmarks.serve_wire` runs the Zenoh rows,
+  :mod:`benchmarks.serve_inproc` the in-process ones);
 - **switch latency**: ``select`` of a cached adapter (server-side swap time and round
   trip), a cold ``select`` from the store (server-side: read + sha256 + validation +
   prepare), and the SB3 way (``PPO.load`` of a full policy + ``VecNormalize.load``);
 - **resident memory** (psutil RSS, one fresh subprocess per configuration,
-  :mod:`policylib.bench.serve_roles`) with 0, 10, 100 and 1,000 cached adapters vs the
+  :mod:`benchmarks.serve_roles`) with 0, 10, 100 and 1,000 cached adapters vs the
   same number of full SB3 policies (1,000 SB3 policies extrapolated linearly from 100);
-- **the act path under load** (:mod:`policylib.bench.serve_load`): the shipped act beside a
+- **the act path under load** (:mod:`benchmarks.serve_load`): the shipped act beside a
   websocket and a gRPC peer, the same act in a zenoh callback, the raw echo and the levers,
   idle and beside one busy loop per CPU that the benchmark runs itself.
 
 Results go between ``<!-- bench:serve:start -->`` and ``<!-- bench:serve:end -->`` in
 ``docs/benchmarks.md``, the act path under load between ``<!-- bench:serve-load:start -->`` and
-``<!-- bench:serve-load:end -->`` (other sections are kept; :mod:`policylib.bench.serve_report`
-renders them). Run ``python -m policylib.bench.serve`` (``--only load`` for the load section
+``<!-- bench:serve-load:end -->`` (other sections are kept; :mod:`benchmarks.serve_report`
+renders them). Run ``python -m benchmarks.serve`` (``--only load`` for the load section
 alone, ``--quick`` for a small run).
 """
 
@@ -43,11 +43,12 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import machine_info, machine_note, repo_env, sb3_switch, write_section
-from policylib.bench.serve_inproc import GAP_S, check_cost, cold_selects, inproc_act, sb3_predict_row
-from policylib.bench.serve_load import measure_load
-from policylib.bench.serve_report import TARGETS, load_markdown, markdown, print_load_summary, print_summary
-from policylib.bench.serve_wire import MTLS_ROW, set_nice, wire
+from benchmarks.common import machine_info, machine_note, repo_env, sb3_switch
+from benchmarks.render import publish
+from benchmarks.serve_inproc import GAP_S, check_cost, cold_selects, inproc_act, sb3_predict_row
+from benchmarks.serve_load import measure_load
+from benchmarks.serve_report import TARGETS, print_load_summary, print_summary
+from benchmarks.serve_wire import MTLS_ROW, set_nice, wire
 from policylib.errors import LatencyQosError, PolicylibError
 from policylib.spec import OBS_DIM
 from policylib.stats import percentiles
@@ -71,7 +72,7 @@ QUICK: dict[str, Any] = {
 }
 
 
-def _library_with_mem_tasks(root: Path, n_mem: int) -> tuple[Path, dict[str, Any]]:
+def library_with_mem_tasks(root: Path, n_mem: int) -> tuple[Path, dict[str, Any]]:
     """A placeholder library (2 tasks) plus ``n_mem`` distinct rank-8 adapters ``mem-0000``...
 
     :return: the store directory and the library listing.
@@ -130,11 +131,11 @@ def _stalls(seconds: float = 2.0, threshold_s: float = 200e-6) -> dict[str, dict
 
 
 def _memory_probe(store_dir: Path, what: str, count: int) -> dict[str, Any]:
-    """One memory probe in a fresh subprocess (:func:`policylib.bench.serve_roles.main`).
+    """One memory probe in a fresh subprocess (:func:`benchmarks.serve_roles.main`).
 
     :raises PolicylibError: the probe failed.
     """
-    cmd = ["-m", "policylib.bench.serve_roles", "mem", "--store", str(store_dir), "--what", what]
+    cmd = ["-m", "benchmarks.serve_roles", "mem", "--store", str(store_dir), "--what", what]
     out = subprocess.run(
         [sys.executable, *cmd, "--count", str(count)], env=repo_env(), capture_output=True, text=True, timeout=1800
     )
@@ -179,7 +180,7 @@ def _quiet(*names: str) -> Iterator[None]:
 
 
 def _wire_variant(store_dir: Path, obs: np.ndarray, n: int, n_select: int, nice: int | None, **kw: Any) -> dict:
-    """:func:`~policylib.bench.serve_wire.wire`, then this process's niceness back to 0."""
+    """:func:`~benchmarks.serve_wire.wire`, then this process's niceness back to 0."""
     try:
         return wire(store_dir, obs, n, n_select, nice=nice, **kw)
     finally:
@@ -210,7 +211,7 @@ def _wire_variants(store_dir: Path, obs: np.ndarray, n: int, n_select: int, nice
 
 
 def _targets(res: dict[str, Any], top_count: int) -> dict[str, Any]:
-    """The verdicts on :data:`~policylib.bench.serve_report.TARGETS` and the ratios behind them."""
+    """The verdicts on :data:`~benchmarks.serve_report.TARGETS` and the ratios behind them."""
     w = res["wire"]
     top = next(m for m in res["memory"]["adapters"] if m["count"] == top_count)
     mem_ratio = (top["rss_after"] - top["rss_before"]) / top["tensor_bytes"]
@@ -298,8 +299,8 @@ def run_serve_bench(
     :param n_load: requests per path and condition of the load section (default ``n``).
     :param load_block: requests per interleaved block of the load section.
     :return: the figures: ``wire``, ``wire_qos``, ``wire_pinned``, ``stalls``, ``inproc``,
-        ``check_cost`` (:func:`~policylib.bench.serve_inproc.check_cost`), ``sb3_predict``, ``select_cold``, ``sb3_switch``, ``memory``, ``load``
-        (:func:`~policylib.bench.serve_load.measure_load`), ``targets`` and the run's header.
+        ``check_cost`` (:func:`~benchmarks.serve_inproc.check_cost`), ``sb3_predict``, ``select_cold``, ``sb3_switch``, ``memory``, ``load``
+        (:func:`~benchmarks.serve_load.measure_load`), ``targets`` and the run's header.
     """
     res = _header(n, nice, note)
     obs = np.random.default_rng(0).normal(0.0, 1.0, (1000, OBS_DIM)).astype(np.float32)
@@ -308,7 +309,7 @@ def run_serve_bench(
         tempfile.TemporaryDirectory(prefix="policylib-bench-serve-") as tmp,
     ):
         t0 = time.time()
-        store_dir, _lib = _library_with_mem_tasks(Path(tmp) / "lib", max(mem_counts))
+        store_dir, _lib = library_with_mem_tasks(Path(tmp) / "lib", max(mem_counts))
         logger.info("library with %d adapters built in %.0f s", max(mem_counts) + 2, time.time() - t0)
         res.update(_wire_variants(store_dir, obs, n, n if n_select is None else n_select, nice))
         res["stalls"] = _stalls()
@@ -321,8 +322,8 @@ def run_serve_bench(
         res["memory"] = _memory(store_dir, mem_counts, sb3_mem_counts)
         res["load"] = measure_load(store_dir, obs, n if n_load is None else n_load, load_block)
     res["targets"] = _targets(res, max(mem_counts))
-    write_section(out_md, "serve", markdown(res), heading="## Serve")
-    write_section(out_md, "serve-load", load_markdown(res), heading="## Serve under load")
+    publish(out_md, "serve", res)
+    publish(out_md, "serve-load", res)
     if show:
         print_summary(res)
         print_load_summary(res)
@@ -337,7 +338,7 @@ def run_load_bench(
     note: str | None = None,
     show: bool = True,
 ) -> dict:
-    """Run the load section alone (:func:`~policylib.bench.serve_load.measure_load`); write its section.
+    """Run the load section alone (:func:`~benchmarks.serve_load.measure_load`); write its section.
 
     :param out_md: the document whose ``serve-load`` section is replaced.
     :param n: requests per path and condition.
@@ -352,17 +353,17 @@ def run_load_bench(
         _quiet("policylib.serve.runtime", "adapters_store"),
         tempfile.TemporaryDirectory(prefix="policylib-bench-load-") as tmp,
     ):
-        store_dir, _lib = _library_with_mem_tasks(Path(tmp) / "lib", 0)
+        store_dir, _lib = library_with_mem_tasks(Path(tmp) / "lib", 0)
         res["load"] = measure_load(store_dir, obs, n, block)
-    write_section(out_md, "serve-load", load_markdown(res), heading="## Serve under load")
+    publish(out_md, "serve-load", res)
     if show:
         print_load_summary(res)
     return res
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m policylib.bench.serve [run] [--n N] [--only load] [--quick] [--block B] [--out FILE] [--json]``."""
-    p = argparse.ArgumentParser(prog="python -m policylib.bench.serve", description="policylib serving benchmark")
+    """``python -m benchmarks.serve [run] [--n N] [--only load] [--quick] [--block B] [--out FILE] [--json]``."""
+    p = argparse.ArgumentParser(prog="python -m benchmarks.serve", description="policylib serving benchmark")
     p.add_argument("cmd", nargs="?", choices=["run"], default="run", help="run the benchmark (the default)")
     p.add_argument("--n", type=int, default=None, help="requests per act row and path (10000; 3500 with --only load)")
     p.add_argument("--only", choices=["all", "load"], default="all", help="every section, or the load section alone")

@@ -28,7 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import BENCH_MD, machine_info, machine_note, md_table, print_table, write_section
+from benchmarks.common import BENCH_MD, machine_info, machine_note, md_table, print_table
+from benchmarks.render import publish
 from policylib.stats import percentiles
 
 logger = logging.getLogger(__name__)
@@ -215,7 +216,7 @@ def bench_train(
         "update_ratio_lora_vs_full": float(np.median([a[0] / b[0] for a, b in zip(lora_u, full_u, strict=True)])),
         "update_ratio_cpu": float(np.median([a[1] / b[1] for a, b in zip(lora_u, full_u, strict=True)])),
     }
-    write_section(out_md, "train", render_train(out))
+    publish(out_md, "train", out)
     if show:
         print_summary(out)
     return out

@@ -1,7 +1,7 @@
 """The Zenoh rows of ``policylib bench serve``: act over the wire against the raw echo, interleaved.
 
 Each row of :data:`WIRE_ROWS` has its own server subprocess: an echo server
-(:func:`policylib.bench.serve_roles.echo_server`, on ``ECHO_KEY/<row>``) or ``policylib serve``
+(:func:`benchmarks.serve_roles.echo_server`, on ``ECHO_KEY/<row>``) or ``policylib serve``
 (as robot ``bench-<row>``), all on one store. The rows of :data:`CLIENT_POLL_ROWS` send to the
 server of an existing row with a client that polls for each reply. The :data:`MTLS_ROW` is the
 ``act`` row over mutual TLS with access control: ``policylib serve`` with the server config of a
@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import repo_env, stop_processes
-from policylib.bench.serve_roles import ECHO_KEY
+from benchmarks.common import repo_env, stop_processes
+from benchmarks.serve_roles import ECHO_KEY
 from policylib.errors import ServiceTimeout, ServingError
 from policylib.serve.hostqos import CONTROLLER_SPIN_US, poll_recv
 from policylib.spec import ACT_DIM
@@ -57,7 +57,7 @@ def set_nice(value: int) -> None:
 
 def _server_cmd(row: str, kind: str, store_dir: Path, reply_size: int) -> list[str]:
     if kind == "echo":
-        role = ["-m", "policylib.bench.serve_roles", "echo", "--key", f"{ECHO_KEY}/{row}"]
+        role = ["-m", "benchmarks.serve_roles", "echo", "--key", f"{ECHO_KEY}/{row}"]
         return [*role, "--reply-size", str(reply_size)]
     return ["-m", "policylib", "serve", "--store", str(store_dir), "--robot", f"{ROBOT}-{row}", "--task", "reach-v3"]
 

@@ -205,7 +205,7 @@ def repo_env(**extra: str) -> dict[str, str]:
 
     :param extra: further variables to set.
     """
-    root = str(Path(__file__).resolve().parents[2])
+    root = str(Path(__file__).resolve().parents[1])
     path = root + os.pathsep + os.environ.get("PYTHONPATH", "")
     return dict(os.environ, PYTHONPATH=path, PYTHONWARNINGS="ignore", **extra)
 

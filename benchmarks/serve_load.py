@@ -6,12 +6,12 @@ Every row of :data:`LOAD_ROWS` has its own server subprocess holding the project
 - the peers: ``policylib serve`` as shipped (``act``), the same act computed inside a zenoh
   callback (``act_callback``), a websocket server with msgpack as openpi serves
   (``websocket``), gRPC as LeRobot's asynchronous inference serves (``grpc``), and the raw
-  zenoh-python echo (``echo``, the floor); :mod:`policylib.bench.peers` has their servers
+  zenoh-python echo (``echo``, the floor); :mod:`benchmarks.peers` has their servers
   and clients;
 - the levers: ``policylib serve`` with one thing changed (:class:`LoadRow` says what).
 
 The rows run interleaved in blocks, in rotating order, first on the machine as it is
-(``idle``), then beside :class:`~policylib.bench.load.CpuLoad` (``loaded``: one busy loop per
+(``idle``), then beside :class:`~benchmarks.load.CpuLoad` (``loaded``: one busy loop per
 CPU), with the same servers and the same clients. Before timing, the first action of every
 path is checked against the in-process ``Runtime``'s action for the same observation.
 """
@@ -32,10 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import repo_env, stop_processes
-from policylib.bench.load import CpuLoad
-from policylib.bench.serve_roles import ECHO_KEY
-from policylib.bench.serve_wire import ROBOT, Call
+from benchmarks.common import repo_env, stop_processes
+from benchmarks.load import CpuLoad
+from benchmarks.serve_roles import ECHO_KEY
+from benchmarks.serve_wire import ROBOT, Call
 from policylib.errors import ServiceTimeout, ServingError
 from policylib.stats import percentiles
 
@@ -149,18 +149,18 @@ def _server_cmd(row: LoadRow, store_dir: Path, address: str, ll_file: Path, repl
     common = ["--store", str(store_dir), "--task", TASK]
     if row.kind == "echo":
         key = ["--key", f"{ECHO_KEY}/load-{row.name}", "--reply-size", str(reply_size)]
-        return ["-m", "policylib.bench.serve_roles", "echo", *key, "--listen", address]
+        return ["-m", "benchmarks.serve_roles", "echo", *key, "--listen", address]
     if row.kind == "websocket_echo":
-        return ["-m", "policylib.bench.peers", "websocket", *common, "--port", address, "--echo"]
+        return ["-m", "benchmarks.peers", "websocket", *common, "--port", address, "--echo"]
     if row.kind in TCP_KINDS:
-        return ["-m", "policylib.bench.peers", row.kind, *common, "--port", address]
+        return ["-m", "benchmarks.peers", row.kind, *common, "--port", address]
     args = [*common, "--robot", _robot(row), "--listen", address]
     ll_args = ["--zenoh-config", str(ll_file)] if row.lowlatency else []
     if row.kind == "callback":
-        return ["-m", "policylib.bench.peers", "callback", *args, *ll_args]
+        return ["-m", "benchmarks.peers", "callback", *args, *ll_args]
     args += ["--poll-us", row.poll_us] if row.poll_us is not None else []
     if row.switch_s is not None or row.backoff is False:  # a process-wide setting: the bench's serve role
-        role = ["-m", "policylib.bench.serve_roles", "serve", *args, *ll_args]
+        role = ["-m", "benchmarks.serve_roles", "serve", *args, *ll_args]
         role += ["--switch-interval", str(row.switch_s)] if row.switch_s is not None else []
         return role + (["--no-spin-backoff"] if row.backoff is False else [])
     return ["-m", "policylib", "serve", *args, *(["--lowlatency"] if row.lowlatency else [])]
@@ -254,7 +254,7 @@ def _clients(
 ) -> tuple[dict[str, Call], dict[str, Callable[[], Any]]]:
     """The timed call of every started row (``call(i)`` sends observation ``i``), and the status getters."""
 
-    from policylib.bench.peers import GrpcPeer, WebsocketPeer, packb
+    from benchmarks.peers import GrpcPeer, WebsocketPeer, packb
     from policylib.serve import protocol
     from policylib.serve.zconfig import build_config, open_session
 

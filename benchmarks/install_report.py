@@ -1,15 +1,15 @@
 """The report of ``policylib bench install``: the console table and the ``install`` section of docs/benchmarks.md.
 
-The figures come from :func:`policylib.bench.install.run_install_bench`: per install (``robot``,
-``full``) what :func:`~policylib.bench.install.describe` found and the start-up summary
-(:func:`~policylib.bench.install.summarize`).
+The figures come from :func:`benchmarks.install.run_install_bench`: per install (``robot``,
+``full``) what :func:`~benchmarks.install.describe` found and the start-up summary
+(:func:`~benchmarks.install.summarize`).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from policylib.bench.common import md_table, print_table
+from benchmarks.common import md_table, print_table
 
 __all__ = ["DEFAULT_NOTE", "FULL", "ROBOT", "print_install_table", "render"]
 

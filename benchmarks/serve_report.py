@@ -1,16 +1,16 @@
 """The ``serve`` section of ``docs/benchmarks.md`` and the console summary, rendered from the figures.
 
-Every table is built as data (label, figures) and rendered by :func:`policylib.bench.common.md_table`
-(markdown) or :func:`policylib.bench.common.print_table` (console).
+Every table is built as data (label, figures) and rendered by :func:`benchmarks.common.md_table`
+(markdown) or :func:`benchmarks.common.print_table` (console).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from policylib.bench.common import md_table, met, print_table
-from policylib.bench.peers import GRPC_WORKERS
-from policylib.bench.serve_load import (
+from benchmarks.common import md_table, met, print_table
+from benchmarks.peers import GRPC_WORKERS
+from benchmarks.serve_load import (
     CONDITIONS,
     FIFO_PRIORITY,
     LEVER_ROWS,
@@ -20,11 +20,11 @@ from policylib.bench.serve_load import (
     SWITCH_INTERVAL_S,
     ZENOH_RUNTIME,
 )
-from policylib.bench.serve_wire import CLIENT_POLL_ROWS, MTLS_ROW, WIRE_ROWS
+from benchmarks.serve_wire import CLIENT_POLL_ROWS, MTLS_ROW, WIRE_ROWS
 from policylib.serve.hostqos import CONTROLLER_SPIN_US
 from policylib.spec import OBS_DIM
 
-#: Targets of the serving path (the verdicts are computed in :mod:`policylib.bench.serve`).
+#: Targets of the serving path (the verdicts are computed in :mod:`benchmarks.serve`).
 TARGETS = {
     "act_zenoh_vs_echo_p50": 1.15,
     "act_zenoh_p99_ms": 1.0,
@@ -275,7 +275,7 @@ def _stalls_lines(r: dict[str, Any]) -> list[str]:
 
 
 def markdown(r: dict[str, Any]) -> str:
-    """The markdown of the ``serve`` section from the figures of :func:`policylib.bench.serve.run_serve_bench`."""
+    """The markdown of the ``serve`` section from the figures of :func:`benchmarks.serve.run_serve_bench`."""
     w = r["wire"]
     pin = (r.get("wire_pinned") or {}).get("pin", ["?", "?"])
     lines = [
@@ -424,7 +424,7 @@ def _load_target_lines(load: dict[str, Any]) -> list[str]:
 
 
 def load_markdown(r: dict[str, Any]) -> str:
-    """The markdown of the ``serve-load`` section from the figures of :func:`policylib.bench.serve_load.measure_load`."""
+    """The markdown of the ``serve-load`` section from the figures of :func:`benchmarks.serve_load.measure_load`."""
     load = r["load"]
     cpus = ", ".join(map(str, load["cpus"]))
     return "\n".join(

@@ -1,6 +1,6 @@
 """The soak's report: per-bucket rows, the RSS growth after the warm-up, the audit, the targets, markdown.
 
-:func:`summarize` turns what :func:`policylib.bench.soak.run_soak` measured into the report;
+:func:`summarize` turns what :func:`benchmarks.soak.run_soak` measured into the report;
 :func:`markdown` renders the ``soak`` section of ``docs/benchmarks.md``.
 """
 
@@ -10,7 +10,7 @@ import math
 from collections import Counter
 from typing import Any
 
-from policylib.bench.common import md_table, met
+from benchmarks.common import md_table, met
 
 #: the targets
 RSS_GROWTH_MB = 5.0
@@ -40,11 +40,11 @@ def rss_growth(samples: list[tuple[float, float]], warmup_s: float) -> dict[str,
 def summarize(raw: dict[str, Any], cfg: dict[str, Any], tasks: list[str]) -> dict[str, Any]:
     """The soak's report from what it measured.
 
-    :param raw: from :func:`policylib.bench.soak._soak` (``meter``, ``executed``, ``tally``, ``floor``, ...).
+    :param raw: from :func:`benchmarks.soak._soak` (``meter``, ``executed``, ``tally``, ``floor``, ...).
     :param cfg: the run's settings.
     :param tasks: the tasks switched between.
     :return: ``config``, ``buckets``, ``executed``, ``rss``, ``totals``, ``targets``, and ``floor`` (from
-        :func:`policylib.bench.soak_floor.measure_floor`; ``None`` when it was skipped).
+        :func:`benchmarks.soak_floor.measure_floor`; ``None`` when it was skipped).
     """
     meter, executed = raw["meter"], raw["executed"]
     # a bucket that starts when the run ends holds only the last act in flight: not a minute of the run

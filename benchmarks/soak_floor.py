@@ -1,6 +1,6 @@
 """The floor of ``policylib bench soak``: a raw zenoh-python echo at the soak's rate, on the same machine.
 
-Before the soak's clock starts, an echo server (:func:`policylib.bench.serve_roles.echo_server`
+Before the soak's clock starts, an echo server (:func:`benchmarks.serve_roles.echo_server`
 with ``--poll-us 0``: a plain zenoh-python queryable, no policy, no policylib serving code)
 runs in its own process and answers every query with as many bytes as an ``act`` reply; a
 client configured as the controller's sends requests of an ``act`` request's size at the
@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from policylib.bench.common import repo_env, stop_processes
-from policylib.bench.serve_roles import ECHO_KEY
-from policylib.bench.serve_wire import wait_echo
+from benchmarks.common import repo_env, stop_processes
+from benchmarks.serve_roles import ECHO_KEY
+from benchmarks.serve_wire import wait_echo
 from policylib.errors import ConfigError, ServingError
 from policylib.spec import ACT_DIM, OBS_DIM
 from policylib.stats import percentiles
@@ -114,7 +114,7 @@ def measure_floor(hz: float, seconds: float, task: str) -> dict[str, Any]:
         raise ConfigError(f"the floor needs a positive rate and duration, got {hz!r} Hz for {seconds!r} s")
     request_bytes, reply_bytes = payload_sizes(task)
     endpoint = zconfig.tcp_endpoint(zconfig.free_port())
-    cmd = [sys.executable, "-m", "policylib.bench.serve_roles", "echo", "--listen", endpoint]
+    cmd = [sys.executable, "-m", "benchmarks.serve_roles", "echo", "--listen", endpoint]
     cmd += ["--reply-size", str(reply_bytes), "--poll-us", "0", "--key", FLOOR_KEY]
     proc = subprocess.Popen(cmd, env=repo_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

@@ -19,7 +19,7 @@ it with the full install, the environment the benchmark runs in (``sys.prefix``)
   :func:`policylib.stats.percentiles`.
 
 The results are printed as a table and written to the ``install`` section of
-``docs/benchmarks.md`` (:mod:`policylib.bench.install_report`).
+``docs/benchmarks.md`` (:mod:`benchmarks.install_report`).
 """
 
 from __future__ import annotations
@@ -38,8 +38,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from policylib.bench.common import BENCH_MD, machine_info, machine_note, stop_processes, write_section
-from policylib.bench.install_report import DEFAULT_NOTE, FULL, ROBOT, print_install_table, render
+from benchmarks.common import BENCH_MD, machine_info, machine_note, stop_processes
+from benchmarks.install_report import DEFAULT_NOTE, FULL, ROBOT, print_install_table
+from benchmarks.render import publish
 from policylib.errors import ConfigError, NotReachable, PolicylibError, ServiceTimeout
 from policylib.stats import percentiles
 
@@ -428,7 +429,7 @@ def run_install_bench(
     :param repo: the checkout to install (default: the one this module belongs to).
     :param on_start: called after each ``serve`` start (:data:`WARMUP` + ``repeat`` per install).
     :param show: print the table.
-    :param note: the section's remark on the machine (default: :data:`~policylib.bench.install_report.DEFAULT_NOTE`).
+    :param note: the section's remark on the machine (default: :data:`~benchmarks.install_report.DEFAULT_NOTE`).
     :raises ConfigError: ``repeat < 1``.
     :raises PolicylibError: the robot install or a ``serve`` start fails.
     :return: the figures: ``envs`` (per install: :func:`describe` plus ``startup``,
@@ -437,7 +438,7 @@ def run_install_bench(
     if repeat < 1:
         raise ConfigError(f"repeat must be >= 1, not {repeat}")
     info = machine_info()
-    repo = Path(repo) if repo is not None else Path(__file__).resolve().parents[2]
+    repo = Path(repo) if repo is not None else Path(__file__).resolve().parents[1]
     robot_dir = Path(venv) if venv is not None else Path(tempfile.mkdtemp(prefix="policylib-robot-venv-"))
     res: dict[str, Any] = {"date": time.strftime("%Y-%m-%d %H:%M"), "machine": machine_note(info)}
     res["note"] = note or DEFAULT_NOTE
@@ -459,6 +460,6 @@ def run_install_bench(
             log.info("kept the robot environment %s", robot_dir)
     if show:
         print_install_table(res)
-    write_section(out_md, "install", render(res), heading=None)
+    publish(out_md, "install", res)
     log.info("wrote the install section of %s", out_md)
     return res

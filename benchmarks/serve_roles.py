@@ -2,7 +2,7 @@
 and ``policylib serve`` with a GIL switch interval of its own.
 
 Each role runs in its own process, started by the benchmark as
-``python -m policylib.bench.serve_roles echo ...``, ``... mem ...`` or ``... serve ...``; the
+``python -m benchmarks.serve_roles echo ...``, ``... mem ...`` or ``... serve ...``; the
 echo and the probes print their result as one JSON line on stdout.
 """
 
@@ -22,7 +22,7 @@ from policylib.errors import ConfigError
 from policylib.stats import percentiles
 
 #: Key expression prefix of the echo servers.
-ECHO_KEY = "policylib/bench/echo"
+ECHO_KEY = "benchmarks/echo"
 #: Server-side times reported by an echo server: the last this many queries.
 ECHO_TIMES_KEPT = 4096
 
@@ -145,8 +145,8 @@ def policy_server(
     zenoh_config: Path | None = None,
     spin_backoff: bool = True,
 ) -> int:
-    """``policylib serve`` with a process-wide setting changed before anything runs: the interpreter's
-    switch interval, or the act thread's spin without its back-off.
+    """``policylib serve`` with the interpreter's switch interval changed before anything runs, or
+    the act thread's spin without its back-off.
 
     :param store_dir: the store.
     :param robot: the robot id.
@@ -155,22 +155,28 @@ def policy_server(
     :param switch_interval_s: the interpreter's thread switch interval (``None``: Python's default, 5 ms).
     :param poll_us: the act thread's poll window (``None``: chosen as ``policylib serve`` chooses it).
     :param zenoh_config: a zenoh configuration file.
-    :param spin_backoff: :data:`policylib.serve.hostqos.SPIN_BACKOFF` (``False``: the act thread spins
-        its whole window even while the CPU is contended).
+    :param spin_backoff: ``serve(spin_backoff=...)`` (``False``: the act thread spins its whole window
+        even while the CPU is contended).
     :return: the exit code of :func:`policylib.serve.process.serve`.
     """
-    from policylib.serve import hostqos
     from policylib.serve.process import serve
 
     if switch_interval_s is not None:
         sys.setswitchinterval(switch_interval_s)
-    hostqos.SPIN_BACKOFF = spin_backoff
-    return serve(store_dir, robot=robot, task=task, listen=[listen], poll_us=poll_us, zenoh_config=zenoh_config)
+    return serve(
+        store_dir,
+        robot=robot,
+        task=task,
+        listen=[listen],
+        poll_us=poll_us,
+        spin_backoff=spin_backoff,
+        zenoh_config=zenoh_config,
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m policylib.bench.serve_roles echo|mem|serve ...`` (started by the benchmark)."""
-    p = argparse.ArgumentParser(prog="python -m policylib.bench.serve_roles", description=__doc__.splitlines()[0])
+    """``python -m benchmarks.serve_roles echo|mem|serve ...`` (started by the benchmark)."""
+    p = argparse.ArgumentParser(prog="python -m benchmarks.serve_roles", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     e = sub.add_parser("echo", help="the raw echo server")
     e.add_argument("--listen", required=True)

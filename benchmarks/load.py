@@ -13,7 +13,7 @@ after ``max_s`` seconds, and it exits when its parent process is gone.
         measure()
     assert not load.running()
 
-A loop runs as ``python -m policylib.bench.load --seconds S [--cpu N]`` and prints one line
+A loop runs as ``python -m benchmarks.load --seconds S [--cpu N]`` and prints one line
 once it spins.
 """
 
@@ -27,7 +27,7 @@ import subprocess
 import sys
 import time
 
-from policylib.bench.common import stop_processes
+from benchmarks.common import stop_processes
 from policylib.errors import PolicylibError
 
 logger = logging.getLogger(__name__)
@@ -83,11 +83,11 @@ class CpuLoad:
 
         :raises PolicylibError: a loop did not start (the others are stopped).
         """
-        from policylib.bench.common import repo_env
+        from benchmarks.common import repo_env
 
         try:
             for cpu in self.cpus:
-                cmd = [sys.executable, "-m", "policylib.bench.load", "--seconds", f"{self.max_s:g}"]
+                cmd = [sys.executable, "-m", "benchmarks.load", "--seconds", f"{self.max_s:g}"]
                 if self.pin:
                     cmd += ["--cpu", str(cpu)]
                 self.procs.append(
@@ -122,8 +122,8 @@ class CpuLoad:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m policylib.bench.load --seconds S [--cpu N]``: one busy loop (started by :class:`CpuLoad`)."""
-    p = argparse.ArgumentParser(prog="python -m policylib.bench.load", description="one bounded busy loop")
+    """``python -m benchmarks.load --seconds S [--cpu N]``: one busy loop (started by :class:`CpuLoad`)."""
+    p = argparse.ArgumentParser(prog="python -m benchmarks.load", description="one bounded busy loop")
     p.add_argument("--seconds", type=float, default=LOAD_MAX_S, help="the bound on the loop's run time")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     args = p.parse_args(argv)

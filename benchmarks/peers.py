@@ -19,7 +19,7 @@
 
 Every server holds one :class:`~policylib.serve.runtime.Runtime` on the benchmark's store
 (merged, as ``policylib serve`` by default), runs as
-``python -m policylib.bench.peers websocket|grpc|callback ...`` until SIGTERM, then prints
+``python -m benchmarks.peers websocket|grpc|callback ...`` until SIGTERM, then prints
 ``{"served": n, "errors": e}`` as one JSON line on stdout.
 """
 
@@ -41,7 +41,7 @@ from policylib.errors import BadReply, ServiceError, ServiceTimeout
 from policylib.spec import ACT_DIM
 
 #: The gRPC service and its one method (a generic handler: no .proto, no generated code).
-GRPC_SERVICE = "policylib.bench.Policy"
+GRPC_SERVICE = "benchmarks.Policy"
 GRPC_METHOD = f"/{GRPC_SERVICE}/Act"
 #: Worker threads of the gRPC server (as LeRobot's policy server).
 GRPC_WORKERS = 4
@@ -324,8 +324,8 @@ class GrpcPeer:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m policylib.bench.peers websocket|grpc|callback --store DIR --task T ...`` (started by the bench)."""
-    p = argparse.ArgumentParser(prog="python -m policylib.bench.peers", description=__doc__.splitlines()[0])
+    """``python -m benchmarks.peers websocket|grpc|callback --store DIR --task T ...`` (started by the bench)."""
+    p = argparse.ArgumentParser(prog="python -m benchmarks.peers", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     for name in ("websocket", "grpc", "callback"):
         s = sub.add_parser(name)

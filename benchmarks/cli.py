@@ -1,4 +1,7 @@
-"""``policylib bench``: the benchmarks (they print medians and p99 and write docs/benchmarks.md)."""
+"""``policylib bench``: the benchmarks (they print medians and p99, write JSON records and docs/benchmarks.md).
+
+The ``policylib`` command line adds this group when the ``benchmarks`` distribution is installed.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +12,9 @@ import typer
 
 from policylib.cli.common import EXIT_FAILURE, check_task, fail, run, setup_logging
 
-bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (print medians and p99; write docs/benchmarks.md).")
+bench_app = typer.Typer(
+    no_args_is_help=True, help="Benchmarks (print medians and p99; write JSON records and docs/benchmarks.md)."
+)
 _OUT_HELP = "Markdown file to update."
 
 
@@ -20,7 +25,7 @@ def bench_train_cmd(
     out: Path = typer.Option(Path("docs/benchmarks.md"), help=_OUT_HELP),
 ) -> None:
     """Rollout env-steps/s of each rollout backend (LoRA r8, full) vs raw sim, and one PPO update LoRA vs full."""
-    from policylib.bench.train import bench_train
+    from benchmarks.train import bench_train
 
     run(check_task, task)
     if repeats <= 0:
@@ -36,7 +41,7 @@ def bench_store_cmd(
     out: Path = typer.Option(Path("docs/benchmarks.md"), help=_OUT_HELP),
 ) -> None:
     """Put / verified get of a rank-8 adapter and store verify throughput vs SB3 PPO.load + VecNormalize.load."""
-    from policylib.bench.store import run_store_bench
+    from benchmarks.store import run_store_bench
 
     if n <= 0:
         fail("--n must be > 0")
@@ -59,7 +64,7 @@ def bench_serve_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON instead of the tables."),
 ) -> None:
     """Serving benchmark: act over Zenoh (plain and mTLS) vs raw echo vs in-process vs SB3, select, memory, load."""
-    from policylib.bench.serve import QUICK, run_load_bench, run_serve_bench
+    from benchmarks.serve import QUICK, run_load_bench, run_serve_bench
 
     if only not in ("all", "load"):
         fail(f"--only must be all or load, got {only!r}")
@@ -99,7 +104,7 @@ def bench_soak_cmd(
     Before the soak it measures the floor: a raw zenoh-python echo at the controller's rate.
     Exits 1 if any executed action was late, stale or non-finite.
     """
-    from policylib.bench.soak import run_soak
+    from benchmarks.soak import run_soak
 
     setup_logging()
     res = run(
@@ -141,7 +146,7 @@ def bench_fleet_cmd(
     out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Fleet section is replaced."),
 ) -> None:
     """Many robots in one server process vs one process per robot: act p50/p99 per robot, resident memory."""
-    from policylib.bench.fleet import run_fleet_bench
+    from benchmarks.fleet import run_fleet_bench
 
     try:
         ns = tuple(int(c) for c in counts.split(",") if c.strip())
@@ -179,10 +184,23 @@ def bench_install_cmd(
     note: str | None = typer.Option(None, help="What else ran on the machine (replaces the default remark)."),
 ) -> None:
     """Robot install (`pip install policylib`, no torch) vs the full one: installed size, `serve` start-up time."""
-    from policylib.bench.install import WARMUP, run_install_bench
+    from benchmarks.install import WARMUP, run_install_bench
     from policylib.cli.common import progress
 
     setup_logging()
     with progress("serve starts", 2 * (WARMUP + repeat)) as advance:
         run(run_install_bench, out, venv=venv, keep=keep, repeat=repeat, on_start=advance, note=note)
     typer.echo(f"wrote the Install section of {out}")
+
+
+@bench_app.command("render")
+def bench_render_cmd(
+    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose sections are rendered."),
+) -> None:
+    """Render every section of the document from its JSON record (``<doc dir>/benchmarks/<section>.json``)."""
+    from benchmarks.render import render_all
+
+    done = render_all(out)
+    if not done:
+        fail(f"no benchmark records beside {out}")
+    typer.echo(f"rendered {', '.join(done)} into {out}")

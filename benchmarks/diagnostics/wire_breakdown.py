@@ -14,7 +14,7 @@ Variants (same request and reply sizes as ``act``):
   ``policylib serve`` default window);
 - ``echo+spinN``: reply after busy-waiting N µs (server work without the act's memory traffic).
 
-Usage: ``python scripts/wire_breakdown.py [--n 3000] [--cpu-latency-us 0] [--client-spin-us 2000]``; prints medians (µs), the
+Usage: ``python -m benchmarks.diagnostics.wire_breakdown [--n 3000] [--cpu-latency-us 0] [--client-spin-us 2000]``; prints medians (µs), the
 round trip's p99, and each segment's median over the slowest 1% of round trips.
 Run it on an idle machine.
 """
@@ -34,9 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-from policylib.spec import ACT_DIM, OBS_DIM  # noqa: E402  (after the path insert: runs from a checkout)
+from policylib.spec import ACT_DIM, OBS_DIM
 
 KEY = "exp/breakdown"
 
@@ -129,7 +127,18 @@ def client(n: int, reps: int, spins: list[float], client_spin_us: float = 0.0) -
         for mode, spin, poll in variants:
             ep, out = tcp_endpoint(free_port()), f"{tmp}/srv.json"
             srv = subprocess.Popen(
-                [sys.executable, __file__, "server", mode, ep, str(store_dir), out, str(spin), str(poll)],
+                [
+                    sys.executable,
+                    "-m",
+                    "benchmarks.diagnostics.wire_breakdown",
+                    "server",
+                    mode,
+                    ep,
+                    str(store_dir),
+                    out,
+                    str(spin),
+                    str(poll),
+                ],
                 env=env,
                 stderr=subprocess.DEVNULL,
             )
