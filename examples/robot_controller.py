@@ -38,25 +38,30 @@ import sys
 import time
 from typing import Any
 
-from policylib.errors import ConfigError, PolicylibError, UnknownTaskError
-from policylib.serve import protocol, zconfig
-from policylib.serve.client import PolicyClient
-from policylib.serve.controller import HOLD, MISS_LIMIT, RESETS, RESUME_AFTER, Controller, FailSafe
-from policylib.serve.hostqos import CONTROLLER_SPIN_US, check_poll_us
+from policylib import make_env
+from policylib.errors import PolicylibError, ServiceTimeout, UnknownTaskError
+from policylib.serve import (
+    CONTROLLER_SPIN_US,
+    DEFAULT_ENDPOINT,
+    DEFAULT_ROBOT,
+    Controller,
+    FailSafe,
+    PolicyClient,
+    client_config,
+)
 from policylib.spec import EPISODE_STEPS, METAWORLD_V3_TASKS
 from policylib.stats import percentiles
-from policylib.train.envs import make_env
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="robot_controller", description=__doc__.split("\n\n")[0])
-    p.add_argument("--robot", default=protocol.DEFAULT_ROBOT, help="robot id (default robot0)")
+    p.add_argument("--robot", default=DEFAULT_ROBOT, help="robot id (default robot0)")
     p.add_argument(
         "--connect",
         "-e",
         action="append",
         metavar="ENDPOINT",
-        help=f"zenoh endpoint to connect to (repeatable; default {zconfig.DEFAULT_ENDPOINT})",
+        help=f"zenoh endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT})",
     )
     p.add_argument(
         "--mode",
@@ -102,22 +107,25 @@ def _failsafe_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--miss-limit",
         type=int,
-        default=MISS_LIMIT,
-        help=f"consecutive misses that enter SAFE_STOP (default {MISS_LIMIT})",
+        default=FailSafe.miss_limit,
+        help=f"consecutive misses that enter SAFE_STOP (default {FailSafe.miss_limit})",
     )
     p.add_argument(
         "--resume-after",
         type=int,
-        default=RESUME_AFTER,
-        help=f"good replies in a row that leave SAFE_STOP (default {RESUME_AFTER})",
+        default=FailSafe.resume_after,
+        help=f"good replies in a row that leave SAFE_STOP (default {FailSafe.resume_after})",
     )
     p.add_argument(
-        "--reset", choices=RESETS, default="auto", help="leave SAFE_STOP when replies resume (auto) or never (operator)"
+        "--reset",
+        choices=("auto", "operator"),
+        default=FailSafe.reset,
+        help="leave SAFE_STOP when replies resume (auto) or never (operator)",
     )
     p.add_argument(
         "--fallback",
         type=_action,
-        default=HOLD,
+        default=FailSafe.fallback,
         metavar="A,B,C,D",
         help="the action executed on a miss (default: hold)",
     )
@@ -186,7 +194,7 @@ def run_episodes(ctl: Controller, episodes: int, retry_for: float | None) -> boo
 
 
 def _describe(e: Exception) -> str:
-    if isinstance(e, protocol.ServiceTimeout):
+    if isinstance(e, ServiceTimeout):
         return f"lost the policy server ({e.message})"
     if isinstance(e, PolicylibError | ValueError):
         return f"cannot run the active task: {e}"
@@ -195,9 +203,12 @@ def _describe(e: Exception) -> str:
 
 def _spin_us(text: str) -> float:
     try:
-        return check_poll_us(text)
-    except ConfigError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
+        us = float(text)
+    except ValueError:
+        us = -1.0
+    if not 0 <= us <= 100_000:
+        raise argparse.ArgumentTypeError(f"the poll window must be between 0 and 100000 µs, got {text!r}")
+    return us
 
 
 def _make_env(task: str, seed: int) -> Any:
@@ -213,9 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         failsafe = _failsafe(args)
-        conf = zconfig.client_config(
-            args.connect, mode=args.mode, config_file=args.zenoh_config, lowlatency=args.lowlatency
-        )
+        conf = client_config(args.connect, mode=args.mode, config_file=args.zenoh_config, lowlatency=args.lowlatency)
         client = PolicyClient(args.robot, conf, spin_us=args.spin_us)
     except Exception as e:  # a malformed endpoint or config file, no router to connect to
         print(f"error: {e}", file=sys.stderr)

@@ -17,21 +17,22 @@ import argparse
 import sys
 from pathlib import Path
 
-from policylib.serve import protocol, zconfig
-from policylib.serve.client import push_adapter
+from policylib import push_adapter
+from policylib.errors import PolicylibError
+from policylib.serve import DEFAULT_ENDPOINT, DEFAULT_ROBOT, client_config
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="trainer_push", description=__doc__.split("\n\n")[0])
     p.add_argument("file", type=Path, help="adapter file (safetensors)")
     p.add_argument("--task", required=True, help="task name to store the adapter under")
-    p.add_argument("--robot", default=protocol.DEFAULT_ROBOT, help="robot id (default robot0)")
+    p.add_argument("--robot", default=DEFAULT_ROBOT, help="robot id (default robot0)")
     p.add_argument(
         "--connect",
         "-e",
         action="append",
         metavar="ENDPOINT",
-        help=f"zenoh endpoint to connect to (repeatable; default {zconfig.DEFAULT_ENDPOINT})",
+        help=f"zenoh endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT})",
     )
     p.add_argument(
         "--mode",
@@ -42,10 +43,10 @@ def main(argv=None) -> int:
     p.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config file")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the acknowledgement")
     args = p.parse_args(argv)
-    conf = zconfig.client_config(args.connect, mode=args.mode, config_file=args.zenoh_config)
+    conf = client_config(args.connect, mode=args.mode, config_file=args.zenoh_config)
     try:
         digest = push_adapter(args.file, args.task, args.robot, conf, timeout=args.timeout)
-    except (protocol.ServiceError, protocol.ProtocolError, OSError) as e:
+    except (PolicylibError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     print(digest)

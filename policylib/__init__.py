@@ -10,10 +10,12 @@ cheap and the serving side never loads torch::
     rt.select("drawer-open-v3")                        # hot-swap the task's LoRA adapter
     action = rt.act(np.zeros(policylib.spec.OBS_DIM, np.float32)).action
 
-Rooms: :mod:`policylib.lora` (the LoRA layer and SB3 policy), :mod:`policylib.train`
-(training and evaluation), :mod:`policylib.files` (base and adapter files),
-:mod:`policylib.serve` (runtime, server, client, wire protocol), :mod:`policylib.library`
-(the shipped library), :mod:`policylib.cli`, :mod:`policylib.report`, :mod:`benchmarks`.
+The names exported here are the objects a user builds (:mod:`policylib.serve` re-exports the
+serving side's). Rooms: :mod:`policylib.lora` (the LoRA layer and SB3 policy),
+:mod:`policylib.train` (training and evaluation), :mod:`policylib.files` (base and adapter
+files), :mod:`policylib.trust` (keys and signatures), :mod:`policylib.serve` (runtime, server,
+client, controller, wire protocol), :mod:`policylib.library` (the shipped library),
+:mod:`policylib.sweep`, :mod:`policylib.cli`, :mod:`policylib.report`.
 """
 
 from __future__ import annotations
@@ -28,17 +30,34 @@ _EXPORTS: dict[str, str] = {
     "Runtime": "policylib.serve.runtime",
     "PolicyServer": "policylib.serve.server",
     "PolicyClient": "policylib.serve.client",
+    "Controller": "policylib.serve.controller",
+    "FailSafe": "policylib.serve.controller",
+    "push_adapter": "policylib.serve.client",
     "open_library": "policylib.library",
     "Store": "adapters_store",
     "LoraConfig": "policylib.lora.config",
     "LoRAActorCriticPolicy": "policylib.lora.policy",
     "TrainConfig": "policylib.train.config",
-    "train": "policylib.train.loop",
+    "train_policy": "policylib.train.loop",
     "evaluate": "policylib.train.evaluate",
+    "make_env": "policylib.train.envs",
     "PolicylibError": "policylib.errors",
 }
 #: Submodules reachable as attributes (``policylib.spec``, ``policylib.errors``, ...).
-_SUBMODULES = ("spec", "stats", "errors", "lora", "train", "files", "serve", "library", "cli", "report", "bench")
+_SUBMODULES = (
+    "spec",
+    "stats",
+    "errors",
+    "lora",
+    "train",
+    "files",
+    "trust",
+    "serve",
+    "library",
+    "sweep",
+    "cli",
+    "report",
+)
 
 __all__ = ["__version__", *_EXPORTS, *_SUBMODULES]
 

@@ -177,7 +177,7 @@ def test_unsupported_policies_and_backends_are_refused(tmp_path):
 def _short_run(tiny_hp, tmp_path, base, rollout: str) -> tuple[dict, dict[str, torch.Tensor]]:
     from safetensors.torch import load_file
 
-    from policylib.train.loop import train
+    from policylib.train.loop import train_policy
 
     cfg = TrainConfig(
         task="window-open-v3",
@@ -192,7 +192,7 @@ def _short_run(tiny_hp, tmp_path, base, rollout: str) -> tuple[dict, dict[str, t
         hyperparams_file=tiny_hp,
         rollout=rollout,  # type: ignore[arg-type]
     )
-    rec = train(cfg).record
+    rec = train_policy(cfg).record
     return rec, load_file(cfg.out / "adapter.safetensors")
 
 

@@ -78,9 +78,9 @@ def tasks_cmd() -> None:
 
 
 def _train(cfg: Any, resume: bool) -> None:
-    from policylib.train.loop import train
+    from policylib.train.loop import train_policy
 
-    result = run(train, cfg, resume=resume)
+    result = run(train_policy, cfg, resume=resume)
     rec = result.record
     fe = rec["final_eval"] or {}
     summary = {k: rec[k] for k in (*_RECORD_KEYS, "artifacts")} | {"final_success": fe.get("success_rate")}

@@ -30,7 +30,7 @@ from policylib.train.session import TrainingSession
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["RunResult", "TrainConfig", "train"]
+__all__ = ["RunResult", "TrainConfig", "train_policy"]
 
 
 @dataclass
@@ -41,7 +41,7 @@ class RunResult:
     interrupted_by: int | None = None
 
 
-def train(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
+def train_policy(cfg: TrainConfig, *, resume: bool = False) -> RunResult:
     """Run (or resume) one training run; see the module docstring for the steps.
 
     The run directory is locked for the duration (:meth:`RunDir.lock`): a second training

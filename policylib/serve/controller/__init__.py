@@ -26,8 +26,8 @@ event, which ``policylib-supervisor run`` counts, with the loop's counters). Eve
 pure Python: the caller passes the environments (any object with the Gymnasium
 ``reset``/``step``/``close`` methods), so this module imports no simulator::
 
-    from policylib.serve.controller import Controller, FailSafe
-    from policylib.train.envs import make_env
+    from policylib import make_env
+    from policylib.serve import CONTROLLER_SPIN_US, Controller, FailSafe, PolicyClient
 
     with PolicyClient("robot0", spin_us=CONTROLLER_SPIN_US) as client, Controller(
         client, lambda task: make_env(task, 1000, evaluation=True), failsafe=FailSafe(hz=50)
