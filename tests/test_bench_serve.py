@@ -41,7 +41,8 @@ def test_bench_serve_small(tmp_path):
     text = md.read_text()
     assert "kept text" in text and "## Serve\n" in text and "## Serve under load" in text
     serve, load_md = _section(text, "serve"), _section(text, "serve-load")
-    assert serve.count("\n| ") >= 10 and load_md.count("\n| ") >= 2 * len(LOAD_ROWS)  # the tables' rows
+    assert serve.count("\n| ") >= 10
+    assert load_md.count("\n| ") == 2 + len(LOAD_ROWS)  # header, separator, one row per path (both conditions)
     # the records the sections are rendered from
     for name in ("serve", "serve-load"):
         record = json.loads((tmp_path / "benchmarks" / f"{name}.json").read_text())

@@ -34,7 +34,8 @@ def test_request_errors(tmp_path):
 @pytest.mark.skipif(not os.access(DEVICE, os.W_OK), reason=f"{DEVICE} is not writable here")
 def test_the_real_device():
     with cpu_latency_request(0):
-        pass
+        with open(DEVICE, "rb") as dev:  # reading gives the strictest request the kernel holds: ours
+            assert struct.unpack("i", dev.read(4)) == (0,)
 
 
 def test_serve_cli_reports_a_bad_request(tmp_path):

@@ -35,8 +35,8 @@ def served(tmp_path_factory):
     proc = start_server(tmp / "store", endpoint, ROBOT, log=log)
     try:
         with client_for(endpoint, ROBOT) as client:
-            client.wait_ready(timeout=120)
-        yield {"endpoint": endpoint, "log": log, "store": tmp / "store"}
+            first = client.wait_ready(timeout=120)  # the status before any test pushed or selected
+        yield {"endpoint": endpoint, "log": log, "store": tmp / "store", "first": first}
     finally:
         stop_server(proc)
 
@@ -52,8 +52,7 @@ def _status(endpoint: str) -> protocol.StatusReply:
 
 
 def test_serve_seeds_an_empty_store(served):
-    tasks = set(_status(served["endpoint"]).tasks)
-    assert set(LISTING["tasks"]) <= tasks and tasks - set(LISTING["tasks"]) <= {UNKNOWN_TASK}  # pushed below
+    assert sorted(served["first"].tasks) == sorted(LISTING["tasks"])  # the shipped library's tasks, no others
     assert "held no base: seeded it from the shipped library" in served["log"].read_text()
 
 
