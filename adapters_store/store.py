@@ -230,17 +230,6 @@ class Store:
         """
         return self._pub.put(data, kind=kind, base=base, source=source)[0]
 
-    def put_file(self, path: Path | str, *, kind: str | None = None, base: bytes | Path | str | None = None) -> Digest:
-        """Validate and store the object in file ``path``; return its digest.
-
-        :param base: the base's bytes or file path, for an adapter whose base is
-            not yet in the store.
-        """
-        data = read_input_file(path)
-        if isinstance(base, (str, Path)):
-            base = read_input_file(base)
-        return self.put(data, kind=kind, base=base, source=str(path))
-
     def add_base(self, data: bytes | Path | str, *, dry_run: bool = False, source: str | None = None) -> AddResult:
         """Validate and store a base policy (bytes or file path).
 

@@ -403,7 +403,7 @@ def measure_load(
     from policylib.spec import ACT_DIM
 
     reference = _reference(store_dir, obs)
-    reply_size = len(protocol.encode_act_reply(np.zeros(ACT_DIM, np.float32), TASK, "sha256:" + "0" * 64))
+    reply_size = len(protocol.ActReplyEncoder(TASK, "sha256:" + "0" * 64)(np.zeros(ACT_DIM, np.float32)))
     res: dict[str, Any] = {"n": n, "block": max(1, min(block, n)), "rows": [r.name for r in rows]}
     load = CpuLoad()
     res["cpus"] = load.cpus

@@ -257,7 +257,7 @@ def wire(
     from policylib.serve.zconfig import build_config, free_port, open_session
 
     payloads = [protocol.encode_act(o) for o in obs]
-    sample_rep = protocol.encode_act_reply(np.zeros(ACT_DIM, np.float32), "reach-v3", "sha256:" + "0" * 64)
+    sample_rep = protocol.ActReplyEncoder("reach-v3", "sha256:" + "0" * 64)(np.zeros(ACT_DIM, np.float32))
     if nice is not None:
         set_nice(nice)
     with tempfile.TemporaryDirectory(prefix="policylib-bench-pki-") as pki_dir:

@@ -44,7 +44,7 @@ def payload_sizes(task: str) -> tuple[int, int]:
     from policylib.serve import protocol
 
     request = protocol.encode_act(np.zeros(OBS_DIM, np.float32), seq=1, task=task)
-    reply = protocol.encode_act_reply(np.zeros(ACT_DIM, np.float32), task, "sha256:" + "0" * 64, seq=1)
+    reply = protocol.ActReplyEncoder(task, "sha256:" + "0" * 64)(np.zeros(ACT_DIM, np.float32), 1)
     return len(request), len(reply)
 
 

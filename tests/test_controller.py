@@ -327,7 +327,8 @@ def test_bad_policy_is_never_sent_and_the_controller_stops(lib, store_copy):
     endpoint = zconfig.tcp_endpoint(zconfig.free_port())
     config = zconfig.server_config(listen=[endpoint])
     with PolicyServer(store_copy, robot="k7", config=config, task=TASKS[0], merge=False) as server:
-        rt, p = server.runtime, server.runtime.active
+        rt = server.service("k7").runtime
+        p = rt.active
         entry, norm = rt.preload(TASKS[0]), rt.preload(TASKS[0]).meta["obs_norm"]
         # normalization statistics that no validated adapter can have: every action is NaN
         nan_mean = entry.mean * np.float32(np.nan)

@@ -5,7 +5,7 @@ import torch.nn as nn
 
 from policylib.errors import ArtifactError, ConfigError
 from policylib.lora.config import LoraConfig
-from policylib.lora.layer import LoRALinear, inject_lora, lora_layers, merge_lora, unmerge_lora
+from policylib.lora.layer import LoRALinear, inject_lora, lora_layers
 from policylib.spec import HEAD_TARGETS, PAPER_LORA_TARGETS
 
 
@@ -40,9 +40,11 @@ def test_merge_unmerge_agree():
     x = torch.randn(64, 39)
     unmerged = model(x).detach()
     w0 = model[0].base_layer.weight.detach().clone()
-    merge_lora(model)
+    for layer in lora_layers(model).values():
+        layer.merge()
     torch.testing.assert_close(model(x).detach(), unmerged, atol=1e-5, rtol=0)
-    unmerge_lora(model)
+    for layer in lora_layers(model).values():
+        layer.unmerge()
     torch.testing.assert_close(model(x).detach(), unmerged, atol=1e-5, rtol=0)
     torch.testing.assert_close(model[0].base_layer.weight, w0, atol=1e-6, rtol=0)
     with pytest.raises(RuntimeError, match="not merged"):

@@ -180,7 +180,7 @@ def test_a_lowlatency_client_refuses_a_bundle_above_the_limit(library, ll_server
         with pytest.raises(TooLarge, match=r"byte request to policylib/ll/adapters/add exceeds the 48,000 byte limit"):
             PolicyClient("ll", session=client.session, lowlatency=True).add_adapter(EXTRA_TASK, bundle)
     assert server.store.refs() == refs and EXTRA_TASK not in refs
-    assert server.served[ADD] == 0 and server.errors[ADD] == 0  # nothing reached the server
+    assert server.service("ll").served[ADD] == 0 and server.service("ll").errors[ADD] == 0  # nothing reached the server
 
 
 def test_a_default_client_pushes_the_bundle_to_a_lowlatency_server(library, ll_server):

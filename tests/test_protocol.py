@@ -80,7 +80,7 @@ def test_act_obs_as_list_of_numbers(obs):
     task=st.text(min_size=1, max_size=128),
 )
 def test_act_reply_round_trip(action, seq, task):
-    r = P.decode_act_reply(P.encode_act_reply(action, task, DIGEST, seq))
+    r = P.decode_act_reply(P.ActReplyEncoder(task, DIGEST)(action, seq))
     assert same_bits(r.action, action) and r.task == task and r.adapter == DIGEST and r.seq == seq
 
 

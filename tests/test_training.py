@@ -171,7 +171,7 @@ def test_sigint_then_resume(tiny_base, tiny_hp, tmp_path):
 
 
 def test_one_training_per_run_directory(tiny_base, tiny_hp, tmp_path):
-    from policylib.train.rundir import run_dir_busy
+    from policylib.train.rundir import RunDir
 
     out = tmp_path / "locked"
     args = [
@@ -202,14 +202,14 @@ def test_one_training_per_run_directory(tiny_base, tiny_hp, tmp_path):
         deadline = time.time() + 300
         while time.time() < deadline and not (out / "checkpoints" / "latest.json").exists():
             time.sleep(0.5)
-        assert run_dir_busy(out)
+        assert RunDir(out).is_busy()
         p = run_cli(*args, "--resume", check=False)  # a second trainer on the same directory
         assert p.returncode != 0 and f"in use by another training (pid {proc.pid})" in p.stderr
     finally:
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=300)
     assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
-    assert not run_dir_busy(out) and load_record(out)["status"] == "interrupted"
+    assert not RunDir(out).is_busy() and load_record(out)["status"] == "interrupted"
 
 
 def test_resume_without_checkpoint(tmp_path, tiny_hp):

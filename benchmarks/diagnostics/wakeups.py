@@ -74,7 +74,7 @@ def main() -> None:
         os.environ["ZENOH_RUNTIME"] = args.zenoh_runtime  # before the first session: read once per process
         rows = tuple(dataclasses.replace(r, zenoh_runtime=args.zenoh_runtime) for r in rows)
     obs = np.random.default_rng(0).normal(0.0, 1.0, (100, OBS_DIM)).astype(np.float32)
-    reply_size = len(protocol.encode_act_reply(np.zeros(ACT_DIM, np.float32), sl.TASK, "sha256:" + "0" * 64))
+    reply_size = len(protocol.ActReplyEncoder(sl.TASK, "sha256:" + "0" * 64)(np.zeros(ACT_DIM, np.float32)))
     with tempfile.TemporaryDirectory(prefix="policylib-wakeups-") as tmp:
         store_dir, _ = library_with_mem_tasks(Path(tmp) / "lib", 0)
         servers = sl._Servers({}, {}, {}, {})

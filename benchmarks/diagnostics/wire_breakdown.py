@@ -56,7 +56,7 @@ def server(mode: str, listen: str, store_dir: str, out: str, spin_us: float, pol
         rt.select("reach-v3")
         rt.settle()
         np.seterr(invalid="ignore")
-    reply = protocol.encode_act_reply(np.zeros(ACT_DIM, np.float32), "reach-v3", "sha256:" + "0" * 64)
+    reply = protocol.ActReplyEncoder("reach-v3", "sha256:" + "0" * 64)(np.zeros(ACT_DIM, np.float32))
     t1s: list[float] = []
     t2s: list[float] = []
     stop = threading.Event()

@@ -149,15 +149,3 @@ def inject_lora(
 def lora_layers(model: nn.Module) -> dict[str, LoRALinear]:
     """All :class:`LoRALinear` modules in ``model`` by dotted name."""
     return {n: m for n, m in model.named_modules() if isinstance(m, LoRALinear)}
-
-
-def merge_lora(model: nn.Module) -> None:
-    """Merge every LoRA layer of ``model`` (see :meth:`LoRALinear.merge`)."""
-    for layer in lora_layers(model).values():
-        layer.merge()
-
-
-def unmerge_lora(model: nn.Module) -> None:
-    """Unmerge every LoRA layer of ``model``."""
-    for layer in lora_layers(model).values():
-        layer.unmerge()

@@ -18,7 +18,7 @@ Each row states the comparison that decides it.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 from policylib.report.records import Summary
 from policylib.stats import wilson_interval
@@ -223,8 +223,3 @@ def render_findings(rows: list[Finding], summary: Summary | None = None) -> list
     ]
     out += [f"| {f.claim} | {f.ours} | {f.decided_by} | **{f.verdict}** |" for f in rows]
     return out
-
-
-def summary_counts(s: dict[str, Any]) -> Counts:
-    """The :class:`Counts` of one summary entry."""
-    return Counts(s["solved"], s["runs"])

@@ -23,8 +23,9 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import zenoh
@@ -36,6 +37,10 @@ from policylib.serve.hostqos import SpinBackoff, poll
 from policylib.serve.intake import check_bundle
 from policylib.serve.protocol import ACT, ADD, SELECT, STATUS, Keys
 from policylib.stats import percentiles
+
+if TYPE_CHECKING:
+    from adapters_store import Store
+    from policylib.serve.trustcheck import AdapterTrust
 
 logger = logging.getLogger(__name__)
 
@@ -131,17 +136,52 @@ def state_file_for(store_root: Path, robot: str) -> Path:
     return Path(store_root) / "runtime" / f"{protocol.validate_robot(robot)}.json"
 
 
+class Links(NamedTuple):
+    """The session's links, as ``status`` reports them."""
+
+    #: the endpoints the session listens on
+    listeners: list[str]
+    #: routers and peers the session is connected to
+    routers: int
+    peers: int
+    #: seconds since the server started serving
+    uptime_s: float
+
+
+@dataclass(frozen=True)
+class ServiceOptions:
+    """What one robot's service shares with the others of its server.
+
+    :param store: the store (``adapters/add`` writes there; ``status`` lists its tasks).
+    :param trust: the trust policy (:class:`~policylib.serve.trustcheck.AdapterTrust`).
+    :param config: the session's zenoh config.
+    :param robots: every robot the process serves.
+    :param links: the session's links, asked at each ``status``.
+    :param poll_us: busy-poll window of the act thread, in µs (:class:`QueryPoller`).
+    :param spin_backoff: the act thread's polling backs off under contention.
+    :param queue_size: capacity of each queryable's FIFO channel.
+    """
+
+    store: Store
+    trust: AdapterTrust
+    config: zenoh.Config
+    robots: tuple[str, ...]
+    links: Callable[[], Links]
+    poll_us: float = 0.0
+    spin_backoff: bool = True
+    queue_size: int = QUEUE_SIZE
+
+
 class RobotService:
     """The queryables, serving loops, events and counters of one robot of a server.
 
-    :param server: the :class:`~policylib.serve.server.PolicyServer` it belongs to (store, trust
-        policy, options).
+    :param options: what it shares with the other robots of its server (:class:`ServiceOptions`).
     :param robot: the robot id.
     :param runtime: the robot's :class:`~policylib.serve.runtime.Runtime` (on the server's fleet).
     """
 
-    def __init__(self, server: Any, robot: str, runtime: Any) -> None:
-        self.server = server
+    def __init__(self, options: ServiceOptions, robot: str, runtime: Any) -> None:
+        self.options = options
         self.keys = Keys(robot)
         self.robot = robot
         self.runtime = runtime
@@ -181,7 +221,7 @@ class RobotService:
 
         :raises NetworkError: a declaration failed.
         """
-        queue_size = self.server.queue_size
+        queue_size = self.options.queue_size
         try:
             self._publisher = session.declare_publisher(self.keys.events)
             queryables = [
@@ -189,7 +229,7 @@ class RobotService:
                 for e in protocol.QUERYABLES
             ]
         except zenoh.ZError as e:
-            raise zconfig.session_error(e, self.server.config, f"declare the keys of robot {self.robot}") from None
+            raise zconfig.session_error(e, self.options.config, f"declare the keys of robot {self.robot}") from None
         handlers = {SELECT: self._handle_select, STATUS: self._handle_status, ADD: self._handle_add}
         for endpoint, q in zip(protocol.QUERYABLES, queryables, strict=True):
             loop: Callable[..., None] = self._act_loop if endpoint == ACT else self._control_loop
@@ -246,7 +286,7 @@ class RobotService:
         served = self.served
         encode = protocol.ActReplyEncoder("", "")  # replaced on the first act of each adapter
         ring, mask, clock = self._act_times, len(self._act_times) - 1, time.perf_counter
-        poller = QueryPoller(queryable, self.server.poll_us, self.server.spin_backoff)
+        poller = QueryPoller(queryable, self.options.poll_us, self.options.spin_backoff)
         while True:
             try:
                 query = poller.next()
@@ -279,7 +319,7 @@ class RobotService:
     def _control_loop(self, queryable, endpoint: str, handler: Callable[[bytes | None], bytes]) -> None:
         reply_key = zenoh.KeyExpr(protocol.key(self.robot, endpoint))
         limit = protocol.MAX_PAYLOAD[endpoint]
-        reply_limit = zconfig.LOWLATENCY_MAX_PAYLOAD if zconfig.is_lowlatency(self.server.config) else None
+        reply_limit = zconfig.LOWLATENCY_MAX_PAYLOAD if zconfig.is_lowlatency(self.options.config) else None
         while True:
             try:
                 query = queryable.recv()
@@ -327,20 +367,20 @@ class RobotService:
         with) and of the whole process (``base``, ``adapters``, ``folded``, ``rss``), and ``robots``."""
         mem = {"robot": int(self._act_times.nbytes + self.runtime.own_nbytes())}
         mem.update(self.runtime.fleet.memory())
-        mem["robots"] = len(self.server.robots)
+        mem["robots"] = len(self.options.robots)
         return mem
 
     def status(self) -> protocol.StatusReply:
         """The current status (what the ``status`` queryable replies)."""
-        server, active = self.server, self.runtime.active
+        opts, active = self.options, self.runtime.active
         refs: dict[str, str] | None = None
         try:
-            refs = {t: str(d) for t, d in server.store.refs().items()}
+            refs = {t: str(d) for t, d in opts.store.refs().items()}
         except Exception as e:
             logger.warning("cannot list the store's tasks: %s", e)
         with self._codes_lock:
             codes = dict(self._codes)
-        routers, peers = server.link_counts()
+        links = opts.links()
         return protocol.StatusReply(
             robot=self.robot,
             active_task=active.task if active else None,
@@ -353,15 +393,15 @@ class RobotService:
             errors=sum(self.errors.values()),
             acts=self.served[ACT],
             errors_by_code=codes,
-            listeners=server.locators(),
-            routers=routers,
-            peers=peers,
-            uptime_s=server.uptime_s(),
+            listeners=links.listeners,
+            routers=links.routers,
+            peers=links.peers,
+            uptime_s=links.uptime_s,
             act_us=self.act_times_us(),
-            act_poll_us=server.poll_us,
-            trust_policy=server.trust.enabled,
-            signer=server.trust.signer_of(active.task, active.digest) if active else None,
-            robots=list(server.robots),
+            act_poll_us=opts.poll_us,
+            trust_policy=opts.trust.enabled,
+            signer=opts.trust.signer_of(active.task, active.digest) if active else None,
+            robots=list(opts.robots),
             memory=self.memory(),
             version=__version__,
             protocol=protocol.PROTOCOL_VERSION,
@@ -401,7 +441,7 @@ class RobotService:
         :raises adapters_store.StoreError: invalid task name or tensors, or the store write failed.
         :return: the reply (stored digest, whether it was stored already).
         """
-        store, trust = self.server.store, self.server.trust
+        store, trust = self.options.store, self.options.trust
         got = check_bundle(bundle, digest, self.runtime.base_digest, self.runtime.base_meta)
         new_signature = trust.accept_push(task, got, self.runtime.base_digest, signature)
         res = store.add_adapter(bundle, task)

@@ -110,7 +110,6 @@ class Runtime:
         self._obs_shape = (self.obs_dim,)
         self._zeros = np.zeros(self.obs_dim, np.float32)
         self._act_zeros = np.zeros(self.act_dim, np.float32)
-        self.started = time.time()
         self.fleet.attach(self)
 
     # -- the shared part -----------------------------------------------------------------

@@ -39,7 +39,6 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import zenoh
 
@@ -48,7 +47,15 @@ from policylib.errors import BadRequest, ConfigError
 from policylib.serve import protocol, zconfig
 from policylib.serve.hostqos import check_poll_us
 from policylib.serve.presence import Presence
-from policylib.serve.robot import ACT_TIMES, QUEUE_SIZE, QueryPoller, RobotService, state_file_for
+from policylib.serve.robot import (
+    ACT_TIMES,
+    QUEUE_SIZE,
+    Links,
+    QueryPoller,
+    RobotService,
+    ServiceOptions,
+    state_file_for,
+)
 from policylib.serve.trustcheck import AdapterTrust
 from policylib.trust import TrustSet
 
@@ -119,8 +126,8 @@ class PolicyServer:
         invalid or repeated robot id, or ``state_file`` with several robots.
 
     The server owns its zenoh session: :meth:`stop` closes it, which is what ends the
-    serving threads blocked in ``recv()``. ``runtime``, ``status()``, ``add_adapter()`` and the
-    other one-robot attributes are those of the first robot (:meth:`service` gives any).
+    serving threads blocked in ``recv()``. :meth:`service` gives each robot's
+    :class:`~policylib.serve.robot.RobotService` (its runtime, status, counters, ``add_adapter``).
     """
 
     def __init__(
@@ -143,8 +150,7 @@ class PolicyServer:
         from adapters_store import Store
         from policylib.serve.runtime import DEFAULT_CACHE_BYTES, Fleet, Runtime
 
-        self.poll_us = check_poll_us(poll_us)
-        self.spin_backoff = bool(spin_backoff)
+        poll_us = check_poll_us(poll_us)
         self.robots = check_robots([robot] if robots is None else robots)
         if state_file is not None and len(self.robots) > 1:
             raise ConfigError("state_file names one robot's state; a server of several robots keeps one per robot")
@@ -152,14 +158,23 @@ class PolicyServer:
         self.trust = AdapterTrust(trust, self.store)
         self.fleet = Fleet(self.store, base, cache_bytes=DEFAULT_CACHE_BYTES if cache_bytes is None else cache_bytes)
         verify = self.trust.verify if self.trust.enabled else None
+        self.config = config if config is not None else zconfig.server_config()
+        options = ServiceOptions(
+            store=self.store,
+            trust=self.trust,
+            config=self.config,
+            robots=tuple(self.robots),
+            links=self._links,
+            poll_us=poll_us,
+            spin_backoff=bool(spin_backoff),
+            queue_size=int(queue_size),
+        )
         self._services: dict[str, RobotService] = {}
         for r in self.robots:
             sf = Path(state_file) if state_file else state_file_for(self.store.root, r)
             rt = Runtime(fleet=self.fleet, state_file=sf, merge=merge, verify=verify)
-            self._services[r] = RobotService(self, r, rt)
-        self.config = config if config is not None else zconfig.server_config()
+            self._services[r] = RobotService(options, r, rt)
         self.initial_task = task
-        self.queue_size = int(queue_size)
         self._session: zenoh.Session | None = None
         self._stopped = threading.Event()
         self._started_at: float | None = None
@@ -176,35 +191,6 @@ class PolicyServer:
     def services(self) -> list[RobotService]:
         """Every robot's serving state, in the order the robots were given."""
         return list(self._services.values())
-
-    @property
-    def _first(self) -> RobotService:
-        return self._services[self.robots[0]]
-
-    robot = property(lambda self: self.robots[0], doc="The (first) robot id.")
-    keys = property(lambda self: self._first.keys, doc="The (first) robot's key expressions.")
-    runtime = property(lambda self: self._first.runtime, doc="The (first) robot's runtime.")
-    state_file = property(lambda self: self._first.state_file, doc="The (first) robot's state file.")
-    served = property(lambda self: self._first.served, doc="The (first) robot's answered requests per endpoint.")
-    errors = property(lambda self: self._first.errors, doc="The (first) robot's error replies per endpoint.")
-
-    def publish(self, event: str, **fields: Any) -> None:
-        """Publish one event on the (first) robot's ``events`` (never raises)."""
-        self._first.publish(event, **fields)
-
-    def status(self) -> protocol.StatusReply:
-        """The (first) robot's status (what its ``status`` queryable replies)."""
-        return self._first.status()
-
-    def act_times_us(self) -> dict[str, float]:
-        """p50/p99 (µs) of the (first) robot's recent server-side act times (:meth:`RobotService.act_times_us`)."""
-        return self._first.act_times_us()
-
-    def add_adapter(
-        self, task: str, bundle: bytes, digest: str | None = None, signature: bytes | None = None
-    ) -> protocol.AddReply:
-        """Store and cache an adapter as a push to the (first) robot does (:meth:`RobotService.add_adapter`)."""
-        return self._first.add_adapter(task, bundle, digest, signature)
 
     # -- lifecycle ---------------------------------------------------------------------
     def start(self) -> PolicyServer:
@@ -256,13 +242,10 @@ class PolicyServer:
         """The endpoints this server listens on (none in client mode: :func:`.zconfig.listen_endpoints`)."""
         return zconfig.listen_endpoints(self.config)
 
-    def link_counts(self) -> tuple[int, int]:
-        """The routers and peers the session is connected to: ``(routers, peers)``."""
-        return self._presence.counts() if self._presence is not None else (0, 0)
-
-    def uptime_s(self) -> float:
-        """Seconds since the server started serving (0 before)."""
-        return time.time() - (self._started_at or time.time())
+    def _links(self) -> Links:
+        """The session's links: listeners, connected routers and peers, uptime (0 before the start)."""
+        routers, peers = self._presence.counts() if self._presence is not None else (0, 0)
+        return Links(self.locators(), routers, peers, time.time() - (self._started_at or time.time()))
 
     def stop(self) -> None:
         """Stop serving: close the session (which ends the serving threads), join them."""

@@ -149,8 +149,3 @@ class RunDir:
             return True
         finally:
             os.close(fd)
-
-
-def run_dir_busy(out: Path) -> bool:
-    """True if a training holds the lock of run directory ``out`` right now."""
-    return RunDir(Path(out)).is_busy()

@@ -79,11 +79,6 @@ class TrustSet:
     def __contains__(self, kid: object) -> bool:
         return kid in self._keys
 
-    @property
-    def key_ids(self) -> tuple[str, ...]:
-        """The trusted key ids, sorted."""
-        return tuple(sorted(self._keys))
-
     def name_of(self, kid: str) -> str | None:
         """The name a trusted key was loaded under, or ``None`` if ``kid`` is not trusted."""
         entry = self._keys.get(kid)

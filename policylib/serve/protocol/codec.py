@@ -244,18 +244,6 @@ class ActReplyEncoder:
         return b"".join((head, raw, self._tail, _SEQ_KEY, msgpack.packb(seq)))
 
 
-def encode_act_reply(action: np.ndarray, task: str, adapter: str, seq: int | None = None) -> bytes:
-    """Encode one ``act`` reply: ``ActReplyEncoder(task, adapter)(action, seq)``.
-
-    :param action: the action.
-    :param task: the task that computed it.
-    :param adapter: its adapter digest.
-    :param seq: the request's ``seq``.
-    :return: the payload.
-    """
-    return ActReplyEncoder(task, adapter)(action, seq)
-
-
 def decode_act_reply(data: bytes | bytearray | memoryview) -> Action:
     """Decode an ``act`` reply (the rules of :class:`ActReply`, without pydantic).
 
