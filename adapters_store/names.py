@@ -25,8 +25,10 @@ __all__ = [
     "DIGEST_PATTERN",
     "TASK_NAME_PATTERN",
     "TASK_NAME_MAX_LEN",
+    "MIN_PREFIX_HEX",
     "Digest",
     "digest_of",
+    "digest_prefix",
     "is_digest",
     "parse_digest",
     "validate_task_name",
@@ -35,6 +37,9 @@ __all__ = [
 DIGEST_ALGO = "sha256"
 DIGEST_PREFIX = "sha256:"
 DIGEST_PATTERN = re.compile(r"^sha256:[0-9a-f]{64}$")
+#: Fewest hex digits of a digest prefix (after ``sha256:``, or bare) that a lookup accepts.
+MIN_PREFIX_HEX = 4
+_HEX = frozenset("0123456789abcdef")
 TASK_NAME_MAX_LEN = 128
 TASK_NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
@@ -82,6 +87,16 @@ def digest_of(data: bytes | bytearray | memoryview) -> Digest:
 def is_digest(value: object) -> bool:
     """Return ``True`` if ``value`` is a well-formed full digest string."""
     return isinstance(value, str) and bool(DIGEST_PATTERN.fullmatch(value))
+
+
+def digest_prefix(text: str) -> str | None:
+    """The hex digits of a digest or digest prefix, lower-cased, or ``None`` if ``text`` is not one.
+
+    The grammar every command shares: ``sha256:`` then hex digits, or the hex digits alone;
+    from :data:`MIN_PREFIX_HEX` to 64 of them (64: a full digest).
+    """
+    h = text.strip().lower().removeprefix(DIGEST_PREFIX)
+    return h if MIN_PREFIX_HEX <= len(h) <= 64 and set(h) <= _HEX else None
 
 
 def parse_digest(value: str) -> Digest:

@@ -38,7 +38,7 @@ from .errors import (
 from .formats import KIND_BASE, KIND_SIGNATURE, ParsedObject
 from .fsio import atomic_write_text
 from .layout import Layout, StoreLock, sync_dir
-from .names import DIGEST_PREFIX, Digest, digest_of
+from .names import DIGEST_PREFIX, MIN_PREFIX_HEX, Digest, digest_of, digest_prefix
 from .readers import MAX_OBJECT_BYTES, open_regular, read_regular
 from .safetensors_header import is_json_document
 
@@ -48,8 +48,6 @@ log = logging.getLogger(__name__)
 
 #: Temp files older than this are swept even if their writer's PID is alive.
 TMP_MAX_AGE_SECONDS = 3600.0
-#: Shortest digest prefix (hex characters after ``sha256:``) that :meth:`ObjectFiles.match_prefix` accepts.
-MIN_PREFIX_HEX = 4
 _HOST = socket.gethostname().replace(os.sep, "-") or "localhost"
 _HEX = frozenset("0123456789abcdef")
 
@@ -229,22 +227,22 @@ class ObjectFiles:
                     strays.append(Path(e.path))
 
     def match_prefix(self, text: str) -> Digest:
-        """Return the one object whose digest starts with ``text`` (``sha256:`` + hex).
+        """Return the one object whose digest starts with ``text`` (:func:`~adapters_store.names.digest_prefix`).
 
         :raises InvalidName: malformed, too short, or ambiguous prefix.
         :raises ObjectNotFound: no object matches.
         """
-        h = text[len(DIGEST_PREFIX) :].lower()
-        if len(h) == 64:
-            d = Digest(text)
-            if not self.has(d):
-                raise ObjectNotFound(f"object {d} not found in store {self.layout.root}")
-            return d
-        if len(h) < MIN_PREFIX_HEX or len(h) > 64 or not set(h) <= _HEX:
+        h = digest_prefix(text)
+        if h is None:
             raise InvalidName(
                 f"invalid digest {text!r}: expected 'sha256:' followed by 64 (or at least "
                 f"{MIN_PREFIX_HEX}) hex characters"
             )
+        if len(h) == 64:
+            d = Digest(DIGEST_PREFIX + h)
+            if not self.has(d):
+                raise ObjectNotFound(f"object {d} not found in store {self.layout.root}")
+            return d
         try:
             matches = sorted(n for n in os.listdir(self.layout.objects / h[:2]) if n.startswith(h[2:]) and len(n) == 62)
         except FileNotFoundError:

@@ -17,6 +17,7 @@ from typing import Any
 import typer
 
 from policylib.exitcodes import fail
+from policylib.spec import DEFAULT_ROBOT
 
 __all__ = [
     "DEFAULT_ROBOT",
@@ -34,8 +35,6 @@ __all__ = [
     "setup_logging",
 ]
 
-#: Default robot id (:data:`policylib.serve.protocol.DEFAULT_ROBOT`).
-DEFAULT_ROBOT = "robot0"
 ZENOH_MODES = ("peer", "client")
 
 ROBOT_HELP = "Robot id: the <robot> chunk of the key expressions policylib/<robot>/..."

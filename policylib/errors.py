@@ -23,12 +23,11 @@ exception into the code of its error reply (``internal`` for anything without on
     ├── ServingError              (the runtime's errors)
     │   ├── NoActiveTask          no_active_task
     │   ├── TaskMismatch          task_mismatch
-    │   ├── BadObservation        bad_obs
     │   ├── BadPolicyError        bad_policy
     │   └── StorageError          storage_error
     ├── ProtocolError             bad_request   (the codec's errors, either side)
     │   ├── BadRequest            bad_request
-    │   ├── BadObs                bad_obs
+    │   ├── BadObservation        bad_obs       (also a ValueError; the codec's and the runtime's)
     │   ├── TooLarge              too_large
     │   ├── DigestMismatch        corrupt_adapter
     │   └── BadReply              bad_request
@@ -148,12 +147,6 @@ class TaskMismatch(ServingError):
     code: ClassVar[str] = ErrorCode.TASK_MISMATCH.value
 
 
-class BadObservation(ServingError, ValueError):
-    """An observation of the wrong length or dtype, or with a non-finite value."""
-
-    code: ClassVar[str] = ErrorCode.BAD_OBS.value
-
-
 class BadPolicyError(ServingError):
     """The active policy computed an unusable action (a non-finite value); it is never sent."""
 
@@ -183,8 +176,9 @@ class BadRequest(ProtocolError):
     """Not msgpack, not a map, a missing or ill-typed field, trailing bytes, ext types..."""
 
 
-class BadObs(ProtocolError):
-    """An observation field that is not float32 ``bin`` or an array of numbers, or is too long."""
+class BadObservation(ProtocolError, ValueError):
+    """An observation that is not float32 ``bin`` or an array of numbers, is too long (the codec),
+    or has the wrong length or a non-finite value (the runtime)."""
 
     code: ClassVar[str] = ErrorCode.BAD_OBS.value
 

@@ -116,3 +116,8 @@ def closest_tasks(name: str, n: int = 3) -> list[str]:
 def is_critic(name: str) -> bool:
     """Whether a parameter or module name belongs to the critic."""
     return any(name == p or name.startswith(p + ".") for p in CRITIC_PREFIXES)
+
+
+#: The robot id a server, a client and every command use when none is given (the ``<robot>``
+#: chunk of ``policylib/<robot>/...``).
+DEFAULT_ROBOT = "robot0"

@@ -16,28 +16,26 @@ A bare hex string that is one of the robot's task names is that task.
 from __future__ import annotations
 
 import difflib
-import re
 from collections.abc import Iterable, Mapping
 
+from adapters_store.names import DIGEST_PREFIX, MIN_PREFIX_HEX, digest_prefix
 from policylib.errors import ConfigError
 
 __all__ = ["MIN_PREFIX", "ACCEPTED_FORMS", "looks_like_digest", "known_digests", "resolve_target", "suggest_tasks"]
 
-#: Fewest hex digits of a digest prefix (the store's rule as well).
-MIN_PREFIX = 4
+#: Fewest hex digits of a digest prefix (the store's rule: :data:`adapters_store.names.MIN_PREFIX_HEX`).
+MIN_PREFIX = MIN_PREFIX_HEX
 #: The forms a select target may take, for messages.
 ACCEPTED_FORMS = (
     f"a task name, a digest (sha256:<64 hex>), or an unambiguous digest prefix of at least {MIN_PREFIX} hex digits "
     "(with or without sha256:)"
 )
-_HEX = re.compile(r"^[0-9a-f]+$")
-_PREFIX = "sha256:"
+_PREFIX = DIGEST_PREFIX
 
 
 def looks_like_digest(target: str) -> bool:
     """Whether ``target`` is meant as a digest: it starts with ``sha256:`` or is hex digits only."""
-    t = target.strip().lower()
-    return t.startswith(_PREFIX) or (len(t) >= MIN_PREFIX and _HEX.match(t) is not None)
+    return target.strip().lower().startswith(_PREFIX) or digest_prefix(target) is not None
 
 
 def known_digests(status: object) -> tuple[dict[str, list[str]], bool]:
@@ -78,8 +76,8 @@ def resolve_target(target: str, status: object, robot: str = "the robot") -> str
     tasks = list(getattr(status, "tasks", []) or [])
     if t in tasks or not looks_like_digest(t):
         return t
-    hexpart = t.lower().removeprefix(_PREFIX)
-    if not (MIN_PREFIX <= len(hexpart) <= 64 and _HEX.match(hexpart)):
+    hexpart = digest_prefix(t)
+    if hexpart is None:
         raise ConfigError(f"{target!r} is not a digest or digest prefix; a select takes {ACCEPTED_FORMS}")
     if len(hexpart) == 64:
         return _PREFIX + hexpart

@@ -163,16 +163,16 @@ def test_put_layout_readonly_and_dedupe(store: Store, small: dict[str, bytes]) -
     assert store.has(d) and not store.has("sha256:" + "0" * 64)
 
 
-def test_put_file_and_info(store: Store, small: dict[str, bytes], tmp_path: Path) -> None:
+def test_add_base_from_a_file_and_info(store: Store, small: dict[str, bytes], tmp_path: Path) -> None:
     f = tmp_path / "base.safetensors"
     f.write_bytes(small["base"])
-    d = store.put_file(f)
+    d = store.add_base(f).digest
     info = store.info(d)
     assert info.kind == "base" and info.size == len(small["base"]) and info.base_digest is None
     assert info.meta["obs_dim"] == 5 and info.tensors["action_net.weight"] == (2, 8)
     json.dumps(info.to_json())
     with pytest.raises(StoreError, match="cannot read"):
-        store.put_file(tmp_path / "missing.safetensors")
+        store.add_base(tmp_path / "missing.safetensors")
 
 
 def test_get_errors(store: Store) -> None:

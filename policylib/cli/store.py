@@ -18,7 +18,6 @@ from __future__ import annotations
 import datetime as _dt
 import json as _json
 import logging
-import re
 from pathlib import Path
 from typing import Any
 
@@ -74,10 +73,13 @@ def _open(store: Path | None, *, create: bool = False) -> Store:
 
 def _target(st: Store, target: str) -> str:
     """A task name as given, bare hex digits (not a task of ``st``) as a ``sha256:`` digest or prefix."""
+    from adapters_store.names import DIGEST_PREFIX, digest_prefix
+
     t = target.strip()
-    if _HEX.match(t.lower()) and len(t) >= 4 and st.ref(t) is None:
-        return "sha256:" + t.lower()
-    return t
+    h = digest_prefix(t)
+    if h is None or (not t.lower().startswith(DIGEST_PREFIX) and st.ref(t) is not None):
+        return t
+    return DIGEST_PREFIX + h
 
 
 def _when(t: Any) -> str:
@@ -85,9 +87,6 @@ def _when(t: Any) -> str:
         return _dt.datetime.fromtimestamp(float(t)).isoformat(timespec="seconds")
     except (TypeError, ValueError, OverflowError, OSError):
         return "?"
-
-
-_HEX = re.compile(r"^[0-9a-f]+$")
 
 
 def _table(rows: list[list[str]], header: list[str]) -> None:
@@ -362,7 +361,7 @@ def rollback_cmd(
     with user_errors(catch_all=True):
         st = _open(store)
         before = st.ref(task)
-        d = st.rollback(task, "sha256:" + to.lower() if to is not None and _HEX.match(to.lower()) else to)
+        d = st.rollback(task, to if to is None else _target(st, to))
         if json:
             emit_json({"task": task, "digest": d, "previous": before})
             return

@@ -22,7 +22,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-_ACTIVATIONS = {"tanh": np.tanh, "relu": lambda x, out: np.maximum(x, np.float32(0.0), out=out)}
+#: The MLP activations by SB3 name, each called ``f(x, out=x)`` (in place, float32); the serving
+#: actor's and the training rollouts' (:class:`policylib.train.rollout.NumpyActor`).
+ACTIVATIONS = {"tanh": np.tanh, "relu": lambda x, out: np.maximum(x, np.float32(0.0), out=out)}
 
 
 def _np(x) -> np.ndarray:
@@ -126,8 +128,8 @@ class Actor:
             int(k.split(".")[2]) for k in state if k.startswith("mlp_extractor.policy_net.") and k.endswith(".weight")
         )
         names = [f"mlp_extractor.policy_net.{i}" for i in idx]
-        if activation not in _ACTIVATIONS:
-            raise ValueError(f"unknown activation {activation!r} (expected one of {sorted(_ACTIVATIONS)})")
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"unknown activation {activation!r} (expected one of {sorted(ACTIVATIONS)})")
         lowrank = {k: tuple(_np(t) for t in v) for k, v in dict(lowrank or {}).items()}
         unknown = set(lowrank) - set(names) - {"action_net"}
         if unknown:
@@ -152,7 +154,7 @@ class Actor:
         self.inv_std = (1.0 / np.sqrt(np.asarray(var, dtype=np.float64) + float(epsilon))).astype(np.float32)
         self.clip, self.nclip = np.float32(clip), np.float32(-clip)
         self.low, self.high = _np(low), _np(high)
-        self._act = _ACTIVATIONS[activation]
+        self._act = ACTIVATIONS[activation]
         kept = (
             ()
             if self.merged

@@ -41,13 +41,10 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from policylib.errors import ConfigError
 from policylib.files.artifacts import plain_state_dict
+from policylib.serve.actor import ACTIVATIONS
 from policylib.train.config import RolloutBackend, check_backend
 
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
-_ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
-    "tanh": lambda h: np.tanh(h, out=h),
-    "relu": lambda h: np.maximum(h, 0, out=h),
-}
 
 Layers = list[tuple[np.ndarray, np.ndarray]]
 
@@ -70,7 +67,7 @@ def _check_supported(policy: ActorCriticPolicy) -> str:
     :raises ConfigError: for anything but an MLP policy with diagonal Gaussian actions.
     """
     name = getattr(policy.activation_fn, "__name__", "").lower()
-    if name not in _ACTIVATIONS:
+    if name not in ACTIVATIONS:
         raise ConfigError(f"NumPy rollouts support tanh and relu MLPs, not {policy.activation_fn}")
     if not isinstance(policy.action_dist, DiagGaussianDistribution) or policy.squash_output:
         raise ConfigError(f"NumPy rollouts need diagonal Gaussian actions, got {type(policy.action_dist).__name__}")
@@ -89,7 +86,7 @@ class NumpyActor:
     """
 
     def __init__(self, policy: ActorCriticPolicy) -> None:
-        self._act = _ACTIVATIONS[_check_supported(policy)]
+        self._act = ACTIVATIONS[_check_supported(policy)]
         state = plain_state_dict(policy)
         self.layers = _layers(state, "mlp_extractor.policy_net.")
         self.head = _linear(state, "action_net")
@@ -103,7 +100,7 @@ class NumpyActor:
         for w, b in self.layers:
             x = x @ w
             x += b
-            self._act(x)
+            self._act(x, out=x)
         out = x @ self.head[0]
         out += self.head[1]
         return out

@@ -17,7 +17,7 @@ See ``docs/protocol.md`` for the same contract with examples.
 from __future__ import annotations
 
 from policylib.errors import (
-    BadObs,
+    BadObservation,
     BadReply,
     BadRequest,
     DigestMismatch,
@@ -147,7 +147,7 @@ __all__ = [
     "Action",
     "AddReply",
     "AddRequest",
-    "BadObs",
+    "BadObservation",
     "BadReply",
     "BadRequest",
     "DigestMismatch",

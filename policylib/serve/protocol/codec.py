@@ -28,7 +28,7 @@ import msgpack
 import numpy as np
 from pydantic import ValidationError
 
-from policylib.errors import BadObs, BadReply, BadRequest, ProtocolError, RemoteInternal, ServiceError, TooLarge
+from policylib.errors import BadObservation, BadReply, BadRequest, ProtocolError, RemoteInternal, ServiceError, TooLarge
 from policylib.serve.protocol.errors import code_of, error_message, service_error
 from policylib.serve.protocol.keys import (
     ACT,
@@ -179,7 +179,7 @@ def decode_act(data: bytes | bytearray | memoryview) -> tuple[np.ndarray, int | 
     give the same result.
 
     :param data: the payload.
-    :raises TooLarge, BadRequest, BadObs: only protocol errors.
+    :raises TooLarge, BadRequest, BadObservation: only protocol errors.
     :return: the observation, ``seq`` and ``task`` (``None`` when absent).
     """
     if len(data) == _ACT_FAST_LEN and data[: len(ACT_FAST_PREFIX)] == ACT_FAST_PREFIX:
@@ -289,7 +289,7 @@ def _validate(model: type[Message], obj: dict[str, Any], endpoint: str) -> Messa
     except ValidationError as e:
         obs_errors = [x for x in e.errors(include_url=False) if x["loc"][:1] == ("obs",) and x["type"] != "missing"]
         if obs_errors:
-            raise BadObs(f"{endpoint}: obs: {obs_errors[0]['msg'].removeprefix('Value error, ')}") from None
+            raise BadObservation(f"{endpoint}: obs: {obs_errors[0]['msg'].removeprefix('Value error, ')}") from None
         raise BadRequest(f"{endpoint}: {error_message(e)}") from None
 
 
@@ -298,7 +298,7 @@ def decode_request(endpoint: str, data: bytes | bytearray | memoryview | None) -
 
     :param endpoint: one of the queryable endpoints.
     :param data: the payload.
-    :raises TooLarge, BadRequest, BadObs: only protocol errors.
+    :raises TooLarge, BadRequest, BadObservation: only protocol errors.
     :return: the endpoint's request model.
     """
     if endpoint == ACT:

@@ -18,13 +18,12 @@ from __future__ import annotations
 import re
 
 from policylib.errors import BadRequest
+from policylib.spec import DEFAULT_ROBOT
 
 #: Version of the wire contract (reported by ``status``; bumped on incompatible changes).
 PROTOCOL_VERSION = 1
 #: First chunk of every key expression.
 KEY_PREFIX = "policylib"
-#: Default robot id.
-DEFAULT_ROBOT = "robot0"
 #: Robot ids: one key-expression chunk without wildcards or special characters.
 ROBOT_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 

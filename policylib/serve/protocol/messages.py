@@ -18,7 +18,7 @@ import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 from policylib import __version__
-from policylib.errors import BadObs
+from policylib.errors import BadObservation
 from policylib.serve.protocol.keys import (
     ACT,
     ADD,
@@ -55,22 +55,24 @@ def f32_array(data: bytes, n: int | None = None, what: str = "array") -> np.ndar
     :param data: the bytes.
     :param n: the number of values required (``None``: any).
     :param what: the field's name, for the message.
-    :raises BadObs: length not a multiple of 4 (or not ``n`` values).
+    :raises BadObservation: length not a multiple of 4 (or not ``n`` values).
     :return: the array.
     """
     if len(data) % 4:
-        raise BadObs(f"{what} must be little-endian float32 bytes, got {len(data)} bytes (not a multiple of 4)")
+        raise BadObservation(f"{what} must be little-endian float32 bytes, got {len(data)} bytes (not a multiple of 4)")
     if n is not None and len(data) != 4 * n:
-        raise BadObs(f"{what} must have {n} float32 values ({4 * n} bytes), got {len(data) // 4} ({len(data)} bytes)")
+        raise BadObservation(
+            f"{what} must have {n} float32 values ({4 * n} bytes), got {len(data) // 4} ({len(data)} bytes)"
+        )
     return np.frombuffer(data, dtype=F32LE).astype(np.float32)
 
 
 def _list_obs(value: list[Any]) -> np.ndarray:
     if len(value) > MAX_OBS_VALUES:
-        raise BadObs(f"obs has {len(value)} values, more than {MAX_OBS_VALUES}")
+        raise BadObservation(f"obs has {len(value)} values, more than {MAX_OBS_VALUES}")
     for v in value:
         if type(v) is not float and type(v) is not int:
-            raise BadObs(f"obs values must be numbers, got {type(v).__name__}")
+            raise BadObservation(f"obs values must be numbers, got {type(v).__name__}")
     with np.errstate(over="ignore"):
         try:
             return np.array(value, dtype=np.float32)
@@ -88,19 +90,19 @@ def decode_obs(value: Any) -> np.ndarray:
     here: type, dtype and a bound on the length.
 
     :param value: the unpacked field.
-    :raises BadObs: not a float32 ``bin`` or an array of numbers, or longer than :data:`MAX_OBS_VALUES`.
+    :raises BadObservation: not a float32 ``bin`` or an array of numbers, or longer than :data:`MAX_OBS_VALUES`.
     :return: the observation.
     """
     if type(value) is bytes:
         n = len(value)
         if n % 4:
-            raise BadObs(f"obs must be little-endian float32 bytes, got {n} bytes (not a multiple of 4)")
+            raise BadObservation(f"obs must be little-endian float32 bytes, got {n} bytes (not a multiple of 4)")
         if n > 4 * MAX_OBS_VALUES:
-            raise BadObs(f"obs has {n} bytes, more than {4 * MAX_OBS_VALUES}")
+            raise BadObservation(f"obs has {n} bytes, more than {4 * MAX_OBS_VALUES}")
         return np.frombuffer(value, F32LE)  # a read-only view: no copy on the hot path
     if isinstance(value, list):
         return _list_obs(value)
-    raise BadObs(
+    raise BadObservation(
         f"obs must be float32 bin ({4 * OBS_DIM} bytes) or an array of {OBS_DIM} numbers, got {type(value).__name__}"
     )
 
