@@ -72,7 +72,7 @@ def inproc_act(store_dir: Path, obs: np.ndarray, n: int, block: int = 1000) -> d
 
     The two hot rows run interleaved in blocks of ``block`` calls, so they see the same
     machine. The idle-gap row runs on its own afterwards: interleaved, its sleeps (the vCPU
-    idles) slow the hot block after each of its blocks (docs/performance-notes.md, "Order of the
+    idles) slow the hot block after each of its blocks (docs/performance-notes.md, "Order of
     in-process rows").
     """
     from adapters_store import Store

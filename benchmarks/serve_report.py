@@ -438,8 +438,8 @@ def load_markdown(r: dict[str, Any]) -> str:
             "started by the benchmark after the idle rows and stopped at the end. Every zenoh process (the servers, "
             "the echo, the client) runs zenoh's runtimes on one thread, as policylib's sessions do, unless its row "
             "says otherwise. The peers come first, then the "
-            'levers: the shipped act with one change each, then two combined (docs/performance-notes.md, "The act '
-            'path under load").',
+            'levers: the shipped act with one change each, then two combined (docs/performance-notes.md, "Serving '
+            'levers").',
             "",
             *md_table(_LOAD_HEADER, _load_table(load, (*PEER_ROWS, *LEVER_ROWS))),
             "",

@@ -97,7 +97,7 @@ class QueryPoller:
     The spin backs off while the CPU is contended (:class:`~policylib.serve.hostqos.SpinBackoff`):
     once spins keep losing the CPU to other runnable threads, the thread sleeps in ``recv()``
     after every act for a back-off that grows while the contention lasts, then tries a spin
-    again (docs/performance-notes.md, "The act path under load").
+    again (docs/performance-notes.md, "A spin that backs off under contention").
 
     :param queryable: a zenoh queryable with a FIFO channel handler.
     :param poll_us: the polling window, in µs.
