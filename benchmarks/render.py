@@ -26,6 +26,8 @@ SECTIONS: dict[str, tuple[str, str, str | None]] = {
     "fleet": ("benchmarks.fleet", "markdown", "## Fleet: many robots per process"),
     "soak": ("benchmarks.soak_report", "markdown", "## Soak"),
     "install": ("benchmarks.install_report", "render", None),
+    "serve-rate": ("benchmarks.rate", "markdown", "## Serve at the robot's rate"),
+    "rollout": ("benchmarks.rollout", "markdown", "## Rollout: one publish to many robots"),
 }
 
 

@@ -24,7 +24,8 @@ exception into the code of its error reply (``internal`` for anything without on
     │   ├── NoActiveTask          no_active_task
     │   ├── TaskMismatch          task_mismatch
     │   ├── BadPolicyError        bad_policy
-    │   └── StorageError          storage_error
+    │   ├── StorageError          storage_error
+    │   └── RegistryUnreachable   registry_unreachable
     ├── ProtocolError             bad_request   (the codec's errors, either side)
     │   ├── BadRequest            bad_request
     │   ├── BadObservation        bad_obs       (also a ValueError; the codec's and the runtime's)
@@ -58,6 +59,7 @@ class ErrorCode(str, Enum):
     BAD_POLICY = "bad_policy"
     STORAGE_ERROR = "storage_error"
     TOO_LARGE = "too_large"
+    REGISTRY_UNREACHABLE = "registry_unreachable"
     INTERNAL = "internal"
 
 
@@ -161,6 +163,15 @@ class StorageError(ServingError):
     """
 
     code: ClassVar[str] = ErrorCode.STORAGE_ERROR.value
+
+
+class RegistryUnreachable(ServingError):
+    """No registry answered a robot's fetch in time: none reachable, or a transfer that stalled.
+
+    A ``select`` of a task the robot does not hold raises it; the previous task keeps serving.
+    """
+
+    code: ClassVar[str] = ErrorCode.REGISTRY_UNREACHABLE.value
 
 
 # --------------------------------------------------------------------------- wire codec
@@ -295,6 +306,12 @@ class RemoteTooLarge(ServiceError):
     """The payload exceeded the endpoint's limit."""
 
     code = ErrorCode.TOO_LARGE.value
+
+
+class RemoteRegistryUnreachable(ServiceError):
+    """The robot could not fetch the adapter from a registry; the previous task serves."""
+
+    code = ErrorCode.REGISTRY_UNREACHABLE.value
 
 
 class RemoteInternal(ServiceError):

@@ -80,4 +80,6 @@ def test_the_document_is_rendered_again_from_the_records(tmp_path: Path) -> None
     assert f"{res['get_verified']['p99_ms']:.3f}" in first  # the figure the section reports
     md.unlink()
     assert render_all(md) == ["store"] and md.read_text() == first
-    assert set(SECTIONS) == {"train", "store", "serve", "serve-load", "fleet", "soak", "install"}
+    assert {"train", "store", "serve", "serve-load", "fleet", "soak", "install", "serve-rate", "rollout"} <= set(
+        SECTIONS
+    )

@@ -261,6 +261,9 @@ def test_bench_fleet_quick(tmp_path):
     text = out.read_text()
     assert "<!-- bench:fleet:start -->" in text
     assert "| 2 | one process | 1 | 2 |" in text and "| 2 | one process per robot | 2 | 2 |" in text
+    assert "| 2 | one process, an act thread per robot | 1 | 2 |" in text  # serve --no-batch beside it
+    assert "threads" not in res["results"][1]  # one robot is never batched
+    assert all(r[lay]["cpu_per_act_us"] > 0 for r in res["results"].values() for lay in ("one", "per-robot"))
     assert res["targets"]["memory_ratio"] is None
     record = json.loads((tmp_path / "benchmarks" / "fleet.json").read_text())  # the record the section comes from
     assert sorted(record["results"], key=int) == [str(n) for n in QUICK["counts"]]

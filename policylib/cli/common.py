@@ -45,7 +45,7 @@ from policylib.exitcodes import (
     run_app,
     user_errors,
 )
-from policylib.spec import METAWORLD_V3_TASKS, closest_tasks
+from policylib.family import METAWORLD_V3, TaskFamily
 
 __all__ = [
     "EXIT_OK",
@@ -76,6 +76,7 @@ __all__ = [
     "progress",
     "warn",
     "unknown_task_message",
+    "adapter_family",
     "check_task",
     "read_input",
     "adapter_task",
@@ -152,34 +153,54 @@ def progress(description: str, total: int) -> Iterator[Callable[..., None]]:
 # ----------------------------------------------------------------------------- task names
 
 
-def unknown_task_message(task: str) -> str:
-    """The message for a name that is not a Meta-World v3 task: the closest names, never all 50.
+def unknown_task_message(task: str, family: TaskFamily = METAWORLD_V3) -> str:
+    """The message for a name that is not a task of ``family``: the closest names, never all 50.
 
     :param task: the name given.
+    :param family: the task family (default: Meta-World v3).
     :return: ``unknown task 'x': not a Meta-World v3 task; did you mean a, b?`` (or, with no
         close name, the pointer to ``policylib tasks``).
     """
-    close = closest_tasks(task)
-    hint = f"did you mean {', '.join(close)}?" if close else "`policylib tasks` lists the valid names"
-    return f"unknown task {task!r}: not a Meta-World v3 task; {hint}"
+    return family.unknown_message(task)
 
 
-def check_task(task: str, *, force: bool = False, forceable: bool = False) -> str:
-    """Refuse a task name that is not a Meta-World v3 task, suggesting the closest names.
+def check_task(task: str, *, force: bool = False, forceable: bool = False, family: TaskFamily = METAWORLD_V3) -> str:
+    """Refuse a task name that is not a task of ``family`` (Meta-World v3 by default), suggesting the closest names.
 
     :param task: the ``--task`` value.
     :param force: accept it anyway, with a warning (store and push commands: a training or
         an evaluation needs a task Meta-World knows).
     :param forceable: the command has ``--force`` (the message says so).
+    :param family: the family of the base the task is for (:func:`policylib.family.family_of`).
     :raises UnknownTaskError: an unknown name without ``force`` (exit 2 through :func:`user_errors`).
     :return: ``task``.
     """
-    if task in METAWORLD_V3_TASKS:
+    if family.knows(task):
         return task
     if not force:
-        raise UnknownTaskError(unknown_task_message(task) + (" (--force accepts it)" if forceable else ""))
-    warn(f"task {task!r} is not a Meta-World v3 task (accepted with --force)")
+        raise UnknownTaskError(unknown_task_message(task, family) + (" (--force accepts it)" if forceable else ""))
+    warn(f"task {task!r} is not a {family.label} task (accepted with --force)")
     return task
+
+
+def adapter_family(data: bytes, source: str, base_meta: dict | None = None) -> TaskFamily:
+    """The task family an adapter file's task must belong to: its base's (``base_meta``), else
+    Meta-World v3 for an adapter of Meta-World's sizes and any name otherwise (the robot checks the base).
+
+    :param data: the adapter file's bytes.
+    :param source: its name, for messages.
+    :param base_meta: the metadata of its base, when known.
+    :raises adapters_store.InvalidObject: not a safetensors object of policylib.
+    """
+    from adapters_store import formats
+    from policylib.family import family_of
+
+    if base_meta is not None:
+        return family_of(base_meta)
+    parsed = formats.parse_object(data, source=source)
+    mean, log_std = parsed.tensors.get("obs_rms.mean"), parsed.tensors.get("log_std")
+    dims = {"obs_dim": mean.shape[0] if mean else 0, "act_dim": log_std.shape[0] if log_std else 0}
+    return family_of(dims)
 
 
 def read_input(path: Path) -> bytes:

@@ -51,6 +51,17 @@ DISCOVERY_TIMEOUT = 2.0
 ALIVE_ANY = f"{protocol.KEY_PREFIX}/*/{protocol.ALIVE}"
 
 
+def read_adapter_file(path: str | Path) -> bytes:
+    """An adapter file to push, read with the store's one bounded reader (a regular file of at
+    most :data:`adapters_store.MAX_OBJECT_BYTES`; a FIFO or a device is refused, never read).
+
+    :raises adapters_store.BadInputFile: missing, not a regular file, too large or unreadable.
+    """
+    from adapters_store.readers import read_input_file
+
+    return read_input_file(path, what="the adapter file")
+
+
 def waited_phrase(t0: float, timeout: float) -> str:
     """``"within 3 s"``: the time waited since ``t0`` (``time.monotonic()``), as a message says it.
 
@@ -87,6 +98,8 @@ class PolicyClient:
         (the default): what ``config`` asks for (:func:`~policylib.serve.zconfig.is_lowlatency`)
         when the client opens its session; for a shared ``session``, whose config zenoh does not
         expose, unknown and treated as ``False`` (no check).
+    :param act_dim: the number of float32 an act reply must hold (``None``: any; a base's
+        ``status`` names its ``act_dim``).
     :raises ConfigError: ``spin_us`` outside ``[0, MAX_POLL_US]`` or not a number.
     """
 
@@ -99,8 +112,11 @@ class PolicyClient:
         session: zenoh.Session | None = None,
         spin_us: float = 0.0,
         lowlatency: bool | None = None,
+        act_dim: int | None = None,
     ) -> None:
         self.keys = Keys(robot)
+        #: the action size a reply must have (``None``: any; ``status`` names the base's, ``act_dim``)
+        self.act_dim = act_dim
         self.spin_s = check_poll_us(spin_us) * 1e-6  # before the session opens: nothing to clean up
         self._backoff = SpinBackoff() if self.spin_s else None
         self.robot = robot
@@ -171,7 +187,8 @@ class PolicyClient:
         payload = protocol.encode_act(np.asarray(obs, dtype=np.float32), seq, task)
         t0 = time.monotonic()
         replies = self._act_querier.get(payload=payload)
-        return protocol.decode_act_reply(self._first_reply(replies, self.keys.act, self.timeout, t0, self.spin_s))
+        data = self._first_reply(replies, self.keys.act, self.timeout, t0, self.spin_s)
+        return protocol.decode_act_reply(data, self.act_dim)
 
     def select(self, task: str, timeout: float | None = None) -> protocol.SelectReply:
         """Make ``task`` active; returns once the new adapter serves.
@@ -203,7 +220,7 @@ class PolicyClient:
             :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD` (a rank-8 adapter already is).
         :raises RemoteIncompatibleAdapter, RemoteCorruptAdapter, RemoteUntrustedAdapter, ServiceTimeout:
         """
-        data = Path(bundle).read_bytes() if isinstance(bundle, (str, Path)) else bytes(bundle)
+        data = read_adapter_file(bundle) if isinstance(bundle, (str, Path)) else bytes(bundle)
         digest = protocol.bundle_digest(data)
         req = protocol.encode(protocol.AddRequest(task=task, bundle=data, digest=digest, signature=signature or None))
         protocol.check_size(ADD, len(req))
@@ -229,9 +246,10 @@ class PolicyClient:
 
     # -- events --------------------------------------------------------------------------
     def publish_event(self, event: str, **fields: Any) -> None:
-        """Publish on ``policylib/<robot>/events`` (e.g. the controller's ``episode`` reports)."""
+        """Publish on ``policylib/<robot>/events/controller`` (the controller's ``episode`` reports,
+        ``safe_stop``, ``resumed``); subscribers ignore server event kinds published there."""
         if self._publisher is None:
-            self._publisher = self.session.declare_publisher(self.keys.events)
+            self._publisher = self.session.declare_publisher(self.keys.controller_events)
         self._publisher.put(protocol.encode_event(event, robot=self.robot, **fields))
 
     def subscribe_events(self, callback: Callable[[protocol.Event], None]):
@@ -260,11 +278,18 @@ def lowlatency_too_large(key: str, size: int) -> TooLarge:
 
 
 def events_key(robot: str = "*") -> str:
-    """The events key expression of ``robot``, or of every robot for ``*``.
+    """The events key expression of ``robot``, or of every robot for ``*``: the server's
+    ``events`` and the controller's ``events/controller`` (``events/**`` matches both).
 
     :raises BadRequest: an invalid robot id.
     """
-    return f"{protocol.KEY_PREFIX}/*/{protocol.EVENTS}" if robot == "*" else protocol.key(robot, protocol.EVENTS)
+    where = "*" if robot == "*" else protocol.validate_robot(robot)
+    return f"{protocol.KEY_PREFIX}/{where}/{protocol.EVENTS}/**"
+
+
+def _forged(sample: zenoh.Sample, ev: protocol.Event) -> bool:
+    """A server event kind published on a controller's key: a controller may not speak for the server."""
+    return str(sample.key_expr).endswith("/" + protocol.CONTROLLER_EVENTS) and ev.event in protocol.SERVER_EVENTS
 
 
 def subscribe_events(session: zenoh.Session, callback: Callable[[protocol.Event], None], robot: str = "*"):
@@ -285,6 +310,9 @@ def subscribe_events(session: zenoh.Session, callback: Callable[[protocol.Event]
             ev = protocol.decode_event(sample.payload.to_bytes())
         except ProtocolError as e:
             logger.debug("ignoring malformed event: %s", e)
+            return
+        if _forged(sample, ev):
+            logger.warning("ignoring a %r event published on %s: only the server emits it", ev.event, sample.key_expr)
             return
         try:
             callback(ev)
@@ -329,9 +357,9 @@ def push_adapter(
         exceeds :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD` (push without it: a
         ``serve --lowlatency`` server accepts a default-transport session).
     :raises ServiceError: the robot refused the adapter (code says why) or did not answer.
-    :raises OSError: the file cannot be read.
+    :raises adapters_store.BadInputFile: the file is missing, not a regular file, too large or unreadable.
     """
-    data = Path(path).read_bytes()
+    data = read_adapter_file(path)
     with PolicyClient(robot, config, timeout=timeout) as client:
         client.wait_ready(timeout=min(timeout, 10.0))
         reply = client.add_adapter(task, data, timeout=timeout, signature=signature)
