@@ -18,8 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from policylib.serve import zconfig
-from policylib.serve.registry import publish_adapter
+from policylib.serve import client_config, publish_adapter
 from supervisor.rollout import FleetSupervisor, parse_robots
 
 
@@ -34,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--until-success", type=int, default=0)
     ap.add_argument("--window", type=float, default=60.0)
     args = ap.parse_args(argv)
-    conf = zconfig.client_config([args.connect], mode=args.mode)
+    conf = client_config([args.connect], mode=args.mode)
     published = publish_adapter(args.adapter.read_bytes(), args.task, conf)
     print(json.dumps({"published": published.adapter, "task": args.task}))
     with FleetSupervisor(conf) as fleet:

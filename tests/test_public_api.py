@@ -15,6 +15,8 @@ from service_helpers import subprocess_env
 REPO = Path(__file__).resolve().parents[1]
 #: the modules the examples may import from: the package, its serving side and its bottom rooms
 PUBLIC_MODULES = {"policylib", "policylib.serve", "policylib.errors", "policylib.spec", "policylib.stats"}
+#: and the supervisor's library (a client of the wire contract of its own)
+PUBLIC_MODULES |= {"supervisor.api", "supervisor.rollout"}
 
 #: resolves every public name after the imports of one order; prints each name's identity and
 #: whether it is the very object its defining module holds

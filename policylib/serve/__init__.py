@@ -24,6 +24,7 @@ _EXPORTS: dict[str, str] = {
     "PolicyServer": "policylib.serve.server",
     "PolicyClient": "policylib.serve.client",
     "push_adapter": "policylib.serve.client",
+    "publish_adapter": "policylib.serve.registry",
     "serving_robots": "policylib.serve.client",
     "subscribe_events": "policylib.serve.client",
     "Controller": "policylib.serve.controller",

@@ -271,7 +271,7 @@ class PolicyServer:
         except Exception as e:  # the status path reports a store that cannot list its tasks
             logger.warning("cannot list the store's tasks: %s", e)
             return
-        for task, text in sorted(self.below_bar(refs).items()):
+        for task, text in sorted(self._services[self.robots[0]].below_bar(refs).items()):  # the marks are shared
             logger.warning("task %s is %s; selecting it still works", task, text)
 
     def locators(self) -> list[str]:
