@@ -10,21 +10,23 @@ first of: ``duration`` seconds elapsed, the controller reported a successful epi
       - task: reach-v3
         duration: 10         # seconds
       - task: push-v3
-        until: success       # the controller's {"event": "episode", "success": true} on events
+        until: success       # the controller's {"event": "episode", "success": true} on events/controller
         timeout: 120
       - task: pick-place-v3
         episodes: 5          # wait for 5 episode reports of this task
         timeout: 300
 
 Episode reports count for a step only if they name the step's task and arrive after the
-select was acknowledged.
+select was acknowledged, and once each: a report delivered again (the same controller ``run``
+id and ``episode`` number) is not counted twice.
 
 Zenoh gives a subscriber no authenticated identity of an event's publisher (a sample's
 ``source_info`` is whatever the publisher wrote), so the supervisor does not judge who
 sent an event: the deployment's access control does. With the configs of ``policylib
-secure init``, only the controller and operator roles (and the server) may publish on
-``events``, so a peer of another role, or without a certificate of the deployment's CA,
-cannot end a step (see docs/protocol.md, "events").
+secure init``, only the operator role and the server may publish on ``events`` and the
+controller only on ``events/controller`` (where server event kinds are ignored), so a peer
+of another role, or without a certificate of the deployment's CA, cannot end a step (see
+docs/protocol.md, "events").
 """
 
 from __future__ import annotations
@@ -105,7 +107,7 @@ def load_plan(path: Path | str) -> Plan:
 
     p = Path(path)
     try:
-        raw = yaml.safe_load(read_input_file(p, MAX_PLAN_BYTES, what="the plan").decode("utf-8", "replace"))
+        raw = yaml.safe_load(read_input_file(p, MAX_PLAN_BYTES, what="it").decode("utf-8", "replace"))
     except BadInputFile as e:
         raise PlanError(f"cannot read plan {p}: {e.reason}") from None
     except yaml.YAMLError as e:
@@ -281,6 +283,7 @@ class Supervisor:
         )
         deadline = t0 + step.deadline_s
         end_by_event = step.until is not None or step.episodes is not None
+        seen: set[tuple[Any, Any]] = set()
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
@@ -294,6 +297,11 @@ class Supervisor:
             if ev.event != "episode" or ev.task != ack.task:
                 continue
             extra = ev.model_extra or {}
+            key = (extra.get("run"), extra.get("episode"))
+            if key[0] is not None and key[1] is not None:  # one report per controller run and episode
+                if key in seen:
+                    continue
+                seen.add(key)
             success = bool(extra.get("success", False))
             res.episodes += 1
             res.successes += int(success)
