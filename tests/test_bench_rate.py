@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from policylib.bench.batching import cpu_per_act_us, cpu_seconds, fleet_targets
-from policylib.bench.rate import markdown, paced, rate_targets
+from benchmarks.batching import cpu_per_act_us, cpu_seconds, fleet_targets
+from benchmarks.rate import markdown, paced, rate_targets
 
 
 def _m(p50, p99, n=100):
@@ -69,7 +69,7 @@ def test_fleet_targets_and_cpu():
 
 @pytest.mark.slow
 def test_bench_rate_quick(tmp_path):
-    from policylib.bench.rate import ROW_LABELS, run_rate_bench
+    from benchmarks.rate import ROW_LABELS, run_rate_bench
 
     out = tmp_path / "benchmarks.md"
     res = run_rate_bench(out, quick=True)

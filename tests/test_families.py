@@ -99,7 +99,7 @@ def test_codec_reads_observations_and_actions_of_any_size():
     assert not fast.flags.writeable and np.array_equal(fast, obs) and seq is None and task is None
     slow, _, _ = P.decode_act(data)  # another size than the base's: through msgpack, same values
     assert np.array_equal(slow, obs)
-    reply = P.encode_act_reply(np.array([1.5], np.float32), "pendulum-g6", "sha256:" + "0" * 64, seq=3)
+    reply = P.ActReplyEncoder("pendulum-g6", "sha256:" + "0" * 64)(np.array([1.5], np.float32), 3)
     assert P.decode_act_reply(reply, 1).action.tolist() == [1.5]
     assert P.decode_act_reply(reply, None).seq == 3
     with pytest.raises(P.BadReply, match=r"action must be 4 float32 \(16 bytes of bin\)"):

@@ -1,6 +1,6 @@
 """Real links, real faults: the controller and the operator's flows in the network lab.
 
-Four namespaces on one bridge (``policylib.bench.network.NetworkRig``): a zenoh router, the
+Four namespaces on one bridge (``benchmarks.network.NetworkRig``): a zenoh router, the
 policy server (a client of it), the robot's controller (a client reaching it through the
 lab's fault proxy) and an operator's host. The controller runs at 50 Hz on a real Meta-World
 environment. Assertions hold by construction: nothing executed late, stale or non-finite,
@@ -24,8 +24,8 @@ from conftest import REPO
 from netlab import require_lab
 
 from adapters_store import Store
-from policylib.bench.common import repo_env
-from policylib.bench.network import ROBOT, TASK, NetworkRig, conditions
+from benchmarks.common import repo_env
+from benchmarks.network import ROBOT, TASK, NetworkRig, conditions
 from policylib.errors import ServiceTimeout
 from policylib.exitcodes import EXIT_UNREACHABLE
 from policylib.library import LIBRARY_DIR, read_listing

@@ -81,7 +81,7 @@ def test_act_obs_as_list_of_numbers(obs):
     task=st.text(min_size=1, max_size=128),
 )
 def test_act_reply_round_trip(action, seq, task):
-    r = P.decode_act_reply(P.encode_act_reply(action, task, DIGEST, seq))
+    r = P.decode_act_reply(P.ActReplyEncoder(task, DIGEST)(action, seq))
     assert same_bits(r.action, action) and r.task == task and r.adapter == DIGEST and r.seq == seq
 
 
@@ -294,10 +294,10 @@ def test_oversize_is_rejected_before_unpacking(endpoint):
         (msgpack.packb({"obs": [0.0] * 2000}), P.BadRequest, "max_array_len"),
         (msgpack.packb({str(i): i for i in range(20)}), P.BadRequest, "max_map_len"),
         (msgpack.packb({"seq": 1}), P.BadRequest, "obs: Field required"),
-        (msgpack.packb({"obs": b"\x00" * 155}), P.BadObs, "not a multiple of 4"),
-        (msgpack.packb({"obs": "abc"}), P.BadObs, "obs must be float32 bin"),
-        (msgpack.packb({"obs": [True] * 39}), P.BadObs, "values must be numbers, got bool"),
-        (msgpack.packb({"obs": ["a"] * 39}), P.BadObs, "values must be numbers, got str"),
+        (msgpack.packb({"obs": b"\x00" * 155}), P.BadObservation, "not a multiple of 4"),
+        (msgpack.packb({"obs": "abc"}), P.BadObservation, "obs must be float32 bin"),
+        (msgpack.packb({"obs": [True] * 39}), P.BadObservation, "values must be numbers, got bool"),
+        (msgpack.packb({"obs": ["a"] * 39}), P.BadObservation, "values must be numbers, got str"),
         (msgpack.packb({"obs": [0.0] * 39, "seq": "1"}), P.BadRequest, "seq must be an integer"),
         (msgpack.packb({"obs": [0.0] * 39, "seq": 1.5}), P.BadRequest, "seq must be an integer"),
         (msgpack.packb({"obs": [0.0] * 39, "task": 3}), P.BadRequest, "task must be a non-empty string"),
@@ -397,7 +397,7 @@ def test_error_code_mapping():
         se.NonFiniteValues("x"): "corrupt_adapter",
         pe.ArtifactError("x"): "corrupt_adapter",
         P.BadRequest("x"): "bad_request",
-        P.BadObs("x"): "bad_obs",
+        P.BadObservation("x"): "bad_obs",
         P.TooLarge("x"): "too_large",
         P.DigestMismatch("x"): "corrupt_adapter",
         se.LockTimeout("x"): "storage_error",

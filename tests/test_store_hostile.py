@@ -215,7 +215,7 @@ def test_hostile_input_file_is_refused(tmp_path: Path, small: dict[str, bytes], 
     with pytest.raises(BadInputFile, match=what):
         _run(lambda: s.add_adapter(p, "t"))
     with pytest.raises(BadInputFile, match=what):
-        _run(lambda: s.put_file(p))
+        _run(lambda: s.add_base(p))
     ok = tmp_path / "ok.safetensors"
     ok.write_bytes(small["adapter"])
     with pytest.raises(BadInputFile, match=what):

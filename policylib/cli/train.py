@@ -142,9 +142,9 @@ def _train(cfg: Any, resume: bool, overwrite: bool = False) -> dict[str, Any]:
 
     :return: the run record.
     """
-    from policylib.train.loop import train
+    from policylib.train.loop import train_policy
 
-    result = run(train, cfg, resume=resume, overwrite=overwrite)
+    result = run(train_policy, cfg, resume=resume, overwrite=overwrite)
     rec = result.record
     fe = rec["final_eval"] or {}
     summary = {k: rec[k] for k in (*_RECORD_KEYS, "artifacts")} | {"final_success": fe.get("success_rate")}

@@ -208,7 +208,7 @@ class BatchedActs:
 def _decode(q: Any) -> tuple[np.ndarray, int | None, str | None]:
     """The ``(obs, seq, task)`` of an act query.
 
-    :raises BadRequest, TooLarge, BadObs: as on the single-robot path.
+    :raises BadRequest, TooLarge, BadObservation: as on the single-robot path.
     """
     payload = q.payload
     if payload is None:

@@ -61,6 +61,7 @@ def serve(
     cpu_latency_us: int | None = None,
     cpus: str | None = None,
     poll_us: float | None = None,
+    spin_backoff: bool = True,
     trust: Sequence[Path | str] = (),
     insecure: bool = False,
     lowlatency: bool = False,
@@ -70,11 +71,10 @@ def serve(
 ) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
-    With no ``listen``/``connect``/``zenoh_config`` this is the embedded default: a peer
-    listening on ``tcp/127.0.0.1:7447`` with multicast scouting off. With no ``store``, the
-    default store is used, seeded from the shipped library on a fresh robot. The other
-    parameters are those of :class:`PolicyServer` (``robots``: several robots in this one
-    process) and :func:`policylib.serve.zconfig.server_config`, and:
+    With no ``listen``/``connect``/``zenoh_config`` this is the embedded default: a peer listening on
+    ``tcp/127.0.0.1:7447``, multicast scouting off. With no ``store``, the default store is used,
+    seeded from the shipped library on a fresh robot. The other parameters are those of
+    :class:`PolicyServer` and :func:`policylib.serve.zconfig.server_config`, and:
 
     :param cpu_latency_us: hold a Linux CPU latency request of this many µs while serving
         (``0``: idle CPUs poll instead of sleeping; see :mod:`policylib.serve.hostqos`).
@@ -89,7 +89,6 @@ def serve(
     :raises policylib.errors.LatencyQosError: the request cannot be made, or the CPUs are not available.
     :raises policylib.errors.ConfigError: ``poll_us`` out of range, an unreadable trust key,
         or an unprotected session without ``insecure``.
-    :return: the process exit code.
     """
     _check_cpu_options(cpus, poll_us)  # a bad list is a start error before anything else happens
     conf = zconfig.server_config(
@@ -117,6 +116,7 @@ def serve(
             cache_bytes=cache_bytes,
             merge=merge,
             poll_us=poll_us,
+            spin_backoff=spin_backoff,
             trust=trust_set,
             batch=batch,
             registry=fetch_deadline is not None,

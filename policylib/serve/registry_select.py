@@ -97,7 +97,7 @@ class RegistrySelect:
 
     def _fetch_and_store(self, service, task: str, ref) -> None:
         """Fetch, check and store the ref's adapter (nothing is stored unless every check passes)."""
-        runtime, trust = service.runtime, service.server.trust
+        runtime, trust = service.runtime, service.options.trust
         bundle = self.client.fetch(ref.digest, ref.size, self.deadline_s)
         digest = check_bundle(bundle, ref.digest, runtime.base_digest, runtime.base_meta)
         try:

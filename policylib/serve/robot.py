@@ -32,17 +32,16 @@ import zenoh
 
 from policylib import __version__
 from policylib.errors import BadRequest
-from policylib.serve import hostqos, protocol, zconfig
+from policylib.serve import protocol, zconfig
 from policylib.serve.hostqos import SpinBackoff, poll
 from policylib.serve.inbox import Inbox
 from policylib.serve.intake import check_bundle
+from policylib.serve.options import ServiceOptions
 from policylib.serve.protocol import ACT, ADD, SELECT, STATUS, Keys
 from policylib.stats import percentiles
 
 logger = logging.getLogger(__name__)
 
-#: Capacity of each queryable's FIFO channel (queries beyond it wait in zenoh).
-QUEUE_SIZE = 256
 #: server-side act times kept for ``status`` (a power of two)
 ACT_TIMES = 4096
 #: error replies also logged as warnings: the robot's own state or policy is at fault, not the request
@@ -94,20 +93,19 @@ class QueryPoller:
     The spin backs off while the CPU is contended (:class:`~policylib.serve.hostqos.SpinBackoff`):
     once spins keep losing the CPU to other runnable threads, the thread sleeps in ``recv()``
     after every act for a back-off that grows while the contention lasts, then tries a spin
-    again (docs/performance-notes.md, "The act path under load").
+    again (docs/performance-notes.md, "A spin that backs off under contention").
 
     :param queryable: a zenoh queryable with a FIFO channel handler.
     :param poll_us: the polling window, in µs.
-    :param backoff: back off under contention (``None``: :data:`policylib.serve.hostqos.SPIN_BACKOFF`).
+    :param backoff: back off under contention (``False``: spin the whole window even then).
     """
 
     __slots__ = ("queryable", "window", "backoff", "_answered", "_hot")
 
-    def __init__(self, queryable, poll_us: float, backoff: bool | None = None) -> None:
+    def __init__(self, queryable, poll_us: float, backoff: bool = True) -> None:
         self.queryable = queryable
         self.window = float(poll_us) * 1e-6
-        on = hostqos.SPIN_BACKOFF if backoff is None else backoff
-        self.backoff: SpinBackoff | None = SpinBackoff() if on and self.window else None
+        self.backoff: SpinBackoff | None = SpinBackoff() if backoff and self.window else None
         self._answered = 0.0  # perf_counter when the previous query was answered
         self._hot = False
 
@@ -137,14 +135,13 @@ def state_file_for(store_root: Path, robot: str) -> Path:
 class RobotService:
     """The queryables, serving loops, events and counters of one robot of a server.
 
-    :param server: the :class:`~policylib.serve.server.PolicyServer` it belongs to (store, trust
-        policy, options).
+    :param options: what it shares with the other robots of its server (:class:`ServiceOptions`).
     :param robot: the robot id.
     :param runtime: the robot's :class:`~policylib.serve.runtime.Runtime` (on the server's fleet).
     """
 
-    def __init__(self, server: Any, robot: str, runtime: Any) -> None:
-        self.server = server
+    def __init__(self, options: ServiceOptions, robot: str, runtime: Any) -> None:
+        self.options = options
         self.keys = Keys(robot)
         self.robot = robot
         self.runtime = runtime
@@ -159,6 +156,8 @@ class RobotService:
         self._last_warning = ""
         self._codes: dict[str, int] = {}  # error replies by code (written under _codes_lock)
         self._codes_lock = threading.Lock()
+        #: the registry step of selects (set by a ``registry=True`` server once its session is open)
+        self.registry_select: Any = None
 
     @property
     def state_file(self) -> Path | None:
@@ -189,7 +188,7 @@ class RobotService:
             thread of its own. ``None``: a FIFO channel and an act thread of this robot's.
         :raises NetworkError: a declaration failed.
         """
-        queue_size = self.server.queue_size
+        queue_size = self.options.queue_size
         endpoints = [e for e in protocol.QUERYABLES if not (e == ACT and act_handler is not None)]
         try:
             self._publisher = session.declare_publisher(self.keys.events)
@@ -205,7 +204,7 @@ class RobotService:
             if act_handler is not None:
                 self._act_queryable = session.declare_queryable(self.keys.act, act_handler)
         except zenoh.ZError as e:
-            raise zconfig.session_error(e, self.server.config, f"declare the keys of robot {self.robot}") from None
+            raise zconfig.session_error(e, self.options.config, f"declare the keys of robot {self.robot}") from None
         handlers = {SELECT: self._handle_select, STATUS: self._handle_status, ADD: self._handle_add}
         self._queryables = queryables
         for endpoint, q in zip(endpoints, queryables, strict=True):
@@ -266,7 +265,7 @@ class RobotService:
         served = self.served
         encode = protocol.ActReplyEncoder("", "")  # replaced on the first act of each adapter
         ring, mask, clock = self._act_times, len(self._act_times) - 1, time.perf_counter
-        poller = QueryPoller(queryable, self.server.poll_us)
+        poller = QueryPoller(queryable, self.options.poll_us, self.options.spin_backoff)
         while True:
             try:
                 query = poller.next()
@@ -300,7 +299,7 @@ class RobotService:
         """What answers a query of ``endpoint`` beyond the queue's capacity: a ``bad_request`` error reply."""
 
         def refuse(query: Any) -> None:
-            exc = BadRequest(f"robot {self.robot} has {self.server.queue_size} {endpoint} requests waiting; try again")
+            exc = BadRequest(f"robot {self.robot} has {self.options.queue_size} {endpoint} requests waiting; try again")
             self._reply_error(query, exc, endpoint)
 
         return refuse
@@ -308,7 +307,7 @@ class RobotService:
     def _control_loop(self, inbox: Inbox, endpoint: str, handler: Callable[[bytes | None], bytes]) -> None:
         reply_key = zenoh.KeyExpr(protocol.key(self.robot, endpoint))
         limit = protocol.MAX_PAYLOAD[endpoint]
-        reply_limit = zconfig.LOWLATENCY_MAX_PAYLOAD if zconfig.is_lowlatency(self.server.config) else None
+        reply_limit = zconfig.LOWLATENCY_MAX_PAYLOAD if zconfig.is_lowlatency(self.options.config) else None
         while (query := inbox.recv()) is not None:
             with query:
                 try:
@@ -335,14 +334,14 @@ class RobotService:
             raise BadRequest('select needs a payload: {"task": <name>}')
         req = protocol.decode_request(SELECT, data)
         prev = self.runtime.active
-        via = self.server.registry_select
+        via = self.registry_select
         fetched, registry = False, None
         if via is not None:  # serve --registry: fetch a task this robot lacks or holds at an older adapter
             step = via.select(self, req.task)
             r, fetched, registry = step.result, step.fetched, step.registry
         else:
             r = self.runtime.select(req.task)
-        warning = self.server.bar_warning(r.task, r.digest)
+        warning = self.bar_warning(r.task, r.digest)
         if warning is not None:
             logger.warning("robot %s selected %s", self.robot, warning)
         self.publish(
@@ -366,25 +365,39 @@ class RobotService:
         return protocol.encode(reply)
 
     # -- status ------------------------------------------------------------------------
+    def bar_warning(self, task: str, digest: str) -> str | None:
+        """``<task> (adapter <digest>), which the shipped library marks below the 98% bar: held-out ...``,
+        or ``None`` for an adapter the library does not mark below its bar."""
+        found = self.options.library_marks.get(str(digest))
+        if found is None:
+            return None
+        return f"{task} (adapter {digest}), which the shipped library marks {found[1].text()}"
+
+    def below_bar(self, refs: dict[str, str]) -> dict[str, str]:
+        """The tasks of ``refs`` (task -> digest) whose adapter the shipped library marks below its bar,
+        task -> the mark's text."""
+        marks = self.options.library_marks
+        return {t: marks[d][1].text() for t, d in refs.items() if d in marks}
+
     def memory(self) -> dict[str, int]:
         """Bytes of this robot (``robot``: its act-time ring and its share of the folded copy it acts
         with) and of the whole process (``base``, ``adapters``, ``folded``, ``rss``), and ``robots``."""
         mem = {"robot": int(self._act_times.nbytes + self.runtime.own_nbytes())}
         mem.update(self.runtime.fleet.memory())
-        mem["robots"] = len(self.server.robots)
+        mem["robots"] = len(self.options.robots)
         return mem
 
     def status(self) -> protocol.StatusReply:
         """The current status (what the ``status`` queryable replies)."""
-        server, active = self.server, self.runtime.active
+        opts, active = self.options, self.runtime.active
         refs: dict[str, str] | None = None
         try:
-            refs = {t: str(d) for t, d in server.store.refs().items()}
+            refs = {t: str(d) for t, d in opts.store.refs().items()}
         except Exception as e:
             logger.warning("cannot list the store's tasks: %s", e)
         with self._codes_lock:
             codes = dict(self._codes)
-        routers, peers = server.link_counts()
+        links = opts.links()
         return protocol.StatusReply(
             robot=self.robot,
             active_task=active.task if active else None,
@@ -397,17 +410,17 @@ class RobotService:
             errors=sum(self.errors.values()),
             acts=self.served[ACT],
             errors_by_code=codes,
-            listeners=server.locators(),
-            routers=routers,
-            peers=peers,
-            uptime_s=server.uptime_s(),
+            listeners=links.listeners,
+            routers=links.routers,
+            peers=links.peers,
+            uptime_s=links.uptime_s,
             act_us=self.act_times_us(),
-            act_poll_us=server.poll_us,
-            trust_policy=server.trust.enabled,
-            signer=server.trust.signer_of(active.task, active.digest) if active else None,
-            robots=list(server.robots),
+            act_poll_us=opts.poll_us,
+            trust_policy=opts.trust.enabled,
+            signer=opts.trust.signer_of(active.task, active.digest) if active else None,
+            robots=list(opts.robots),
             memory=self.memory(),
-            below_bar=self.server.below_bar(refs or {}),
+            below_bar=self.below_bar(refs or {}),
             **self.runtime.fleet.spec.status_fields(),
             version=__version__,
             protocol=protocol.PROTOCOL_VERSION,
@@ -447,7 +460,7 @@ class RobotService:
         :raises adapters_store.StoreError: invalid task name or tensors, or the store write failed.
         :return: the reply (stored digest, whether it was stored already).
         """
-        store, trust = self.server.store, self.server.trust
+        store, trust = self.options.store, self.options.trust
         got = check_bundle(bundle, digest, self.runtime.base_digest, self.runtime.base_meta)
         new_signature = trust.accept_push(task, got, self.runtime.base_digest, signature)
         res = store.add_adapter(bundle, task)

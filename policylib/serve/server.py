@@ -51,8 +51,9 @@ from policylib.library.marks import below_bar_adapters
 from policylib.serve import protocol, zconfig
 from policylib.serve.batched import BatchedActs
 from policylib.serve.hostqos import check_poll_us
+from policylib.serve.options import QUEUE_SIZE, Links, ServiceOptions
 from policylib.serve.presence import Presence
-from policylib.serve.robot import ACT_TIMES, QUEUE_SIZE, QueryPoller, RobotService, state_file_for
+from policylib.serve.robot import ACT_TIMES, QueryPoller, RobotService, state_file_for
 from policylib.serve.trustcheck import AdapterTrust
 from policylib.trust import TrustSet
 
@@ -114,6 +115,8 @@ class PolicyServer:
         weights in its core's cache (docs/benchmarks.md). ``0`` (the default here) never
         polls: an in-process server shares the GIL with its host's threads. ``policylib
         serve`` runs alone and defaults to :func:`policylib.serve.hostqos.auto_poll_us`.
+    :param spin_backoff: the act threads' polling backs off while the CPU is contended
+        (:class:`~policylib.serve.hostqos.SpinBackoff`); ``False`` spins the whole window even then.
     :param trust: the trusted signing keys (a :class:`policylib.trust.TrustSet`); with any key,
         only adapters with a valid signature by one of them are selected or added
         (:mod:`policylib.serve.trustcheck`). ``None`` or empty: no trust policy.
@@ -131,8 +134,8 @@ class PolicyServer:
         invalid or repeated robot id, or ``state_file`` with several robots.
 
     The server owns its zenoh session: :meth:`stop` closes it, which is what ends the
-    serving threads blocked in ``recv()``. ``runtime``, ``status()``, ``add_adapter()`` and the
-    other one-robot attributes are those of the first robot (:meth:`service` gives any).
+    serving threads blocked in ``recv()``. :meth:`service` gives each robot's
+    :class:`~policylib.serve.robot.RobotService` (its runtime, status, counters, ``add_adapter``).
     """
 
     def __init__(
@@ -149,6 +152,7 @@ class PolicyServer:
         state_file: Path | None = None,
         queue_size: int = QUEUE_SIZE,
         poll_us: float = 0.0,
+        spin_backoff: bool = True,
         trust: TrustSet | None = None,
         batch: bool | None = None,
         registry: bool = False,
@@ -157,7 +161,7 @@ class PolicyServer:
         from adapters_store import Store
         from policylib.serve.runtime import DEFAULT_CACHE_BYTES, Fleet, Runtime
 
-        self.poll_us = check_poll_us(poll_us)
+        poll_us = check_poll_us(poll_us)
         self.robots = check_robots([robot] if robots is None else robots)
         if state_file is not None and len(self.robots) > 1:
             raise ConfigError("state_file names one robot's state; a server of several robots keeps one per robot")
@@ -165,15 +169,25 @@ class PolicyServer:
         self.trust = AdapterTrust(trust, self.store)
         self.fleet = Fleet(self.store, base, cache_bytes=DEFAULT_CACHE_BYTES if cache_bytes is None else cache_bytes)
         verify = self.trust.verify if self.trust.enabled else None
+        self.config = config if config is not None else zconfig.server_config()
+        self.queue_size = int(queue_size)
+        options = ServiceOptions(
+            store=self.store,
+            trust=self.trust,
+            config=self.config,
+            robots=tuple(self.robots),
+            links=self._links,
+            poll_us=poll_us,
+            spin_backoff=bool(spin_backoff),
+            queue_size=self.queue_size,
+            library_marks=below_bar_adapters(),
+        )
         self._services: dict[str, RobotService] = {}
         for r in self.robots:
             sf = Path(state_file) if state_file else state_file_for(self.store.root, r)
             rt = Runtime(fleet=self.fleet, state_file=sf, merge=merge, verify=verify)
-            self._services[r] = RobotService(self, r, rt)
-        self.config = config if config is not None else zconfig.server_config()
-        self.library_marks = below_bar_adapters()
+            self._services[r] = RobotService(options, r, rt)
         self.initial_task = task
-        self.queue_size = int(queue_size)
         self._session: zenoh.Session | None = None
         self._stopped = threading.Event()
         self._started_at: float | None = None
@@ -185,8 +199,6 @@ class PolicyServer:
         self._acts = BatchedActs(self.queue_size) if self.batch else None
         self.registry = bool(registry)
         self.fetch_deadline = fetch_deadline
-        #: the registry step of selects (``registry=True``, once the session is open)
-        self.registry_select: Any = None
 
     # -- the robots --------------------------------------------------------------------
     def service(self, robot: str) -> RobotService:
@@ -199,48 +211,6 @@ class PolicyServer:
     def services(self) -> list[RobotService]:
         """Every robot's serving state, in the order the robots were given."""
         return list(self._services.values())
-
-    @property
-    def _first(self) -> RobotService:
-        return self._services[self.robots[0]]
-
-    robot = property(lambda self: self.robots[0], doc="The (first) robot id.")
-    keys = property(lambda self: self._first.keys, doc="The (first) robot's key expressions.")
-    runtime = property(lambda self: self._first.runtime, doc="The (first) robot's runtime.")
-    state_file = property(lambda self: self._first.state_file, doc="The (first) robot's state file.")
-    served = property(lambda self: self._first.served, doc="The (first) robot's answered requests per endpoint.")
-    errors = property(lambda self: self._first.errors, doc="The (first) robot's error replies per endpoint.")
-
-    def publish(self, event: str, **fields: Any) -> None:
-        """Publish one event on the (first) robot's ``events`` (never raises)."""
-        self._first.publish(event, **fields)
-
-    def status(self) -> protocol.StatusReply:
-        """The (first) robot's status (what its ``status`` queryable replies)."""
-        return self._first.status()
-
-    def bar_warning(self, task: str, digest: str) -> str | None:
-        """``<task> (adapter <digest>), which the shipped library marks below the 98% bar: held-out ...``,
-        or ``None`` for an adapter the library does not mark below its bar."""
-        found = self.library_marks.get(str(digest))
-        if found is None:
-            return None
-        return f"{task} (adapter {digest}), which the shipped library marks {found[1].text()}"
-
-    def below_bar(self, refs: dict[str, str]) -> dict[str, str]:
-        """The tasks of ``refs`` (task -> digest) whose adapter the shipped library marks below its bar,
-        task -> the mark's text."""
-        return {t: self.library_marks[d][1].text() for t, d in refs.items() if d in self.library_marks}
-
-    def act_times_us(self) -> dict[str, float]:
-        """p50/p99 (µs) of the (first) robot's recent server-side act times (:meth:`RobotService.act_times_us`)."""
-        return self._first.act_times_us()
-
-    def add_adapter(
-        self, task: str, bundle: bytes, digest: str | None = None, signature: bytes | None = None
-    ) -> protocol.AddReply:
-        """Store and cache an adapter as a push to the (first) robot does (:meth:`RobotService.add_adapter`)."""
-        return self._first.add_adapter(task, bundle, digest, signature)
 
     # -- lifecycle ---------------------------------------------------------------------
     def start(self) -> PolicyServer:
@@ -263,7 +233,9 @@ class PolicyServer:
                 svc.declare(s, acts.handler(svc) if acts is not None else None)
             self._presence = Presence(s, self.robots, self.config).start()
             if self.registry:
-                self.registry_select = _registry_select(s, self.fetch_deadline)
+                registry_select = _registry_select(s, self.fetch_deadline)
+                for svc in self._services.values():
+                    svc.registry_select = registry_select
         except BaseException:
             s.close()
             self.fleet.close()
@@ -301,20 +273,17 @@ class PolicyServer:
         except Exception as e:  # the status path reports a store that cannot list its tasks
             logger.warning("cannot list the store's tasks: %s", e)
             return
-        for task, text in sorted(self.below_bar(refs).items()):
+        for task, text in sorted(self._services[self.robots[0]].below_bar(refs).items()):  # the marks are shared
             logger.warning("task %s is %s; selecting it still works", task, text)
 
     def locators(self) -> list[str]:
         """The endpoints this server listens on (none in client mode: :func:`.zconfig.listen_endpoints`)."""
         return zconfig.listen_endpoints(self.config)
 
-    def link_counts(self) -> tuple[int, int]:
-        """The routers and peers the session is connected to: ``(routers, peers)``."""
-        return self._presence.counts() if self._presence is not None else (0, 0)
-
-    def uptime_s(self) -> float:
-        """Seconds since the server started serving (0 before)."""
-        return time.time() - (self._started_at or time.time())
+    def _links(self) -> Links:
+        """The session's links: listeners, connected routers and peers, uptime (0 before the start)."""
+        routers, peers = self._presence.counts() if self._presence is not None else (0, 0)
+        return Links(self.locators(), routers, peers, time.time() - (self._started_at or time.time()))
 
     def stop(self) -> None:
         """Stop serving: close the session (which ends the serving threads), join them."""

@@ -17,7 +17,7 @@ See ``docs/protocol.md`` for the same contract with examples.
 from __future__ import annotations
 
 from policylib.errors import (
-    BadObs,
+    BadObservation,
     BadReply,
     BadRequest,
     DigestMismatch,
@@ -43,7 +43,6 @@ from policylib.serve.protocol.codec import (
     decode_request,
     encode,
     encode_act,
-    encode_act_reply,
     encode_error,
     encode_event,
     error_payload,
@@ -154,7 +153,7 @@ __all__ = [
     "Action",
     "AddReply",
     "AddRequest",
-    "BadObs",
+    "BadObservation",
     "BadReply",
     "BadRequest",
     "DigestMismatch",
@@ -199,7 +198,6 @@ __all__ = [
     "decode_request",
     "encode",
     "encode_act",
-    "encode_act_reply",
     "encode_error",
     "encode_event",
     "error_message",

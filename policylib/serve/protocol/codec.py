@@ -29,7 +29,7 @@ import msgpack
 import numpy as np
 from pydantic import ValidationError
 
-from policylib.errors import BadObs, BadReply, BadRequest, ProtocolError, RemoteInternal, ServiceError, TooLarge
+from policylib.errors import BadObservation, BadReply, BadRequest, ProtocolError, RemoteInternal, ServiceError, TooLarge
 from policylib.serve.protocol.errors import code_of, error_message, service_error
 from policylib.serve.protocol.keys import (
     ACT,
@@ -192,7 +192,7 @@ def decode_act(
 
     :param data: the payload.
     :param obs_dim: the observation size of the base served (39: Meta-World's).
-    :raises TooLarge, BadRequest, BadObs: only protocol errors.
+    :raises TooLarge, BadRequest, BadObservation: only protocol errors.
     :return: the observation, ``seq`` and ``task`` (``None`` when absent).
     """
     prefix = ACT_FAST_PREFIX if obs_dim == OBS_DIM else act_fast_prefix(obs_dim)
@@ -258,18 +258,6 @@ class ActReplyEncoder:
         return b"".join((head, raw, self._tail, _SEQ_KEY, msgpack.packb(seq)))
 
 
-def encode_act_reply(action: np.ndarray, task: str, adapter: str, seq: int | None = None) -> bytes:
-    """Encode one ``act`` reply: ``ActReplyEncoder(task, adapter)(action, seq)``.
-
-    :param action: the action.
-    :param task: the task that computed it.
-    :param adapter: its adapter digest.
-    :param seq: the request's ``seq``.
-    :return: the payload.
-    """
-    return ActReplyEncoder(task, adapter)(action, seq)
-
-
 def decode_act_reply(data: bytes | bytearray | memoryview, act_dim: int | None = ACT_DIM) -> Action:
     """Decode an ``act`` reply (the rules of :class:`ActReply`, without pydantic).
 
@@ -320,7 +308,7 @@ def _validate(model: type[Message], obj: dict[str, Any], endpoint: str) -> Messa
     except ValidationError as e:
         obs_errors = [x for x in e.errors(include_url=False) if x["loc"][:1] == ("obs",) and x["type"] != "missing"]
         if obs_errors:
-            raise BadObs(f"{endpoint}: obs: {obs_errors[0]['msg'].removeprefix('Value error, ')}") from None
+            raise BadObservation(f"{endpoint}: obs: {obs_errors[0]['msg'].removeprefix('Value error, ')}") from None
         raise BadRequest(f"{endpoint}: {error_message(e)}") from None
 
 
@@ -329,7 +317,7 @@ def decode_request(endpoint: str, data: bytes | bytearray | memoryview | None) -
 
     :param endpoint: one of the queryable endpoints.
     :param data: the payload.
-    :raises TooLarge, BadRequest, BadObs: only protocol errors.
+    :raises TooLarge, BadRequest, BadObservation: only protocol errors.
     :return: the endpoint's request model.
     """
     if endpoint == ACT:
