@@ -133,6 +133,8 @@ def _start_metrics(server: PolicyServer, port: int | None, stack: contextlib.Exi
     from policylib.serve.metrics import ServerMetrics
 
     server.metrics = ServerMetrics(server, port).start()
+    for svc in server.services():
+        svc.metrics = server.metrics
     stack.callback(server.metrics.close)
 
 

@@ -158,6 +158,8 @@ class RobotService:
         self._codes_lock = threading.Lock()
         #: the registry step of selects (set by a ``registry=True`` server once its session is open)
         self.registry_select: Any = None
+        #: the server's Prometheus metrics (set when ``serve --metrics-port`` serves them)
+        self.metrics: Any = None
 
     @property
     def state_file(self) -> Path | None:
@@ -216,7 +218,7 @@ class RobotService:
     # -- events ------------------------------------------------------------------------
     def publish(self, event: str, **fields: Any) -> None:
         """Publish one event on ``policylib/<robot>/events`` (never raises); the server's metrics see it too."""
-        metrics = self.server.metrics
+        metrics = self.metrics
         if metrics is not None:
             metrics.observe_event(self.robot, event, fields)
         pub = self._publisher

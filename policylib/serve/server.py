@@ -283,7 +283,11 @@ class PolicyServer:
     def _links(self) -> Links:
         """The session's links: listeners, connected routers and peers, uptime (0 before the start)."""
         routers, peers = self._presence.counts() if self._presence is not None else (0, 0)
-        return Links(self.locators(), routers, peers, time.time() - (self._started_at or time.time()))
+        return Links(self.locators(), routers, peers, self.uptime_s())
+
+    def uptime_s(self) -> float:
+        """Seconds since the server started serving (0 before the start)."""
+        return time.time() - (self._started_at or time.time())
 
     def stop(self) -> None:
         """Stop serving: close the session (which ends the serving threads), join them."""
