@@ -335,6 +335,7 @@ def test_finetune_publish_to_a_running_robot(tiny_base, tiny_hp, tmp_path):
             "--out",
             str(tmp_path / "pub"),
             "--publish",
+            "--force",  # a 512-step adapter is below the bar: publish it anyway
             "--robot",
             "pub",
             "--zenoh-config",
