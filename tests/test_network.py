@@ -102,15 +102,17 @@ def test_a_serving_robot_holds_its_liveliness_token(store):
         srv.stop()
 
 
-def test_robots_lists_the_serving_robots(server):
+def test_robots_lists_the_serving_robots(server, client):
+    st = client.status()  # other tests of this module select other tasks on the same server
     p = run_cli("robots", "-e", server["endpoint"], "--json")
     rows = json.loads(p.stdout)
     assert [r["robot"] for r in rows] == [ROBOT]
-    assert rows[0]["active_task"] == TASK and rows[0]["adapter"] == LISTING["tasks"][TASK]["adapter"]
+    assert rows[0]["active_task"] == st.active_task and rows[0]["adapter"] == st.adapter
+    assert st.adapter == LISTING["tasks"][st.active_task]["adapter"]
     assert rows[0]["listeners"] == [server["endpoint"]]
     text = run_cli("robots", "-e", server["endpoint"]).stdout.splitlines()
     assert text[0].split()[:3] == ["ROBOT", "ACTIVE", "TASK"]
-    assert text[1].split()[:3] == [ROBOT, TASK, LISTING["tasks"][TASK]["adapter"][:19]]
+    assert text[1].split()[:3] == [ROBOT, st.active_task, st.adapter[:19]]
 
 
 def test_robots_with_nothing_reachable_exits_3():
