@@ -143,5 +143,5 @@ def test_interleaved_counts_failed_calls():
 
 def test_bench_serve_cli_rejects_a_bad_section(tmp_path):
     res = CliRunner().invoke(app, ["bench", "serve", "--only", "wire", "--out", str(tmp_path / "b.md")])
-    assert res.exit_code == EXIT_USAGE and "--only must be all or load" in res.stderr
+    assert res.exit_code == EXIT_USAGE and "--only must be all, load or rate" in res.stderr
     assert not (tmp_path / "b.md").exists()

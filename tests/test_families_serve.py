@@ -78,6 +78,7 @@ def test_one_store_serves_both_families(robots):
     assert s_pend.action_low == [-2.0] and s_pend.action_high == [2.0] and s_pend.base == PEND["base"]["digest"]
     a = mw.act(np.zeros(39, np.float32), task=robots["mw_task"])
     assert a.action.shape == (4,) and a.task == robots["mw_task"]
+    assert pend.select("pendulum-g12").task == "pendulum-g12"  # another test of the module selects others
     obs = np.random.default_rng(0).uniform([-1, -1, -8], [1, 1, 8], (20, 3)).astype(np.float32)
     got = np.stack([pend.act(o, task="pendulum-g12").action for o in obs])
     np.testing.assert_allclose(got, _sb3_actions("pendulum-g12", obs), rtol=1e-5, atol=1e-5)

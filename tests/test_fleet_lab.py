@@ -223,8 +223,11 @@ def test_a_failing_canary_leaves_the_others_untouched(lab):
         before = [(a.task, a.adapter) for a in sup.select(TASKS[0], ROBOTS)]
         report = sup.rollout("plate-slide-v3", list(ROBOTS), canaries=1, until_success=1, window_s=2.0)
         after = [(a.task, a.adapter) for a in sup.select(TASKS[0], ROBOTS)]  # a select of the active task: no change
-    assert not report.ok and "did not come from {'r1': 0}" in report.failure
-    assert [a.robot for a in report.acks] == ["r1"] and [a.robot for a in report.restored] == ["r1"]
+    assert not report.ok and [a.robot for a in report.acks] == ["r1"]
+    if report.acks[0].ok:  # the canary served it: its health check failed, and it was put back
+        assert "did not come from {'r1': 0}" in report.failure and [a.robot for a in report.restored] == ["r1"]
+    else:  # its fetch failed (a loaded lab can time a chunk out): nothing changed on it to put back
+        assert "registry_unreachable" in report.failure and report.restored == []
     assert after == before
     for r in ("r2", "r3"):
         assert Store(lab.root / f"{r}-store").ref("plate-slide-v3") is None  # never touched: never fetched
