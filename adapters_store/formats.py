@@ -39,8 +39,10 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
+
+import numpy as np
 
 from .errors import BadMetadata, BadTensor, IncompatibleAdapter, InvalidObject
 from .meta import (
@@ -55,7 +57,7 @@ from .meta import (
     lora_config,
     upgrade_adapter_meta,
 )
-from .names import digest_of
+from .names import Digest, digest_of
 from .safetensors_header import DTYPE_SIZES, MAX_HEADER_BYTES, TensorInfo, fmt_shape, read_header, strict_json, where
 from .values import check_values
 
@@ -93,7 +95,6 @@ __all__ = [
     "parse_object",
     "validate_base",
     "validate_adapter",
-    "validate_object",
 ]
 
 KIND_KEY = "policylib.kind"
@@ -120,7 +121,12 @@ _VALUE_NET = "mlp_extractor.value_net"
 
 @dataclass(frozen=True)
 class ParsedObject:
-    """A parsed (and, from the ``validate_*`` functions, validated) object.
+    """An object parsed once: its bytes, digest, metadata and tensors, and whether it was validated.
+
+    :func:`parse_object` makes one; :func:`validate_base` and :func:`validate_adapter` continue
+    from it (the header is not parsed again) and return it validated. Every step of an
+    adapter's way in takes this object: the store (:meth:`Store.add_adapter
+    <adapters_store.Store.add_adapter>`), the trust check and the serving side's adapter cache.
 
     :ivar kind: ``"base"`` or ``"adapter"``.
     :ivar meta: the decoded ``policylib.meta`` JSON object, as stored.
@@ -129,6 +135,10 @@ class ParsedObject:
     :ivar data_offset: absolute offset of the data section (``8 + N``).
     :ivar size: total size in bytes.
     :ivar version: the declared format version (one of :data:`FORMAT_VERSIONS`).
+    :ivar data: the file's bytes.
+    :ivar source: the name its messages use (a file name, a digest).
+    :ivar base_meta: the meta of the base it was validated against (``None``: not validated;
+        a base validated as a base holds its own meta).
     """
 
     kind: str
@@ -138,6 +148,17 @@ class ParsedObject:
     data_offset: int = 0
     size: int = 0
     version: str = FORMAT_VERSION
+    data: bytes = field(default=b"", repr=False, compare=False)
+    source: str | None = field(default=None, compare=False)
+    base_meta: Mapping[str, Any] | None = field(default=None, repr=False, compare=False)
+    _digest: list[Digest] = field(default_factory=list, repr=False, compare=False)
+
+    @property
+    def digest(self) -> Digest:
+        """The ``sha256:`` digest of :attr:`data` (hashed once, when first asked)."""
+        if not self._digest:
+            self._digest.append(digest_of(self.data))
+        return self._digest[0]
 
     @property
     def lora_config(self) -> dict[str, Any]:
@@ -148,6 +169,15 @@ class ParsedObject:
         if self.kind != KIND_ADAPTER:
             raise BadMetadata(f"a {self.kind} has no LoRA settings")
         return lora_config(self.meta)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The tensors as read-only NumPy arrays over :attr:`data` (no copy, no second parse)."""
+        out = {}
+        for name, info in self.tensors.items():
+            start = self.data_offset + info.offsets[0]
+            count = (info.offsets[1] - info.offsets[0]) // 4
+            out[name] = np.frombuffer(self.data, "<f4", count, start).reshape(info.shape)
+        return out
 
 
 # --------------------------------------------------------------------------- expected tensor sets
@@ -264,7 +294,9 @@ def make_metadata(kind: str, meta: Mapping[str, Any], *, version: str | None = N
 # --------------------------------------------------------------------------- parsing
 
 
-def parse_object(data: bytes | bytearray | memoryview, *, source: str | None = None) -> ParsedObject:
+def parse_object(
+    data: bytes | bytearray | memoryview, *, source: str | None = None, digest: str | None = None
+) -> ParsedObject:
     """Parse a store object: safetensors header, policylib metadata, F32 dtypes.
 
     Does not check the tensor set, shapes or values (see :func:`validate_base`,
@@ -272,10 +304,12 @@ def parse_object(data: bytes | bytearray | memoryview, *, source: str | None = N
 
     :param data: the file bytes.
     :param source: file name or digest for error messages.
+    :param digest: the bytes' digest when the caller knows it (a verified store read).
     :return: the :class:`ParsedObject`.
     :raises InvalidObject: (a subclass) on any problem.
     """
     w = where(source)
+    data = data if isinstance(data, bytes) else bytes(data)
     tensors, metadata, data_offset = read_header(data, source=source)
     for key in (KIND_KEY, VERSION_KEY, META_KEY):
         if key not in metadata:
@@ -305,7 +339,17 @@ def parse_object(data: bytes | bytearray | memoryview, *, source: str | None = N
         data_offset=data_offset,
         size=len(data),
         version=version,
+        data=data,
+        source=source,
+        _digest=[Digest(digest)] if digest is not None else [],
     )
+
+
+def _parsed(obj: bytes | bytearray | memoryview | ParsedObject, source: str | None) -> tuple[ParsedObject, str | None]:
+    """``obj`` parsed (once: a :class:`ParsedObject` is taken as it is), and the source its messages name."""
+    if isinstance(obj, ParsedObject):
+        return obj, source if source is not None else obj.source
+    return parse_object(obj, source=source), source
 
 
 def _check_tensor_names(parsed: ParsedObject, expected: Mapping[str, tuple[int, ...]], w: str) -> None:
@@ -318,16 +362,16 @@ def _check_tensor_names(parsed: ParsedObject, expected: Mapping[str, tuple[int, 
         raise BadTensor(f"{w}missing tensor(s) {missing} for this {parsed.kind}")
 
 
-def validate_base(data: bytes | bytearray | memoryview, *, source: str | None = None) -> ParsedObject:
+def validate_base(data: bytes | bytearray | memoryview | ParsedObject, *, source: str | None = None) -> ParsedObject:
     """Fully validate a base policy file.
 
-    :param data: the file bytes.
+    :param data: the file bytes, or the object :func:`parse_object` made of them.
     :param source: file name or digest for error messages.
     :return: the :class:`ParsedObject`.
     :raises InvalidObject: (a subclass) on any problem, including a wrong kind.
     """
+    parsed, source = _parsed(data, source)
     w = where(source)
-    parsed = parse_object(data, source=source)
     if parsed.kind != KIND_BASE:
         raise BadMetadata(f"{w}wrong kind: expected a base, got {parsed.kind!r}")
     check_base_meta(parsed.meta, source=source)
@@ -337,8 +381,8 @@ def validate_base(data: bytes | bytearray | memoryview, *, source: str | None = 
         got = parsed.tensors[name].shape
         if got != shape:
             raise BadTensor(f"{w}tensor {name!r} has wrong shape {fmt_shape(got)}, expected {fmt_shape(shape)}")
-    check_values(data, parsed.tensors, parsed.data_offset, w)
-    return parsed
+    check_values(parsed.data, parsed.tensors, parsed.data_offset, w)
+    return replace(parsed, base_meta=parsed.meta)
 
 
 def _base_meta_from(
@@ -398,63 +442,32 @@ def _check_adapter_shapes(parsed: ParsedObject, base_meta: Mapping[str, Any], cf
 
 
 def validate_adapter(
-    data: bytes | bytearray | memoryview,
+    data: bytes | bytearray | memoryview | ParsedObject,
     base_meta_or_bytes: bytes | bytearray | memoryview | ParsedObject | Mapping[str, Any],
     *,
     source: str | None = None,
 ) -> ParsedObject:
     """Fully validate an adapter file (format version 1 or 2) against its base.
 
-    :param data: the adapter file bytes.
+    :param data: the adapter file bytes, or the object :func:`parse_object` made of them.
     :param base_meta_or_bytes: the base as bytes (checked against the adapter's
         ``base_digest`` and validated), as a validated :class:`ParsedObject`, or
         as its meta mapping.
     :param source: file name or digest for error messages.
-    :return: the adapter's :class:`ParsedObject`; its LoRA settings are
-        :attr:`ParsedObject.lora_config`.
+    :return: the adapter's :class:`ParsedObject`, validated (its :attr:`~ParsedObject.base_meta`
+        is the base's); its LoRA settings are :attr:`ParsedObject.lora_config`.
     :raises InvalidObject: (a subclass) for problems of the adapter itself.
     :raises IncompatibleAdapter: wrong base, target not in the base, or tensor
         dimensions that do not match the base.
     """
+    parsed, source = _parsed(data, source)
     w = where(source)
-    parsed = parse_object(data, source=source)
     if parsed.kind != KIND_ADAPTER:
         raise BadMetadata(f"{w}wrong kind: expected an adapter, got {parsed.kind!r}")
     check_adapter_meta(parsed.meta, source=source, version=parsed.version)
     cfg = lora_config(parsed.meta, source=source)
     base_meta = _base_meta_from(base_meta_or_bytes, parsed.meta, w)
     _check_adapter_shapes(parsed, base_meta, cfg, w)
-    check_values(data, parsed.tensors, parsed.data_offset, w)
-    return parsed
+    check_values(parsed.data, parsed.tensors, parsed.data_offset, w)
+    return replace(parsed, base_meta=base_meta)
 
-
-def validate_object(
-    data: bytes | bytearray | memoryview,
-    *,
-    kind: str | None = None,
-    base: bytes | bytearray | memoryview | ParsedObject | Mapping[str, Any] | None = None,
-    source: str | None = None,
-) -> ParsedObject:
-    """Validate an object of either kind.
-
-    :param data: the file bytes.
-    :param kind: expected kind, or ``None`` to take it from the metadata.
-    :param base: for adapters, the base (see :func:`validate_adapter`); required for adapters.
-    :param source: file name or digest for error messages.
-    :return: the :class:`ParsedObject`.
-    :raises InvalidObject: on a validation failure or a kind other than ``kind``.
-    :raises IncompatibleAdapter: adapter does not fit ``base``, or no base given.
-    """
-    w = where(source)
-    parsed = parse_object(data, source=source)
-    if kind is not None and kind not in KINDS:
-        raise ValueError(f"unknown kind {kind!r}; expected one of {KINDS}")
-    if kind is not None and parsed.kind != kind:
-        raise BadMetadata(
-            f"{w}wrong kind: expected {'a base' if kind == KIND_BASE else 'an adapter'}, got {parsed.kind!r}"
-        )
-    if parsed.kind == KIND_BASE:
-        return validate_base(data, source=source)
-    if base is None:
-        raise IncompatibleAdapter(f"{w}cannot validate adapter without its base {parsed.meta.get('base_digest')!r}")
-    return validate_adapter(data, base, source=source)

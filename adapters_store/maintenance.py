@@ -229,7 +229,7 @@ def collect_garbage(
 
 def _read_objects(
     files: ObjectFiles, rep: VerifyReport, quarantine: bool, strays: list[Path], sig_docs: dict[str, str]
-) -> dict[str, tuple[ParsedObject, bytes]]:
+) -> dict[str, ParsedObject]:
     """Read, digest-check and parse every object; return the bases and adapters that parse.
 
     Entries with an object's name that are not regular files (symbolic links included) are
@@ -238,7 +238,7 @@ def _read_objects(
     the adapter they name).
     """
     rel = files.layout.rel
-    parsed_objects: dict[str, tuple[ParsedObject, bytes]] = {}
+    parsed_objects: dict[str, ParsedObject] = {}
     for d, p in files.iter_files(strays, regular_only=False):
         rep.objects += 1
         try:
@@ -259,25 +259,25 @@ def _read_objects(
             if is_json_document(data):
                 sig_docs[d] = check_signature_document(data, source=f"signature {d}")
                 continue
-            parsed = formats.parse_object(data, source=f"object {d}")
+            parsed = formats.parse_object(data, source=f"object {d}", digest=d)
         except InvalidObject as e:
             rep.problems.append(Problem("invalid", rel(p), str(e), d))
             continue
-        parsed_objects[d] = (parsed, data)
+        parsed_objects[d] = parsed
     return parsed_objects
 
 
-def _validate_objects(files: ObjectFiles, rep: VerifyReport, objs: dict[str, tuple[ParsedObject, bytes]]) -> None:
+def _validate_objects(files: ObjectFiles, rep: VerifyReport, objs: dict[str, ParsedObject]) -> None:
     """Fully validate every parsed object (an adapter against its base, which must be present)."""
-    for d, (parsed, data) in objs.items():
+    for d, parsed in objs.items():
         where = files.layout.rel(files.path_of(Digest(d)))
         try:
             if parsed.kind == KIND_BASE:
-                formats.validate_base(data, source=f"object {d}")
+                formats.validate_base(parsed)
                 continue
             bd = parsed.meta.get("base_digest")
-            if isinstance(bd, str) and bd in objs and objs[bd][0].kind == KIND_BASE:
-                formats.validate_adapter(data, objs[bd][0], source=f"object {d}")
+            if isinstance(bd, str) and bd in objs and objs[bd].kind == KIND_BASE:
+                formats.validate_adapter(parsed, objs[bd])
             elif isinstance(bd, str) and bd in objs:
                 rep.problems.append(Problem("missing-base", where, f"adapter {d}: base_digest {bd} is not a base", d))
             else:
@@ -379,14 +379,14 @@ def _verify_history(refs: TaskRefs, rep: VerifyReport) -> None:
 
 
 def _verify_signatures(
-    sigs: SignatureLinks, rep: VerifyReport, objs: dict[str, tuple[ParsedObject, bytes]], sig_docs: dict[str, str]
+    sigs: SignatureLinks, rep: VerifyReport, objs: dict[str, ParsedObject], sig_docs: dict[str, str]
 ) -> None:
     """Check that every signature link joins a present adapter and a signature about it."""
     rel = sigs.layout.rel
     strays: list[Path] = []
     for adapter, linked in sigs.all_links(strays).items():
         d = sigs.dir_of(Digest(adapter))
-        if adapter not in objs or objs[adapter][0].kind != KIND_ADAPTER:
+        if adapter not in objs or objs[adapter].kind != KIND_ADAPTER:
             msg = f"signatures are linked to adapter {adapter}, which is missing, corrupt or not an adapter"
             rep.problems.append(Problem("dangling-signature", rel(d), msg, adapter))
         for sig in linked:

@@ -98,15 +98,15 @@ def _check_bytes(data: bytes, digest: Digest, st_size: int) -> str | None:
     """Return why ``data`` (read from a file of ``st_size`` bytes) is not object ``digest``, or ``None``."""
     if len(data) != st_size:
         return f"size check failed: read {len(data)} bytes but the file has {st_size}"
+    got = digest_of(data)
+    if got == digest:
+        return None
     if not is_json_document(data):  # a safetensors object: its header declares its size
         try:
             formats.read_header(data)
         except InvalidObject as e:
             return f"size check failed: {e}"
-    got = digest_of(data)
-    if got != digest:
-        return f"digest mismatch: content hashes to {got}"
-    return None
+    return f"digest mismatch: content hashes to {got}"
 
 
 class ObjectFiles:
@@ -364,7 +364,7 @@ class ObjectFiles:
         if is_json_document(data):
             raise InvalidObject(f"object {digest} is a signature document, not a base or an adapter")
         try:
-            parsed = formats.parse_object(data, source=f"object {digest}")
+            parsed = formats.parse_object(data, source=f"object {digest}", digest=digest)
         except InvalidObject as e:
             raise CorruptObject(f"object {digest} verifies but does not parse: {e}", digest=digest) from None
         return parsed, data, st

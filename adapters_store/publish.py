@@ -8,7 +8,7 @@ lock, so a concurrent gc cannot collect it in between.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from . import formats
@@ -27,7 +27,12 @@ _Bytes = bytes | bytearray | memoryview
 
 @dataclass(frozen=True)
 class AddResult:
-    """Outcome of :meth:`Store.add_adapter <adapters_store.Store.add_adapter>` and ``add_base``."""
+    """Outcome of :meth:`Store.add_adapter <adapters_store.Store.add_adapter>` and ``add_base``.
+
+    ``adapter`` is the validated adapter (``None`` for a base): what the caller hands on (to
+    :meth:`Store.add_signature <adapters_store.Store.add_signature>`, to a cache) without
+    reading it back.
+    """
 
     digest: Digest
     kind: str
@@ -37,10 +42,11 @@ class AddResult:
     base_digest: str | None
     existed: bool
     dry_run: bool
+    adapter: ParsedObject | None = field(default=None, repr=False, compare=False)
 
     def to_json(self) -> dict[str, Any]:
-        """Return a JSON-serialisable dict."""
-        return asdict(self)
+        """Return a JSON-serialisable dict (without ``adapter``)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "adapter"}
 
 
 class Publisher:
@@ -56,8 +62,10 @@ class Publisher:
         self.refs = refs
         self.lock = lock
 
-    def validate(self, data: bytes, *, kind: str | None, base: bytes | None, source: str) -> ParsedObject:
-        """Validate a base or an adapter (against ``base``, or the stored base it names).
+    def validate(self, parsed: ParsedObject, source: str, *, kind: str | None, base: bytes | None) -> ParsedObject:
+        """Validate a parsed base or adapter (against ``base``, or the stored base it names).
+
+        An adapter already validated against the stored base it names is not checked again.
 
         :raises InvalidObject: validation failure.
         :raises IncompatibleAdapter: base missing or dims mismatch.
@@ -66,7 +74,6 @@ class Publisher:
         where = f"{source}: "
         if kind is not None and kind not in formats.KINDS:
             raise ValueError(f"unknown kind {kind!r}; expected one of {formats.KINDS}")
-        parsed = formats.parse_object(data, source=source)
         if kind is not None and parsed.kind != kind:
             raise BadMetadata(
                 f"{where}wrong kind: expected {'a base' if kind == KIND_BASE else 'an adapter'}, got {parsed.kind!r}"
@@ -74,41 +81,57 @@ class Publisher:
         if parsed.kind == KIND_BASE:
             if base is not None:
                 raise StoreError(f"{where}base= is only meaningful for adapters, and this object is a base")
-            return formats.validate_base(data, source=source)
+            return parsed if parsed.base_meta is not None else formats.validate_base(parsed, source=source)
         formats.check_adapter_meta(parsed.meta, source=source, version=parsed.version)
         if base is not None:
-            return formats.validate_adapter(data, bytes(base), source=source)
+            return formats.validate_adapter(parsed, bytes(base), source=source)
         base_meta = self.files.base_meta(parsed.meta["base_digest"], where)
-        return formats.validate_adapter(data, base_meta, source=source)
+        if parsed.base_meta is not None and parsed.base_meta == base_meta:
+            return parsed
+        return formats.validate_adapter(parsed, base_meta, source=source)
 
-    def put(
-        self, data: _Bytes, *, kind: str | None, base: _Bytes | None, source: str | None, task: str | None = None
-    ) -> tuple[Digest, ParsedObject, bool, str | None]:
-        """Validate and store an object (and ``base``, if given); with ``task``, point the task at it.
+    def parse(self, data: _Bytes | ParsedObject, source: str | None) -> tuple[ParsedObject, str]:
+        """``data`` parsed (a :class:`ParsedObject` as it is), bounded, and the source its messages name.
 
-        :return: the digest, the parsed object, whether it existed already, and the task's
-            previous digest.
+        :raises InvalidObject: larger than :data:`MAX_OBJECT_BYTES`, or it does not parse.
         """
-        data = bytes(data)
-        if len(data) > MAX_OBJECT_BYTES:
-            raise InvalidObject(
-                f"{source or 'object'}: {len(data)} bytes is larger than the {MAX_OBJECT_BYTES} byte limit"
-            )
+        size = data.size if isinstance(data, ParsedObject) else len(data)
+        if size > MAX_OBJECT_BYTES:
+            raise InvalidObject(f"{source or 'object'}: {size} bytes is larger than the {MAX_OBJECT_BYTES} byte limit")
+        if isinstance(data, ParsedObject):
+            return data, source or data.source or f"object {data.digest.short}"
         digest = digest_of(data)
         src = source or f"object {digest.short}"
-        parsed = self.validate(data, kind=kind, base=bytes(base) if base is not None else None, source=src)
+        return formats.parse_object(data, source=src, digest=digest), src
+
+    def put(
+        self,
+        data: _Bytes | ParsedObject,
+        *,
+        kind: str | None,
+        base: _Bytes | None,
+        source: str | None,
+        task: str | None = None,
+    ) -> tuple[ParsedObject, bool, str | None]:
+        """Validate and store an object (and ``base``, if given); with ``task``, point the task at it.
+
+        :return: the validated object, whether it existed already, and the task's previous digest.
+        """
+        parsed, src = self.parse(data, source)
+        parsed = self.validate(parsed, src, kind=kind, base=bytes(base) if base is not None else None)
         requires: Digest | None = None
         if parsed.kind == KIND_ADAPTER:
             requires = Digest(parsed.meta["base_digest"])
             if base is not None:
                 self.put(base, kind=KIND_BASE, base=None, source=f"base of {src}")
-        existed, previous = self._publish(data, digest, requires=requires, task=task, source=src)
-        return digest, parsed, existed, previous
+        existed, previous = self._publish(parsed, requires=requires, task=task, source=src)
+        return parsed, existed, previous
 
     def _publish(
-        self, data: bytes, digest: Digest, *, requires: Digest | None, task: str | None, source: str
+        self, parsed: ParsedObject, *, requires: Digest | None, task: str | None, source: str
     ) -> tuple[bool, str | None]:
         """Make the object visible and, with ``task``, point the task at it, under one lock hold."""
+        data, digest = parsed.data, parsed.digest
         staged = self.files.stage(data, digest)
         try:
             with self.lock.held():
@@ -124,6 +147,6 @@ class Publisher:
                 current = self.refs.ref(task)
                 if existed and current == digest:  # a repeated push (a retry): the ref already names it
                     return existed, current
-                return existed, self.refs.set_locked(task, digest, action="set")
+                return existed, self.refs.set_locked(task, digest, action="set", verified=parsed)
         finally:
             self.files.discard(staged)

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import BadInputFile, BadRef, IncompatibleAdapter, InvalidName, ObjectNotFound, StoreError, UnknownTask
-from .formats import KIND_ADAPTER
+from .formats import KIND_ADAPTER, ParsedObject
 from .fsio import atomic_write_bytes
 from .history import MAX_HISTORY_BYTES, UNKNOWN_REF, append_line, confirmed_flags, parse_history
 from .layout import Layout, sync_dir
@@ -312,8 +312,13 @@ class TaskRefs:
             log.warning("replacing a bad ref: %s", e)
             return None
 
-    def set_locked(self, task: str, digest: Digest, *, action: str, mode: str | None = None) -> Digest | None:
+    def set_locked(
+        self, task: str, digest: Digest, *, action: str, mode: str | None = None, verified: ParsedObject | None = None
+    ) -> Digest | None:
         """Point ``task`` at ``digest`` after a verified read of it; append the history line first.
+
+        ``verified``: the object ``digest`` names, validated and made visible under this lock hold
+        (what publishing passes); it is not read back.
 
         :return: the previous digest, or ``None``.
         :raises ObjectNotFound: no such object.
@@ -321,7 +326,7 @@ class TaskRefs:
         :raises InvalidObject: the object is a signature, not a base or an adapter.
         :raises IncompatibleAdapter: the adapter's base is missing.
         """
-        parsed, _data, _st = self.files.parsed(digest)
+        parsed = verified if verified is not None else self.files.parsed(digest)[0]
         if parsed.kind == KIND_ADAPTER:
             bd = Digest(parsed.meta["base_digest"])
             if not self.files.has(bd):

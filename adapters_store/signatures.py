@@ -23,7 +23,7 @@ import stat
 from pathlib import Path
 
 from .errors import BadSignatureDocument, CorruptObject, InvalidObject, ObjectNotFound
-from .formats import KIND_ADAPTER, KIND_SIGNATURE
+from .formats import KIND_ADAPTER, KIND_SIGNATURE, ParsedObject
 from .layout import Layout, StoreLock, sync_dir
 from .names import DIGEST_PATTERN, DIGEST_PREFIX, Digest, digest_of
 from .objects import ObjectFiles
@@ -155,8 +155,11 @@ class SignatureLinks:
 
     # ------------------------------------------------------------------ writing
 
-    def add(self, adapter: Digest, data: bytes) -> Digest:
+    def add(self, adapter: Digest, data: bytes, *, verified: ParsedObject | None = None) -> Digest:
         """Store a signature document and link it to ``adapter`` (see :meth:`Store.add_signature`).
+
+        ``verified``: the adapter, just stored from this object (it is not read back, only
+        checked to be present).
 
         :raises BadSignatureDocument: the document is malformed, about another adapter, or
             ``adapter`` is not an adapter.
@@ -168,7 +171,9 @@ class SignatureLinks:
         staged = self.files.stage(data, digest)
         try:
             with self.lock.held():
-                parsed, _data, _st = self.files.parsed(adapter)
+                if verified is not None and not self.files.has(adapter):
+                    raise ObjectNotFound(f"object {adapter} not found in store {self.layout.root}")
+                parsed = verified if verified is not None else self.files.parsed(adapter)[0]
                 if parsed.kind != KIND_ADAPTER:
                     raise BadSignatureDocument(
                         f"signature {digest.short}: {adapter} is a {parsed.kind}, not an adapter"

@@ -35,10 +35,10 @@ from typing import Any
 
 from . import formats
 from .errors import ObjectNotFound, StoreError, UnknownTask
-from .formats import KIND_ADAPTER, KIND_BASE, KIND_SIGNATURE
+from .formats import KIND_ADAPTER, KIND_BASE, KIND_SIGNATURE, ParsedObject
 from .layout import ENV_VAR, LAYOUT_VERSION, Layout, StoreLock, default_root, open_layout
 from .maintenance import DEFAULT_GRACE_SECONDS, GcReport, Problem, VerifyReport, collect_garbage, verify_store
-from .names import DIGEST_PREFIX, Digest, digest_of, validate_task_name
+from .names import DIGEST_PREFIX, Digest, validate_task_name
 from .objects import TMP_MAX_AGE_SECONDS, ObjectFiles, ObjectInfo
 from .publish import AddResult, Publisher
 from .readers import MAX_OBJECT_BYTES, read_input_file
@@ -189,6 +189,15 @@ class Store:
         """
         return self._files.read_checked(Digest(digest))[0]
 
+    def read(self, digest: str) -> ParsedObject:
+        """Return a base or an adapter from a verified read, parsed (once; not validated).
+
+        :raises ObjectNotFound: no such object.
+        :raises CorruptObject: the stored bytes do not match, or they do not parse.
+        :raises InvalidObject: the object is a signature document.
+        """
+        return self._files.parsed(Digest(digest))[0]
+
     def info(self, task_or_digest: str) -> ObjectInfo:
         """Describe an object (kind, size, meta, tensors, LoRA settings) from a verified read.
 
@@ -235,7 +244,7 @@ class Store:
         :raises InvalidObject: validation failure (nothing is written).
         :raises IncompatibleAdapter: base missing or dims mismatch.
         """
-        return self._pub.put(data, kind=kind, base=base, source=source)[0]
+        return self._pub.put(data, kind=kind, base=base, source=source)[0].digest
 
     def add_base(self, data: bytes | Path | str, *, dry_run: bool = False, source: str | None = None) -> AddResult:
         """Validate and store a base policy (bytes or file path).
@@ -244,16 +253,15 @@ class Store:
         """
         source = str(data) if isinstance(data, (str, Path)) else source
         raw = read_input_file(data) if isinstance(data, (str, Path)) else bytes(data)
-        digest = digest_of(raw)
         if dry_run:
-            self._pub.validate(raw, kind=KIND_BASE, base=None, source=source or f"object {digest.short}")
-            return AddResult(digest, KIND_BASE, len(raw), None, None, None, self.has(digest), True)
-        digest, _parsed, existed, _prev = self._pub.put(raw, kind=KIND_BASE, base=None, source=source)
-        return AddResult(digest, KIND_BASE, len(raw), None, None, None, existed, False)
+            parsed = self._pub.validate(*self._pub.parse(raw, source), kind=KIND_BASE, base=None)
+            return AddResult(parsed.digest, KIND_BASE, len(raw), None, None, None, self.has(parsed.digest), True)
+        parsed, existed, _prev = self._pub.put(raw, kind=KIND_BASE, base=None, source=source)
+        return AddResult(parsed.digest, KIND_BASE, len(raw), None, None, None, existed, False)
 
     def add_adapter(
         self,
-        data: bytes | Path | str,
+        data: bytes | Path | str | ParsedObject,
         task: str,
         *,
         dry_run: bool = False,
@@ -268,7 +276,9 @@ class Store:
         The object write and the ref update happen under the store lock, so a
         concurrent :meth:`gc` cannot collect the object in between.
 
-        :param data: adapter bytes or file path.
+        :param data: adapter bytes, a file path, or the :class:`~adapters_store.formats.ParsedObject`
+            of its bytes (not parsed again; one validated against the stored base it names is
+            not validated again).
         :param task: task name (see :func:`~adapters_store.names.validate_task_name`).
         :param dry_run: validate only; write nothing.
         :param base: the base (bytes or path) if not yet in the store.
@@ -279,16 +289,16 @@ class Store:
         """
         validate_task_name(task)
         source = str(data) if isinstance(data, (str, Path)) else source
-        raw = read_input_file(data) if isinstance(data, (str, Path)) else bytes(data)
+        raw = read_input_file(data) if isinstance(data, (str, Path)) else data
         if isinstance(base, (str, Path)):
             base = read_input_file(base)
-        digest = digest_of(raw)
         if dry_run:
-            parsed = self._pub.validate(raw, kind=KIND_ADAPTER, base=base, source=source or f"object {digest.short}")
-            bd = parsed.meta["base_digest"]
-            return AddResult(digest, KIND_ADAPTER, len(raw), task, self.ref(task), bd, self.has(digest), True)
-        digest, parsed, existed, previous = self._pub.put(raw, kind=KIND_ADAPTER, base=base, source=source, task=task)
-        return AddResult(digest, KIND_ADAPTER, len(raw), task, previous, parsed.meta["base_digest"], existed, False)
+            parsed = self._pub.validate(*self._pub.parse(raw, source), kind=KIND_ADAPTER, base=base)
+            d, bd = parsed.digest, parsed.meta["base_digest"]
+            return AddResult(d, KIND_ADAPTER, parsed.size, task, self.ref(task), bd, self.has(d), True, parsed)
+        parsed, existed, previous = self._pub.put(raw, kind=KIND_ADAPTER, base=base, source=source, task=task)
+        bd = parsed.meta["base_digest"]
+        return AddResult(parsed.digest, KIND_ADAPTER, parsed.size, task, previous, bd, existed, False, parsed)
 
     # ------------------------------------------------------------------ refs
 
@@ -392,7 +402,7 @@ class Store:
 
     # ------------------------------------------------------------------ signatures
 
-    def add_signature(self, adapter_digest: str, signature: bytes | bytearray | memoryview) -> Digest:
+    def add_signature(self, adapter_digest: str | ParsedObject, signature: bytes | bytearray | memoryview) -> Digest:
         """Store a detached signature document of an adapter and link it to the adapter.
 
         The document is a content-addressed object of kind ``"signature"`` (at most
@@ -401,7 +411,8 @@ class Store:
         valid is the trust policy's business (:mod:`policylib.trust`).  Adding the same
         document again is a no-op.
 
-        :param adapter_digest: the adapter (a digest or unique prefix), which must be in the store.
+        :param adapter_digest: the adapter (a digest or unique prefix), which must be in the store; or
+            the object :meth:`add_adapter` stored (its ``adapter``), which is not read back.
         :param signature: the document's bytes.
         :return: the signature object's digest.
         :raises BadSignatureDocument: malformed, too large, about another adapter, or
@@ -409,6 +420,8 @@ class Store:
         :raises ObjectNotFound: the adapter is not in the store.
         :raises CorruptObject: the adapter fails verification.
         """
+        if isinstance(adapter_digest, ParsedObject):
+            return self._sigs.add(adapter_digest.digest, bytes(signature), verified=adapter_digest)
         return self._sigs.add(self.resolve(str(adapter_digest)), bytes(signature))
 
     def signatures(self, adapter_digest: str) -> list[bytes]:

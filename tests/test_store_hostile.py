@@ -357,7 +357,6 @@ def _validators_raise_only_store_errors(data: bytes) -> None:
         lambda: formats.validate_base(data),
         lambda: formats.validate_adapter(data, base_meta),
         lambda: formats.validate_adapter(data, FUZZ_BASE),
-        lambda: formats.validate_object(data, base=FUZZ_BASE),
     ):
         try:
             check()

@@ -1,0 +1,178 @@
+"""An adapter is read, hashed, parsed and value-checked once per process boundary.
+
+``hashlib.sha256`` (construction and ``update``), every safetensors reader (policylib's own
+:func:`adapters_store.safetensors_header.read_header` and ``safetensors``' ``load``,
+``load_file`` and ``safe_open``), the value check and the bounded file reader are wrapped
+wherever a module bound them, and each call on the adapter's bytes is counted. The server
+runs in this process over a real Zenoh session; its work happens on its own threads, the
+client's on the test's thread, so each side is counted apart.
+"""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import os
+import sys
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+import safetensors
+import safetensors.numpy
+import safetensors.torch
+from typer.testing import CliRunner
+
+import adapters_store.readers
+import adapters_store.safetensors_header
+import adapters_store.values
+from adapters_store import Store, digest_of, formats
+from policylib.cli.app import app
+from policylib.library import LIBRARY_DIR, read_listing
+from policylib.serve import zconfig
+from policylib.serve.server import PolicyServer
+from policylib.trust import TrustSet, load_private_key, load_public_key, sign_adapter
+
+KEY = LIBRARY_DIR / "demo-key" / "DEMO-policylib-demo.key"
+PUB = LIBRARY_DIR / "demo-key" / "DEMO-policylib-demo.pub"
+LISTING = read_listing()
+TASK = "drawer-open-v3"
+ROBOT = "once0"
+
+
+def _variant(data: bytes, scale: float) -> bytes:
+    """A valid adapter not in the shipped library: its ``lora_B`` scaled."""
+    tensors = safetensors.numpy.load(data)
+    for k in tensors:
+        if k.endswith(".lora_B"):
+            tensors[k] = (tensors[k] * np.float32(scale)).astype(np.float32)
+    return safetensors.numpy.save(tensors, metadata=formats.parse_object(data).metadata)
+
+
+class Counts:
+    """Calls on one adapter's bytes, by what was done and on which side."""
+
+    def __init__(self, adapter: bytes) -> None:
+        self.adapter = adapter
+        self.main = threading.get_ident()
+        self.by: collections.Counter[tuple[str, str]] = collections.Counter()
+        self._lock = threading.Lock()
+
+    def saw(self, what: str, data: object) -> None:
+        if self.is_adapter(data):
+            side = "client" if threading.get_ident() == self.main else "server"
+            with self._lock:
+                self.by[(side, what)] += 1
+            if os.environ.get("CHECK_ONCE_DEBUG"):
+                import traceback
+                os.write(2, (side + " " + what + "\n" + "".join(traceback.format_stack(limit=9)[:-3])).encode())
+
+    def is_adapter(self, data: object) -> bool:
+        if isinstance(data, (str, Path)):
+            try:
+                return Path(data).read_bytes() == self.adapter
+            except OSError:
+                return False
+        try:
+            view = memoryview(data)  # type: ignore[arg-type]
+        except TypeError:
+            return False
+        return view.nbytes == len(self.adapter) and view.tobytes() == self.adapter
+
+    def side(self, side: str) -> dict[str, int]:
+        return {what: n for (s, what), n in sorted(self.by.items()) if s == side}
+
+
+class _Hash:
+    """A sha256 whose input is reported to :class:`Counts`."""
+
+    def __init__(self, counts: Counts, real: Callable, data: bytes = b"", **kw) -> None:
+        self._counts, self._h = counts, real(**kw)
+        if data:
+            self.update(data)
+
+    def update(self, data) -> None:
+        self._counts.saw("hash", data)
+        self._h.update(data)
+
+    def __getattr__(self, name: str):
+        return getattr(self._h, name)
+
+
+def _patch_everywhere(monkeypatch, original: object, replacement: object) -> None:
+    """Replace ``original`` in every module that bound it (``from x import f`` included)."""
+    for mod in list(sys.modules.values()):
+        for name, value in list(getattr(mod, "__dict__", {}).items()):
+            if value is original:
+                monkeypatch.setattr(mod, name, replacement)
+
+
+def _counting(counts: Counts, what: str, fn: Callable) -> Callable:
+    def wrapper(data, *args, **kw):
+        counts.saw(what, data)
+        return fn(data, *args, **kw)
+
+    return wrapper
+
+
+@contextmanager
+def instrumented(monkeypatch, adapter: bytes) -> Iterator[Counts]:
+    counts = Counts(adapter)
+    real_sha = hashlib.sha256
+    _patch_everywhere(monkeypatch, real_sha, lambda data=b"", **kw: _Hash(counts, real_sha, data, **kw))
+    readers = [
+        ("parse", adapters_store.safetensors_header.read_header),
+        ("parse", safetensors.numpy.load),
+        ("parse", safetensors.numpy.load_file),
+        ("parse", safetensors.torch.load),
+        ("parse", safetensors.torch.load_file),
+        ("parse", safetensors.safe_open),
+        ("values", adapters_store.values.check_values),
+        ("read", adapters_store.readers.read_regular),
+    ]
+    for what, fn in readers:
+        _patch_everywhere(monkeypatch, fn, _counting(counts, what, fn))
+    yield counts
+
+
+@pytest.fixture()
+def files(tmp_path: Path) -> dict[str, Path]:
+    """A store holding the shipped base only, a new adapter for TASK and its demo signature."""
+    library = Store(LIBRARY_DIR / "store", read_only=True)
+    data = _variant(library.get(LISTING["tasks"][TASK]["adapter"]), 2.0)
+    store = Store(tmp_path / "store", fsync=False)
+    store.add_base(library.get(LISTING["base"]["digest"]))
+    adapter = tmp_path / "adapter.safetensors"
+    adapter.write_bytes(data)
+    meta = formats.parse_object(data).meta
+    sig = tmp_path / "adapter.sig"
+    digest = str(digest_of(data))
+    sig.write_bytes(sign_adapter(load_private_key(KEY), KEY.stem, digest, TASK, meta["base_digest"]))
+    return {"store": tmp_path / "store", "adapter": adapter, "sig": sig, "digest": digest}
+
+
+def test_add_adapter_reads_hashes_parses_and_checks_once(monkeypatch, files):
+    data = files["adapter"].read_bytes()
+    args = ["add-adapter", str(files["adapter"]), "--task", TASK, "--store", str(files["store"])]
+    with instrumented(monkeypatch, data) as counts:
+        res = CliRunner().invoke(app, [*args, "--signature", str(files["sig"])])
+    assert res.exit_code == 0, res.output
+    assert counts.side("client") == {"hash": 1, "parse": 1, "read": 1, "values": 1}
+    assert Store(files["store"]).ref(TASK) == files["digest"]
+
+
+def test_push_reads_hashes_parses_and_checks_once_per_side(monkeypatch, files):
+    endpoint = zconfig.tcp_endpoint(zconfig.free_port())
+    trust = TrustSet([(PUB.stem, load_public_key(PUB))])
+    data = files["adapter"].read_bytes()
+    srv = PolicyServer(files["store"], robot=ROBOT, config=zconfig.server_config(listen=[endpoint]), trust=trust)
+    args = ["push", str(files["adapter"]), "--task", TASK, "--robot", ROBOT, "--connect", endpoint]
+    with srv, instrumented(monkeypatch, data) as counts:
+        res = CliRunner().invoke(app, [*args, "--sign-key", str(KEY)])
+    assert res.exit_code == 0, res.output
+    assert res.stdout.strip() == files["digest"]
+    assert (counts.side("client"), counts.side("server")) == ({"hash": 1, "parse": 1, "read": 1}, {})
+    assert counts.side("server") == {"hash": 1, "parse": 1, "values": 1}
