@@ -470,4 +470,3 @@ def validate_adapter(
     _check_adapter_shapes(parsed, base_meta, cfg, w)
     check_values(parsed.data, parsed.tensors, parsed.data_offset, w)
     return replace(parsed, base_meta=base_meta)
-

@@ -189,15 +189,6 @@ class Store:
         """
         return self._files.read_checked(Digest(digest))[0]
 
-    def read(self, digest: str) -> ParsedObject:
-        """Return a base or an adapter from a verified read, parsed (once; not validated).
-
-        :raises ObjectNotFound: no such object.
-        :raises CorruptObject: the stored bytes do not match, or they do not parse.
-        :raises InvalidObject: the object is a signature document.
-        """
-        return self._files.parsed(Digest(digest))[0]
-
     def info(self, task_or_digest: str) -> ObjectInfo:
         """Describe an object (kind, size, meta, tensors, LoRA settings) from a verified read.
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import collections
 import hashlib
-import os
 import sys
 import threading
 from collections.abc import Callable, Iterator
@@ -33,6 +32,7 @@ from adapters_store import Store, digest_of, formats
 from policylib.cli.app import app
 from policylib.library import LIBRARY_DIR, read_listing
 from policylib.serve import zconfig
+from policylib.serve.fleet import Fleet
 from policylib.serve.server import PolicyServer
 from policylib.trust import TrustSet, load_private_key, load_public_key, sign_adapter
 
@@ -66,9 +66,6 @@ class Counts:
             side = "client" if threading.get_ident() == self.main else "server"
             with self._lock:
                 self.by[(side, what)] += 1
-            if os.environ.get("CHECK_ONCE_DEBUG"):
-                import traceback
-                os.write(2, (side + " " + what + "\n" + "".join(traceback.format_stack(limit=9)[:-3])).encode())
 
     def is_adapter(self, data: object) -> bool:
         if isinstance(data, (str, Path)):
@@ -160,6 +157,7 @@ def test_add_adapter_reads_hashes_parses_and_checks_once(monkeypatch, files):
     with instrumented(monkeypatch, data) as counts:
         res = CliRunner().invoke(app, [*args, "--signature", str(files["sig"])])
     assert res.exit_code == 0, res.output
+    # before: read 3 times, hashed 5 times, parsed 8 times (the header's size check included)
     assert counts.side("client") == {"hash": 1, "parse": 1, "read": 1, "values": 1}
     assert Store(files["store"]).ref(TASK) == files["digest"]
 
@@ -174,5 +172,20 @@ def test_push_reads_hashes_parses_and_checks_once_per_side(monkeypatch, files):
         res = CliRunner().invoke(app, [*args, "--sign-key", str(KEY)])
     assert res.exit_code == 0, res.output
     assert res.stdout.strip() == files["digest"]
-    assert (counts.side("client"), counts.side("server")) == ({"hash": 1, "parse": 1, "read": 1}, {})
-    assert counts.side("server") == {"hash": 1, "parse": 1, "values": 1}
+    assert counts.side("client") == {"hash": 1, "parse": 1, "read": 1}  # before: 3 of each
+    assert counts.side("server") == {"hash": 1, "parse": 1, "values": 1}  # before: 6, 11, 3, and 3 reads
+    store = Store(files["store"], read_only=True)
+    assert store.ref(TASK) == files["digest"] and len(store.signatures(files["digest"])) == 1
+    assert srv.service(ROBOT).runtime.cached() == [TASK]  # cached from the pushed bytes, not read back
+
+
+def test_the_fleet_reads_hashes_parses_and_checks_an_adapter_once(monkeypatch, files):
+    data = files["adapter"].read_bytes()
+    store = Store(files["store"], fsync=False)
+    store.add_adapter(data, TASK)
+    fleet = Fleet(store)
+    with instrumented(monkeypatch, data) as counts:
+        entry = fleet.load(files["digest"])
+        assert fleet.load(files["digest"]) is entry  # a hit reads nothing
+    assert counts.side("client") == {"hash": 1, "parse": 1, "read": 1, "values": 1}  # before: parsed 3 times
+    assert entry.task == TASK and not entry.mean.flags.writeable

@@ -12,11 +12,13 @@ import typer
 from conftest import REPO, run_cli
 from typer.testing import CliRunner
 
+from adapters_store import formats
 from adapters_store.errors import CorruptObject, InvalidName, LockTimeout, UnknownTask
 from policylib import __version__
 from policylib.cli import common
 from policylib.cli.common import EXIT_FAILURE, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE
 from policylib.errors import ArtifactError, ConfigError, UnknownTaskError
+from policylib.files.checks import check_adapter_task
 from policylib.serve import protocol, zconfig
 
 
@@ -307,9 +309,13 @@ def test_an_adapter_of_another_task_is_refused(tmp_path):
     )
     assert p.returncode == EXIT_UNREACHABLE  # past the check: the push went out
     assert p.stderr.startswith(f"warning: {hammer} is an adapter for hammer-v3; using it for drawer-open-v3 (--force)")
-    data = (tmp_path / "hammer-v3.actor.safetensors").read_bytes()
-    common.check_adapter_task(data, "a", "hammer-v3")  # what finetune --publish checks before the push
+    adapter = formats.parse_object((tmp_path / "hammer-v3.actor.safetensors").read_bytes(), source="a")
+    assert check_adapter_task(adapter, "hammer-v3") is None  # what finetune --publish checks before the push
     with pytest.raises(ArtifactError, match="a is an adapter for hammer-v3, not for --task reach-v3"):
-        common.check_adapter_task(data, "a", "reach-v3")
+        check_adapter_task(adapter, "reach-v3")
+    assert (
+        check_adapter_task(adapter, "reach-v3", force=True)
+        == "a is an adapter for hammer-v3; using it for reach-v3 (--force)"
+    )
     with pytest.raises(UnknownTaskError, match="did you mean reach-v3"):
         common.check_task("reach-v4")

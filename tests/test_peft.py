@@ -21,7 +21,8 @@ TASK = "drawer-open-v3"
 def shipped(tmp_path_factory) -> Path:
     """The shipped base and drawer-open adapter as files (the adapter signed by alice), SB3 zips of
     the base alone and merged, and the adapter's PEFT export through the CLI."""
-    from policylib.cli.trust import sign_adapter_file, signature_path, write_signature
+    from policylib.cli.trust import signature_path, write_signature
+    from policylib.files.checks import sign_adapter_file
     from policylib.files.sb3 import export_sb3
     from policylib.library import open_library
     from policylib.train.hyperparams import load_hyperparams

@@ -9,20 +9,24 @@ are those of :mod:`policylib.cli.store`.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from policylib.cli.common import (
     FORCE_OPTION,
     JSON_OPTION,
-    adapter_family,
-    check_adapter_task,
     check_task,
     emit_json,
+    read_adapter,
     read_input,
     user_errors,
+    warn,
 )
 from policylib.cli.store import STORE_HELP, open_store
+
+if TYPE_CHECKING:
+    from adapters_store.formats import ParsedObject
 
 __all__ = ["add_adapter_cmd", "add_base_cmd"]
 
@@ -62,8 +66,8 @@ def add_adapter_cmd(
     from policylib.cli.trust import read_signature
 
     with user_errors(catch_all=True):
-        _check_adapter_family(validate_task_name(task), file, base, force, store)
-        data = read_input(file)
+        parsed = _check_adapter_family(validate_task_name(task), file, base, force, store)
+        data = parsed if parsed is not None else read_input(file)
         base_bytes = read_input(base) if base is not None else None
         document = read_signature(signature) if signature is not None else None
         store_adapter(data, str(file), task, store, base_bytes, document, dry_run=dry_run, json=json, force=force)
@@ -84,12 +88,12 @@ def add_base_cmd(
         typer.echo(f"stored base {res.digest}{' (already stored)' if res.existed else ''}")
 
 
-def _stored_base_meta(adapter: bytes, store: Path | None) -> dict | None:
+def _stored_base_meta(adapter: ParsedObject, store: Path | None) -> dict | None:
     """The metadata of the adapter's base if ``store`` holds it (``None`` otherwise)."""
     from adapters_store import formats
     from adapters_store.layout import default_root
 
-    digest = formats.parse_object(adapter).meta.get("base_digest")
+    digest = adapter.meta.get("base_digest")
     root = Path(store).expanduser() if store is not None else default_root()
     if not isinstance(digest, str) or not (root / "store.json").is_file():
         return None
@@ -97,25 +101,30 @@ def _stored_base_meta(adapter: bytes, store: Path | None) -> dict | None:
     return formats.parse_object(st.get(digest)).meta if st.has(digest) else None
 
 
-def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool, store: Path | None) -> None:
-    """Refuse ``task`` if it is not a task of the adapter's family (a Meta-World name needs no file read)."""
-    from policylib.family import METAWORLD_V3
+def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool, store: Path | None):
+    """Refuse ``task`` if it is not a task of the adapter's family (a Meta-World name needs no file read).
 
-    family = METAWORLD_V3
+    :return: the parsed adapter file when it was read for its family (``None`` otherwise).
+    """
+    from policylib.family import METAWORLD_V3
+    from policylib.files.checks import adapter_family
+
+    family, parsed = METAWORLD_V3, None
     if not METAWORLD_V3.knows(task):
         try:
             from adapters_store import formats
 
-            data = read_input(file)
+            parsed = read_adapter(file)
             meta = formats.parse_object(read_input(base), source=str(base)).meta if base is not None else None
-            family = adapter_family(data, str(file), meta if meta is not None else _stored_base_meta(data, store))
+            family = adapter_family(parsed, meta if meta is not None else _stored_base_meta(parsed, store))
         except Exception:  # an unreadable file: refused by name here, by its own error otherwise
             family = METAWORLD_V3
     check_task(task, force=force, forceable=True, family=family)
+    return parsed
 
 
 def store_adapter(
-    data: bytes,
+    data: bytes | ParsedObject,
     source: str,
     task: str,
     store: Path | None,
@@ -126,21 +135,26 @@ def store_adapter(
     json: bool,
     force: bool,
 ) -> None:
-    """What ``add-adapter`` does with an adapter's bytes (``import-peft`` too): check its task and
-    signature, store it and point ``task`` at it, and print the result.
+    """What ``add-adapter`` does with an adapter's bytes or parsed file (``import-peft`` too): check
+    its task and signature, store it and point ``task`` at it, and print the result. The bytes are
+    parsed and hashed once; the store does not parse them again.
 
     :raises adapters_store.StoreError: invalid or incompatible adapter (nothing is stored).
     :raises policylib.errors.UntrustedAdapterError: a signature that does not cover it.
     """
-    from policylib.cli.trust import adapter_facts, check_covers
+    from adapters_store import formats
+    from policylib.files.checks import check_adapter_task, check_signature_covers
 
-    check_adapter_task(data, source, task, force=force)
+    adapter = data if isinstance(data, formats.ParsedObject) else formats.parse_object(data, source=source)
+    warning = check_adapter_task(adapter, task, force=force)
+    if warning is not None:
+        warn(warning)
     if document is not None:
-        check_covers(document, adapter_facts(data, source=source), task)
+        check_signature_covers(document, adapter, task)
     st = open_store(store, create=True)
-    res = st.add_adapter(data, task, dry_run=dry_run, base=base_bytes, source=source)
+    res = st.add_adapter(adapter, task, dry_run=dry_run, base=base_bytes, source=source)
     if document is not None and not dry_run:
-        st.add_signature(res.digest, document)
+        st.add_signature(res.adapter, document)
     if json:
         emit_json(res.to_json())
         return

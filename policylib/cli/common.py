@@ -1,5 +1,6 @@
 """What every command of ``policylib`` shares: exit codes, the error line, logging, the common
-options, and the checks of task names, input files and adapter metadata.
+options, the check of task names and the reading of input files (the checks of an adapter
+are :mod:`policylib.files.checks`).
 
 The exit codes, :func:`fail` and :func:`user_errors` are those of :mod:`policylib.exitcodes`,
 the options and :func:`setup_logging` those of :mod:`policylib.cliopts` (re-exported here);
@@ -14,7 +15,7 @@ import json
 import logging
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
@@ -47,6 +48,9 @@ from policylib.exitcodes import (
 )
 from policylib.family import METAWORLD_V3, TaskFamily
 
+if TYPE_CHECKING:
+    from adapters_store.formats import ParsedObject
+
 __all__ = [
     "EXIT_OK",
     "EXIT_FAILURE",
@@ -76,11 +80,9 @@ __all__ = [
     "progress",
     "warn",
     "unknown_task_message",
-    "adapter_family",
     "check_task",
     "read_input",
-    "adapter_task",
-    "check_adapter_task",
+    "read_adapter",
 ]
 
 log = logging.getLogger("policylib.cli")
@@ -183,25 +185,6 @@ def check_task(task: str, *, force: bool = False, forceable: bool = False, famil
     return task
 
 
-def adapter_family(data: bytes, source: str, base_meta: dict | None = None) -> TaskFamily:
-    """The task family an adapter file's task must belong to: its base's (``base_meta``), else
-    Meta-World v3 for an adapter of Meta-World's sizes and any name otherwise (the robot checks the base).
-
-    :param data: the adapter file's bytes.
-    :param source: its name, for messages.
-    :param base_meta: the metadata of its base, when known.
-    :raises adapters_store.InvalidObject: not a safetensors object of policylib.
-    """
-    from adapters_store import formats
-    from policylib.family import default_family, family_of
-
-    if base_meta is not None:
-        return family_of(base_meta)
-    parsed = formats.parse_object(data, source=source)
-    mean, log_std = parsed.tensors.get("obs_rms.mean"), parsed.tensors.get("log_std")
-    return default_family(mean.shape[0] if mean else 0, log_std.shape[0] if log_std else 0)
-
-
 def read_input(path: Path) -> bytes:
     """Read an input file given on the command line (bounded; a FIFO or a device is refused).
 
@@ -220,37 +203,13 @@ def read_input(path: Path) -> bytes:
     return read_input_file(p)
 
 
-def adapter_task(data: bytes, source: str) -> str | None:
-    """The task named in an adapter file's metadata.
+def read_adapter(path: Path) -> ParsedObject:
+    """Read an adapter file given on the command line (:func:`read_input`) and parse it, once: what
+    the checks of :mod:`policylib.files.checks`, the store and a push take.
 
-    :param data: the file's bytes.
-    :param source: the file's name, for messages.
+    :raises ArtifactError, adapters_store.BadInputFile: see :func:`read_input`.
     :raises adapters_store.InvalidObject: not a safetensors object of policylib.
-    :return: the metadata's ``task``, or ``None`` when it names none or the file is not an
-        adapter (a base: the store or the robot refuses it with its own message).
     """
     from adapters_store import formats
 
-    parsed = formats.parse_object(data, source=source)
-    task = parsed.meta.get("task") if parsed.kind == formats.KIND_ADAPTER else None
-    return task if isinstance(task, str) else None
-
-
-def check_adapter_task(data: bytes, source: str, task: str, *, force: bool = False) -> None:
-    """Refuse an adapter whose metadata names another task than ``task``.
-
-    :param data: the adapter file's bytes.
-    :param source: the file's name, for messages.
-    :param task: the ``--task`` value.
-    :param force: accept a mismatch, with a warning.
-    :raises ArtifactError: the metadata names another task (exit 2).
-    :raises adapters_store.InvalidObject: not a safetensors object of policylib.
-    """
-    named = adapter_task(data, source)
-    if named is None or named == task:
-        return
-    if not force:
-        raise ArtifactError(
-            f"{source} is an adapter for {named}, not for --task {task} (--force uses it for {task} anyway)"
-        )
-    warn(f"{source} is an adapter for {named}; using it for {task} (--force)")
+    return formats.parse_object(read_input(path), source=str(path))

@@ -142,8 +142,9 @@ def import_peft_cmd(
     from adapters_store import formats
     from adapters_store.names import validate_task_name
     from policylib.cli.add import store_adapter
-    from policylib.cli.trust import adapter_facts, check_covers, read_signature
+    from policylib.cli.trust import read_signature
     from policylib.errors import UntrustedAdapterError
+    from policylib.files.checks import check_signature_covers
     from policylib.files.peft import SIGNATURE, read_peft
 
     with user_errors(catch_all=True):
@@ -151,19 +152,21 @@ def import_peft_cmd(
             check_task(validate_task_name(task), force=force, forceable=True)
         base_bytes = read_input(base) if base is not None else None
         b = _base_for(base_bytes, store)
-        data = read_peft(directory, b, task)
-        task = task or formats.parse_object(data).meta["task"]
+        adapter = formats.parse_object(read_peft(directory, b, task), source=str(directory))
+        task = task or adapter.meta["task"]
         check_task(validate_task_name(task), force=force, forceable=True)
         document = read_signature(signature) if signature is not None else None
         own = Path(directory) / SIGNATURE
         if document is None and own.is_file():
             document = read_signature(own)
             try:
-                check_covers(document, adapter_facts(data, source=str(directory)), task)
+                check_signature_covers(document, adapter, task)
             except UntrustedAdapterError as e:
                 warn(f"{own} is not stored: {e} (the adapter changed since it was signed; sign it again)")
                 document = None
-        store_adapter(data, str(directory), task, store, base_bytes, document, dry_run=dry_run, json=json, force=force)
+        store_adapter(
+            adapter, str(directory), task, store, base_bytes, document, dry_run=dry_run, json=json, force=force
+        )
 
 
 def _base_for(base_bytes: bytes | None, store: Path | None) -> BaseArtifact | None:

@@ -88,8 +88,8 @@ def publish_cmd(
     if sign_key is not None and signature is not None:
         fail("give --sign-key or --signature, not both")
     conf = client_config(connect, mode, zenoh_config, mode_flag="--mode")
-    data, document = checked_adapter(file, task, force, sign_key, signature)
-    reply = run(publish_adapter, data, task, conf, signature=document, timeout=timeout)
+    adapter, document = checked_adapter(file, task, force, sign_key, signature)
+    reply = run(publish_adapter, adapter, task, conf, signature=document, timeout=timeout)
     if json:
         emit_json(reply.model_dump())
         return

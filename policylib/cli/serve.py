@@ -24,16 +24,15 @@ from policylib.cli.common import (
     VERBOSE_OPTION,
     ZENOH_CONFIG_OPTION,
     ZENOH_MODE_OPTION,
-    adapter_family,
-    check_adapter_task,
     check_task,
     check_zenoh_options,
     client_config,
     emit_json,
     fail,
-    read_input,
+    read_adapter,
     run,
     setup_logging,
+    warn,
 )
 from policylib.cliopts import LOG_FORMAT_OPTION, LOWLATENCY_OPTION
 from policylib.serve.hostqos import MAX_POLL_US, SERVE_POLL_US
@@ -234,8 +233,8 @@ def push_cmd(
     if sign_key is not None and signature is not None:
         fail("give --sign-key or --signature, not both")
     conf = client_config(connect, mode, zenoh_config, mode_flag="--mode")
-    document = checked_adapter(file, task, force, sign_key, signature)[1]
-    ack = run(push_adapter, file, task, robot, conf, timeout=timeout, signature=document, reply=True)
+    adapter, document = checked_adapter(file, task, force, sign_key, signature)
+    ack = run(push_adapter, adapter, task, robot, conf, timeout=timeout, signature=document, reply=True)
     if json:
         emit_json({"task": task, "robot": robot, "digest": ack.adapter, "previous": ack.previous})
         return
@@ -254,17 +253,21 @@ def replaced(ack: Any) -> str:
 
 def checked_adapter(
     file: Path, task: str, force: bool, sign_key: Path | None, signature: Path | None
-) -> tuple[bytes, bytes | None]:
-    """What ``push`` and ``publish`` send: the adapter file's bytes, checked against ``task``, and its
-    signature document (made with ``sign_key``, or read from ``signature``; ``None`` without either).
+) -> tuple[Any, bytes | None]:
+    """What ``push`` and ``publish`` send: the adapter file, read and parsed once and checked against
+    ``task``, and its signature document (made with ``sign_key``, or read from ``signature``;
+    ``None`` without either).
 
     Exits with the error line on a task or adapter that does not fit (``--force`` lets it pass).
     """
-    from policylib.cli.trust import read_signature, sign_adapter_file
+    from policylib.cli.trust import read_signature
+    from policylib.files.checks import adapter_family, check_adapter_task, sign_adapter_file
 
-    data = run(read_input, file)
-    run(check_task, task, force=force, forceable=True, family=run(adapter_family, data, str(file)))
-    run(check_adapter_task, data, str(file), task, force=force)
+    adapter = run(read_adapter, file)
+    run(check_task, task, force=force, forceable=True, family=adapter_family(adapter))
+    warning = run(check_adapter_task, adapter, task, force=force)
+    if warning is not None:
+        warn(warning)
     if sign_key is not None:
-        return data, run(sign_adapter_file, file, sign_key, task=task)[0]
-    return data, run(read_signature, signature) if signature is not None else None
+        return adapter, run(sign_adapter_file, adapter, sign_key, task=task)[0]
+    return adapter, run(read_signature, signature) if signature is not None else None

@@ -22,12 +22,12 @@ from policylib.cli.common import (
     ROBOT_OPTION,
     VERBOSE_OPTION,
     ZENOH_CONFIG_OPTION,
-    check_adapter_task,
     check_task,
     check_zenoh_options,
     client_config,
     fail,
     progress,
+    read_adapter,
     read_input,
     run,
     setup_logging,
@@ -227,13 +227,15 @@ def _check_sign_key(sign_key: Path | None, mode: str) -> None:
     run(load_private_key, sign_key)
 
 
-def _sign(adapter: Path, sign_key: Path, task: str) -> bytes:
-    """Sign ``adapter`` for ``task``, write the signature beside it; return the signature document."""
-    from policylib.cli.trust import sign_adapter_file, signature_path, write_signature
+def _sign(adapter: Any, sign_key: Path, task: str) -> bytes:
+    """Sign the parsed ``adapter`` file for ``task``, write the signature beside it; return the signature document."""
+    from policylib.cli.trust import signature_path, write_signature
+    from policylib.files.checks import sign_adapter_file
 
+    path = Path(adapter.source)
     document = run(sign_adapter_file, adapter, sign_key, task=task)[0]
-    run(write_signature, signature_path(adapter), document)
-    typer.echo(f"signed {adapter} -> {signature_path(adapter)}")
+    run(write_signature, signature_path(path), document)
+    typer.echo(f"signed {path} -> {signature_path(path)}")
     return document
 
 
@@ -344,10 +346,11 @@ def finetune_cmd(
         env=gym_env,
     )
     rec = _train(run(with_preset, cfg, eval_every is not None), resume, overwrite)
-    adapter = out / "adapter.actor.safetensors"
+    adapter_file = out / "adapter.actor.safetensors"
+    adapter = run(read_adapter, adapter_file) if sign_key is not None or publish else None
     document = _sign(adapter, sign_key, task) if sign_key is not None else None
     if publish:
-        _check_bar(rec, success_threshold, force, adapter, task)
+        _check_bar(rec, success_threshold, force, adapter_file, task)
         _publish(
             adapter, task, robot, client_config(connect, zenoh_mode, zenoh_config), publish_timeout, document, force
         )
@@ -378,24 +381,27 @@ def _check_finetune_task(task: str, mode: str, base: Path | None, gym_env: Any) 
 
 
 def _publish(
-    adapter: Path, task: str, robot: str, conf: Any, timeout: float, document: bytes | None, force: bool
+    adapter: Any, task: str, robot: str, conf: Any, timeout: float, document: bytes | None, force: bool
 ) -> None:
-    """Push the fine-tune's actor-only adapter to ``robot`` (``finetune --publish``)."""
+    """Push the fine-tune's actor-only adapter (the parsed file) to ``robot`` (``finetune --publish``)."""
     from policylib.cli.serve import replaced
+    from policylib.files.checks import check_adapter_task
     from policylib.serve.client import push_adapter
 
-    run(check_adapter_task, run(read_input, adapter), str(adapter), task, force=force)
+    warning = run(check_adapter_task, adapter, task, force=force)
+    if warning is not None:
+        warn(warning)
     reply = run(push_adapter, adapter, task, robot=robot, config=conf, timeout=timeout, signature=document, reply=True)
     typer.echo(f"published {task} -> {reply.adapter} on robot {robot}:{replaced(reply)}")
 
 
 def _check_eval_policy(policy: Path, task: str, force: bool) -> None:
     """Refuse an adapter of another task (a base or a full fine-tune may be evaluated on any task)."""
-    from adapters_store import formats
+    from policylib.files.checks import check_adapter_task
 
-    data = read_input(policy)
-    if formats.parse_object(data, source=str(policy)).kind == formats.KIND_ADAPTER:
-        check_adapter_task(data, str(policy), task, force=force)
+    warning = check_adapter_task(read_adapter(policy), task, force=force)
+    if warning is not None:
+        warn(warning)
 
 
 def eval_cmd(

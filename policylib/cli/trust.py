@@ -6,30 +6,24 @@ Registered by :mod:`policylib.cli.app`. ``keys generate`` writes an Ed25519 key 
 adapter file's digest, task and base digest (:func:`policylib.trust.sign_adapter`), which
 ``add-adapter --signature``, ``push --signature`` and ``serve --trust`` use; ``secure init``
 writes a CA, role certificates and one Zenoh config per role
-(:func:`policylib.serve.secure.init_secure`). :func:`sign_adapter_file` is the one signing
-path of the command line (``sign``, ``push --sign-key``, ``finetune --sign-key``).
+(:func:`policylib.serve.secure.init_secure`). :func:`policylib.files.checks.sign_adapter_file`
+is the one signing path of the command line (``sign``, ``push --sign-key``, ``finetune --sign-key``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import typer
 
 from policylib.cli.common import fail, run, user_errors
-from policylib.errors import ArtifactError
 
 __all__ = [
-    "AdapterFacts",
-    "adapter_facts",
-    "check_covers",
     "describe_signature",
     "keys_app",
     "read_signature",
     "secure_app",
-    "sign_adapter_file",
     "sign_cmd",
     "signature_path",
     "signer_line",
@@ -55,69 +49,10 @@ SIGNATURE_SUFFIX = ".sig"
 _ROLES_HELP = "Comma-separated roles to issue certificates for (controller, supervisor, trainer, operator)."
 
 
-@dataclass(frozen=True)
-class AdapterFacts:
-    """What a signature covers, read from an adapter file.
-
-    :ivar digest: the file's ``sha256:`` digest (its store object digest).
-    :ivar task: the task named in its metadata.
-    :ivar base: the digest of the base it was trained on.
-    """
-
-    digest: str
-    task: str
-    base: str
-
-
-def adapter_facts(data: bytes, source: str = "adapter") -> AdapterFacts:
-    """The digest, task and base digest of adapter bytes.
-
-    :param data: the adapter file's bytes.
-    :param source: what to call the bytes in messages.
-    :raises adapters_store.InvalidObject: not a safetensors object of policylib.
-    :raises ArtifactError: a base rather than an adapter, or metadata without task or base.
-    :return: the facts.
-    """
-    from adapters_store import digest_of, formats
-
-    parsed = formats.parse_object(data, source=source)
-    if parsed.kind != formats.KIND_ADAPTER:
-        raise ArtifactError(f"{source} is a {parsed.kind!r} file, not an adapter: only adapters are signed")
-    task, base = parsed.meta.get("task"), parsed.meta.get("base_digest")
-    if not isinstance(task, str) or not isinstance(base, str):
-        raise ArtifactError(f"{source} has no task or base_digest in its metadata")
-    return AdapterFacts(str(digest_of(data)), task, base)
-
-
 def signature_path(adapter: Path) -> Path:
     """Where the detached signature of an adapter file goes: the file with its last suffix replaced by ``.sig``."""
     adapter = Path(adapter)
     return adapter.with_suffix(SIGNATURE_SUFFIX) if adapter.suffix else adapter.with_name(adapter.name + ".sig")
-
-
-def sign_adapter_file(
-    adapter: Path, key: Path, *, signer: str | None = None, task: str | None = None
-) -> tuple[bytes, AdapterFacts]:
-    """Sign an adapter file with an Ed25519 private key.
-
-    :param adapter: the adapter file (safetensors).
-    :param key: the signer's private key file (``NAME.key``).
-    :param signer: the signer's name (default: the key file's stem).
-    :param task: the task the signature is for (default: the task in the adapter's metadata;
-        give the task name the adapter is published under when it differs).
-    :raises adapters_store.BadInputFile: the adapter file cannot be read.
-    :raises ConfigError: the key cannot be loaded, or an invalid signer or task name.
-    :raises ArtifactError: not an adapter.
-    :return: the signature document and what it covers.
-    """
-    from adapters_store.readers import read_input_file
-    from policylib.trust import load_private_key, sign_adapter
-
-    facts = adapter_facts(read_input_file(adapter), source=str(adapter))
-    private_key = load_private_key(key)
-    name = signer if signer is not None else Path(key).stem
-    facts = AdapterFacts(facts.digest, task if task is not None else facts.task, facts.base)
-    return sign_adapter(private_key, name, facts.digest, facts.task, facts.base), facts
 
 
 def read_signature(path: Path) -> bytes:
@@ -135,28 +70,6 @@ def read_signature(path: Path) -> bytes:
     document = read_input_file(path, MAX_SIGNATURE_BYTES)
     parse_signature(document)
     return document
-
-
-def check_covers(document: bytes, facts: AdapterFacts, task: str) -> None:
-    """Refuse a signature whose statement is not about this adapter, task and base.
-
-    :param document: the signature document.
-    :param facts: the adapter's digest and base (its metadata task is not used).
-    :param task: the task the adapter is stored or published under.
-    :raises UntrustedAdapterError: malformed, or a statement about another adapter, task or base.
-    """
-    from policylib.errors import UntrustedAdapterError
-    from policylib.trust import parse_signature
-
-    st = parse_signature(document).statement
-    for what, signed, actual in (("adapter", st.adapter, facts.digest), ("base", st.base, facts.base)):
-        if signed != actual:
-            raise UntrustedAdapterError(f"the signature covers {what} {signed}, not {actual}")
-    if st.task != task:
-        raise UntrustedAdapterError(
-            f"the signature covers task {st.task!r}, not {task!r}: sign it for this task with "
-            f"`policylib sign ADAPTER --key KEY --task {task}`"
-        )
 
 
 def describe_signature(document: bytes) -> dict[str, str]:
@@ -242,11 +155,16 @@ def sign_cmd(
     out: Path | None = typer.Option(None, "--out", help="Signature file (default: ADAPTER with suffix .sig)."),
 ) -> None:
     """Write a detached signature over an adapter's digest, task, base digest, signer and time."""
+    from adapters_store import formats
+    from adapters_store.readers import read_input_file
+    from policylib.files.checks import sign_adapter_file
+
     with user_errors():
-        document, facts = sign_adapter_file(adapter, key, signer=signer, task=task)
+        parsed = formats.parse_object(read_input_file(adapter), source=str(adapter))
+        document, signed_task = sign_adapter_file(parsed, key, signer=signer, task=task)
         dest = out if out is not None else signature_path(adapter)
         write_signature(dest, document)
-    typer.echo(f"signed {facts.digest} (task {facts.task}, base {facts.base[:19]}) -> {dest}")
+    typer.echo(f"signed {parsed.digest} (task {signed_task}, base {parsed.meta['base_digest'][:19]}) -> {dest}")
 
 
 @secure_app.command("init")

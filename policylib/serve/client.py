@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from adapters_store.formats import ParsedObject
 from policylib.errors import BadReply, ProtocolError, ServiceTimeout, TooLarge
 from policylib.serve import protocol, zconfig
 from policylib.serve.hostqos import SpinBackoff, check_poll_us, poll_recv
@@ -64,6 +65,18 @@ def read_adapter_file(path: str | Path) -> bytes:
     from adapters_store.readers import read_input_file
 
     return read_input_file(path, what="the adapter file")
+
+
+def bundle_of(adapter: bytes | Path | str | ParsedObject) -> tuple[bytes, str]:
+    """An adapter to send and its digest, hashed once: the bytes of a file (:func:`read_adapter_file`),
+    the bytes given, or those of a parsed file (whose digest is known).
+
+    :raises adapters_store.BadInputFile: a file that is missing, not a regular file, too large or unreadable.
+    """
+    if isinstance(adapter, ParsedObject):
+        return adapter.data, str(adapter.digest)
+    data = read_adapter_file(adapter) if isinstance(adapter, (str, Path)) else bytes(adapter)
+    return data, protocol.bundle_digest(data)
 
 
 def waited_phrase(t0: float, timeout: float) -> str:
@@ -254,11 +267,11 @@ class PolicyClient:
     def add_adapter(
         self,
         task: str,
-        bundle: bytes | Path | str,
+        bundle: bytes | Path | str | ParsedObject,
         timeout: float | None = None,
         signature: bytes | None = None,
     ) -> protocol.AddReply:
-        """Push an adapter bundle (bytes or a file path) for ``task``; returns the stored digest.
+        """Push an adapter bundle (bytes, a file path or a parsed file) for ``task``; returns the stored digest.
 
         The bundle's sha256 is sent along so the server detects corruption in transit.
 
@@ -268,8 +281,9 @@ class PolicyClient:
             :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD` (a rank-8 adapter already is).
         :raises RemoteIncompatibleAdapter, RemoteCorruptAdapter, RemoteUntrustedAdapter, ServiceTimeout:
         """
-        data = read_adapter_file(bundle) if isinstance(bundle, (str, Path)) else bytes(bundle)
-        digest = protocol.bundle_digest(data)
+        return self._add(task, *bundle_of(bundle), timeout, signature)
+
+    def _add(self, task: str, data: bytes, digest: str, timeout: float | None, signature: bytes | None):
         req = protocol.encode(protocol.AddRequest(task=task, bundle=data, digest=digest, signature=signature or None))
         protocol.check_size(ADD, len(req))
         reply = self.request(ADD, req, ADD_TIMEOUT if timeout is None else timeout)
@@ -389,7 +403,7 @@ def serving_robots(session: zenoh.Session, timeout: float = DISCOVERY_TIMEOUT) -
 
 
 def push_adapter(
-    path: Path | str,
+    path: Path | str | ParsedObject,
     task: str,
     robot: str = protocol.DEFAULT_ROBOT,
     config: zenoh.Config | None = None,
@@ -400,7 +414,8 @@ def push_adapter(
     """Send an adapter file to ``policylib/<robot>/adapters/add``; return the acknowledged digest
     (with ``reply``: the whole :class:`~policylib.serve.protocol.AddReply`, ``previous`` included).
 
-    This is what ``policylib push`` and ``policylib finetune --publish`` call.
+    This is what ``policylib push`` and ``policylib finetune --publish`` call, with the file they
+    read and parsed once (``path`` may be that :class:`~adapters_store.formats.ParsedObject`).
 
     :param signature: the adapter's detached signature document, sent along.
     :raises TooLarge: ``config`` asks for zenoh's low-latency unicast transport and the request
@@ -409,10 +424,10 @@ def push_adapter(
     :raises ServiceError: the robot refused the adapter (code says why) or did not answer.
     :raises adapters_store.BadInputFile: the file is missing, not a regular file, too large or unreadable.
     """
-    data = read_adapter_file(path)
+    data, digest = bundle_of(path)
     with PolicyClient(robot, config, timeout=timeout) as client:
         client.wait_ready(timeout=min(timeout, 10.0))
-        ack = client.add_adapter(task, data, timeout=timeout, signature=signature)
-    if ack.adapter != protocol.bundle_digest(data):
-        raise BadReply(f"the robot acknowledged {ack.adapter}, but the file hashes to {protocol.bundle_digest(data)}")
+        ack = client._add(task, data, digest, timeout, signature)
+    if ack.adapter != digest:
+        raise BadReply(f"the robot acknowledged {ack.adapter}, but the file hashes to {digest}")
     return ack if reply else ack.adapter

@@ -35,6 +35,7 @@ import numpy as np
 
 from adapters_store import formats
 from adapters_store.errors import IncompatibleAdapter, StoreError
+from adapters_store.formats import ParsedObject
 from policylib.errors import ArtifactError, IncompatibleAdapterError
 from policylib.family import BaseSpec
 from policylib.serve.actor import Actor
@@ -63,12 +64,6 @@ def find_base(store) -> str:
             f"({', '.join(bases) or 'none: add one with policylib add-base'})"
         )
     return bases[0]
-
-
-def _np_tensors(data: bytes) -> dict[str, np.ndarray]:
-    from safetensors.numpy import load
-
-    return load(data)
 
 
 def process_rss() -> int:
@@ -128,7 +123,7 @@ class Fleet:
         except StoreError as e:
             raise ArtifactError(f"base {self.base_digest}: {e}") from None
         self.base_meta = parsed.meta
-        t = _np_tensors(data)
+        t = parsed.arrays()
         self.obs_dim = int(self.base_meta["obs_dim"])
         self.act_dim = int(self.base_meta["act_dim"])
         self.spec = BaseSpec.from_meta(self.base_meta)  # spaces and task family
@@ -138,7 +133,7 @@ class Fleet:
         # Weights kept in Fortran order (W^T contiguous): both the fold and the unmerged act then
         # run BLAS on contiguous memory in its faster layout.
         self.base_actor = {
-            k: (np.asfortranarray(v) if v.ndim == 2 else v)
+            k: (np.asfortranarray(v) if v.ndim == 2 else v.copy())
             for k, v in t.items()
             if k.startswith(("mlp_extractor.policy_net.", "action_net."))
         }
@@ -171,8 +166,11 @@ class Fleet:
         return {d for rt in self._robots for d in rt.pinned_digests()}
 
     # -- the adapter cache -------------------------------------------------------------
-    def load(self, digest: str) -> CachedAdapter:
+    def load(self, digest: str, adapter: ParsedObject | None = None) -> CachedAdapter:
         """The cached adapter ``digest``, read, verified and validated against the base on a miss.
+
+        :param adapter: the adapter ``digest`` names, already validated against this base (what a
+            push or a fetch checked): on a miss it is cached as it is, not read from the store.
 
         :raises UnknownTask, StoreError: the store has no such object, or it fails its digest.
         :raises IncompatibleAdapterError: an adapter of another base.
@@ -183,16 +181,18 @@ class Fleet:
             if hit is not None:
                 self._cache.move_to_end(digest)
                 return hit
-        entry = self._read(digest)
+        entry = self._read(digest, adapter)
         with self._cache_lock:
             self._cache[digest] = entry
             self._evict(keep=digest)  # the adapter being selected stays until the swap
         return entry
 
-    def _read(self, digest: str) -> CachedAdapter:
+    def _read(self, digest: str, adapter: ParsedObject | None) -> CachedAdapter:
+        if adapter is not None and adapter.digest == digest and adapter.base_meta == self.base_meta:
+            return self._entry(digest, adapter)
         data = self.store.get(digest)  # verified size + sha256
         try:
-            parsed = formats.validate_adapter(data, self.base_meta)
+            parsed = formats.validate_adapter(formats.parse_object(data, digest=digest), self.base_meta)
         except IncompatibleAdapter as e:  # another base's shapes or kind
             raise IncompatibleAdapterError(f"adapter {digest}: {e}") from None
         except StoreError as e:  # not a usable adapter (e.g. a base, bad tensors or metadata)
@@ -202,17 +202,21 @@ class Fleet:
             raise IncompatibleAdapterError(
                 f"adapter {digest} was trained on base {meta['base_digest']}, this runtime holds {self.base_digest}"
             )
-        t = _np_tensors(data)
+        return self._entry(digest, parsed)
+
+    def _entry(self, digest: str, parsed: ParsedObject) -> CachedAdapter:
+        """The cache entry of an adapter validated against this base (copies: its bytes are not kept)."""
+        meta, t = parsed.meta, parsed.arrays()
         lora = parsed.lora_config  # {"r", "lora_alpha", "target_modules"}, of either format version
         scaling = float(lora["lora_alpha"]) / int(lora["r"])
         lowrank = {}
         for target in lora["target_modules"]:
             if formats.is_critic_module(target):
                 continue  # the critic is not served
-            a = t[f"{target}.lora_A"]
+            a = t[f"{target}.lora_A"].copy()
             b = np.ascontiguousarray(t[f"{target}.lora_B"] * np.float32(scaling))
             lowrank[target] = (a, b)
-        mean, var = t["obs_rms.mean"], t["obs_rms.var"]
+        mean, var = t["obs_rms.mean"].copy(), t["obs_rms.var"].copy()
         nbytes = sum(a.nbytes + b.nbytes for a, b in lowrank.values()) + mean.nbytes + var.nbytes
         for arr in (*[x for ab in lowrank.values() for x in ab], mean, var):
             arr.setflags(write=False)

@@ -2,8 +2,10 @@
 
 :func:`check_bundle` checks, in order: the bytes hash to the digest announced with them;
 they are a safetensors adapter file of policylib; it was trained on the base this robot
-serves; its tensors and metadata validate against that base. The trust policy
-(:meth:`policylib.serve.trustcheck.AdapterTrust.accept_push`) comes after it.
+serves; its tensors and metadata validate against that base. The bytes are hashed, parsed
+and value-checked once: the validated :class:`~adapters_store.formats.ParsedObject` it returns
+is what the trust policy (:meth:`policylib.serve.trustcheck.AdapterTrust.accept_push`), the
+store and the adapter cache take next.
 """
 
 from __future__ import annotations
@@ -11,14 +13,15 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from adapters_store import formats
+from adapters_store import digest_of, formats
 from policylib.errors import ArtifactError, DigestMismatch, IncompatibleAdapterError
-from policylib.serve import protocol
 
 __all__ = ["check_bundle"]
 
 
-def check_bundle(bundle: bytes, digest: str | None, base_digest: str, base_meta: Mapping[str, Any]) -> str:
+def check_bundle(
+    bundle: bytes, digest: str | None, base_digest: str, base_meta: Mapping[str, Any]
+) -> formats.ParsedObject:
     """Check a pushed adapter bundle against the announced digest and the served base.
 
     :param bundle: the adapter file's bytes.
@@ -29,17 +32,16 @@ def check_bundle(bundle: bytes, digest: str | None, base_digest: str, base_meta:
     :raises ArtifactError: not an adapter file.
     :raises IncompatibleAdapterError: trained on another base.
     :raises adapters_store.StoreError: invalid tensors or metadata.
-    :return: the bundle's digest.
+    :return: the validated adapter (its ``digest`` is the bundle's).
     """
-    got = protocol.bundle_digest(bundle)
+    got = digest_of(bundle)
     if digest is not None and digest != got:
         raise DigestMismatch(f"bundle hashes to {got}, not the announced {digest} (corrupted in transit?)")
     source = f"pushed bundle {got[:19]}"
-    parsed = formats.parse_object(bundle, source=source)
+    parsed = formats.parse_object(bundle, source=source, digest=got)
     if parsed.kind != formats.KIND_ADAPTER:
         raise ArtifactError(f"{source} is a {parsed.kind!r} file, not an adapter")
     bd = parsed.meta.get("base_digest")
     if bd != base_digest:
         raise IncompatibleAdapterError(f"adapter was trained on base {bd}, this robot serves base {base_digest}")
-    formats.validate_adapter(bundle, base_meta, source=source)
-    return got
+    return formats.validate_adapter(parsed, base_meta)

@@ -26,6 +26,8 @@ from typing import Any
 
 import zenoh
 
+from adapters_store import formats
+from adapters_store.formats import ParsedObject
 from policylib.errors import BadRequest, RegistryUnreachable
 from policylib.serve import protocol, zconfig
 from policylib.serve.protocol import registry as rp
@@ -94,10 +96,11 @@ class RegistryServer:
             raise protocol.DigestMismatch(f"bundle hashes to {got}, not the announced {req.digest}")
         if req.signature is not None and parse_signature(req.signature).statement.adapter != got:
             raise protocol.BadRequest(f"the signature sent does not cover adapter {got}")
+        source = f"published {got[:19]}"
         with self._lock:
-            res = self.store.add_adapter(req.bundle, req.task, source=f"published {got[:19]}")
+            res = self.store.add_adapter(formats.parse_object(req.bundle, source=source, digest=got), req.task)
             if req.signature is not None:
-                self.store.add_signature(got, req.signature)
+                self.store.add_signature(res.adapter, req.signature)
         logger.info("published %s for task %s (%d bytes)", got, req.task, len(req.bundle))
         return rp.PublishReply(task=req.task, adapter=got, existed=bool(res.existed), previous=res.previous)
 
@@ -170,7 +173,7 @@ REF, OBJECT, SIGNATURES, PUBLISH = rp.REF, rp.OBJECT, rp.SIGNATURES, rp.PUBLISH
 
 
 def publish_adapter(
-    bundle: bytes,
+    bundle: bytes | ParsedObject,
     task: str,
     config: zenoh.Config | None = None,
     *,
@@ -179,7 +182,7 @@ def publish_adapter(
 ) -> rp.PublishReply:
     """Publish an adapter to the registry (``policylib publish``).
 
-    :param bundle: the adapter file's bytes.
+    :param bundle: the adapter file's bytes, or the file parsed (whose digest is known).
     :param task: the task to publish it under.
     :param config: the zenoh config (default :func:`policylib.serve.zconfig.client_config`).
     :param signature: its detached signature document.
@@ -189,11 +192,14 @@ def publish_adapter(
     :raises RegistryUnreachable: no registry answered within ``timeout`` (a query that nothing
         serves is retried until then: a registry may be starting), or the registry stalled.
     """
+    from policylib.serve.client import bundle_of
     from policylib.serve.fetch import EMPTY_ANSWER_GRACE, RegistryClient
 
-    if len(bundle) > rp.MAX_OBJECT:
-        raise protocol.TooLarge(f"the adapter is {len(bundle)} bytes, above the registry's {rp.MAX_OBJECT}")
-    req = rp.PublishRequest(task=task, bundle=bundle, digest=protocol.bundle_digest(bundle), signature=signature)
+    size = bundle.size if isinstance(bundle, ParsedObject) else len(bundle)
+    if size > rp.MAX_OBJECT:
+        raise protocol.TooLarge(f"the adapter is {size} bytes, above the registry's {rp.MAX_OBJECT}")
+    data, digest = bundle_of(bundle)
+    req = rp.PublishRequest(task=task, bundle=data, digest=digest, signature=signature)
     payload = rp.encode_message(req)
     end = time.monotonic() + timeout
     with RegistryClient(config if config is not None else zconfig.client_config()) as client:

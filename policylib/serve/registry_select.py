@@ -99,35 +99,36 @@ class RegistrySelect:
         """Fetch, check and store the ref's adapter (nothing is stored unless every check passes)."""
         runtime, trust = service.runtime, service.options.trust
         bundle = self.client.fetch(ref.digest, ref.size, self.deadline_s)
-        digest = check_bundle(bundle, ref.digest, runtime.base_digest, runtime.base_meta)
+        adapter = check_bundle(bundle, ref.digest, runtime.base_digest, runtime.base_meta)
+        digest = str(adapter.digest)
         try:
             documents = self.client.signatures(digest)
         except (RegistryUnreachable, ServiceError) as e:
             logger.warning("no signatures of %s from the registry: %s", digest, e)
             documents = []
-        keep = self._trusted(trust, task, digest, runtime.base_digest, documents)
-        res = runtime.store.add_adapter(bundle, task, source=f"fetched {digest[:19]}")
+        keep = self._trusted(trust, task, adapter, documents)
+        res = runtime.store.add_adapter(adapter, task, source=f"fetched {digest[:19]}")
         for document in keep:
-            runtime.store.add_signature(digest, document)
+            runtime.store.add_signature(adapter, document)
         logger.info("robot %s stored %s for %s from the registry (%d bytes)", service.robot, digest, task, len(bundle))
         service.publish("adapter_added", task=task, adapter=digest, previous=res.previous, size=len(bundle))
 
     @staticmethod
-    def _trusted(trust, task: str, digest: str, base_digest: str, documents: list[bytes]) -> list[bytes]:
+    def _trusted(trust, task: str, adapter, documents: list[bytes]) -> list[bytes]:
         """The signature documents to store: with a trust policy, the first valid one (else raise)."""
         if not trust.enabled:
             keep = []
             for document in documents:
                 try:
-                    if trust.accept_push(task, digest, base_digest, document) is not None:
+                    if trust.accept_push(task, adapter, document) is not None:
                         keep.append(document)
                 except UntrustedAdapterError as e:
-                    logger.warning("dropping a registry signature of %s: %s", digest, e)
+                    logger.warning("dropping a registry signature of %s: %s", adapter.digest, e)
             return keep
         error: UntrustedAdapterError | None = None
         for document in documents or [None]:
             try:
-                chosen = trust.accept_push(task, digest, base_digest, document)
+                chosen = trust.accept_push(task, adapter, document)
                 return [chosen] if chosen is not None else []
             except UntrustedAdapterError as e:
                 error = e

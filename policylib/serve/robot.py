@@ -463,12 +463,12 @@ class RobotService:
         :return: the reply (stored digest, whether it was stored already).
         """
         store, trust = self.options.store, self.options.trust
-        got = check_bundle(bundle, digest, self.runtime.base_digest, self.runtime.base_meta)
-        new_signature = trust.accept_push(task, got, self.runtime.base_digest, signature)
-        res = store.add_adapter(bundle, task)
+        adapter = check_bundle(bundle, digest, self.runtime.base_digest, self.runtime.base_meta)
+        new_signature = trust.accept_push(task, adapter, signature)
+        res = store.add_adapter(adapter, task)
         if new_signature is not None:
-            store.add_signature(got, new_signature)
-        self.runtime.preload(task)  # verified, loadable, and the next select is a cache hit
+            store.add_signature(adapter, new_signature)
+        self.runtime.preload(task, adapter)  # verified, loadable, and the next select is a cache hit
         logger.info(
             "added adapter %s for task %s (%d bytes%s)",
             res.digest,

@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from adapters_store.formats import ParsedObject
 from adapters_store.fsio import atomic_write_text
 from policylib.errors import BadObservation, BadPolicyError, NoActiveTask, StorageError, TaskMismatch
 from policylib.serve.fleet import DEFAULT_CACHE_BYTES, CachedAdapter, Fleet, PreparedPolicy, find_base
@@ -137,9 +138,13 @@ class Runtime:
     def cache_nbytes(self) -> int:
         return self.fleet.cache_nbytes()
 
-    def preload(self, task: str) -> CachedAdapter:
-        """Verify and cache a task's adapter without activating it."""
-        return self.fleet.load(self.store.resolve(task))
+    def preload(self, task: str, adapter: ParsedObject | None = None) -> CachedAdapter:
+        """Verify and cache a task's adapter without activating it.
+
+        :param adapter: the adapter the task names, already validated against this base (a push
+            just stored it): cached as it is, not read back from the store.
+        """
+        return self.fleet.load(self.store.resolve(task), adapter)
 
     def pinned_digests(self) -> tuple[str, ...]:
         """The adapters the cache must keep for this robot: the active one and the one being selected."""

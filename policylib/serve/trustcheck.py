@@ -23,9 +23,13 @@ from __future__ import annotations
 
 import logging
 import threading
+from typing import TYPE_CHECKING
 
 from policylib.errors import UntrustedAdapterError
 from policylib.trust import SignedStatement, TrustSet, parse_signature
+
+if TYPE_CHECKING:
+    from adapters_store.formats import ParsedObject
 
 logger = logging.getLogger(__name__)
 
@@ -125,18 +129,19 @@ class AdapterTrust:
         candidates, reasons = self._stored(digest)
         return self._first_valid(task, digest, base_digest, candidates, reasons, prefer)[0]
 
-    def accept_push(self, task: str, digest: str, base_digest: str, signature: bytes | None) -> bytes | None:
+    def accept_push(self, task: str, adapter: ParsedObject, signature: bytes | None) -> bytes | None:
         """Check a pushed adapter and the signature sent with it; return the signature to store.
 
         :param task: the task the adapter is pushed for.
-        :param digest: the pushed adapter's digest.
-        :param base_digest: the base the robot serves.
+        :param adapter: the pushed adapter, validated against the base the robot serves
+            (:func:`policylib.serve.intake.check_bundle`): its digest and base digest are checked.
         :param signature: the signature document sent along, if any.
         :raises UntrustedAdapterError: a trust policy is on and neither the signature sent nor
             a stored one is valid; or, without one, a signature that is malformed or about
             another adapter.
         :return: the signature document to store with the adapter (``None``: nothing new).
         """
+        digest, base_digest = str(adapter.digest), adapter.meta["base_digest"]
         if not self.enabled:
             if signature is None:
                 return None

@@ -249,3 +249,26 @@ def parse_signature(data: bytes) -> SignedStatement:
     if len(signature) != SIGNATURE_SIZE:
         raise UntrustedAdapterError(f"signature is {len(signature)} bytes, an Ed25519 signature is {SIGNATURE_SIZE}")
     return SignedStatement(statement, signature)
+
+
+def check_covers(document: bytes, adapter_digest: str, base_digest: str, task: str) -> None:
+    """Refuse a signature whose statement is not about this adapter, task and base.
+
+    What storing or pushing an adapter with a signature checks first (the signature itself is
+    verified by :meth:`policylib.trust.trustset.TrustSet.verify` where a trust policy is on).
+
+    :param document: the signature document.
+    :param adapter_digest: the adapter's digest.
+    :param base_digest: its base's digest.
+    :param task: the task the adapter is stored or published under.
+    :raises UntrustedAdapterError: malformed, or a statement about another adapter, task or base.
+    """
+    st = parse_signature(document).statement
+    for what, signed, actual in (("adapter", st.adapter, adapter_digest), ("base", st.base, base_digest)):
+        if signed != actual:
+            raise UntrustedAdapterError(f"the signature covers {what} {signed}, not {actual}")
+    if st.task != task:
+        raise UntrustedAdapterError(
+            f"the signature covers task {st.task!r}, not {task!r}: sign it for this task with "
+            f"`policylib sign ADAPTER --key KEY --task {task}`"
+        )
