@@ -68,11 +68,9 @@ class Counts:
                 self.by[(side, what)] += 1
 
     def is_adapter(self, data: object) -> bool:
-        if isinstance(data, (str, Path)):
-            try:
-                return Path(data).read_bytes() == self.adapter
-            except OSError:
-                return False
+        if isinstance(data, (str, Path)):  # a reader's path: a regular file of the adapter's bytes
+            p = Path(data)
+            return p.is_file() and p.stat().st_size == len(self.adapter) and p.read_bytes() == self.adapter
         try:
             view = memoryview(data)  # type: ignore[arg-type]
         except TypeError:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from adapters_store import formats
 from policylib.errors import ArtifactError
 from policylib.files.artifacts import load_adapter, load_base
 from policylib.files.peft import EXTRAS, PEFT_CONFIG, PEFT_WEIGHTS, SIGNATURE, peft_key, read_peft
@@ -33,7 +34,8 @@ def shipped(tmp_path_factory) -> Path:
     (d / "base.safetensors").write_bytes(st.get(st.list_objects("base")[0]))
     (d / "a.safetensors").write_bytes(st.get(st.ref(TASK)))
     key, _ = generate_key("alice", d / "keys")
-    write_signature(signature_path(d / "a.safetensors"), sign_adapter_file(d / "a.safetensors", key)[0])
+    adapter = formats.parse_object((d / "a.safetensors").read_bytes(), source="a")
+    write_signature(signature_path(d / "a.safetensors"), sign_adapter_file(adapter, key)[0])
     b = load_base(d / "base.safetensors")
     kw = load_hyperparams(TASK).ppo_kwargs()
     export_sb3(b, d / "base.zip", ppo_kwargs=kw)

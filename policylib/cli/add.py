@@ -18,8 +18,8 @@ from policylib.cli.common import (
     JSON_OPTION,
     check_task,
     emit_json,
-    read_adapter,
     read_input,
+    read_parsed,
     user_errors,
     warn,
 )
@@ -66,11 +66,10 @@ def add_adapter_cmd(
     from policylib.cli.trust import read_signature
 
     with user_errors(catch_all=True):
-        parsed = _check_adapter_family(validate_task_name(task), file, base, force, store)
-        data = parsed if parsed is not None else read_input(file)
+        adapter = _check_adapter_family(validate_task_name(task), file, base, force, store) or read_parsed(file)
         base_bytes = read_input(base) if base is not None else None
         document = read_signature(signature) if signature is not None else None
-        store_adapter(data, str(file), task, store, base_bytes, document, dry_run=dry_run, json=json, force=force)
+        store_adapter(adapter, task, store, base_bytes, document, dry_run=dry_run, json=json, force=force)
 
 
 def add_base_cmd(
@@ -112,10 +111,8 @@ def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool,
     family, parsed = METAWORLD_V3, None
     if not METAWORLD_V3.knows(task):
         try:
-            from adapters_store import formats
-
-            parsed = read_adapter(file)
-            meta = formats.parse_object(read_input(base), source=str(base)).meta if base is not None else None
+            parsed = read_parsed(file)
+            meta = read_parsed(base).meta if base is not None else None
             family = adapter_family(parsed, meta if meta is not None else _stored_base_meta(parsed, store))
         except Exception:  # an unreadable file: refused by name here, by its own error otherwise
             family = METAWORLD_V3
@@ -124,8 +121,7 @@ def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool,
 
 
 def store_adapter(
-    data: bytes | ParsedObject,
-    source: str,
+    adapter: ParsedObject,
     task: str,
     store: Path | None,
     base_bytes: bytes | None,
@@ -135,24 +131,19 @@ def store_adapter(
     json: bool,
     force: bool,
 ) -> None:
-    """What ``add-adapter`` does with an adapter's bytes or parsed file (``import-peft`` too): check
-    its task and signature, store it and point ``task`` at it, and print the result. The bytes are
-    parsed and hashed once; the store does not parse them again.
+    """What ``add-adapter`` does with an adapter file, read and parsed once (``import-peft`` too):
+    check its task and signature, store it and point ``task`` at it, and print the result.
 
     :raises adapters_store.StoreError: invalid or incompatible adapter (nothing is stored).
     :raises policylib.errors.UntrustedAdapterError: a signature that does not cover it.
     """
-    from adapters_store import formats
     from policylib.files.checks import check_adapter_task, check_signature_covers
 
-    adapter = data if isinstance(data, formats.ParsedObject) else formats.parse_object(data, source=source)
-    warning = check_adapter_task(adapter, task, force=force)
-    if warning is not None:
-        warn(warning)
+    warn(check_adapter_task(adapter, task, force=force))
     if document is not None:
         check_signature_covers(document, adapter, task)
     st = open_store(store, create=True)
-    res = st.add_adapter(adapter, task, dry_run=dry_run, base=base_bytes, source=source)
+    res = st.add_adapter(adapter, task, dry_run=dry_run, base=base_bytes)
     if document is not None and not dry_run:
         st.add_signature(res.adapter, document)
     if json:

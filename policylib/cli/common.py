@@ -82,7 +82,7 @@ __all__ = [
     "unknown_task_message",
     "check_task",
     "read_input",
-    "read_adapter",
+    "read_parsed",
 ]
 
 log = logging.getLogger("policylib.cli")
@@ -120,8 +120,10 @@ def client_config(
     return run(zconfig.client_config, connect or None, mode=mode, config_file=config_file, lowlatency=lowlatency)
 
 
-def warn(message: str) -> None:
-    """Print ``warning: <message>`` on stderr (what ``--force`` says when it overrides a check)."""
+def warn(message: str | None) -> None:
+    """Print ``warning: <message>`` on stderr (what ``--force`` says when it overrides a check; nothing for ``None``)."""
+    if message is None:
+        return
     typer.echo(f"warning: {message}", err=True)
     log.debug("warning: %s", message)
 
@@ -203,9 +205,9 @@ def read_input(path: Path) -> bytes:
     return read_input_file(p)
 
 
-def read_adapter(path: Path) -> ParsedObject:
-    """Read an adapter file given on the command line (:func:`read_input`) and parse it, once: what
-    the checks of :mod:`policylib.files.checks`, the store and a push take.
+def read_parsed(path: Path) -> ParsedObject:
+    """Read a base or adapter file given on the command line (:func:`read_input`) and parse it, once:
+    what the checks of :mod:`policylib.files.checks`, the store and a push take.
 
     :raises ArtifactError, adapters_store.BadInputFile: see :func:`read_input`.
     :raises adapters_store.InvalidObject: not a safetensors object of policylib.

@@ -103,9 +103,9 @@ def _heldout(digest: str) -> dict | None:
 
 def export_peft_dir(base: Path, adapter: Path, out: Path) -> Path:
     """``export --peft``: check the adapter against its base, then write the PEFT directory with its card."""
-    from policylib.cli.trust import describe_signature
     from policylib.files.artifacts import load_adapter, load_base
     from policylib.files.peft import export_peft, model_card
+    from policylib.trust.statement import describe_signature
 
     b = load_base(base)
     raw = read_input(adapter)
@@ -164,9 +164,7 @@ def import_peft_cmd(
             except UntrustedAdapterError as e:
                 warn(f"{own} is not stored: {e} (the adapter changed since it was signed; sign it again)")
                 document = None
-        store_adapter(
-            adapter, str(directory), task, store, base_bytes, document, dry_run=dry_run, json=json, force=force
-        )
+        store_adapter(adapter, task, store, base_bytes, document, dry_run=dry_run, json=json, force=force)
 
 
 def _base_for(base_bytes: bytes | None, store: Path | None) -> BaseArtifact | None:

@@ -29,7 +29,7 @@ from policylib.cli.common import (
     client_config,
     emit_json,
     fail,
-    read_adapter,
+    read_parsed,
     run,
     setup_logging,
     warn,
@@ -263,11 +263,9 @@ def checked_adapter(
     from policylib.cli.trust import read_signature
     from policylib.files.checks import adapter_family, check_adapter_task, sign_adapter_file
 
-    adapter = run(read_adapter, file)
+    adapter = run(read_parsed, file)
     run(check_task, task, force=force, forceable=True, family=adapter_family(adapter))
-    warning = run(check_adapter_task, adapter, task, force=force)
-    if warning is not None:
-        warn(warning)
+    warn(run(check_adapter_task, adapter, task, force=force))
     if sign_key is not None:
         return adapter, run(sign_adapter_file, adapter, sign_key, task=task)[0]
     return adapter, run(read_signature, signature) if signature is not None else None

@@ -167,15 +167,20 @@ def show_cmd(
     A signature's signer is what its statement declares unless ``--trust`` verifies it:
     then a verified one is named by its trusted key (the key file's name).
     """
-    from policylib.cli.trust import signer_line, stored_signatures
+    from policylib.cli.trust import signer_line
     from policylib.trust import TrustSet
+    from policylib.trust.trustset import stored_signatures
 
     with user_errors(catch_all=True):
         trust_set = TrustSet.from_paths(trust) if trust else None
         st = open_store(store, read_only=True)
         inf = st.info(_target(st, target))
         tasks = st.tasks_for(inf.digest)
-        signatures = stored_signatures(st, inf.digest, trust_set, inf.base_digest) if inf.kind == "adapter" else []
+        signatures = (
+            stored_signatures(st.signatures(inf.digest), inf.digest, trust_set, inf.base_digest)
+            if inf.kind == "adapter"
+            else []
+        )
         mark = _library_mark(str(inf.digest)) if inf.kind == "adapter" else None
         if json:
             d = inf.to_json()

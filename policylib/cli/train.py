@@ -27,8 +27,7 @@ from policylib.cli.common import (
     client_config,
     fail,
     progress,
-    read_adapter,
-    read_input,
+    read_parsed,
     run,
     setup_logging,
     warn,
@@ -121,14 +120,12 @@ def env_spec(
 
 def check_env_task(task: str, base: Path | None) -> None:
     """Check ``task`` against the task family of ``base`` (any valid name without a base)."""
-    from adapters_store import formats
     from adapters_store.names import validate_task_name
     from policylib.family import family_of
 
     run(validate_task_name, task)
     if base is not None:
-        parsed = run(formats.parse_object, run(read_input, base), source=str(base))
-        run(check_task, task, family=family_of(parsed.meta))
+        run(check_task, task, family=family_of(run(read_parsed, base).meta))
 
 
 def tasks_cmd() -> None:
@@ -261,8 +258,7 @@ def _hidden_layers(base: Path) -> list[str]:
     from adapters_store import formats
     from policylib.spec import HEAD_TARGETS
 
-    meta = formats.parse_object(read_input(base), source=str(base)).meta
-    return [n for n in formats.linear_layer_shapes(meta) if n not in HEAD_TARGETS]
+    return [n for n in formats.linear_layer_shapes(read_parsed(base).meta) if n not in HEAD_TARGETS]
 
 
 _SIGN_KEY = typer.Option(
@@ -347,7 +343,7 @@ def finetune_cmd(
     )
     rec = _train(run(with_preset, cfg, eval_every is not None), resume, overwrite)
     adapter_file = out / "adapter.actor.safetensors"
-    adapter = run(read_adapter, adapter_file) if sign_key is not None or publish else None
+    adapter = run(read_parsed, adapter_file) if sign_key is not None or publish else None
     document = _sign(adapter, sign_key, task) if sign_key is not None else None
     if publish:
         _check_bar(rec, success_threshold, force, adapter_file, task)
@@ -388,9 +384,7 @@ def _publish(
     from policylib.files.checks import check_adapter_task
     from policylib.serve.client import push_adapter
 
-    warning = run(check_adapter_task, adapter, task, force=force)
-    if warning is not None:
-        warn(warning)
+    warn(run(check_adapter_task, adapter, task, force=force))
     reply = run(push_adapter, adapter, task, robot=robot, config=conf, timeout=timeout, signature=document, reply=True)
     typer.echo(f"published {task} -> {reply.adapter} on robot {robot}:{replaced(reply)}")
 
@@ -399,9 +393,7 @@ def _check_eval_policy(policy: Path, task: str, force: bool) -> None:
     """Refuse an adapter of another task (a base or a full fine-tune may be evaluated on any task)."""
     from policylib.files.checks import check_adapter_task
 
-    warning = check_adapter_task(read_adapter(policy), task, force=force)
-    if warning is not None:
-        warn(warning)
+    warn(check_adapter_task(read_parsed(policy), task, force=force))
 
 
 def eval_cmd(

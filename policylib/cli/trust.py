@@ -20,14 +20,12 @@ import typer
 from policylib.cli.common import fail, run, user_errors
 
 __all__ = [
-    "describe_signature",
     "keys_app",
     "read_signature",
     "secure_app",
     "sign_cmd",
     "signature_path",
     "signer_line",
-    "stored_signatures",
     "write_signature",
 ]
 
@@ -70,41 +68,6 @@ def read_signature(path: Path) -> bytes:
     document = read_input_file(path, MAX_SIGNATURE_BYTES)
     parse_signature(document)
     return document
-
-
-def describe_signature(document: bytes) -> dict[str, str]:
-    """What a stored signature says, for listings: its statement's fields, or the parse error.
-
-    :param document: the signature document.
-    :return: the statement (``signer``, ``key_id``, ``task``, ``base``, ``time``, ...) or ``{"error": ...}``.
-    """
-    from policylib.errors import UntrustedAdapterError
-    from policylib.trust import parse_signature
-
-    try:
-        return {k: str(v) for k, v in parse_signature(document).statement.to_dict().items()}
-    except UntrustedAdapterError as e:
-        return {"error": str(e)}
-
-
-def stored_signatures(st: Any, digest: str, trust: Any = None, base: str | None = None) -> list[dict[str, Any]]:
-    """The statements of an adapter's stored signatures. Without ``trust`` they are what each
-    statement declares (``verified`` is ``None``); with a :class:`~policylib.trust.TrustSet`
-    each is verified for the adapter and ``base``: ``verified`` is the trusted key's name (the
-    trust set's, not the statement's), or ``refused`` says why."""
-    from policylib.errors import UntrustedAdapterError
-
-    out = []
-    for doc in st.signatures(digest):
-        sig: dict[str, Any] = {**describe_signature(doc), "verified": None}
-        if trust is not None and "error" not in sig:
-            try:
-                signed = trust.verify(doc, adapter_digest=digest, task=None, base_digest=base or "")
-                sig["verified"] = trust.name_of(signed.statement.key_id)
-            except UntrustedAdapterError as e:
-                sig["refused"] = str(e)
-        out.append(sig)
-    return out
 
 
 def signer_line(sig: dict[str, Any]) -> str:

@@ -347,10 +347,10 @@ def load_adapter(source: Path | bytes, base: BaseArtifact) -> AdapterArtifact:
             f"{where}: adapter was trained on base {parsed.meta.get('base_digest')}, not {base.digest}"
         )
     try:
-        parsed = formats.validate_adapter(data, base.meta)
+        parsed = formats.validate_adapter(parsed, base.meta)
     except StoreError as e:
         raise IncompatibleAdapterError(f"{where}: {e}") from None
-    return AdapterArtifact(digest=str(digest_of(data)), meta=parsed.meta, tensors=_tensors(data), size=len(data))
+    return AdapterArtifact(digest=str(parsed.digest), meta=parsed.meta, tensors=_tensors(data), size=len(data))
 
 
 # ---------------------------------------------------------------------------------------

@@ -14,19 +14,12 @@ from typing import Any
 
 from adapters_store import formats
 from adapters_store.formats import ParsedObject
-from adapters_store.readers import read_input_file
 from policylib.errors import ArtifactError
 from policylib.family import TaskFamily, default_family, family_of
-from policylib.trust import check_covers, load_private_key, sign_adapter
+from policylib.trust import load_private_key, sign_adapter
+from policylib.trust.statement import check_covers
 
-__all__ = [
-    "adapter_family",
-    "adapter_task",
-    "check_adapter_task",
-    "check_signature_covers",
-    "sign_adapter_file",
-    "signed_fields",
-]
+__all__ = ["adapter_family", "check_adapter_task", "check_signature_covers", "sign_adapter_file", "signed_fields"]
 
 
 def adapter_family(adapter: ParsedObject, base_meta: Mapping[str, Any] | None = None) -> TaskFamily:
@@ -42,24 +35,18 @@ def adapter_family(adapter: ParsedObject, base_meta: Mapping[str, Any] | None = 
     return default_family(mean.shape[0] if mean else 0, log_std.shape[0] if log_std else 0)
 
 
-def adapter_task(adapter: ParsedObject) -> str | None:
-    """The task named in an adapter's metadata: ``None`` when it names none or the file is not an
-    adapter (a base: the store or the robot refuses it with its own message)."""
-    task = adapter.meta.get("task") if adapter.kind == formats.KIND_ADAPTER else None
-    return task if isinstance(task, str) else None
-
-
 def check_adapter_task(adapter: ParsedObject, task: str, *, force: bool = False) -> str | None:
     """Refuse an adapter whose metadata names another task than ``task``.
 
     :param adapter: the parsed adapter file (its ``source`` names it in the message).
     :param task: the ``--task`` value.
     :param force: accept a mismatch.
-    :raises ArtifactError: the metadata names another task.
+    :raises ArtifactError: the metadata names another task (a file that is not an adapter, or names
+        no task, passes: the store or the robot refuses it with its own message).
     :return: the warning to give when ``force`` accepts a mismatch, else ``None``.
     """
-    named = adapter_task(adapter)
-    if named is None or named == task:
+    named = adapter.meta.get("task") if adapter.kind == formats.KIND_ADAPTER else None
+    if not isinstance(named, str) or named == task:
         return None
     if not force:
         raise ArtifactError(
@@ -93,23 +80,20 @@ def check_signature_covers(document: bytes, adapter: ParsedObject, task: str) ->
 
 
 def sign_adapter_file(
-    adapter: ParsedObject | Path, key: Path, *, signer: str | None = None, task: str | None = None
+    adapter: ParsedObject, key: Path, *, signer: str | None = None, task: str | None = None
 ) -> tuple[bytes, str]:
     """Sign an adapter with an Ed25519 private key: the one signing path of the command line
     (``sign``, ``push --sign-key``, ``finetune --sign-key``).
 
-    :param adapter: the parsed adapter file, or its path (then read, bounded, and parsed).
+    :param adapter: the parsed adapter file.
     :param key: the signer's private key file (``NAME.key``).
     :param signer: the signer's name (default: the key file's stem).
     :param task: the task the signature is for (default: the task in the adapter's metadata;
         give the task name the adapter is published under when it differs).
-    :raises adapters_store.BadInputFile: the adapter file cannot be read.
     :raises ConfigError: the key cannot be loaded, or an invalid signer or task name.
     :raises ArtifactError: not an adapter.
     :return: the signature document and the task it covers.
     """
-    if not isinstance(adapter, ParsedObject):
-        adapter = formats.parse_object(read_input_file(adapter), source=str(adapter))
     named, base = signed_fields(adapter)
     private_key = load_private_key(key)
     name = signer if signer is not None else Path(key).stem

@@ -86,7 +86,7 @@ def seed_store(store: Store, library: Path = LIBRARY_DIR) -> int:
     for task, entry in listing["tasks"].items():
         res = store.add_adapter(read_object(entry["adapter"], library), task)
         for document in library_signatures(entry["adapter"], library):
-            store.add_signature(res.digest, document)
+            store.add_signature(res.adapter, document)
         n += 1
     logger.info("seeded store %s with the library %s (%d tasks)", store.root, library, n)
     return n

@@ -34,6 +34,7 @@ import numpy as np
 import zenoh
 
 from adapters_store.formats import ParsedObject
+from adapters_store.readers import read_input_file
 from policylib.errors import BadReply, ProtocolError, ServiceTimeout, TooLarge
 from policylib.serve import protocol, zconfig
 from policylib.serve.hostqos import SpinBackoff, check_poll_us, poll_recv
@@ -56,26 +57,17 @@ DISCOVERY_TIMEOUT = 2.0
 ALIVE_ANY = f"{protocol.KEY_PREFIX}/*/{protocol.ALIVE}"
 
 
-def read_adapter_file(path: str | Path) -> bytes:
-    """An adapter file to push, read with the store's one bounded reader (a regular file of at
-    most :data:`adapters_store.MAX_OBJECT_BYTES`; a FIFO or a device is refused, never read).
-
-    :raises adapters_store.BadInputFile: missing, not a regular file, too large or unreadable.
-    """
-    from adapters_store.readers import read_input_file
-
-    return read_input_file(path, what="the adapter file")
-
-
 def bundle_of(adapter: bytes | Path | str | ParsedObject) -> tuple[bytes, str]:
-    """An adapter to send and its digest, hashed once: the bytes of a file (:func:`read_adapter_file`),
-    the bytes given, or those of a parsed file (whose digest is known).
+    """An adapter to send and its digest, hashed once: the bytes given, those of a parsed file (whose
+    digest is known), or those of a file, read with the store's one bounded reader (a regular file
+    of at most :data:`adapters_store.MAX_OBJECT_BYTES`, as ``add-adapter`` reads; a FIFO or a
+    device is refused, never read).
 
     :raises adapters_store.BadInputFile: a file that is missing, not a regular file, too large or unreadable.
     """
     if isinstance(adapter, ParsedObject):
         return adapter.data, str(adapter.digest)
-    data = read_adapter_file(adapter) if isinstance(adapter, (str, Path)) else bytes(adapter)
+    data = read_input_file(adapter, what="the adapter file") if isinstance(adapter, (str, Path)) else bytes(adapter)
     return data, protocol.bundle_digest(data)
 
 

@@ -27,7 +27,6 @@ from typing import Any
 import zenoh
 
 from adapters_store import formats
-from adapters_store.formats import ParsedObject
 from policylib.errors import BadRequest, RegistryUnreachable
 from policylib.serve import protocol, zconfig
 from policylib.serve.protocol import registry as rp
@@ -173,7 +172,7 @@ REF, OBJECT, SIGNATURES, PUBLISH = rp.REF, rp.OBJECT, rp.SIGNATURES, rp.PUBLISH
 
 
 def publish_adapter(
-    bundle: bytes | ParsedObject,
+    bundle: bytes | formats.ParsedObject,
     task: str,
     config: zenoh.Config | None = None,
     *,
@@ -195,10 +194,9 @@ def publish_adapter(
     from policylib.serve.client import bundle_of
     from policylib.serve.fetch import EMPTY_ANSWER_GRACE, RegistryClient
 
-    size = bundle.size if isinstance(bundle, ParsedObject) else len(bundle)
-    if size > rp.MAX_OBJECT:
-        raise protocol.TooLarge(f"the adapter is {size} bytes, above the registry's {rp.MAX_OBJECT}")
     data, digest = bundle_of(bundle)
+    if len(data) > rp.MAX_OBJECT:
+        raise protocol.TooLarge(f"the adapter is {len(data)} bytes, above the registry's {rp.MAX_OBJECT}")
     req = rp.PublishRequest(task=task, bundle=data, digest=digest, signature=signature)
     payload = rp.encode_message(req)
     end = time.monotonic() + timeout

@@ -23,13 +23,10 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import TYPE_CHECKING
 
+from adapters_store.formats import ParsedObject
 from policylib.errors import UntrustedAdapterError
 from policylib.trust import SignedStatement, TrustSet, parse_signature
-
-if TYPE_CHECKING:
-    from adapters_store.formats import ParsedObject
 
 logger = logging.getLogger(__name__)
 

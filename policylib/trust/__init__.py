@@ -18,14 +18,13 @@ library only: :func:`policylib.trust.keys.read_bounded`), so every layer above m
 from __future__ import annotations
 
 from policylib.trust.keys import generate_key, key_id, load_private_key, load_public_key
-from policylib.trust.statement import SignedStatement, Statement, check_covers, parse_signature, sign_adapter
+from policylib.trust.statement import SignedStatement, Statement, parse_signature, sign_adapter
 from policylib.trust.trustset import TrustSet
 
 __all__ = [
     "SignedStatement",
     "Statement",
     "TrustSet",
-    "check_covers",
     "generate_key",
     "key_id",
     "load_private_key",

@@ -272,3 +272,15 @@ def check_covers(document: bytes, adapter_digest: str, base_digest: str, task: s
             f"the signature covers task {st.task!r}, not {task!r}: sign it for this task with "
             f"`policylib sign ADAPTER --key KEY --task {task}`"
         )
+
+
+def describe_signature(document: bytes) -> dict[str, str]:
+    """What a stored signature says, for listings: its statement's fields, or the parse error.
+
+    :param document: the signature document.
+    :return: the statement (``signer``, ``key_id``, ``task``, ``base``, ``time``, ...) or ``{"error": ...}``.
+    """
+    try:
+        return {k: str(v) for k, v in parse_signature(document).statement.to_dict().items()}
+    except UntrustedAdapterError as e:
+        return {"error": str(e)}

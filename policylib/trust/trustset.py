@@ -19,12 +19,13 @@ import logging
 import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import Any
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 from policylib.errors import ConfigError, UntrustedAdapterError
 from policylib.trust.keys import PUBLIC_SUFFIX, key_id, load_public_key
-from policylib.trust.statement import SignedStatement, parse_signature
+from policylib.trust.statement import SignedStatement, describe_signature, parse_signature
 
 logger = logging.getLogger(__name__)
 
@@ -149,3 +150,29 @@ class TrustSet:
                 f"the signature of adapter {adapter_digest} covers task {st.task!r}, not {task!r}"
             )
         return signed
+
+
+def stored_signatures(
+    documents: Iterable[bytes], digest: str, trust: TrustSet | None = None, base: str | None = None
+) -> list[dict[str, Any]]:
+    """What an adapter's stored signatures say, for listings. Without ``trust`` each is what its
+    statement declares (``verified`` is ``None``); with a trust set each is verified for the
+    adapter and ``base``: ``verified`` is the trusted key's name (the trust set's, not the
+    statement's), or ``refused`` says why.
+
+    :param documents: the signature documents stored with the adapter.
+    :param digest: the adapter's digest.
+    :return: one dict per document (:func:`~policylib.trust.statement.describe_signature`, plus
+        ``verified`` and ``refused``).
+    """
+    out = []
+    for doc in documents:
+        sig: dict[str, Any] = {**describe_signature(doc), "verified": None}
+        if trust is not None and "error" not in sig:
+            try:
+                signed = trust.verify(doc, adapter_digest=digest, task=None, base_digest=base or "")
+                sig["verified"] = trust.name_of(signed.statement.key_id)
+            except UntrustedAdapterError as e:
+                sig["refused"] = str(e)
+        out.append(sig)
+    return out
