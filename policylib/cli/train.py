@@ -342,11 +342,10 @@ def finetune_cmd(
         env=gym_env,
     )
     rec = _train(run(with_preset, cfg, eval_every is not None), resume, overwrite)
-    adapter_file = out / "adapter.actor.safetensors"
-    adapter = run(read_parsed, adapter_file) if sign_key is not None or publish else None
+    adapter = run(read_parsed, out / "adapter.actor.safetensors") if sign_key is not None or publish else None
     document = _sign(adapter, sign_key, task) if sign_key is not None else None
     if publish:
-        _check_bar(rec, success_threshold, force, adapter_file, task)
+        _check_bar(rec, success_threshold, force, Path(adapter.source), task)
         _publish(
             adapter, task, robot, client_config(connect, zenoh_mode, zenoh_config), publish_timeout, document, force
         )

@@ -189,7 +189,8 @@ class Fleet:
 
     def _read(self, digest: str, adapter: ParsedObject | None) -> CachedAdapter:
         if adapter is not None and adapter.digest == digest and adapter.base_meta == self.base_meta:
-            return self._entry(digest, adapter)
+            if adapter.meta["base_digest"] == self.base_digest:  # validated against this very base
+                return self._entry(digest, adapter)
         data = self.store.get(digest)  # verified size + sha256
         try:
             parsed = formats.validate_adapter(formats.parse_object(data, digest=digest), self.base_meta)
