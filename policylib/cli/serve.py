@@ -69,6 +69,10 @@ SERVE_ROBOT_HELP = (
     f"serves every robot given, the base in memory once, each with its own task and state. Default: {DEFAULT_ROBOT}."
 )
 ROBOTS_FILE_HELP = "Also serve the robot ids of this file: a YAML list, or one id per line."
+WARM_HELP = (
+    "Warm the act path this many µs before the robot's next act is due (its period learned from the acts; "
+    "never while it is irregular), so the act after a think time finds its caches warm. 0: off. One robot only."
+)
 BATCH_HELP = (
     "One act thread answers every robot's acts, and the acts that arrive together are computed in one batched "
     "pass; --no-batch: an act thread per robot. Default: batched with several robots, not with one."
@@ -125,6 +129,7 @@ def serve_cmd(
     metrics_port: int | None = _METRICS_PORT,
     log_format: str | None = LOG_FORMAT_OPTION,
     batch: bool | None = typer.Option(None, "--batch/--no-batch", help=BATCH_HELP),
+    warm_ahead_us: float = typer.Option(0.0, "--warm-ahead-us", min=0.0, max=MAX_POLL_US, help=WARM_HELP),
     registry: bool = typer.Option(False, "--registry", help=REGISTRY_HELP),
     fetch_deadline: float = typer.Option(
         30.0, "--fetch-deadline", min=0.1, help="Seconds one registry fetch may take."
@@ -167,6 +172,7 @@ def serve_cmd(
         metrics_port=metrics_port,
         batch=batch,
         fetch_deadline=fetch_deadline if registry else None,
+        warm_ahead_us=warm_ahead_us,
     )
     raise typer.Exit(code)
 

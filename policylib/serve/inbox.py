@@ -15,6 +15,9 @@ from typing import Any
 
 import zenoh
 
+#: what :meth:`Inbox.recv` returns when its timeout passes with no query
+EMPTY: Any = object()
+
 
 class Inbox:
     """The queries of one queryable, for one serving thread.
@@ -48,9 +51,29 @@ class Inbox:
         """Make :meth:`recv` return ``None`` once the queries before now are taken."""
         self._queue.put(None)
 
-    def recv(self) -> Any:
-        """The next query, or ``None`` once closed (then every later call returns ``None`` too)."""
-        item = self._queue.get()
+    def recv(self, timeout: float | None = None) -> Any:
+        """The next query, or ``None`` once closed (then every later call returns ``None`` too).
+
+        :param timeout: the longest wait, in s (``None``: no limit; ``<= 0``: none); when it
+            passes with no query, :data:`EMPTY`.
+        """
+        try:
+            item = self._queue.get(timeout=None if timeout is None else max(0.0, timeout))
+        except queue.Empty:
+            return EMPTY
+        if item is None:
+            self._queue.put(None)
+        return item
+
+    def try_recv(self) -> Any:
+        """The next query if one waits, else ``None`` (also once closed: :meth:`recv` then says so).
+
+        The poll of :func:`policylib.serve.hostqos.poll` calls it.
+        """
+        try:
+            item = self._queue.get_nowait()
+        except queue.Empty:
+            return None
         if item is None:
             self._queue.put(None)
         return item

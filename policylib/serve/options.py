@@ -41,6 +41,8 @@ class ServiceOptions:
     :param poll_us: busy-poll window of the act thread, in µs (:class:`QueryPoller`).
     :param spin_backoff: the act thread's polling backs off under contention.
     :param queue_size: capacity of each queryable's FIFO channel.
+    :param warm_ahead_us: warm the act path this long before a robot's next act is due, in µs
+        (:class:`~policylib.serve.actwait.WarmPoller`; 0: off).
     :param library_marks: the shipped library's below-bar marks, by adapter digest
         (:func:`policylib.library.marks.below_bar_adapters`).
     """
@@ -53,4 +55,5 @@ class ServiceOptions:
     poll_us: float = 0.0
     spin_backoff: bool = True
     queue_size: int = QUEUE_SIZE
+    warm_ahead_us: float = 0.0
     library_marks: Mapping[str, Any] = field(default_factory=dict)

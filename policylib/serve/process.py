@@ -68,6 +68,7 @@ def serve(
     metrics_port: int | None = None,
     batch: bool | None = None,
     fetch_deadline: float | None = None,
+    warm_ahead_us: float = 0.0,
 ) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
@@ -80,15 +81,13 @@ def serve(
         (``0``: idle CPUs poll instead of sleeping; see :mod:`policylib.serve.hostqos`).
     :param cpus: pin the process to these CPUs (``taskset -c`` syntax) before the session opens.
     :param poll_us: busy-poll window of the act thread (:class:`PolicyServer`); ``None``: :func:`.auto_poll_us`.
-    :param trust: public key files (``NAME.pub``) and directories of them: with any, only
-        adapters signed by one of these keys are selected or added. Without, a warning says
-        that adapters are not verified.
+    :param trust: public key files (``NAME.pub``) and directories of them: with any, only adapters signed
+        by one of these keys are selected or added. Without, a warning says that adapters are not verified.
     :param insecure: serve even if reachable from the network without TLS (a warning); else refused (:func:`.check_protected`).
     :param lowlatency: zenoh's low-latency unicast transport, QoS off (:data:`.zconfig.LOWLATENCY`); clients too.
     :param metrics_port: serve Prometheus metrics on this TCP port (:mod:`policylib.serve.metrics`).
     :raises policylib.errors.LatencyQosError: the request cannot be made, or the CPUs are not available.
-    :raises policylib.errors.ConfigError: ``poll_us`` out of range, an unreadable trust key,
-        or an unprotected session without ``insecure``.
+    :raises policylib.errors.ConfigError: ``poll_us`` out of range, an unreadable trust key, or an unprotected session without ``insecure``.
     """
     _check_cpu_options(cpus, poll_us)  # a bad list is a start error before anything else happens
     conf = zconfig.server_config(
@@ -121,6 +120,7 @@ def serve(
             batch=batch,
             registry=fetch_deadline is not None,
             fetch_deadline=fetch_deadline,
+            warm_ahead_us=warm_ahead_us,
         )
         _start_metrics(server, metrics_port, stack)
         return _run_until_signal(server)

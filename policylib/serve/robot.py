@@ -12,7 +12,9 @@ request, a flood of acts) reaches the queue, the lock or the state of another.
   serialized and never wait behind a select or an upload. The hot path is: size check,
   msgpack decode, validation, normalization + actor MLP (:meth:`Runtime.act`), encode, reply.
   No store I/O, no info-level logging. Between fast acts the thread busy-polls the channel
-  instead of sleeping (:class:`QueryPoller`, ``poll_us``).
+  instead of sleeping (:class:`~policylib.serve.actwait.QueryPoller`, ``poll_us``). With a
+  warm-ahead (``warm_ahead_us``), it warms the act path shortly before the robot's next act is
+  due (:class:`~policylib.serve.actwait.WarmPoller`).
 - ``select``, ``status`` and ``adapters/add`` each have their own thread (off the hot path).
   On a server whose config asks for zenoh's low-latency transport, the first of their replies
   above that transport's message limit is logged (:func:`warn_large_reply`).
@@ -33,7 +35,7 @@ import zenoh
 from policylib import __version__
 from policylib.errors import BadRequest
 from policylib.serve import protocol, zconfig
-from policylib.serve.hostqos import SpinBackoff, poll
+from policylib.serve.actwait import QueryPoller, WarmPoller, warm_up
 from policylib.serve.inbox import Inbox
 from policylib.serve.intake import check_bundle
 from policylib.serve.options import ServiceOptions
@@ -74,59 +76,6 @@ def warn_large_reply(robot: str, endpoint: str, size: int) -> None:
         )
 
 
-class QueryPoller:
-    """Adaptive busy-polling of a queryable's FIFO channel: spin, then sleep.
-
-    :meth:`next` polls ``try_recv()`` for up to ``poll_us`` when the previous query came
-    within ``poll_us`` of the previous answer (a fast client: the next query is due soon),
-    and otherwise, or when the window passes, sleeps in ``recv()``. A thread that never
-    sleeps skips the wake-up, and its core keeps its caches. Slow clients never trigger
-    the spin, so it costs CPU only while queries come that fast. ``poll_us=0`` always sleeps.
-
-    The spin is polite: each empty poll calls ``sched_yield()``
-    (:func:`policylib.serve.hostqos.poll`), so a thread woken on this core (Zenoh's own I/O
-    threads, which carry the reply out and the next query in) runs at once instead of
-    waiting for the scheduler to preempt the spinner, and the GIL is released for the
-    server's other threads (select, status, adapters/add) between polls. The effect on the
-    act's latency is measured in docs/benchmarks.md.
-
-    The spin backs off while the CPU is contended (:class:`~policylib.serve.hostqos.SpinBackoff`):
-    once spins keep losing the CPU to other runnable threads, the thread sleeps in ``recv()``
-    after every act for a back-off that grows while the contention lasts, then tries a spin
-    again (docs/performance-notes.md, "A spin that backs off under contention").
-
-    :param queryable: a zenoh queryable with a FIFO channel handler.
-    :param poll_us: the polling window, in µs.
-    :param backoff: back off under contention (``False``: spin the whole window even then).
-    """
-
-    __slots__ = ("queryable", "window", "backoff", "_answered", "_hot")
-
-    def __init__(self, queryable, poll_us: float, backoff: bool = True) -> None:
-        self.queryable = queryable
-        self.window = float(poll_us) * 1e-6
-        self.backoff: SpinBackoff | None = SpinBackoff() if backoff and self.window else None
-        self._answered = 0.0  # perf_counter when the previous query was answered
-        self._hot = False
-
-    def next(self):
-        """The next query (raises ``zenoh.ZError`` once the session is closed)."""
-        if self._hot and (query := poll(self.queryable, self.window, self.backoff)) is not None:
-            return query
-        query = self.queryable.recv()
-        self._hot = time.perf_counter() - self._answered <= self.window
-        return query
-
-    def answered(self) -> None:
-        """Mark the current query answered (starts the window for the next one)."""
-        self._answered = time.perf_counter()
-
-    @property
-    def polling(self) -> bool:
-        """Whether the next :meth:`next` polls before it sleeps."""
-        return self._hot
-
-
 def state_file_for(store_root: Path, robot: str) -> Path:
     """Where the active task of ``robot`` is persisted: ``<store>/runtime/<robot>.json``."""
     return Path(store_root) / "runtime" / f"{protocol.validate_robot(robot)}.json"
@@ -160,6 +109,9 @@ class RobotService:
         self.registry_select: Any = None
         #: the server's Prometheus metrics (set when ``serve --metrics-port`` serves them)
         self.metrics: Any = None
+        #: how the act thread waits (a :class:`~policylib.serve.actwait.QueryPoller` or, with a warm-ahead,
+        #: a :class:`~policylib.serve.actwait.WarmPoller`: its ``warms`` counts the warm-ups), once it runs
+        self.act_poller: Any = None
 
     @property
     def state_file(self) -> Path | None:
@@ -194,12 +146,14 @@ class RobotService:
         endpoints = [e for e in protocol.QUERYABLES if not (e == ACT and act_handler is not None)]
         try:
             self._publisher = session.declare_publisher(self.keys.events)
-            # The act thread's poller needs a FIFO channel; the control threads sleep in an Inbox.
-            inboxes = {e: Inbox(queue_size, self._refuser(e)) for e in endpoints if e != ACT}
+            # The act thread's poller needs a FIFO channel, its warm-ahead a wait with a timeout (an Inbox);
+            # the control threads sleep in an Inbox.
+            warm = self.options.warm_ahead_us > 0
+            inboxes = {e: Inbox(queue_size, self._refuser(e)) for e in endpoints if e != ACT or warm}
             queryables = [
                 session.declare_queryable(
                     protocol.key(self.robot, e),
-                    zenoh.handlers.FifoChannel(queue_size) if e == ACT else inboxes[e].handler(),
+                    inboxes[e].handler() if e in inboxes else zenoh.handlers.FifoChannel(queue_size),
                 )
                 for e in endpoints
             ]
@@ -211,7 +165,7 @@ class RobotService:
         self._queryables = queryables
         for endpoint, q in zip(endpoints, queryables, strict=True):
             loop: Callable[..., None] = self._act_loop if endpoint == ACT else self._control_loop
-            args = (q,) if endpoint == ACT else (inboxes[endpoint], endpoint, handlers[endpoint])
+            args = (inboxes.get(ACT, q),) if endpoint == ACT else (inboxes[endpoint], endpoint, handlers[endpoint])
             name = f"policylib-{self.robot}-{endpoint.replace('/', '-')}"
             self.threads.append(threading.Thread(target=loop, args=args, daemon=True, name=name))
 
@@ -258,6 +212,8 @@ class RobotService:
 
         Polls for the next act after one that came within ``poll_us`` of its predecessor
         (see :class:`~policylib.serve.server.PolicyServer`); otherwise sleeps in ``recv()``.
+
+        :param queryable: the act queryable's FIFO channel, or its inbox with a warm-ahead.
         """
         np.seterr(invalid="ignore")  # this thread only: a NaN/Inf obs is an error reply, not also a warning
         runtime = self.runtime
@@ -267,13 +223,22 @@ class RobotService:
         served = self.served
         encode = protocol.ActReplyEncoder("", "")  # replaced on the first act of each adapter
         ring, mask, clock = self._act_times, len(self._act_times) - 1, time.perf_counter
-        poller = QueryPoller(queryable, self.options.poll_us, self.options.spin_backoff)
+        opts = self.options
+        if isinstance(queryable, Inbox):
+            warm = lambda payload: warm_up(runtime, payload)  # noqa: E731
+            poller: Any = WarmPoller(queryable, opts.poll_us, opts.spin_backoff, opts.warm_ahead_us, warm)
+        else:
+            poller = QueryPoller(queryable, opts.poll_us, opts.spin_backoff)
+        self.act_poller = poller
         while True:
             try:
                 query = poller.next()
             except zenoh.ZError:
                 return  # session closed
+            if query is None:
+                return  # the inbox closed with the session
             t0 = clock()
+            raw = answered = None
             with query:
                 try:
                     payload = query.payload
@@ -281,7 +246,8 @@ class RobotService:
                         raise BadRequest(f'act needs a payload: {{"obs": <{obs_dim} x float32>}}')
                     if len(payload) > limit:
                         protocol.check_size(ACT, len(payload))
-                    obs, seq, task = decode(payload.to_bytes(), obs_dim)
+                    raw = payload.to_bytes()
+                    obs, seq, task = decode(raw, obs_dim)
                     r = runtime.act(obs, task)
                     if r.digest is not encode.adapter or r.task is not encode.task:
                         encode = protocol.ActReplyEncoder(r.task, r.digest)
@@ -293,9 +259,10 @@ class RobotService:
                         served[ACT] = n  # not served: the error reply counts it
                         raise
                     ring[n & mask] = clock() - t0
+                    answered = raw
                 except Exception as e:
                     self._reply_error(query, e, ACT)
-            poller.answered()
+            poller.answered(answered)
 
     def _refuser(self, endpoint: str) -> Callable[[Any], None]:
         """What answers a query of ``endpoint`` beyond the queue's capacity: a ``bad_request`` error reply."""

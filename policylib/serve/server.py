@@ -49,6 +49,7 @@ from policylib import __version__
 from policylib.errors import BadRequest, ConfigError
 from policylib.library.marks import below_bar_adapters
 from policylib.serve import protocol, zconfig
+from policylib.serve.actwait import check_warm_ahead_us
 from policylib.serve.batched import BatchedActs
 from policylib.serve.hostqos import check_poll_us
 from policylib.serve.options import QUEUE_SIZE, Links, ServiceOptions
@@ -117,6 +118,11 @@ class PolicyServer:
         serve`` runs alone and defaults to :func:`policylib.serve.hostqos.auto_poll_us`.
     :param spin_backoff: the act threads' polling backs off while the CPU is contended
         (:class:`~policylib.serve.hostqos.SpinBackoff`); ``False`` spins the whole window even then.
+    :param warm_ahead_us: the warm-ahead of a robot's own act thread, in µs (``0``, the default:
+        off): it learns the robot's act period and, this long before the next act is due, runs the
+        act path once on the last observation so that the act finds its caches warm
+        (:mod:`policylib.serve.actwait`; docs/performance-notes.md, "Warming the act path ahead").
+        Not with a batched act thread (``batch``).
     :param trust: the trusted signing keys (a :class:`policylib.trust.TrustSet`); with any key,
         only adapters with a valid signature by one of them are selected or added
         (:mod:`policylib.serve.trustcheck`). ``None`` or empty: no trust policy.
@@ -130,8 +136,9 @@ class PolicyServer:
     :param fetch_deadline: seconds one fetch may take (default
         :data:`policylib.serve.fetch.DEFAULT_FETCH_DEADLINE`). :func:`policylib.serve.process.serve`
         takes ``fetch_deadline`` alone: a number turns the registry on.
-    :raises policylib.errors.ConfigError: ``poll_us`` outside ``[0, 100000]``, no robot, an
-        invalid or repeated robot id, or ``state_file`` with several robots.
+    :raises policylib.errors.ConfigError: ``poll_us`` or ``warm_ahead_us`` outside ``[0, 100000]``, no
+        robot, an invalid or repeated robot id, ``state_file`` with several robots, or a warm-ahead
+        with a batched act thread.
 
     The server owns its zenoh session: :meth:`stop` closes it, which is what ends the
     serving threads blocked in ``recv()``. :meth:`service` gives each robot's
@@ -157,12 +164,18 @@ class PolicyServer:
         batch: bool | None = None,
         registry: bool = False,
         fetch_deadline: float | None = None,
+        warm_ahead_us: float = 0.0,
     ) -> None:
         from adapters_store import Store
         from policylib.serve.runtime import DEFAULT_CACHE_BYTES, Fleet, Runtime
 
-        poll_us = check_poll_us(poll_us)
+        poll_us, warm_ahead_us = check_poll_us(poll_us), check_warm_ahead_us(warm_ahead_us)
         self.robots = check_robots([robot] if robots is None else robots)
+        self.batch = len(self.robots) > 1 if batch is None else bool(batch)
+        if warm_ahead_us and self.batch:
+            raise ConfigError(
+                "a warm-ahead warms a robot's own act thread; a batched act thread (several robots, or batch) has none"
+            )
         if state_file is not None and len(self.robots) > 1:
             raise ConfigError("state_file names one robot's state; a server of several robots keeps one per robot")
         self.store = store if isinstance(store, Store) else Store(store)
@@ -180,6 +193,7 @@ class PolicyServer:
             poll_us=poll_us,
             spin_backoff=bool(spin_backoff),
             queue_size=self.queue_size,
+            warm_ahead_us=warm_ahead_us,
             library_marks=below_bar_adapters(),
         )
         self._services: dict[str, RobotService] = {}
@@ -195,7 +209,6 @@ class PolicyServer:
         #: The Prometheus metrics (a :class:`policylib.serve.metrics.ServerMetrics`), when served.
         self.metrics: Any = None
         # One act thread for every robot, the acts that arrive together computed together.
-        self.batch = len(self.robots) > 1 if batch is None else bool(batch)
         self._acts = BatchedActs(self.queue_size) if self.batch else None
         self.registry = bool(registry)
         self.fetch_deadline = fetch_deadline
