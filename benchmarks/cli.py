@@ -60,6 +60,9 @@ def bench_serve_cmd(
     cpu_latency: bool = typer.Option(
         False, "--cpu-latency", help="With --only rate: repeat the run holding a CPU latency request of 0 µs."
     ),
+    contention: bool = typer.Option(
+        False, "--contention", help="With --only rate: repeat the run beside two CPU-bound processes of its own."
+    ),
     quick: bool = typer.Option(False, "--quick", help="Every row with few requests (a smoke run)."),
     out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Serve sections are replaced."),
     nice: int | None = typer.Option(
@@ -82,7 +85,8 @@ def bench_serve_cmd(
     if only == "rate":
         from benchmarks.rate import run_rate_bench
 
-        res = run(run_rate_bench, out, cpu_latency=cpu_latency, note=note, quick=quick, **({"n": n} if n else {}))
+        kw = {"n": n} if n else {}
+        res = run(run_rate_bench, out, cpu_latency=cpu_latency, contention=contention, note=note, quick=quick, **kw)
     elif only == "load":
         res = run(run_load_bench, out, kw.get("n", 3500), note=note, show=not as_json)
     else:

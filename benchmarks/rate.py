@@ -14,13 +14,20 @@ subprocess on the store's task (:mod:`benchmarks.serve_load` starts them):
 - ``websocket`` and ``grpc``: the peers of :mod:`benchmarks.peers` (openpi's and LeRobot's way);
 - the levers, each the shipped act with one change: ``act_client_block`` (the same server, a
   client that sleeps in ``recv()`` instead of polling for its reply), ``act_block`` (the
-  server's act thread never polls: ``--poll-us 0``) and ``act_lowlatency`` (zenoh's
-  low-latency transport on both ends).
+  server's act thread never polls: ``--poll-us 0``), ``act_lowlatency`` (zenoh's
+  low-latency transport on both ends), ``act_warm`` (the server warms the act path
+  :data:`WARM_AHEAD_US` µs before the robot's next act is due, ``--warm-ahead-us``, then polls
+  for its window) and ``act_warm_block`` (the same warm-up, then a sleep: ``--poll-us 0``).
+
+Beside the wire rows, the actor's forward alone is timed in process per layout of its weights,
+warm and with the caches flushed before each act (:mod:`benchmarks.rate_layout`).
 
 Rows run interleaved in blocks, in rotating order, at each rate in turn; the 1-minute load
 average is recorded at the start of every rate. With ``cpu_latency``, the whole run repeats
 while this process holds a CPU latency request of 0 µs (:func:`policylib.serve.hostqos.cpu_latency_request`:
-system-wide, so it cannot be interleaved with the rows without it). Results go between
+system-wide, so it cannot be interleaved with the rows without it). With ``contention``, it
+repeats beside :data:`CONTENTION_PROCS` CPU-bound processes (:class:`~benchmarks.load.CpuLoad`,
+started before the servers and stopped by their pids at the end of the pass). Results go between
 ``<!-- bench:serve-rate:start -->`` and ``<!-- bench:serve-rate:end -->`` in docs/benchmarks.md.
 """
 
@@ -37,12 +44,18 @@ from typing import Any
 import numpy as np
 
 from benchmarks.common import BENCH_MD, machine_info, machine_note, md_table, met, print_table
+from benchmarks.load import CpuLoad
+from benchmarks.rate_layout import layout_figures, layout_markdown
 from benchmarks.serve_load import TASK, LoadRow, _check_actions, _clients, _reference, _robot, _Servers, _start
 from benchmarks.serve_wire import Call
 from policylib.stats import percentiles
 
 logger = logging.getLogger(__name__)
 
+#: The warm-ahead of the warm rows, µs (``policylib serve --warm-ahead-us``).
+WARM_AHEAD_US = "1000"
+#: CPU-bound processes beside the servers in the contention pass.
+CONTENTION_PROCS = 2
 #: Rates of a run, Hz (0: back to back).
 RATES = (0.0, 50.0, 100.0, 500.0)
 #: The servers of the section (``act_client_block`` is a second client of the ``act`` server).
@@ -53,6 +66,8 @@ RATE_ROWS = (
     LoadRow("grpc", "grpc"),
     LoadRow("act_block", "serve", poll_us="0"),
     LoadRow("act_lowlatency", "serve", lowlatency=True),
+    LoadRow("act_warm", "serve", warm_ahead_us=WARM_AHEAD_US),
+    LoadRow("act_warm_block", "serve", poll_us="0", warm_ahead_us=WARM_AHEAD_US),
 )
 ROW_LABELS = {
     "act": "policylib act (`PolicyClient`, as the controller example)",
@@ -62,6 +77,14 @@ ROW_LABELS = {
     "act_client_block": "lever: act, a client that sleeps for its reply",
     "act_block": "lever: act, server act thread never polls (`--poll-us 0`)",
     "act_lowlatency": "lever: act over zenoh's low-latency transport",
+    "act_warm": f"lever: act, the server warms the act path {WARM_AHEAD_US} µs ahead (`--warm-ahead-us`)",
+    "act_warm_block": f"lever: act, warmed {WARM_AHEAD_US} µs ahead, then the act thread sleeps (`--poll-us 0`)",
+}
+#: What the column headers add for each pass.
+PASS_LABELS = {
+    "default": "",
+    "cpu_latency": " + CPU latency request",
+    "contention": f" + {CONTENTION_PROCS} CPU-bound processes",
 }
 #: Targets at 50 Hz: act p50 <= the websocket p50; act p99 <= 1 ms; act p50 <= 1.5x its own back-to-back p50.
 TARGET_HZ, TARGET_P99_US, TARGET_B2B_RATIO = 50.0, 1000.0, 1.5
@@ -160,11 +183,12 @@ def rate_targets(passes: dict[str, Any]) -> dict[str, Any]:
 
 def _rows(passes: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     header = ["path"]
-    cols = [(p, k) for p, rates in passes.items() for k in rates]
+    order = [p for p in PASS_LABELS if p in passes] + [p for p in passes if p not in PASS_LABELS]
+    cols = [(p, k) for p in order for k in sorted(passes[p], key=lambda k: passes[p][k]["hz"])]
     for p, k in cols:
         hz = passes[p][k]["hz"]
         name = "back to back" if hz == 0 else f"{hz:g} Hz"
-        header.append(f"{name}{' + CPU latency request' if p == 'cpu_latency' else ''}, p50 / p99 (µs)")
+        header.append(f"{name}{PASS_LABELS.get(p, '')}, p50 / p99 (µs)")
     rows = []
     for r, label in ROW_LABELS.items():
         cells = []
@@ -192,6 +216,7 @@ def markdown(r: dict[str, Any]) -> str:
         "",
         *md_table(header, rows, align="l" + "r" * (len(header) - 1)),
         "",
+        *layout_markdown(r.get("layout") or {}),
     ]
     if t:
         lines += [
@@ -216,6 +241,7 @@ def run_rate_bench(
     block: int = 50,
     rates: tuple[float, ...] = RATES,
     cpu_latency: bool = False,
+    contention: bool = False,
     note: str | None = None,
     quick: bool = False,
 ) -> dict[str, Any]:
@@ -226,12 +252,14 @@ def run_rate_bench(
     :param rates: the rates, Hz (0: back to back).
     :param cpu_latency: repeat the run while holding a CPU latency request of 0 µs (needs write
         access to ``/dev/cpu_dma_latency``).
+    :param contention: repeat the run beside :data:`CONTENTION_PROCS` CPU-bound processes.
     :param note: what else ran on the machine.
     :param quick: :data:`QUICK` settings (for tests).
     :raises LatencyQosError: ``cpu_latency`` without access to the device.
-    :return: ``passes`` (``default``, and ``cpu_latency``) of per-rate figures, ``targets``, ``settings``.
+    :return: ``passes`` (``default``, ``cpu_latency``, ``contention``) of per-rate figures, ``layout``
+        (:func:`~benchmarks.rate_layout.layout_figures`), ``targets``, ``settings``.
     """
-    from benchmarks.serve import _library_with_mem_tasks, _quiet
+    from benchmarks.serve import _quiet, library_with_mem_tasks
     from policylib.serve.hostqos import cpu_latency_request
     from policylib.spec import OBS_DIM
 
@@ -241,17 +269,29 @@ def run_rate_bench(
     obs = np.random.default_rng(0).normal(0.0, 1.0, (500, OBS_DIM)).astype(np.float32)
     passes: dict[str, Any] = {}
     with _quiet("policylib.serve.runtime", "adapters_store"), tempfile.TemporaryDirectory() as tmp:
-        store_dir, _ = _library_with_mem_tasks(Path(tmp) / "lib", 0)
+        store_dir, _ = library_with_mem_tasks(Path(tmp) / "lib", 0)
         passes["default"] = _one_pass(store_dir, obs, tuple(rates), n, block)
         if cpu_latency:
             with cpu_latency_request(0):
                 passes["cpu_latency"] = _one_pass(store_dir, obs, tuple(rates), n, block)
+        if contention:
+            cpus = sorted(os.sched_getaffinity(0))
+            with CpuLoad([cpus[i % len(cpus)] for i in range(CONTENTION_PROCS)]):
+                passes["contention"] = _one_pass(store_dir, obs, tuple(rates), n, block)
+        layout = layout_figures(store_dir, TASK, obs, n=min(n, 300))
     r = {
         "date": time.strftime("%Y-%m-%d"),
         "machine": machine_note(info),
         "note": note,
-        "settings": {"n": n, "block": block, "rates": list(rates), "cpu_latency": cpu_latency},
+        "settings": {
+            "n": n,
+            "block": block,
+            "rates": list(rates),
+            "cpu_latency": cpu_latency,
+            "contention": contention,
+        },
         "passes": passes,
+        "layout": layout,
     }
     r["targets"] = rate_targets(passes)
     header, rows = _rows(passes)

@@ -84,6 +84,7 @@ class LoadRow:
     :param switch_s: the server's ``sys.setswitchinterval``.
     :param nice: the server's niceness.
     :param fifo: run the server under ``SCHED_FIFO`` (:data:`FIFO_PRIORITY`).
+    :param warm_ahead_us: ``policylib serve --warm-ahead-us`` (``None``: off).
     """
 
     name: str
@@ -95,6 +96,7 @@ class LoadRow:
     switch_s: float | None = None
     nice: int | None = None
     fifo: bool = False
+    warm_ahead_us: str | None = None
 
 
 #: The peers, then the levers (each the shipped act with one change), then two of them combined.
@@ -159,6 +161,7 @@ def _server_cmd(row: LoadRow, store_dir: Path, address: str, ll_file: Path, repl
     if row.kind == "callback":
         return ["-m", "benchmarks.peers", "callback", *args, *ll_args]
     args += ["--poll-us", row.poll_us] if row.poll_us is not None else []
+    args += ["--warm-ahead-us", row.warm_ahead_us] if row.warm_ahead_us is not None else []
     if row.switch_s is not None or row.backoff is False:  # a process-wide setting: the bench's serve role
         role = ["-m", "benchmarks.serve_roles", "serve", *args, *ll_args]
         role += ["--switch-interval", str(row.switch_s)] if row.switch_s is not None else []

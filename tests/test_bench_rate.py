@@ -44,6 +44,19 @@ def test_rate_targets_and_markdown():
     assert "Targets at 50 Hz: not measured" in markdown({**r, "targets": {}})
 
 
+def test_markdown_orders_the_passes_and_shows_the_layouts():
+    passes = _passes(400, 500, 300)
+    passes = {"contention": passes["default"], **passes}  # as a record's sorted keys give them
+    lay = {"p50": 25.0, "p99": 30.0, "n": 10}
+    layout = {k: {"warm": lay, "cold": {**lay, "p50": 160.0}, "bytes": 2**20} for k in ("unmerged", "transposed")}
+    r = {"date": "d", "machine": "m", "settings": {"n": 1, "block": 1}, "passes": passes, "layout": layout}
+    text = markdown({**r, "targets": rate_targets(passes)})
+    head = next(line for line in text.splitlines() if line.startswith("| path |"))
+    assert head.index("| back to back, p50") < head.index("| 50 Hz, p50") < head.index("back to back + 2 CPU-bound")
+    assert "| folded, `(in + 1, out)` C-contiguous, `[x; 1] @ M` (served) | 1.00 | 25.0 / 30.0 | 160.0 / 30.0 |" in text
+    assert text.index("(served)") < text.index("shared base + low-rank terms")
+
+
 def test_paced_keeps_the_rate_and_counts_errors():
     calls = {"ok": lambda i: i, "bad": lambda i: 1 / 0}
     res = paced(calls, 200.0, n=6, block=3, n_obs=4, warmup=1)
@@ -70,12 +83,14 @@ def test_fleet_targets_and_cpu():
 @pytest.mark.slow
 def test_bench_rate_quick(tmp_path):
     from benchmarks.rate import ROW_LABELS, run_rate_bench
+    from benchmarks.rate_layout import LAYOUT_LABELS
 
     out = tmp_path / "benchmarks.md"
     res = run_rate_bench(out, quick=True)
     rows = res["passes"]["default"]["100"]["rows"]
     assert set(rows) == set(ROW_LABELS)  # every path, the act through two clients
     assert all(m["n"] == 40 and m["errors"] == 0 for m in rows.values()), rows
+    assert set(res["layout"]) == set(LAYOUT_LABELS)
     text = out.read_text()
     assert "<!-- bench:serve-rate:start -->" in text and "| raw zenoh echo |" in text
     assert "Targets at 50 Hz: not measured in this run." in text  # the quick run has no 50 Hz

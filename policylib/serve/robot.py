@@ -235,8 +235,9 @@ class RobotService:
                 query = poller.next()
             except zenoh.ZError:
                 return  # session closed
-            if query is None:
-                return  # the inbox closed with the session
+            if query is None:  # the inbox closed with the session
+                logger.info("robot %s: %d acts, %d warm-ups of the act path", self.robot, served[ACT], poller.warms)
+                return
             t0 = clock()
             raw = answered = None
             with query:
