@@ -110,7 +110,7 @@ class RobotService:
         #: the server's Prometheus metrics (set when ``serve --metrics-port`` serves them)
         self.metrics: Any = None
         #: how the act thread waits (a :class:`~policylib.serve.actwait.QueryPoller` or, with a warm-ahead,
-        #: a :class:`~policylib.serve.actwait.WarmPoller`: its ``warms`` counts the warm-ups), once it runs
+        #: a :class:`~policylib.serve.actwait.WarmPoller`: its ``warms`` counts the warm-ups), once declared
         self.act_poller: Any = None
 
     @property
@@ -165,7 +165,11 @@ class RobotService:
         self._queryables = queryables
         for endpoint, q in zip(endpoints, queryables, strict=True):
             loop: Callable[..., None] = self._act_loop if endpoint == ACT else self._control_loop
-            args = (inboxes.get(ACT, q),) if endpoint == ACT else (inboxes[endpoint], endpoint, handlers[endpoint])
+            args = (
+                (self._poller(inboxes.get(ACT, q)),)
+                if endpoint == ACT
+                else (inboxes[endpoint], endpoint, handlers[endpoint])
+            )
             name = f"policylib-{self.robot}-{endpoint.replace('/', '-')}"
             self.threads.append(threading.Thread(target=loop, args=args, daemon=True, name=name))
 
@@ -207,13 +211,25 @@ class RobotService:
         except Exception as e:  # the querier may be gone; never let this kill the loop
             logger.debug("could not send an error reply on %s: %s", endpoint, e)
 
-    def _act_loop(self, queryable) -> None:
+    def _poller(self, queryable: Any) -> Any:
+        """The act thread's poller (:attr:`act_poller`) over the act queryable's FIFO channel, or over its
+        inbox with a warm-ahead."""
+        opts = self.options
+        if isinstance(queryable, Inbox):
+            runtime = self.runtime
+            warm = lambda payload: warm_up(runtime, payload)  # noqa: E731
+            self.act_poller = WarmPoller(queryable, opts.poll_us, opts.spin_backoff, opts.warm_ahead_us, warm)
+        else:
+            self.act_poller = QueryPoller(queryable, opts.poll_us, opts.spin_backoff)
+        return self.act_poller
+
+    def _act_loop(self, poller: Any) -> None:
         """The hot path. One thread, FIFO: acts are computed one at a time, in order.
 
         Polls for the next act after one that came within ``poll_us`` of its predecessor
         (see :class:`~policylib.serve.server.PolicyServer`); otherwise sleeps in ``recv()``.
 
-        :param queryable: the act queryable's FIFO channel, or its inbox with a warm-ahead.
+        :param poller: how it waits for the next act (:meth:`_poller`).
         """
         np.seterr(invalid="ignore")  # this thread only: a NaN/Inf obs is an error reply, not also a warning
         runtime = self.runtime
@@ -223,13 +239,6 @@ class RobotService:
         served = self.served
         encode = protocol.ActReplyEncoder("", "")  # replaced on the first act of each adapter
         ring, mask, clock = self._act_times, len(self._act_times) - 1, time.perf_counter
-        opts = self.options
-        if isinstance(queryable, Inbox):
-            warm = lambda payload: warm_up(runtime, payload)  # noqa: E731
-            poller: Any = WarmPoller(queryable, opts.poll_us, opts.spin_backoff, opts.warm_ahead_us, warm)
-        else:
-            poller = QueryPoller(queryable, opts.poll_us, opts.spin_backoff)
-        self.act_poller = poller
         while True:
             try:
                 query = poller.next()
