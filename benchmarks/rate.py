@@ -17,7 +17,8 @@ subprocess on the store's task (:mod:`benchmarks.serve_load` starts them):
   server's act thread never polls: ``--poll-us 0``), ``act_lowlatency`` (zenoh's
   low-latency transport on both ends), ``act_warm`` (the server warms the act path
   :data:`WARM_AHEAD_US` µs before the robot's next act is due, ``--warm-ahead-us``, then polls
-  for its window) and ``act_warm_block`` (the same warm-up, then a sleep: ``--poll-us 0``).
+  for its window) and ``act_warm_block`` (a warm-up :data:`WARM_BLOCK_AHEAD_US` µs ahead, then
+  a sleep: ``--poll-us 0``).
 
 Beside the wire rows, the actor's forward alone is timed in process per layout of its weights,
 warm and with the caches flushed before each act (:mod:`benchmarks.rate_layout`).
@@ -45,15 +46,19 @@ import numpy as np
 
 from benchmarks.common import BENCH_MD, machine_info, machine_note, md_table, met, print_table
 from benchmarks.load import CpuLoad
-from benchmarks.rate_layout import layout_figures, layout_markdown
+from benchmarks.rate_layout import layout_figures, layout_markdown, think_figures, think_markdown
 from benchmarks.serve_load import TASK, LoadRow, _check_actions, _clients, _reference, _robot, _Servers, _start
 from benchmarks.serve_wire import Call
 from policylib.stats import percentiles
 
 logger = logging.getLogger(__name__)
 
-#: The warm-ahead of the warm rows, µs (``policylib serve --warm-ahead-us``).
+#: The warm-ahead of the warm row, µs (``policylib serve --warm-ahead-us``): the act thread polls
+#: for its window (1000 µs) after the warm-up, so the act may come up to a window late.
 WARM_AHEAD_US = "1000"
+#: The warm-ahead of the warm row whose act thread sleeps after the warm-up (``--poll-us 0``), µs:
+#: shorter, because a sleep lets the caches cool again.
+WARM_BLOCK_AHEAD_US = "200"
 #: CPU-bound processes beside the servers in the contention pass.
 CONTENTION_PROCS = 2
 #: Rates of a run, Hz (0: back to back).
@@ -67,7 +72,7 @@ RATE_ROWS = (
     LoadRow("act_block", "serve", poll_us="0"),
     LoadRow("act_lowlatency", "serve", lowlatency=True),
     LoadRow("act_warm", "serve", warm_ahead_us=WARM_AHEAD_US),
-    LoadRow("act_warm_block", "serve", poll_us="0", warm_ahead_us=WARM_AHEAD_US),
+    LoadRow("act_warm_block", "serve", poll_us="0", warm_ahead_us=WARM_BLOCK_AHEAD_US),
 )
 ROW_LABELS = {
     "act": "policylib act (`PolicyClient`, as the controller example)",
@@ -78,7 +83,7 @@ ROW_LABELS = {
     "act_block": "lever: act, server act thread never polls (`--poll-us 0`)",
     "act_lowlatency": "lever: act over zenoh's low-latency transport",
     "act_warm": f"lever: act, the server warms the act path {WARM_AHEAD_US} µs ahead (`--warm-ahead-us`)",
-    "act_warm_block": f"lever: act, warmed {WARM_AHEAD_US} µs ahead, then the act thread sleeps (`--poll-us 0`)",
+    "act_warm_block": f"lever: act, warmed {WARM_BLOCK_AHEAD_US} µs ahead, then the act thread sleeps (`--poll-us 0`)",
 }
 #: What the column headers add for each pass.
 PASS_LABELS = {
@@ -217,6 +222,7 @@ def markdown(r: dict[str, Any]) -> str:
         *md_table(header, rows, align="l" + "r" * (len(header) - 1)),
         "",
         *layout_markdown(r.get("layout") or {}),
+        *think_markdown(r.get("think") or {}),
     ]
     if t:
         lines += [
@@ -257,7 +263,8 @@ def run_rate_bench(
     :param quick: :data:`QUICK` settings (for tests).
     :raises LatencyQosError: ``cpu_latency`` without access to the device.
     :return: ``passes`` (``default``, ``cpu_latency``, ``contention``) of per-rate figures, ``layout``
-        (:func:`~benchmarks.rate_layout.layout_figures`), ``targets``, ``settings``.
+        (:func:`~benchmarks.rate_layout.layout_figures`), ``think`` (:func:`~benchmarks.rate_layout.think_figures`),
+        ``targets``, ``settings``.
     """
     from benchmarks.serve import _quiet, library_with_mem_tasks
     from policylib.serve.hostqos import cpu_latency_request
@@ -279,6 +286,7 @@ def run_rate_bench(
             with CpuLoad([cpus[i % len(cpus)] for i in range(CONTENTION_PROCS)]):
                 passes["contention"] = _one_pass(store_dir, obs, tuple(rates), n, block)
         layout = layout_figures(store_dir, TASK, obs, n=min(n, 300))
+        think = think_figures(store_dir, TASK, obs, n=min(n, 200))
     r = {
         "date": time.strftime("%Y-%m-%d"),
         "machine": machine_note(info),
@@ -292,6 +300,7 @@ def run_rate_bench(
         },
         "passes": passes,
         "layout": layout,
+        "think": think,
     }
     r["targets"] = rate_targets(passes)
     header, rows = _rows(passes)

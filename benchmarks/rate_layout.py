@@ -13,6 +13,9 @@ layout of the same folded weights:
 Each layout is timed ``warm`` (acts back to back) and ``cold`` (a sweep over a buffer larger than
 the last-level cache before every act, outside the timing). Every layout's actions are checked
 against the served layout's first.
+
+:func:`think_figures` times :meth:`~policylib.serve.runtime.Runtime.act` in process after a think
+time, with and without a warm-up of the actor shortly before it (the warm-ahead lever without the wire).
 """
 
 from __future__ import annotations
@@ -105,6 +108,71 @@ def layout_figures(store_dir: Path, task: str, obs: np.ndarray, n: int = 300) ->
         return out
     finally:
         rt.close()
+
+
+#: The think time of :func:`think_figures`, s.
+THINK_S = 0.02
+#: The think-time rows: (label, warm-up this long before the act in s or ``None``, busy-wait after it).
+THINK_ROWS = {
+    "back_to_back": ("`Runtime.act` back to back", None, False),
+    "think": (f"`Runtime.act` after {THINK_S * 1e3:g} ms asleep", None, False),
+    "think_warm": ("the same, the actor run on the last observation 1 ms before, then asleep", 0.001, False),
+    "think_warm_near": ("the same, the actor run 0.2 ms before, then asleep", 0.0002, False),
+    "think_warm_spin": ("the same, the actor run 1 ms before, then a busy wait", 0.001, True),
+}
+
+
+def _think_row(rt: Any, obs: np.ndarray, n: int, row: str) -> dict[str, float]:
+    clock, sleep = time.perf_counter, time.sleep
+    _label, ahead, spin = THINK_ROWS[row]
+    lat = []
+    for i in range(n + 20):
+        if row != "back_to_back":
+            sleep(THINK_S - (ahead or 0.0))
+        if ahead is not None:
+            p, end = rt.active, clock() + ahead
+            with p.lock:
+                p.actor.act_into(obs[(i - 1) % len(obs)])
+            if not spin:
+                sleep(max(0.0, end - clock()))
+            while clock() < end:
+                pass
+        t0 = clock()
+        rt.act(obs[i % len(obs)])
+        lat.append(clock() - t0)
+    return percentiles(lat[20:], 1e6)
+
+
+def think_figures(store_dir: Path, task: str, obs: np.ndarray, n: int = 200) -> dict[str, Any]:
+    """p50/p99 (µs) of ``Runtime.act`` back to back, after a think time, and after a think time with a
+    warm-up (:data:`THINK_ROWS`)."""
+    from adapters_store import Store
+    from policylib.serve.runtime import Runtime
+
+    rt = Runtime(Store(store_dir))
+    try:
+        rt.select(task, must_persist=False)
+        rt.settle(60)
+        return {row: _think_row(rt, obs, n, row) for row in THINK_ROWS}
+    finally:
+        rt.close()
+
+
+def think_markdown(figures: dict[str, Any]) -> list[str]:
+    """The think-time table of the rate section (none without figures)."""
+    from benchmarks.common import md_table
+
+    if not figures:
+        return []
+    rows = [
+        [v[0], f"{figures[k]['p50']:,.1f} / {figures[k]['p99']:,.1f}"] for k, v in THINK_ROWS.items() if k in figures
+    ]
+    return [
+        "The act in process after a think time, with and without a warm-up before it (the warm-ahead without the wire):",
+        "",
+        *md_table(["in process", "p50 / p99 (µs)"], rows, align="lr"),
+        "",
+    ]
 
 
 def layout_markdown(figures: dict[str, Any]) -> list[str]:
