@@ -3,6 +3,7 @@ the period learning, the inbox's wait with a timeout, and the replies, which it 
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -23,11 +24,17 @@ from policylib.serve.server import PolicyServer
 from policylib.spec import OBS_DIM
 from tests.service_helpers import TASKS, build_library, client_for
 
-#: Arrival times (ms) of acts from a 50 Hz controller as a server saw them on a loaded 2-CPU machine:
-#: sub-millisecond jitter, and one act that came 9 ms late (then its successor on its own tick).
+#: Arrival times (ms) of a 50 Hz controller's acts: sub-millisecond jitter, and one act 9 ms late
+#: (its successor then on its own tick).
 STEADY_50HZ_MS = [
     0.0, 20.31, 40.12, 60.48, 80.09, 100.77, 120.21, 140.05, 160.62, 180.18, 200.34,
     229.41, 240.27, 260.08, 280.55, 300.13, 320.92, 340.20, 360.46, 380.11, 400.38,
+]  # fmt: skip
+#: Arrival times (ms) recorded at a server's act thread from a 50 Hz controller on a 2-CPU machine
+#: at load 10: intervals of 11.7 to 27.1 ms, too irregular to know when the next act comes.
+LOADED_50HZ_MS = [
+    0.0, 20.12, 38.07, 58.34, 85.45, 100.76, 118.05, 142.51, 162.42, 180.48, 206.37,
+    218.05, 239.87, 258.52, 284.76, 304.78, 318.12, 339.47, 362.07, 378.11, 402.58,
 ]  # fmt: skip
 
 
@@ -53,12 +60,13 @@ def test_the_period_is_learned_from_a_steady_controller_despite_a_late_act():
 @pytest.mark.parametrize(
     "times_ms",
     [
+        LOADED_50HZ_MS,
         np.cumsum(np.random.default_rng(3).uniform(3.0, 40.0, 40)).tolist(),  # no period at all
         np.cumsum([10.0, 30.0] * 20).tolist(),  # two alternating intervals: the median agrees with neither
         np.arange(40) * 1.0,  # 1 kHz: faster than a warm-up could help
         np.arange(40) * 20_000.0,  # a 20 s "period": not a control loop
     ],
-    ids=["random", "alternating", "too-fast", "too-slow"],
+    ids=["loaded-50hz", "random", "alternating", "too-fast", "too-slow"],
 )
 def test_no_period_while_the_acts_are_irregular(times_ms):
     learner = _learner_fed(list(times_ms))
@@ -98,6 +106,50 @@ def test_the_inbox_waits_with_a_timeout_and_says_when_it_closed():
     inbox.close()
     assert inbox.recv(0.01) == "q2"
     assert inbox.try_recv() is None and inbox.recv(0.01) is None and inbox.recv() is None  # closed, for good
+
+
+def _steady_learner(last: float, period: float = 0.02) -> PeriodLearner:
+    learner = PeriodLearner()
+    for k in range(MIN_INTERVALS + 2, -1, -1):
+        learner.arrived(last - k * period)
+    return learner
+
+
+def test_the_poller_warms_once_before_a_due_act_with_the_last_request():
+    inbox, warmed = Inbox(4, refuse=lambda q: None), []
+
+    def warm(payload: bytes) -> None:
+        warmed.append(payload)
+        inbox._put("act")  # the act comes during the warm-up's wait for it
+
+    learner = _steady_learner(time.perf_counter(), period=0.2)
+    poller = WarmPoller(inbox, 0.0, True, 100_000.0, warm, learner)  # due in 200 ms: warm 100 ms before
+    poller.answered(b"last request")
+    late = threading.Timer(10.0, inbox._put, ("a late act",))  # only if this thread stalled past the due time
+    late.start()
+    try:
+        assert poller.next() == "act" and warmed == [b"last request"] and poller.warms == 1
+    finally:
+        late.cancel()
+
+
+@pytest.mark.parametrize("case", ["irregular", "overdue", "nothing answered yet"])
+def test_the_poller_does_not_warm_without_a_due_act_to_warm_for(case):
+    inbox, warmed = Inbox(4, refuse=lambda q: None), []
+    now = time.perf_counter()
+    if case == "irregular":
+        learner = _learner_fed((np.cumsum(np.random.default_rng(1).uniform(3.0, 40.0, 20)) + now * 1e3).tolist())
+    else:
+        learner = _steady_learner(now - (1.0 if case == "overdue" else 0.0))
+    poller = WarmPoller(inbox, 0.0, True, 15_000.0, warmed.append, learner)
+    if case != "nothing answered yet":
+        poller.answered(b"last request")
+    timer = threading.Timer(0.05, inbox._put, ("act",))
+    timer.start()
+    assert poller.next() == "act" and warmed == [] and poller.warms == 0
+    timer.join()
+    inbox.close()
+    assert poller.next() is None  # closed: the act thread ends
 
 
 def test_a_warm_ahead_needs_a_robot_of_its_own_act_thread(tmp_path):
@@ -141,10 +193,13 @@ def test_warm_ahead_warms_at_a_steady_rate_never_changes_a_reply_and_stops_when_
         client_for(endpoints[0], "warm") as cw,
         client_for(endpoints[1], "plain") as cp,
     ):
-        for c in (cw, cp):
+        for server, c in ((warm, cw), (plain, cp)):
             c.wait_ready(timeout=30)
+            assert server.services()[0].runtime.settle(30)  # both serve the folded copy from the first act
         poller = warm.service("warm").act_poller
         assert isinstance(poller, WarmPoller) and isinstance(plain.service("plain").act_poller, QueryPoller)
+        # A learner that tolerates a loaded test machine's jitter (the act thread reads it at each act).
+        poller.learner = PeriodLearner(tolerance=0.5, quorum=0.5)
         steady: list[list] = [[], []]
         while poller.warms < 3 and len(steady[0]) < 400:  # 100 Hz until it has warmed (a few dozen acts)
             batch = _paced([cw, cp], rng.normal(0, 1, (20, OBS_DIM)).astype(np.float32), 0.01)
@@ -153,10 +208,11 @@ def test_warm_ahead_warms_at_a_steady_rate_never_changes_a_reply_and_stops_when_
         assert poller.warms >= 3, f"no warm-up in {len(steady[0])} acts at 100 Hz"
         _same(*steady)
         assert all(r.task == TASKS[1] and r.adapter == lib.adapters[TASKS[1]] for r in steady[0])
-        irregular = rng.uniform(0.003, 0.040, 2 * PERIOD_WINDOW)
-        obs = rng.normal(0, 1, (2 * PERIOD_WINDOW, OBS_DIM)).astype(np.float32)
-        first = _paced([cw, cp], obs[:PERIOD_WINDOW], 0.0, irregular[:PERIOD_WINDOW])  # the period is forgotten
+        poller.learner = PeriodLearner()  # the product's learner from here on
+        time.sleep(0.2)  # past the act the thread may still be waiting to warm for (the old learner's period)
         warms = poller.warms
-        second = _paced([cw, cp], obs[PERIOD_WINDOW:], 0.0, irregular[PERIOD_WINDOW:])
+        irregular = np.tile([0.003, 0.060], PERIOD_WINDOW)  # a median that no interval comes near
+        obs = rng.normal(0, 1, (2 * PERIOD_WINDOW, OBS_DIM)).astype(np.float32)
+        replies = _paced([cw, cp], obs, 0.0, irregular)
         assert poller.warms == warms and poller.learner.period is None  # no warm-up while irregular
-        _same(first[0] + second[0], first[1] + second[1])
+        _same(*replies)
