@@ -16,6 +16,7 @@ exception into the code of its error reply (``internal`` for anything without on
     │   └── IncompatibleAdapterError  incompatible_adapter
     ├── UntrustedAdapterError     untrusted_adapter
     ├── CheckpointError
+    ├── RenderError               (no offscreen OpenGL for a video or a frame)
     ├── NetworkError              (a Zenoh session that cannot open, listen or declare)
     │   ├── BadEndpoint           (also a ConfigError: a malformed or unusable endpoint)
     │   ├── AddressInUse
@@ -110,6 +111,10 @@ class CheckpointError(PolicylibError):
 
 
 # --------------------------------------------------------------------------- network
+
+
+class RenderError(PolicylibError):
+    """MuJoCo cannot render offscreen: ``MUJOCO_GL`` names no usable OpenGL back-end."""
 
 
 class NetworkError(PolicylibError):

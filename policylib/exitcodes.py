@@ -67,6 +67,8 @@ EXTRAS: dict[str, str] = {
     "mujoco": "train",
     "matplotlib": "train",
     "tqdm": "train",
+    "imageio": "train",
+    "imageio_ffmpeg": "train",
     "ray": "sweep",
     "psutil": "bench",
     "tensorboard": "tensorboard",

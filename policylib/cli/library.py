@@ -74,6 +74,57 @@ def library_seed(
     typer.echo(f"copied the library's base and {n} adapters into {st.root}")
 
 
+@library_app.command("sign")
+def library_sign(
+    key: Path = typer.Option(..., "--key", help="Your private key file (NAME.key, from `policylib keys generate`)."),
+    signer: str | None = typer.Option(None, "--signer", help="The signer's name (default: the key file's stem)."),
+    store: Path | None = typer.Option(
+        None,
+        "--store",
+        help="Store directory (default: $POLICYLIB_STORE, else the user data dir's policylib/store).",
+        file_okay=False,
+    ),
+    library: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
+) -> None:
+    """Sign the library's adapters with your key in a store (seeded first if it holds no base): `serve --trust` then accepts them."""
+    from adapters_store import Store
+    from policylib.library import LIBRARY_DIR, read_listing
+    from policylib.library.signing import sign_library
+
+    with user_errors():
+        st = Store(store)
+        added = sign_library(library or LIBRARY_DIR, key, signer, store=st)
+        total = len(read_listing(library or LIBRARY_DIR)["tasks"])
+    name = signer if signer is not None else key.stem
+    for task in added:
+        typer.echo(f"signed {task} as {name}")
+    typer.echo(
+        f"{len(added)} of {total} tasks signed as {name} in {st.root} ({total - len(added)} already were); "
+        f"`policylib serve --trust {key.with_suffix('.pub')}` accepts them"
+    )
+
+
+@library_app.command("frames")
+def library_frames_cmd(
+    out: Path = typer.Option(Path("docs/img"), "--out", help="Directory to write <task>.png into.", file_okay=False),
+    task: list[str] | None = typer.Option(None, "--task", help="Only this task of the library (repeatable)."),
+    size: int = typer.Option(240, help="Width and height of each frame in pixels."),
+    seed: int = typer.Option(1000, help="Evaluation seed of the episode."),
+    library: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
+) -> None:
+    """One PNG per task: the last frame of an evaluation episode, with the task, the step and the success drawn on.
+
+    Rendered offscreen by MuJoCo (MUJOCO_GL, default egl; osmesa: apt-get install libosmesa6).
+    """
+    from policylib.library import LIBRARY_DIR
+    from policylib.report.frames import library_frames
+
+    out.mkdir(parents=True, exist_ok=True)
+    done = run(library_frames, out, library or LIBRARY_DIR, task or None, size, seed)
+    for t, d in done.items():
+        typer.echo(f"{d['path']}  {t}: {'success' if d['success'] else 'no success'} at step {d['steps']}")
+
+
 @library_app.command("list")
 def library_list(
     json_out: bool = JSON_OPTION,

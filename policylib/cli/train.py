@@ -389,6 +389,27 @@ def _publish(
     typer.echo(f"published {task} -> {reply.adapter} on robot {robot}:{replaced(reply)}")
 
 
+_VIDEO: Any = typer.Option(
+    None,
+    help="Record the first episodes into this file: .mp4, .gif, or .png (the last frame); rendered offscreen "
+    "with MUJOCO_GL (default egl; osmesa: apt-get install libosmesa6).",
+)
+_VIDEO_EPISODES: Any = typer.Option(3, help="Episodes recorded into --video (the first ones).")
+_VIDEO_EVERY: Any = typer.Option(4, help="Render every N-th step into --video (4: real time at 20 fps).")
+_VIDEO_SIZE: Any = typer.Option(320, help="Width and height of --video's frames in pixels.")
+
+
+def _video_spec(video: Path | None, episodes: int, every: int, size: int) -> Any:
+    """The checked :class:`~policylib.train.video.VideoSpec` of ``eval --video`` (before MuJoCo loads), or ``None``."""
+    if video is None:
+        return None
+    from policylib.train.video import VideoSpec, check_video
+
+    spec = VideoSpec(video, episodes=episodes, every=every, size=size)
+    run(check_video, spec)
+    return spec
+
+
 def _check_eval_policy(policy: Path, task: str, force: bool) -> None:
     """Refuse an adapter of another task (a base or a full fine-tune may be evaluated on any task)."""
     from adapters_store import formats
@@ -412,12 +433,18 @@ def eval_cmd(
     env_kwargs: list[str] | None = _ENV_KWARGS,
     success_key: list[str] | None = _SUCCESS_KEY,
     success_return: float | None = _SUCCESS_RETURN,
+    video: Path | None = _VIDEO,
+    video_episodes: int = _VIDEO_EPISODES,
+    video_every: int = _VIDEO_EVERY,
+    video_size: int = _VIDEO_SIZE,
 ) -> None:
     """Evaluate a policy deterministically; print success rate with a 95% Wilson interval.
 
     An adapter whose metadata names another task than ``--task`` is refused (``--force``
-    evaluates it anyway).
+    evaluates it anyway). ``--video`` records the first episodes with the task, the step
+    and the success drawn on.
     """
+    spec = _video_spec(video, video_episodes, video_every, video_size)
     gym_env = env_spec(env, env_kwargs, success_key, success_return)
     if gym_env is None:
         run(check_task, task)
@@ -431,14 +458,19 @@ def eval_cmd(
 
     loaded = run(load_policy, policy, base)
     with progress(f"{task} episodes", episodes) as advance:
-        res = evaluate(
+        res = run(
+            evaluate,
             make_actor(loaded.policy, loaded.obs_norm),
             task,
             episodes=episodes,
             seed=seed,
             on_episode=lambda _: advance(),
             gym_env=gym_env,
+            video=spec,
         )
+    if spec is not None:
+        n = min(spec.episodes, res.episodes)
+        typer.echo(f"video: {spec.path} ({'the first ' if n > 1 else ''}{n} episode{'s' if n > 1 else ''})", err=True)
     lo, hi = res.wilson_interval()
     if json_out:
         out = {

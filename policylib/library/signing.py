@@ -8,8 +8,9 @@ policy on; nothing else trusts it by default. Deployments sign their adapters wi
 own keys (``policylib keys generate``, ``policylib sign``) and trust only those.
 
 :func:`sign_library` signs every task of a library's listing into its store (signature
-objects linked to each adapter, ``Store.add_signature``); run ``python -m
-policylib.library.signing`` to sign the shipped library again after a rebuild.
+objects linked to each adapter, ``Store.add_signature``), or into a robot's store
+(``policylib library sign --key KEY``: the shipped library under a deployment's own key);
+run ``python -m policylib.library.signing`` to sign the shipped library again after a rebuild.
 :func:`~policylib.library.seed.seed_store` copies a library's signatures with its adapters.
 """
 
@@ -21,10 +22,12 @@ from typing import TYPE_CHECKING
 
 from policylib.errors import ArtifactError
 from policylib.library import LIBRARY_DIR, read_listing
-from policylib.library.seed import library_signatures
+from policylib.library.seed import library_signatures, seed_store
 
 if TYPE_CHECKING:
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from adapters_store import Store
 
 __all__ = [
     "DEMO_KEY_DIR",
@@ -67,17 +70,22 @@ def _load_key(key: Path) -> Ed25519PrivateKey:
 
 
 def sign_library(
-    library: Path = LIBRARY_DIR, key: Path = DEMO_PRIVATE_KEY, signer: str | None = None
+    library: Path = LIBRARY_DIR, key: Path = DEMO_PRIVATE_KEY, signer: str | None = None, store: Store | None = None
 ) -> dict[str, str]:
-    """Sign every task of a library's listing with ``key`` and store the signatures in its store.
+    """Sign every task of a library's listing with ``key`` and store the signatures in a store.
 
     A task whose adapter already carries a signature by this key for that task and base is
-    left as it is, so signing again adds nothing.
+    left as it is, so signing again adds nothing. Signing into a robot's store (``store``)
+    is how a deployment brings the shipped library under its own key: a store that holds
+    no base is seeded from the library first (:func:`~policylib.library.seed.seed_store`),
+    and ``serve --trust KEY.pub`` then accepts the library's tasks.
 
     :param library: library directory (``library.json`` and ``store/``; default: the shipped one).
     :param key: the private key file (default: the DEMO key).
     :param signer: the signer's name (default: the key file's stem).
-    :raises ArtifactError: no listing there.
+    :param store: the store to sign into (default: the library's own store).
+    :raises ArtifactError: no listing there, or ``store`` holds another base or lacks the
+        library's adapters.
     :raises ConfigError: the key cannot be loaded.
     :return: ``{task: signature object digest}`` of the signatures added.
     """
@@ -88,7 +96,11 @@ def sign_library(
     private_key = _load_key(key)
     kid, name = key_id(private_key), signer if signer is not None else Path(key).stem
     base = listing["base"]["digest"]
-    store = Store(Path(library) / "store")
+    if store is None:
+        store = Store(Path(library) / "store")
+    else:
+        seed_store(store, library)
+        _check_holds(store, listing, library)
     added: dict[str, str] = {}
     for task, entry in sorted(listing["tasks"].items()):
         adapter = entry["adapter"]
@@ -98,6 +110,17 @@ def sign_library(
         added[task] = str(store.add_signature(adapter, sign_adapter(private_key, name, adapter, task, base)))
     logger.info("signed %d of %d tasks of %s with %s (%s)", len(added), len(listing["tasks"]), library, name, kid)
     return added
+
+
+def _check_holds(store: Store, listing: dict, library: Path) -> None:
+    """Refuse a store that lacks the library's base or one of its adapters (it was seeded from another base)."""
+    missing = [t for t, e in sorted(listing["tasks"].items()) if not store.has(e["adapter"])]
+    if not store.has(listing["base"]["digest"]) or missing:
+        lacks = "base" if not store.has(listing["base"]["digest"]) else f"adapters for {', '.join(missing)}"
+        raise ArtifactError(
+            f"store {store.root} lacks library {library}'s {lacks}: sign into a store seeded from the "
+            "library (a store that holds no base yet is seeded first)"
+        )
 
 
 def _check_signed(library: Path) -> None:

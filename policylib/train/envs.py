@@ -8,7 +8,7 @@ so 50 episodes visit each of the 50 goals exactly once, in an order fixed by the
 from __future__ import annotations
 
 import warnings
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
@@ -38,13 +38,15 @@ def check_task(task: str) -> str:
     return task
 
 
-def make_env(task: str, seed: int, *, evaluation: bool = False) -> gym.Env:
+def make_env(task: str, seed: int, *, evaluation: bool = False, render: dict[str, Any] | None = None) -> gym.Env:
     """One Meta-World MT1 env for ``task``, seeded at construction.
 
     :param task: Meta-World task name.
     :param seed: seed of the env (goal sequence and simulation).
     :param evaluation: use pseudorandom goal selection (each of the 50 goals once per
         50 resets) instead of a uniformly random goal per reset.
+    :param render: rendering arguments of ``gym.make`` (``render_mode``, ``width``, ``height``,
+        ``camera_name``; :meth:`policylib.train.video.VideoSpec.render_kwargs`).
     :raises UnknownTaskError: if Meta-World does not know ``task``.
     """
     import metaworld  # noqa: F401  (registers the Meta-World/* ids)
@@ -59,10 +61,11 @@ def make_env(task: str, seed: int, *, evaluation: bool = False) -> gym.Env:
                 seed=seed,
                 task_select="pseudorandom",
                 disable_env_checker=True,
+                **(render or {}),
             )
             env.get_wrapper_attr("toggle_sample_tasks_on_reset")(True)
         else:
-            env = gym.make("Meta-World/MT1", env_name=task, seed=seed, disable_env_checker=True)
+            env = gym.make("Meta-World/MT1", env_name=task, seed=seed, disable_env_checker=True, **(render or {}))
     return env
 
 

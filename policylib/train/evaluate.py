@@ -17,12 +17,14 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.policies import ActorCriticPolicy
 
+from policylib.errors import ConfigError
 from policylib.files.artifacts import ObsNorm, plain_state_dict
 from policylib.serve.actor import Actor
 from policylib.spec import EPISODE_STEPS, EVAL_EPISODES
 from policylib.stats import Z95, wilson_interval
 from policylib.train.envs import make_env
 from policylib.train.gymenv import EnvSpec, SuccessRule
+from policylib.train.video import EpisodeVideo, VideoSpec
 
 #: Evaluations end no earlier than this many episodes when screened (``abort_below``).
 MIN_SCREEN_EPISODES = 10
@@ -111,6 +113,7 @@ def evaluate(
     min_episodes: int = MIN_SCREEN_EPISODES,
     on_episode: Callable[[bool], None] | None = None,
     gym_env: EnvSpec | None = None,
+    video: VideoSpec | None = None,
 ) -> EvalResult:
     """Run ``episodes`` deterministic episodes and record success per episode.
 
@@ -135,11 +138,23 @@ def evaluate(
     :param on_episode: called with each episode's success as it ends (a progress bar).
     :param gym_env: a Gymnasium environment to evaluate on instead of Meta-World's ``task``
         (its first reset seeded with ``seed``), with its own success rule.
+    :param video: record the first episodes (:class:`~policylib.train.video.EpisodeVideo`;
+        Meta-World tasks only); the file is written when the evaluation ends.
     :raises UnknownTaskError: if Meta-World does not know ``task``.
+    :raises ConfigError: a video of a ``gym_env``.
+    :raises RenderError: the video's OpenGL back-end cannot render.
     :return: the per-episode outcomes.
     """
     max_failures = episodes if abort_below is None else episodes - math.ceil(abort_below * episodes - 1e-9)
-    env = make_env(task, seed, evaluation=True) if gym_env is None else gym_env.make(seed)
+    if video is not None and gym_env is not None:
+        raise ConfigError("a video records Meta-World tasks only, not --env environments")
+    env = (
+        make_env(task, seed, evaluation=True, render=video and video.render_kwargs())
+        if gym_env is None
+        else gym_env.make(seed)
+    )
+    if video is not None:
+        env = EpisodeVideo(env, task, video)
     rule = METAWORLD_SUCCESS if gym_env is None else gym_env.success
     max_steps = EPISODE_STEPS if gym_env is None else gym_env.max_steps(env)
     successes: list[bool] = []
