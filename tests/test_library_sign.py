@@ -23,7 +23,9 @@ def _verify_all(store: Store, trust: TrustSet) -> list[str]:
     for task, entry in listing["tasks"].items():
         for document in store.signatures(entry["adapter"]):
             try:
-                trust.verify(document, adapter_digest=entry["adapter"], task=task, base_digest=listing["base"]["digest"])
+                trust.verify(
+                    document, adapter_digest=entry["adapter"], task=task, base_digest=listing["base"]["digest"]
+                )
             except UntrustedAdapterError:
                 continue
             accepted.append(task)
