@@ -65,17 +65,6 @@ def test_a_short_render_is_a_readable_video(tmp_path, actor, suffix):
         assert imageio.get_reader(path).get_meta_data()["fps"] == pytest.approx(40.0)  # 80 Hz / every 2
 
 
-def test_evaluate_records_the_first_episodes_to_their_success(tmp_path, actor):
-    """evaluate(video=...) records only the first episode of two, ending at its success frame."""
-    path = tmp_path / "last.png"
-    res = evaluate(actor, TASK, episodes=2, seed=1000, video=VideoSpec(path, episodes=1, every=10**6, size=96))
-    assert res.successes[0] and res.episodes == 2
-    frame = np.asarray(Image.open(path).convert("RGB"))
-    assert frame.shape == (96, 96, 3)
-    bottom = frame[-8:].reshape(-1, 3).astype(int)
-    assert ((bottom[:, 1] > 150) & (bottom[:, 0] < 150)).any()  # "success: yes" in green
-
-
 def test_annotate_draws_the_status_colour():
     frame = np.full((120, 120, 3), 128, np.uint8)
     for ok, channel in ((True, 1), (False, 0)):
@@ -140,3 +129,28 @@ def test_a_back_end_that_cannot_render_is_one_error_line(tmp_path):
         p.stderr
     )
     assert [line for line in lines if line.startswith("error:")] == [lines[-1]] and not list(tmp_path.iterdir())
+
+
+def test_eval_video_command(tmp_path):
+    """`policylib eval --video` on the shipped adapter: the first of two episodes as a GIF, which ends
+    at the success frame (green)."""
+    import json
+
+    from policylib.library import LIBRARY_DIR, read_listing
+    from policylib.library.seed import read_object
+
+    listing = read_listing(LIBRARY_DIR)
+    (tmp_path / "base.safetensors").write_bytes(read_object(listing["base"]["digest"]))
+    (tmp_path / "adapter.safetensors").write_bytes(read_object(listing["tasks"][TASK]["adapter"]))
+    video = tmp_path / "episode.gif"
+    p = run_cli(
+        "eval", "--policy", str(tmp_path / "adapter.safetensors"), "--base", str(tmp_path / "base.safetensors"),
+        "--task", TASK, "--episodes", "2", "--json", "--video", str(video), "--video-episodes", "1", "--video-every", "16",
+        "--video-size", "64", env={"MUJOCO_GL": os.environ.get("MUJOCO_GL") or "egl"},
+    )  # fmt: skip
+    out = json.loads(p.stdout)
+    assert out["success_vector"] == [1, 1] and f"video: {video} (1 episode)" in p.stderr, p.stderr
+    frames = imageio.mimread(video)
+    assert 3 <= len(frames) <= 2 + 500 // 16 and frames[0].shape[:2] == (64, 64)  # one episode's frames
+    bottom = np.asarray(frames[-1])[-6:, :, :3].reshape(-1, 3).astype(int)
+    assert ((bottom[:, 1] > 150) & (bottom[:, 0] < 150)).any()  # "success: yes" in green

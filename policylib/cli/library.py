@@ -4,12 +4,23 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import typer
 
 from policylib.cli.common import JSON_OPTION, fail, run, setup_logging, user_errors
 from policylib.report.heldout import HELDOUT_EPISODES, HELDOUT_SECOND_SEED, HELDOUT_SEED
 from policylib.spec import SUCCESS_THRESHOLD
+
+#: ``--store`` of the commands that write into a store.
+_STORE: Any = typer.Option(
+    None,
+    "--store",
+    help="Store directory (default: $POLICYLIB_STORE, else the user data dir's policylib/store).",
+    file_okay=False,
+)
+#: ``--library`` of every command.
+_LIBRARY: Any = typer.Option(None, help="Library directory (default: the package's policylib/library/data).")
 
 library_app = typer.Typer(no_args_is_help=True, help="The shipped policy library (policylib/library/).")
 
@@ -18,7 +29,7 @@ library_app = typer.Typer(no_args_is_help=True, help="The shipped policy library
 def library_build(
     base_run: Path = typer.Option(..., help="Run directory of the base (holds base.safetensors, run.json)."),
     runs: list[Path] = typer.Argument(..., help="LoRA run directories (the best run per task is shipped)."),
-    out: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
+    out: Path = _LIBRARY,
     records: Path | None = typer.Option(
         None, help="Directory of run records the selection is recounted from, e.g. runs (default: the given runs)."
     ),
@@ -36,7 +47,7 @@ def library_build(
 @library_app.command("recount")
 def library_recount(
     records: Path = typer.Option(Path("runs"), help="Directory of run records (runs/**/run.json)."),
-    library: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
+    library: Path = _LIBRARY,
 ) -> None:
     """Restate each task's selection (runs considered, runs that reached the bar, rule) and mark from the records."""
     from policylib.library import LIBRARY_DIR
@@ -52,13 +63,8 @@ def library_recount(
 
 @library_app.command("seed")
 def library_seed(
-    store: Path | None = typer.Option(
-        None,
-        "--store",
-        help="Store directory (default: $POLICYLIB_STORE, else the user data dir's policylib/store).",
-        file_okay=False,
-    ),
-    library: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
+    store: Path | None = _STORE,
+    library: Path = _LIBRARY,
 ) -> None:
     """Copy the library's base and adapters into a store that holds no base (what `serve` does on a fresh robot)."""
     from adapters_store import Store
@@ -78,13 +84,8 @@ def library_seed(
 def library_sign(
     key: Path = typer.Option(..., "--key", help="Your private key file (NAME.key, from `policylib keys generate`)."),
     signer: str | None = typer.Option(None, "--signer", help="The signer's name (default: the key file's stem)."),
-    store: Path | None = typer.Option(
-        None,
-        "--store",
-        help="Store directory (default: $POLICYLIB_STORE, else the user data dir's policylib/store).",
-        file_okay=False,
-    ),
-    library: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
+    store: Path | None = _STORE,
+    library: Path = _LIBRARY,
 ) -> None:
     """Sign the library's adapters with your key in a store (seeded first if it holds no base): `serve --trust` then accepts them."""
     from adapters_store import Store
@@ -110,7 +111,7 @@ def library_frames_cmd(
     task: list[str] | None = typer.Option(None, "--task", help="Only this task of the library (repeatable)."),
     size: int = typer.Option(240, help="Width and height of each frame in pixels."),
     seed: int = typer.Option(1000, help="Evaluation seed of the episode."),
-    library: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
+    library: Path = _LIBRARY,
 ) -> None:
     """One PNG per task: the last frame of an evaluation episode, with the task, the step and the success drawn on.
 
@@ -128,7 +129,7 @@ def library_frames_cmd(
 @library_app.command("list")
 def library_list(
     json_out: bool = JSON_OPTION,
-    library: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
+    library: Path = _LIBRARY,
 ) -> None:
     """Policies of the library: held-out success and its mark against the bar, early-stopping success, selection."""
     from policylib.library import LIBRARY_DIR, read_listing
@@ -180,7 +181,7 @@ def library_evaluate(
     task: list[str] | None = typer.Option(
         None, "--task", help="Evaluate only this policy (a library task, or the base's task; repeatable)."
     ),
-    library: Path = typer.Option(None, help="Library directory (default: the package's policylib/library/data)."),
+    library: Path = _LIBRARY,
     second: bool = typer.Option(
         False,
         "--second",
