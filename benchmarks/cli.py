@@ -251,6 +251,12 @@ def bench_network_cmd(
         Path("docs/benchmarks.md"),
         help="Markdown file whose Network section is replaced; docs/controller.md beside it gets the bounds.",
     ),
+    tls: bool = typer.Option(
+        False,
+        "--tls",
+        help="Over the deployment's transport: mutual TLS and the router's ACL, configs of `policylib secure init` "
+        "(its own sections: Network over TLS, and the bounds over TLS).",
+    ),
 ) -> None:
     """Network: the fail-safe controller over real links (network namespaces, a fault proxy) with real faults.
 
@@ -260,8 +266,8 @@ def bench_network_cmd(
     from benchmarks.network import run_network
 
     setup_logging()
-    rows = run(run_network, out, short=short, hz=hz, only=list(only) or None)
+    rows = run(run_network, out, short=short, hz=hz, only=list(only) or None, tls=tls)
     typer.echo(json.dumps(rows, indent=1, default=str))
-    typer.echo(f"wrote the Network section of {out}")
+    typer.echo(f"wrote the Network{' over TLS' if tls else ''} section of {out}")
     if any(r["audit"]["late_executed"] or r["audit"]["nonfinite_executed"] for r in rows):
         raise typer.Exit(EXIT_FAILURE)

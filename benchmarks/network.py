@@ -32,6 +32,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -127,11 +128,17 @@ class NetworkRig:
 
     :param workdir: scratch directory (store, logs, the driver's output).
     :param hz: the controller's rate.
+    :param tls: the deployment's transport: every process uses its certificate and config from
+        ``policylib secure init`` (:mod:`benchmarks.network_pki`), every link is mutual TLS and the
+        router enforces the fleet's ACL; otherwise plain TCP without access control.
+    :ivar scheme: ``tls`` or ``tcp``, the scheme of every endpoint.
     """
 
-    def __init__(self, workdir: Path, hz: float = 50.0) -> None:
+    def __init__(self, workdir: Path, hz: float = 50.0, tls: bool = False) -> None:
         self.netlab = _netlab()
-        self.workdir, self.hz = Path(workdir), hz
+        self.workdir, self.hz, self.tls = Path(workdir), hz, tls
+        self.scheme = "tls" if tls else "tcp"
+        self.configs: dict[str, Path] = {}
         self.lab = self.netlab.Lab()
         self.router_proc: subprocess.Popen | None = None
         self.server_proc: subprocess.Popen | None = None
@@ -149,7 +156,11 @@ class NetworkRig:
         try:
             hosts = (self.lab.add_host(n) for n in ("router", "server", "robot", "ops"))
             self.router, self.server, self.robot, self.ops = hosts
-            self.router_ep = self.router.endpoint(ROUTER_PORT)
+            self.router_ep = f"{self.scheme}/{self.router.addr}:{ROUTER_PORT}"
+            if self.tls:
+                from benchmarks.network_pki import lab_pki
+
+                self.configs = lab_pki(self.workdir / "pki", self.router.addr, [ROBOT], ROUTER_PORT)
             self.start_router()
             self.start_server()
         except BaseException:
@@ -160,10 +171,15 @@ class NetworkRig:
     def __exit__(self, *exc) -> None:
         self.lab.close()
 
+    def config(self, role: str) -> Path:
+        """The zenoh config file of ``role`` (``router``, ``r0-server``, ``r0-controller``, ``supervisor``,
+        ``operator``): its lab copy from the PKI over TLS, the lab's one config over TCP."""
+        return self.configs[role] if self.tls else self.zenoh_config
+
     def start_router(self) -> None:
         """Start (or restart) the router; return once it listens."""
         self.router_proc = self.router.popen(
-            [sys.executable, "-c", _ROUTER, self.router_ep, str(self.zenoh_config)],
+            [sys.executable, "-c", _ROUTER, self.router_ep, str(self.config("router"))],
             stdout=subprocess.PIPE,
             text=True,
             env=repo_env(),
@@ -176,8 +192,8 @@ class NetworkRig:
         """Start the policy server on the server host, a client of the router."""
         log = open(self.workdir / "server.log", "ab")  # noqa: SIM115 (the child keeps it)
         cmd = [sys.executable, "-m", "policylib", "serve", "--store", str(self.store_dir), "--robot", ROBOT]
-        cmd += ["--mode", "client", "--connect", self.router_ep, "--task", TASK, "--insecure"]
-        cmd += ["--zenoh-config", str(self.zenoh_config)]
+        cmd += ["--mode", "client", "--connect", self.router_ep, "--task", TASK]
+        cmd += ["--zenoh-config", str(self.config(f"{ROBOT}-server"))] + ([] if self.tls else ["--insecure"])
         self.server_proc = self.server.popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=repo_env())
 
     def kill_router(self) -> None:
@@ -186,35 +202,61 @@ class NetworkRig:
         self.router_proc.wait(30)
 
     def run(self, cond: Condition) -> dict[str, Any]:
-        """Run one condition; return its figures and audit (:func:`summarize`)."""
-        nl = self.netlab
+        """Run one condition on a controller of its own; return its figures and audit (:func:`summarize`)."""
+        return self.run_sequence([cond])[0]
+
+    def run_sequence(self, conds: Sequence[Condition]) -> list[dict[str, Any]]:
+        """Run ``conds`` one after another on one controller process (one start-up for them all).
+
+        The proxy takes each condition's faults when it begins. Each row's figures come from
+        that condition's time window of the run; its ``audit`` is the whole run's (by
+        construction it holds for every window if it holds for the run) and ``run`` names the
+        run's conditions.
+
+        :raises ValueError: conditions that differ in ``direct`` (one controller has one link).
+        """
+        if len({c.direct for c in conds}) != 1:
+            raise ValueError("the conditions of one run all go through the proxy, or none does")
+        nl, name = self.netlab, "+".join(c.name for c in conds)
         proxy = nl.FaultProxy(
             (self.router.addr, ROUTER_PORT),
             ("127.0.0.1", PROXY_PORT),
             listen_ns=self.robot.ns,
             target_ns=self.robot.ns,
-            faults=nl.LinkFaults(**cond.faults),
+            faults=nl.LinkFaults(**conds[0].faults),
         )
-        out = self.workdir / f"{cond.name}.json"
-        connect = self.router_ep if cond.direct else f"tcp/127.0.0.1:{PROXY_PORT}"
+        out = self.workdir / f"{name}.json"
+        connect = self.router_ep if conds[0].direct else f"{self.scheme}/127.0.0.1:{PROXY_PORT}"
         cmd = [sys.executable, "-m", "benchmarks.network_driver", "--connect", connect]
         cmd += ["--robot", ROBOT, "--task", TASK, "--hz", str(self.hz), "--out", str(out)]
-        cmd += ["--zenoh-config", str(self.zenoh_config)]
-        marks: dict[str, float] = {}
+        cmd += ["--zenoh-config", str(self.config(f"{ROBOT}-controller"))]
+        windows: list[tuple[Condition, float, float, dict[str, float], int]] = []
         with proxy:
-            log = open(self.workdir / f"{cond.name}.log", "w")  # noqa: SIM115 (the child keeps it)
+            log = open(self.workdir / f"{name}.log", "w")  # noqa: SIM115 (the child keeps it)
             driver = self.robot.popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True, env=repo_env())
             lines = _Lines(driver)
             try:
                 if lines.wait_for("ready", 300) is None:
-                    raise RuntimeError(f"the controller did not start ({cond.name})")
-                self._apply(cond, lines, marks)
+                    raise RuntimeError(f"the controller did not start ({name})")
+                for cond in conds:
+                    proxy.set(**vars(nl.LinkFaults(**cond.faults)))
+                    marks: dict[str, float] = {}
+                    t0, stalls = time.monotonic(), proxy.stats.stalls
+                    self._apply(cond, lines, marks)
+                    windows.append((cond, t0, time.monotonic(), marks, proxy.stats.stalls - stalls))
             finally:
                 if driver.poll() is None:
                     driver.send_signal(signal.SIGTERM)
                 driver.wait(60)
         doc = json.loads(out.read_text())
-        return summarize(cond, doc, marks, proxy.stats)
+        if len(conds) == 1:
+            cond, _, _, marks, _ = windows[0]
+            return [{**summarize(cond, doc, marks, proxy.stats), "run": name}]
+        audit = summarize(conds[0], doc, {})["audit"]
+        return [
+            {**summarize(c, window(doc, t0, t1), marks, ProxyStatsDelta(n)), "audit": audit, "run": name}
+            for c, t0, t1, marks, n in windows
+        ]
 
     def _apply(self, cond: Condition, lines: _Lines, marks: dict[str, float]) -> None:
         if cond.event is None:
@@ -287,6 +329,35 @@ class _Lines:
                 self._cond.wait(min(left, 0.1))
 
 
+@dataclass(frozen=True)
+class ProxyStatsDelta:
+    """The proxy's stalls during one window of a run."""
+
+    stalls: int
+
+
+def window(doc: dict[str, Any], t0: float, t1: float) -> dict[str, Any]:
+    """The driver's document restricted to the monotonic times ``[t0, t1)``.
+
+    Executed actions carry no time of their own: they pair with the environment's steps in
+    order (the audit checks the counts agree); if they do not, they are all kept.
+    """
+    inside = lambda t: t0 <= t < t1  # noqa: E731
+    steps, executed = doc["steps"], doc["executed"]
+    if len(steps) == len(executed):
+        pairs = [(e, s) for e, s in zip(executed, steps, strict=True) if inside(s[0])]
+        executed, steps = [e for e, _ in pairs], [s for _, s in pairs]
+    else:
+        steps = [s for s in steps if inside(s[0])]
+    return {
+        **doc,
+        "ticks": [k for k in doc["ticks"] if inside(k[0])],
+        "events": [e for e in doc["events"] if inside(e[0])],
+        "executed": executed,
+        "steps": steps,
+    }
+
+
 def summarize(cond: Condition, doc: dict[str, Any], marks: dict[str, float], proxy_stats: Any = None) -> dict[str, Any]:
     """The figures and the audit of one run (times in ms; ``None`` where it does not apply)."""
     ticks, deadline = doc["ticks"], doc["deadline_ms"]
@@ -336,23 +407,32 @@ def summarize(cond: Condition, doc: dict[str, Any], marks: dict[str, float], pro
 
 
 def run_network(
-    out: Path | None = None, *, short: bool = False, hz: float = 50.0, only: list[str] | None = None
+    out: Path | None = None,
+    *,
+    short: bool = False,
+    hz: float = 50.0,
+    only: list[str] | None = None,
+    tls: bool = False,
 ) -> list[dict[str, Any]]:
     """Run the matrix (or the conditions named in ``only``); write docs when ``out`` is given.
 
-    :param out: docs/benchmarks.md to update (``network`` section); docs/controller.md beside it
-        gets the measured bounds.
+    :param out: docs/benchmarks.md to update (``network`` section, ``network-tls`` with ``tls``);
+        docs/controller.md beside it gets the measured bounds.
+    :param tls: over the deployment's transport (mutual TLS, the router's ACL; :class:`NetworkRig`).
     :return: one summary per condition (:func:`summarize`).
     """
     from benchmarks.network_report import write_docs
 
     rows = []
-    with tempfile.TemporaryDirectory(prefix="policylib-bench-network-") as tmp, NetworkRig(Path(tmp), hz) as rig:
+    with (
+        tempfile.TemporaryDirectory(prefix="policylib-bench-network-") as tmp,
+        NetworkRig(Path(tmp), hz, tls=tls) as rig,
+    ):
         for cond in conditions(short):
             if only and cond.name not in only:
                 continue
             logger.info("network: %s (%s)", cond.name, cond.what)
             rows.append(rig.run(cond))
     if out is not None:
-        write_docs(rows, Path(out), hz=hz, short=short)
+        write_docs(rows, Path(out), hz=hz, short=short, tls=tls)
     return rows

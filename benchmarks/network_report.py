@@ -28,7 +28,16 @@ def _audit_ok(r: dict[str, Any]) -> str:
     return "yes" if ok else "**no**"
 
 
-def markdown(rows: list[dict[str, Any]], hz: float, short: bool, note: str | None = None) -> str:
+def _transport(tls: bool) -> str:
+    return (
+        " Every link is the deployment's: mutual TLS with the certificates and configs of `policylib secure "
+        "init`, the router enforcing the fleet's ACL."
+        if tls
+        else " Every link is plain TCP (no TLS, no access control)."
+    )
+
+
+def markdown(rows: list[dict[str, Any]], hz: float, short: bool, note: str | None = None, tls: bool = False) -> str:
     """The matrix of figures, one row per condition."""
     header = ["condition", "link", "acts", "misses", "holds", "SAFE_STOP", "to SAFE_STOP ms", "to reply ms"]
     header += ["to resume ms"]
@@ -51,7 +60,7 @@ def markdown(rows: list[dict[str, Any]], hz: float, short: bool, note: str | Non
         for r in rows
     ]
     lines = [
-        f"`policylib bench network{' --short' if short else ''}`: the fail-safe controller at {hz:g} Hz (deadline "
+        f"`policylib bench network{' --short' if short else ''}{' --tls' if tls else ''}`: the fail-safe controller at {hz:g} Hz (deadline "
         "one period, K = 5, M = 10) on a real Meta-World environment, in its own network namespace, a client of "
         "a zenoh router in another, reaching it through the lab's TCP fault proxy; the policy server is a client "
         "of the router from a third namespace. Link conditions are made by the proxy (round trips; loss appears "
@@ -59,7 +68,7 @@ def markdown(rows: list[dict[str, Any]], hz: float, short: bool, note: str | Non
         "was stopped already); `to reply` from the heal (link up, router listening again, server continued) to "
         "the first good reply, the link's recovery; `to resume` to the first policy action executed, which also "
         "needs M good replies in a row (on a loaded machine, late replies delay it). `audit ok`: no executed action "
-        "late or non-finite, one policy action per good reply.",
+        "late or non-finite, one policy action per good reply." + _transport(tls),
         "",
         *md_table(header, body),
         "",
@@ -68,7 +77,7 @@ def markdown(rows: list[dict[str, Any]], hz: float, short: bool, note: str | Non
     return "\n".join(lines)
 
 
-def bounds_markdown(rows: list[dict[str, Any]], hz: float) -> str:
+def bounds_markdown(rows: list[dict[str, Any]], hz: float, tls: bool = False) -> str:
     """The measured bounds per link condition, for docs/controller.md."""
     header = ["condition", "link", "SAFE_STOP entries", "time to SAFE_STOP ms", "time to first reply ms"]
     header += ["time to resume ms", "act p99 ms"]
@@ -86,10 +95,10 @@ def bounds_markdown(rows: list[dict[str, Any]], hz: float) -> str:
     ]
     return "\n".join(
         [
-            f"Measured by `policylib bench network` at {hz:g} Hz (K = 5, M = 10; docs/benchmarks.md has the "
+            f"Measured by `policylib bench network{' --tls' if tls else ''}` at {hz:g} Hz (K = 5, M = 10; docs/benchmarks.md has the "
             "whole matrix and the machine). Time to SAFE_STOP runs from the fault (0: stopped already); time to "
             "first reply (the link's recovery) and time to resume (the first policy action executed, after M good "
-            "replies in a row) from the heal.",
+            "replies in a row) from the heal." + _transport(tls),
             "",
             *md_table(header, body),
         ]
@@ -97,16 +106,17 @@ def bounds_markdown(rows: list[dict[str, Any]], hz: float) -> str:
 
 
 def record_markdown(r: dict[str, Any]) -> str:
-    """The ``network`` section from its record (``rows``, ``hz``, ``short``)."""
-    return markdown(r["rows"], r["hz"], r["short"])
+    """The ``network`` (or ``network-tls``) section from its record (``rows``, ``hz``, ``short``, ``tls``)."""
+    return markdown(r["rows"], r["hz"], r["short"], tls=r.get("tls", False))
 
 
-def write_docs(rows: list[dict[str, Any]], out: Path, hz: float, short: bool) -> None:
-    """Write the ``network`` record and section of ``out`` and the ``network-bounds`` section of docs/controller.md."""
+def write_docs(rows: list[dict[str, Any]], out: Path, hz: float, short: bool, tls: bool = False) -> None:
+    """Write the ``network`` record and section of ``out`` and the ``network-bounds`` section of
+    docs/controller.md (``network-tls`` and ``network-bounds-tls`` over TLS)."""
     from benchmarks.render import publish
 
-    publish(Path(out), "network", {"rows": rows, "hz": hz, "short": short})
+    suffix = "-tls" if tls else ""
+    publish(Path(out), f"network{suffix}", {"rows": rows, "hz": hz, "short": short, "tls": tls})
     controller = Path(out).parent / "controller.md"
-    write_section(
-        controller, "network-bounds", bounds_markdown(rows, hz), heading="## Measured bounds per link condition"
-    )
+    heading = "## Measured bounds per link condition" + (" over TLS" if tls else "")
+    write_section(controller, f"network-bounds{suffix}", bounds_markdown(rows, hz, tls), heading=heading)

@@ -13,21 +13,23 @@ from __future__ import annotations
 
 import json
 import logging
-import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 import pytest
-from conftest import REPO
+from netfault_helpers import (
+    OTHER,
+    assert_by_construction,
+    push_cut_then_retried,
+    robots_across_a_partition,
+    select_during_a_partition,
+)
 from netlab import require_lab
 
 from adapters_store import Store
-from benchmarks.common import repo_env
-from benchmarks.network import ROBOT, TASK, NetworkRig, conditions
+from benchmarks.network import TASK, NetworkRig, conditions
 from policylib.errors import ServiceTimeout
-from policylib.exitcodes import EXIT_UNREACHABLE
 from policylib.library import LIBRARY_DIR, read_listing
 from policylib.library.seed import seed_store
 from policylib.serve import zconfig
@@ -37,9 +39,6 @@ from policylib.spec import OBS_DIM
 
 logger = logging.getLogger(__name__)
 LISTING = read_listing()
-OTHER = "hammer-v3"
-#: a bound on waits for an outcome (never asserted as a time)
-WAIT = 60.0
 SHORT = {c.name: c for c in conditions(short=True)}
 
 
@@ -50,32 +49,6 @@ def rig(tmp_path_factory):
         yield r
 
 
-def _ops(rig, *args: str, module: str = "supervisor.cli", timeout: float = 120) -> subprocess.CompletedProcess:
-    """A command on the operator's host, with the lab's zenoh config (no shared memory)."""
-    argv = [sys.executable, "-m", module, *args, "--zenoh-config", str(rig.zenoh_config)]
-    return rig.ops.run(argv, env=repo_env(), cwd=REPO, timeout=timeout)
-
-
-def _status(rig) -> dict:
-    p = _ops(rig, "status", "--robot", ROBOT, "--connect", rig.router_ep, "--mode", "client", "--json")
-    assert p.returncode == 0, p.stderr
-    return json.loads(p.stdout)
-
-
-def _eventually(check, what: str):
-    end = time.monotonic() + WAIT
-    while not (got := check()):
-        assert time.monotonic() < end, f"{what} did not happen"
-        time.sleep(0.1)
-    return got
-
-
-def _assert_by_construction(r: dict) -> None:
-    a = r["audit"]
-    assert r["acts"] > 0 and a["late_executed"] == 0 and a["nonfinite_executed"] == 0, r
-    assert a["executed_matches_steps"] and a["one_policy_action_per_good_reply"], r
-
-
 # --------------------------------------------------------------------------- the controller
 
 
@@ -83,7 +56,7 @@ def _assert_by_construction(r: dict) -> None:
 def test_the_controller_executes_nothing_late_and_recovers(rig, name):
     r = rig.run(SHORT[name])
     logger.warning("network %s: %s", name, json.dumps(r))  # the figures, for the log
-    _assert_by_construction(r)
+    assert_by_construction(r)
     if SHORT[name].event is not None:  # seconds without a reply: K misses in a row, by construction
         assert r["safe_stops"] >= 1 and r["to_resume_ms"] is not None, r  # ... and back without a restart
 
@@ -93,95 +66,28 @@ def test_the_controller_executes_nothing_late_and_recovers(rig, name):
 def test_the_long_matrix(rig, cond):
     r = rig.run(cond)
     logger.warning("network %s: %s", cond.name, json.dumps(r))
-    _assert_by_construction(r)
+    assert_by_construction(r)
 
 
 # --------------------------------------------------------------------------- select, status
 
 
 def test_a_select_during_a_partition_times_out_and_status_keeps_the_last_ack(rig):
-    before = _status(rig)["active_task"]
-    other = OTHER if before != OTHER else TASK
-    with rig.lab.partitioned(rig.server):
-        p = _ops(rig, "select", other, "--robot", ROBOT, "--connect", rig.router_ep, "--mode", "client",
-                 "--timeout", "2", "--json")  # fmt: skip
-        assert p.returncode == EXIT_UNREACHABLE and "timeout" in p.stderr and not p.stdout.strip(), p
-    assert _eventually(lambda: _status_or_none(rig), "a status after the heal")["active_task"] == before
-    p = _ops(rig, "select", other, "--robot", ROBOT, "--connect", rig.router_ep, "--mode", "client", "--json")
-    assert p.returncode == 0 and json.loads(p.stdout)["task"] == other, p.stderr
-    assert _status(rig)["active_task"] == other
-    _ops(rig, "select", TASK, "--robot", ROBOT, "--connect", rig.router_ep, "--mode", "client")
-
-
-def _status_or_none(rig) -> dict | None:
-    p = _ops(rig, "status", "--robot", ROBOT, "--connect", rig.router_ep, "--mode", "client", "--json")
-    return json.loads(p.stdout) if p.returncode == 0 else None
+    select_during_a_partition(rig)
 
 
 # --------------------------------------------------------------------------- push
 
 
 def test_a_push_cut_mid_transfer_stores_nothing_and_a_retry_adds_one_history_line(rig, tmp_path):
-    nl = rig.netlab
-    adapter = tmp_path / "a.safetensors"
-    src = Store(rig.store_dir)
-    adapter.write_bytes(_rescaled(src, "window-open-v3"))
-    task = "window-open-v3"
-    before = len(src.history(task))
-    proxy = nl.FaultProxy((rig.router.addr, 7447), ("127.0.0.1", 7449), listen_ns=rig.ops.ns, target_ns=rig.ops.ns,
-                          faults=nl.LinkFaults(rate_bps=10_000, stall_rate_hz=2.0))  # fmt: skip
-    push = ["push", str(adapter), "--task", task, "--robot", ROBOT, "--connect", "tcp/127.0.0.1:7449",
-            "--mode", "client", "--timeout", "20", "--zenoh-config", str(rig.zenoh_config)]  # fmt: skip
-    with proxy:
-        proc = rig.ops.popen([sys.executable, "-m", "policylib", *push], env=repo_env(), cwd=REPO,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
-        half = adapter.stat().st_size // 2
-        _eventually(lambda: proxy.stats.bytes > half or proc.poll() is not None, "a transfer under way")
-        proxy.cut()
-        proxy.set(refuse=True)
-        _, err = proc.communicate(timeout=WAIT)
-        assert proc.returncode != 0, (err, proxy.stats, half)
-        assert len(Store(rig.store_dir).history(task)) == before  # nothing partial, no line
-        proxy.set(refuse=False, rate_bps=None)
-        for _ in range(2):  # the retry, then a repeat of the acknowledged push
-            p = rig.ops.run([sys.executable, "-m", "policylib", *push], env=repo_env(), cwd=REPO, timeout=120)
-            assert p.returncode == 0, p.stderr
-    hist = Store(rig.store_dir).history(task)
-    assert len(hist) == before + 1 and hist[-1]["digest"].startswith("sha256:")
-    assert not Store(rig.store_dir).verify()
-
-
-def _rescaled(store: Store, task: str) -> bytes:
-    from safetensors.numpy import load, save
-
-    data = store.get(store.ref(task))
-    tensors = load(data)
-    meta = _safetensors_meta(data)
-    return save({k: (v * 1.01).astype(v.dtype) if "lora_B" in k else v for k, v in tensors.items()}, metadata=meta)
-
-
-def _safetensors_meta(data: bytes) -> dict:
-    n = int.from_bytes(data[:8], "little")
-    return json.loads(data[8 : 8 + n]).get("__metadata__", {})
+    push_cut_then_retried(rig, tmp_path)
 
 
 # --------------------------------------------------------------------------- liveliness
 
 
 def test_robots_drops_a_partitioned_robot_and_shows_it_after_the_heal(rig):
-    def listed() -> list[str]:
-        p = _ops(rig, "robots", "-e", rig.router_ep, "--mode", "client", "--json", module="policylib")
-        return [r["robot"] for r in json.loads(p.stdout)] if p.returncode == 0 else []
-
-    _eventually(lambda: ROBOT in listed(), "r0 listed")
-    t0 = time.monotonic()
-    with rig.lab.partitioned(rig.server):
-        _eventually(lambda: ROBOT not in listed(), "r0 dropped")
-        dropped = time.monotonic() - t0
-    t1 = time.monotonic()
-    _eventually(lambda: ROBOT in listed(), "r0 listed again")
-    logger.warning("robots: dropped %.2f s after the partition, back %.2f s after the heal", dropped,
-                   time.monotonic() - t1)  # fmt: skip
+    robots_across_a_partition(rig)
 
 
 # --------------------------------------------------------------------------- empty answers, idempotent adds
