@@ -75,15 +75,48 @@ def assert_by_construction(r: dict) -> None:
     assert a["executed_matches_steps"] and a["one_policy_action_per_good_reply"], r
 
 
-def select_during_a_partition(rig) -> None:
+def select_during_a_partition(rig, robots: bool = False) -> None:
     """A select while the server is cut off times out and changes nothing; after the heal, status
-    agrees with the last acknowledged select, and a select's ``ok`` means its task is active."""
+    agrees with the last acknowledged select, and a select's ``ok`` means its task is active.
+
+    :param robots: also check, on the same partition, that ``policylib robots`` drops the robot
+        and lists it again after the heal (what :func:`robots_across_a_partition` checks alone).
+    """
     before = status(rig)["active_task"]
     other = OTHER if before != OTHER else TASK
+    if robots:
+        eventually(lambda: ROBOT in listed(rig), "r0 listed")
+    t0 = time.monotonic()
     with rig.lab.partitioned(rig.server):
         p = select(rig, other, "--timeout", "2")
         assert p.returncode == EXIT_UNREACHABLE and "timeout" in p.stderr and not p.stdout.strip(), p
+        if robots:
+            eventually(lambda: ROBOT not in listed(rig), "r0 dropped")
+            dropped = time.monotonic() - t0
+    t1 = time.monotonic()
+    if robots:
+        eventually(lambda: ROBOT in listed(rig), "r0 listed again")
+        logger.warning("robots over %s: dropped %.2f s after the partition, back %.2f s after the heal", rig.scheme,
+                       dropped, time.monotonic() - t1)  # fmt: skip
     assert eventually(lambda: status_or_none(rig), "a status after the heal")["active_task"] == before
+    p = select(rig, other)
+    assert p.returncode == 0 and json.loads(p.stdout)["task"] == other, p.stderr
+    assert status(rig)["active_task"] == other
+    assert select(rig, TASK).returncode == 0
+
+
+def select_across_a_router_restart(rig) -> None:
+    """With the router killed, a select times out and changes nothing; once it is back (the same
+    server, no restart of it), status agrees with the last acknowledged select and a new select holds."""
+    before = status(rig)["active_task"]
+    other = OTHER if before != OTHER else TASK
+    rig.kill_router()
+    try:
+        p = select(rig, other, "--timeout", "2")
+        assert p.returncode == EXIT_UNREACHABLE and not p.stdout.strip(), p
+    finally:
+        rig.start_router()
+    assert eventually(lambda: status_or_none(rig), "a status after the restart")["active_task"] == before
     p = select(rig, other)
     assert p.returncode == 0 and json.loads(p.stdout)["task"] == other, p.stderr
     assert status(rig)["active_task"] == other
@@ -100,11 +133,11 @@ def push_cut_then_retried(rig, tmp_path: Path) -> None:
     adapter.write_bytes(rescaled(src, task))
     before = len(src.history(task))
     proxy = nl.FaultProxy((rig.router.addr, 7447), ("127.0.0.1", 7449), listen_ns=rig.ops.ns, target_ns=rig.ops.ns,
-                          faults=nl.LinkFaults(rate_bps=10_000, stall_rate_hz=2.0))  # fmt: skip
+                          faults=nl.LinkFaults(rate_bps=20_000, stall_rate_hz=2.0))  # fmt: skip
     push = ["push", str(adapter), "--task", task, "--robot", ROBOT, "--connect", f"{rig.scheme}/127.0.0.1:7449",
-            "--mode", "client", "--timeout", "20", "--zenoh-config", str(rig.config("operator"))]  # fmt: skip
-    with proxy:
-        proc = rig.ops.popen([sys.executable, "-m", "policylib", *push], env=repo_env(), cwd=REPO,
+            "--mode", "client", "--zenoh-config", str(rig.config("operator"))]  # fmt: skip
+    with proxy:  # the cut push ends at its timeout (its retries find no router): a short one
+        proc = rig.ops.popen([sys.executable, "-m", "policylib", *push, "--timeout", "5"], env=repo_env(), cwd=REPO,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
         half = adapter.stat().st_size // 2
         eventually(lambda: proxy.stats.bytes > half or proc.poll() is not None, "a transfer under way")
@@ -115,7 +148,8 @@ def push_cut_then_retried(rig, tmp_path: Path) -> None:
         assert len(Store(rig.store_dir).history(task)) == before  # nothing partial, no line
         proxy.set(refuse=False, rate_bps=None)
         for _ in range(2):  # the retry, then a repeat of the acknowledged push
-            p = rig.ops.run([sys.executable, "-m", "policylib", *push], env=repo_env(), cwd=REPO, timeout=120)
+            p = rig.ops.run([sys.executable, "-m", "policylib", *push, "--timeout", "20"], env=repo_env(), cwd=REPO,
+                            timeout=120)  # fmt: skip
             assert p.returncode == 0, p.stderr
     hist = Store(rig.store_dir).history(task)
     assert len(hist) == before + 1 and hist[-1]["digest"].startswith("sha256:")
@@ -132,19 +166,20 @@ def rescaled(store: Store, task: str) -> bytes:
     return save({k: (v * 1.01).astype(v.dtype) if "lora_B" in k else v for k, v in load(data).items()}, metadata=meta)
 
 
+def listed(rig) -> list[str]:
+    """The robots ``policylib robots --json`` lists from the operator's host (none: no reply)."""
+    p = ops(rig, "robots", "-e", rig.router_ep, "--mode", "client", "--json", module="policylib")
+    return [r["robot"] for r in json.loads(p.stdout)] if p.returncode == 0 else []
+
+
 def robots_across_a_partition(rig) -> None:
     """``policylib robots`` drops the partitioned server's robot and lists it again after the heal."""
-
-    def listed() -> list[str]:
-        p = ops(rig, "robots", "-e", rig.router_ep, "--mode", "client", "--json", module="policylib")
-        return [r["robot"] for r in json.loads(p.stdout)] if p.returncode == 0 else []
-
-    eventually(lambda: ROBOT in listed(), "r0 listed")
+    eventually(lambda: ROBOT in listed(rig), "r0 listed")
     t0 = time.monotonic()
     with rig.lab.partitioned(rig.server):
-        eventually(lambda: ROBOT not in listed(), "r0 dropped")
+        eventually(lambda: ROBOT not in listed(rig), "r0 dropped")
         dropped = time.monotonic() - t0
     t1 = time.monotonic()
-    eventually(lambda: ROBOT in listed(), "r0 listed again")
+    eventually(lambda: ROBOT in listed(rig), "r0 listed again")
     logger.warning("robots over %s: dropped %.2f s after the partition, back %.2f s after the heal", rig.scheme,
                    dropped, time.monotonic() - t1)  # fmt: skip
