@@ -209,14 +209,13 @@ class NetworkRig:
         """Run ``conds`` one after another on one controller process (one start-up for them all).
 
         The proxy takes each condition's faults when it begins. Each row's figures come from
-        that condition's time window of the run; its ``audit`` is the whole run's (by
-        construction it holds for every window if it holds for the run) and ``run`` names the
+        that condition's time window of the run (:func:`window`); its ``audit`` is the whole
+        run's (a window's edge can fall between a reply and its action) and ``run`` names the
         run's conditions.
 
-        :raises ValueError: conditions that differ in ``direct`` (one controller has one link).
+        :raises ValueError: no condition, or conditions that differ in ``direct`` (:func:`one_link`).
         """
-        if len({c.direct for c in conds}) != 1:
-            raise ValueError("the conditions of one run all go through the proxy, or none does")
+        one_link(conds)
         nl, name = self.netlab, "+".join(c.name for c in conds)
         proxy = nl.FaultProxy(
             (self.router.addr, ROUTER_PORT),
@@ -327,6 +326,16 @@ class _Lines:
                 if states[-1][1] == "eof" or left <= 0:
                     return None
                 self._cond.wait(min(left, 0.1))
+
+
+def one_link(conds: Sequence[Condition]) -> None:
+    """Check that ``conds`` can run on one controller: at least one, all through the proxy or none.
+
+    :raises ValueError: no condition, or some ``direct`` and some not (one controller has one link).
+    """
+    if len({c.direct for c in conds}) != 1:
+        names = ", ".join(f"{c.name} (direct: {c.direct})" for c in conds) or "none"
+        raise ValueError(f"the conditions of one run all go through the proxy, or none does; got {names}")
 
 
 @dataclass(frozen=True)

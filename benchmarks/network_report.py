@@ -106,8 +106,9 @@ def bounds_markdown(rows: list[dict[str, Any]], hz: float, tls: bool = False) ->
 
 
 def record_markdown(r: dict[str, Any]) -> str:
-    """The ``network`` (or ``network-tls``) section from its record (``rows``, ``hz``, ``short``, ``tls``)."""
-    return markdown(r["rows"], r["hz"], r["short"], tls=r.get("tls", False))
+    """The ``network`` (or ``network-tls``) section from its record (``rows``, ``hz``, ``short``, ``tls``,
+    ``machine``: the machine and its load when it ran)."""
+    return markdown(r["rows"], r["hz"], r["short"], note=r.get("machine"), tls=r.get("tls", False))
 
 
 def write_docs(rows: list[dict[str, Any]], out: Path, hz: float, short: bool, tls: bool = False) -> None:
@@ -116,7 +117,8 @@ def write_docs(rows: list[dict[str, Any]], out: Path, hz: float, short: bool, tl
     from benchmarks.render import publish
 
     suffix = "-tls" if tls else ""
-    publish(Path(out), f"network{suffix}", {"rows": rows, "hz": hz, "short": short, "tls": tls})
+    record = {"rows": rows, "hz": hz, "short": short, "tls": tls, "machine": machine_note()}  # the run's machine
+    publish(Path(out), f"network{suffix}", record)
     controller = Path(out).parent / "controller.md"
     heading = "## Measured bounds per link condition" + (" over TLS" if tls else "")
     write_section(controller, f"network-bounds{suffix}", bounds_markdown(rows, hz, tls), heading=heading)
