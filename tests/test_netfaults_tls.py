@@ -194,7 +194,7 @@ class _Proc:
 def test_over_tls_an_until_success_step_across_a_partition_ends_at_its_timeout_and_counts_each_report_once(
     rig, tmp_path
 ):
-    timeout = 10.0
+    timeout = 12.0
     plan = tmp_path / "plan.yml"
     plan.write_text(PLAN.format(timeout=timeout))
     reporter = _Proc(rig.robot.popen(
