@@ -20,6 +20,10 @@ reply (the link's recovery) and to the first policy action executed (the recover
 replies in a row), and the act
 round trip p50/p99; and it audits what was executed: no action late past its deadline or
 non-finite, and exactly one policy action per good reply while running.
+
+With ``--tls`` every process runs over the deployment's transport instead of plain TCP: the
+certificates and configs of ``policylib secure init`` (:mod:`benchmarks.network_pki`), mutual
+TLS on every link, the fleet's ACL at the router.
 """
 
 from __future__ import annotations
