@@ -87,6 +87,7 @@ def test_over_tls_the_long_matrix(rig, cond):
 # --------------------------------------------------------------------------- select and robots, push
 
 
+@pytest.mark.slow
 def test_over_tls_a_partition_times_a_select_out_keeps_the_last_ack_and_drops_the_robot_until_the_heal(rig):
     select_during_a_partition(rig, robots=True)
 
@@ -96,6 +97,7 @@ def test_over_tls_a_select_while_the_router_is_down_times_out_and_status_keeps_t
     select_across_a_router_restart(rig)
 
 
+@pytest.mark.slow
 def test_over_tls_a_push_cut_mid_transfer_stores_nothing_and_a_retry_adds_one_history_line(rig, tmp_path):
     push_cut_then_retried(rig, tmp_path)
 
