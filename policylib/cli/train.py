@@ -441,8 +441,9 @@ def eval_cmd(
     """Evaluate a policy deterministically; print success rate with a 95% Wilson interval.
 
     An adapter whose metadata names another task than ``--task`` is refused (``--force``
-    evaluates it anyway). ``--video`` records the first episodes with the task, the step
-    and the success drawn on.
+    evaluates it anyway).
+
+    ``--video`` records the first episodes, with the task, the step and the success drawn on.
     """
     spec = _video_spec(video, video_episodes, video_every, video_size)
     gym_env = env_spec(env, env_kwargs, success_key, success_return)
