@@ -31,7 +31,7 @@ from typing import Any
 
 from policylib.errors import ConfigError
 from policylib.serve import protocol
-from policylib.serve.hostqos import MAX_POLL_US, SpinBackoff, poll
+from policylib.serve.hostqos import MAX_POLL_US, SpinBackoff, check_us, poll
 from policylib.serve.inbox import EMPTY, Inbox
 
 logger = logging.getLogger(__name__)
@@ -57,13 +57,7 @@ def check_warm_ahead_us(warm_ahead_us: float) -> float:
 
     :raises ConfigError: outside ``[0, MAX_WARM_AHEAD_US]``, NaN, or not a number.
     """
-    try:
-        value = float(warm_ahead_us)
-    except (TypeError, ValueError):
-        raise ConfigError(f"the warm-ahead must be a number of µs, got {warm_ahead_us!r}") from None
-    if not 0.0 <= value <= MAX_WARM_AHEAD_US:  # NaN fails both comparisons
-        raise ConfigError(f"the warm-ahead must be between 0 and {MAX_WARM_AHEAD_US:g} µs, got {warm_ahead_us!r}")
-    return value
+    return check_us(warm_ahead_us, "the warm-ahead", MAX_WARM_AHEAD_US)
 
 
 class PeriodLearner:

@@ -249,18 +249,26 @@ def auto_poll_us(
     return SERVE_POLL_US, "default"
 
 
+def check_us(value: float, what: str, limit: float = MAX_POLL_US) -> float:
+    """A duration setting in µs (``what``: its name in the error) as a float.
+
+    :raises ConfigError: outside ``[0, limit]``, NaN, or not a number.
+    """
+    try:
+        us = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{what} must be a number of µs, got {value!r}") from None
+    if not 0.0 <= us <= limit:  # NaN fails both comparisons
+        raise ConfigError(f"{what} must be between 0 and {limit:g} µs, got {value!r}")
+    return us
+
+
 def check_poll_us(poll_us: float) -> float:
     """A busy-poll window (µs) as a float.
 
     :raises ConfigError: outside ``[0, MAX_POLL_US]``, NaN, or not a number.
     """
-    try:
-        value = float(poll_us)
-    except (TypeError, ValueError):
-        raise ConfigError(f"the poll window must be a number of µs, got {poll_us!r}") from None
-    if not 0.0 <= value <= MAX_POLL_US:  # NaN fails both comparisons
-        raise ConfigError(f"the poll window must be between 0 and {MAX_POLL_US:g} µs, got {poll_us!r}")
-    return value
+    return check_us(poll_us, "the poll window")
 
 
 def parse_cpu_list(spec: str) -> set[int]:
