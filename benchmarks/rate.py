@@ -18,7 +18,8 @@ subprocess on the store's task (:mod:`benchmarks.serve_load` starts them):
   low-latency transport on both ends), ``act_warm`` (the server warms the act path
   :data:`WARM_AHEAD_US` µs before the robot's next act is due, ``--warm-ahead-us``, then polls
   for its window) and ``act_warm_block`` (a warm-up :data:`WARM_BLOCK_AHEAD_US` µs ahead, then
-  a sleep: ``--poll-us 0``).
+  a sleep: ``--poll-us 0``); their servers' acts and warm-ups, from the line each logs as it
+  stops, are printed beside the tables.
 
 Beside the wire rows, the actor's forward alone is timed in process per layout of its weights,
 warm and with the caches flushed before each act (:mod:`benchmarks.rate_layout`).
@@ -37,6 +38,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 import tempfile
 import time
 from pathlib import Path
@@ -59,6 +61,8 @@ WARM_AHEAD_US = "1000"
 #: The warm-ahead of the warm row whose act thread sleeps after the warm-up (``--poll-us 0``), µs:
 #: shorter, because a sleep lets the caches cool again.
 WARM_BLOCK_AHEAD_US = "200"
+#: The line a warm row's server logs as it stops (:mod:`policylib.serve.robot`).
+WARM_LOG = re.compile(r"robot \S+: (\d+) acts, (\d+) warm-ups of the act path")
 #: CPU-bound processes beside the servers in the contention pass.
 CONTENTION_PROCS = 2
 #: Rates of a run, Hz (0: back to back).
@@ -144,8 +148,20 @@ def paced(calls: dict[str, Call], hz: float, n: int, block: int, n_obs: int, war
     return {r: {**(percentiles(v, 1e6) if v else {"n": 0}), "errors": errors[r]} for r, v in lat.items()}
 
 
-def _one_pass(store_dir: Path, obs: np.ndarray, rates: tuple[float, ...], n: int, block: int) -> dict[str, Any]:
-    """Every row at every rate, with the servers of one start."""
+def _warm_ups(servers: _Servers) -> dict[str, dict[str, int]]:
+    """The acts and warm-ups each warm row's server logged as it stopped, by row."""
+    out = {}
+    for row in RATE_ROWS:
+        m = WARM_LOG.search(servers.log_tail(row.name)) if row.warm_ahead_us is not None else None
+        if m:
+            out[row.name] = {"acts": int(m[1]), "warm_ups": int(m[2])}
+    return out
+
+
+def _one_pass(
+    store_dir: Path, obs: np.ndarray, rates: tuple[float, ...], n: int, block: int, warm_ups: dict[str, Any]
+) -> dict[str, Any]:
+    """Every row at every rate, with the servers of one start; the warm rows' warm-ups into ``warm_ups``."""
     from policylib.serve import protocol
 
     reference = _reference(store_dir, obs)
@@ -167,6 +183,7 @@ def _one_pass(store_dir: Path, obs: np.ndarray, rates: tuple[float, ...], n: int
                     out[f"{hz:g}"] = {"hz": hz, "load": load, "rows": paced(calls, hz, n, block, len(obs))}
         finally:
             servers.stop()
+            warm_ups.update(_warm_ups(servers))
     return out
 
 
@@ -206,6 +223,16 @@ def _rows(passes: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
+def _warm_lines(warm_ups: dict[str, Any]) -> list[str]:
+    """What the warm rows' servers logged: acts served and warm-ups run, per pass."""
+    parts = [
+        f"{row} {w['warm_ups']:,} in {w['acts']:,} acts{PASS_LABELS.get(p, '')}"
+        for p, rows in warm_ups.items()
+        for row, w in rows.items()
+    ]
+    return [f"Warm-ups the warm rows' servers ran (their logs at shutdown): {'; '.join(parts)}.", ""] if parts else []
+
+
 def markdown(r: dict[str, Any]) -> str:
     """The rate section of docs/benchmarks.md."""
     header, rows = _rows(r["passes"])
@@ -223,6 +250,7 @@ def markdown(r: dict[str, Any]) -> str:
         "",
         *layout_markdown(r.get("layout") or {}),
         *think_markdown(r.get("think") or {}),
+        *_warm_lines(r.get("warm_ups") or {}),
     ]
     if t:
         lines += [
@@ -275,16 +303,21 @@ def run_rate_bench(
     info = machine_info()
     obs = np.random.default_rng(0).normal(0.0, 1.0, (500, OBS_DIM)).astype(np.float32)
     passes: dict[str, Any] = {}
+    warm: dict[str, Any] = {}
     with _quiet("policylib.serve.runtime", "adapters_store"), tempfile.TemporaryDirectory() as tmp:
         store_dir, _ = library_with_mem_tasks(Path(tmp) / "lib", 0)
-        passes["default"] = _one_pass(store_dir, obs, tuple(rates), n, block)
+        passes["default"] = _one_pass(store_dir, obs, tuple(rates), n, block, warm.setdefault("default", {}))
         if cpu_latency:
             with cpu_latency_request(0):
-                passes["cpu_latency"] = _one_pass(store_dir, obs, tuple(rates), n, block)
+                passes["cpu_latency"] = _one_pass(
+                    store_dir, obs, tuple(rates), n, block, warm.setdefault("cpu_latency", {})
+                )
         if contention:
             cpus = sorted(os.sched_getaffinity(0))
             with CpuLoad([cpus[i % len(cpus)] for i in range(CONTENTION_PROCS)]):
-                passes["contention"] = _one_pass(store_dir, obs, tuple(rates), n, block)
+                passes["contention"] = _one_pass(
+                    store_dir, obs, tuple(rates), n, block, warm.setdefault("contention", {})
+                )
         layout = layout_figures(store_dir, TASK, obs, n=min(n, 300))
         think = think_figures(store_dir, TASK, obs, n=min(n, 200))
     r = {
@@ -301,6 +334,7 @@ def run_rate_bench(
         "passes": passes,
         "layout": layout,
         "think": think,
+        "warm_ups": warm,
     }
     r["targets"] = rate_targets(passes)
     header, rows = _rows(passes)

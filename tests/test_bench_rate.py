@@ -49,12 +49,15 @@ def test_markdown_orders_the_passes_and_shows_the_layouts():
     passes = {"contention": passes["default"], **passes}  # as a record's sorted keys give them
     lay = {"p50": 25.0, "p99": 30.0, "n": 10}
     layout = {k: {"warm": lay, "cold": {**lay, "p50": 160.0}, "bytes": 2**20} for k in ("unmerged", "transposed")}
+    warm_ups = {"default": {"act_warm": {"acts": 2500, "warm_ups": 1800}}}
     r = {"date": "d", "machine": "m", "settings": {"n": 1, "block": 1}, "passes": passes, "layout": layout}
+    r["warm_ups"] = warm_ups
     text = markdown({**r, "targets": rate_targets(passes)})
     head = next(line for line in text.splitlines() if line.startswith("| path |"))
     assert head.index("| back to back, p50") < head.index("| 50 Hz, p50") < head.index("back to back + 2 CPU-bound")
     assert "| folded, `(in + 1, out)` C-contiguous, `[x; 1] @ M` (served) | 1.00 | 25.0 / 30.0 | 160.0 / 30.0 |" in text
     assert text.index("(served)") < text.index("shared base + low-rank terms")
+    assert "(their logs at shutdown): act_warm 1,800 in 2,500 acts." in text
 
 
 def test_paced_keeps_the_rate_and_counts_errors():
