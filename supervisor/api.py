@@ -16,6 +16,13 @@ first of: ``duration`` seconds elapsed, the controller reported a successful epi
         episodes: 5          # wait for 5 episode reports of this task
         timeout: 300
 
+While a step runs, the supervisor prefetches the next step's task (``prefetch``: the robot
+loads and verifies its adapter, fetching it from the registry if it must, without changing
+the active task), so every switch inside a plan is a cached select; ``prefetch: false`` in
+the plan (or ``run --no-prefetch``) turns that off. Each step's result names the prefetch it
+started (``prefetch``: the next task, its source or its error); a prefetch that fails is
+logged and the next select does the work itself.
+
 Episode reports count for a step only if they name the step's task and arrive after the
 select was acknowledged, and once each: a report delivered again (the same controller ``run``
 id and ``episode`` number) is not counted twice.
@@ -33,6 +40,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -92,7 +100,13 @@ class Plan(BaseModel):
 
     robot: str | None = None
     repeat: int = Field(1, gt=0)
+    #: prefetch the next step's task while a step runs (see the module docstring)
+    prefetch: bool = True
     steps: list[PlanStep] = Field(min_length=1)
+
+    def sequence(self) -> list[PlanStep]:
+        """Every step run, in order (``steps`` ``repeat`` times)."""
+        return [step for _ in range(self.repeat) for step in self.steps]
 
 
 def load_plan(path: Path | str) -> Plan:
@@ -126,6 +140,9 @@ class StepResult:
 
     :ivar outcome: ``duration``, ``success``, ``episodes`` (the step's end condition was
         met) or ``timeout`` (an ``until``/``episodes`` step ran out of time).
+    :ivar select_ms: the select's round trip, as the supervisor saw it (``swap_ms``: the robot's side).
+    :ivar prefetch: the prefetch of the next step's task started during this step (``task``, ``ok``,
+        ``source`` or ``error``), ``None`` when none was.
     """
 
     task: str
@@ -137,6 +154,8 @@ class StepResult:
     episodes: int = 0
     successes: int = 0
     reports: list[dict] = field(default_factory=list)
+    select_ms: float = 0.0
+    prefetch: dict[str, Any] | None = None
 
     @property
     def ok(self) -> bool:
@@ -216,6 +235,15 @@ class Supervisor:
             logger.debug("no task suggestions: %s", e)
             return ""
 
+    def prefetch(self, tasks: list[str] | tuple[str, ...], timeout: float | None = None) -> protocol.PrefetchReply:
+        """Load and verify ``tasks`` (task names, digests or digest prefixes) into the robot's adapter
+        cache; the active task does not change (:meth:`policylib.serve.client.PolicyClient.prefetch`).
+
+        :raises ConfigError: a digest prefix that cannot be resolved.
+        :raises ServiceError: an error reply (a bad request) or no reply in time.
+        """
+        return self.client.prefetch([self.resolve(t, timeout=timeout) for t in tasks], timeout=timeout)
+
     def status(self, timeout: float | None = None) -> protocol.StatusReply:
         return self.client.status(timeout=timeout)
 
@@ -243,21 +271,22 @@ class Supervisor:
 
         sub = self.client.subscribe_events(_on_event)
         results: list[StepResult] = []
+        steps = plan.sequence()
         try:
-            for _ in range(plan.repeat):
-                for step in plan.steps:
-                    r = self._run_step(step, events)
-                    results.append(r)
-                    logger.info(
-                        "step %s: %s after %.1f s (%d/%d successful episodes)",
-                        step.task,
-                        r.outcome,
-                        r.elapsed_s,
-                        r.successes,
-                        r.episodes,
-                    )
-                    if on_step is not None:
-                        on_step(r)
+            for i, step in enumerate(steps):
+                following = steps[i + 1].task if plan.prefetch and i + 1 < len(steps) else None
+                r = self._run_step(step, events, following)
+                results.append(r)
+                logger.info(
+                    "step %s: %s after %.1f s (%d/%d successful episodes)",
+                    step.task,
+                    r.outcome,
+                    r.elapsed_s,
+                    r.successes,
+                    r.episodes,
+                )
+                if on_step is not None:
+                    on_step(r)
         finally:
             try:
                 sub.undeclare()
@@ -265,8 +294,27 @@ class Supervisor:
                 logger.debug("undeclare events subscriber: %s", e)
         return results
 
-    def _run_step(self, step: PlanStep, events: queue.Queue) -> StepResult:
+    def _prefetch_next(self, task: str) -> dict[str, Any]:
+        """Prefetch the next step's task: its result as a dict (never raises: the next select will tell)."""
+        try:
+            (r,) = self.prefetch([task]).results
+        except PolicylibError as e:
+            logger.warning("could not prefetch %s on robot %s: %s", task, self.robot, e)
+            return {"task": task, "ok": False, "error": str(e)}
+        if not r.ok:
+            logger.warning("could not prefetch %s on robot %s: %s: %s", task, self.robot, r.error, r.message)
+        return r.model_dump(exclude_none=True)
+
+    def _run_step(self, step: PlanStep, events: queue.Queue, following: str | None = None) -> StepResult:
+        s0 = time.perf_counter()
         ack = self.select(step.task)
+        select_ms = (time.perf_counter() - s0) * 1e3
+        ahead: queue.Queue[dict[str, Any]] | None = None
+        if following is not None and following != step.task:  # load the next adapter while this step runs
+            ahead = queue.Queue(1)
+            threading.Thread(
+                target=lambda: ahead.put(self._prefetch_next(following)), daemon=True, name="policylib-prefetch"
+            ).start()
         t0 = time.monotonic()
         while True:  # reports from before the acknowledged switch do not count
             try:
@@ -280,6 +328,7 @@ class Supervisor:
             cached=ack.cached,
             outcome="duration",
             elapsed_s=0.0,
+            select_ms=select_ms,
         )
         deadline = t0 + step.deadline_s
         end_by_event = step.until is not None or step.episodes is not None
@@ -313,4 +362,6 @@ class Supervisor:
                 res.outcome = "episodes"
                 break
         res.elapsed_s = time.monotonic() - t0
+        if ahead is not None:  # the next select waits for it: then it is a cache hit
+            res.prefetch = ahead.get()
         return res

@@ -159,6 +159,56 @@ def _fleet_select(
         fail(report.failure or f"{sum(not a.ok for a in report.acks)} robot(s) failed", EXIT_FAILURE)
 
 
+@app.command()
+def prefetch(
+    tasks: list[str] = typer.Argument(..., metavar="TASK...", help="Tasks (or adapter digests) to prefetch."),
+    robot: str = ROBOT_OPTION,
+    connect: list[str] | None = CONNECT_OPTION,
+    mode: str | None = ZENOH_MODE_OPTION,
+    zenoh_config: Path | None = ZENOH_CONFIG_OPTION,
+    lowlatency: bool = LOWLATENCY_OPTION,
+    timeout: float = typer.Option(60.0, "--timeout", help="Seconds to wait for each robot's reply (fetches included)."),
+    as_json: bool = JSON_OPTION,
+    robots: str | None = typer.Option(None, "--robots", help="Prefetch on these robots at once (r1,r2,...)."),
+    every: bool = typer.Option(False, "--all", help="Prefetch on every serving robot (their liveliness tokens)."),
+) -> None:
+    """Load and verify tasks' adapters into the robots' caches (fetched from the registry by a
+    ``serve --registry`` robot that lacks them); the active task never changes.
+
+    One line per robot and task: the digest and ``cached``/``loaded``/``fetched``, or the error's
+    code. Exit 1 if any task failed on any robot.
+    """
+    from supervisor.api import Supervisor
+    from supervisor.rollout import FleetSupervisor, RobotPrefetch, parse_robots
+
+    if robots is not None and every:
+        fail("give --robots or --all, not both", 2)
+    conf = _config(connect, mode, zenoh_config, lowlatency)
+    with user_errors():
+        if robots is None and not every:  # one robot: its errors exit as `select`'s do
+            with Supervisor(robot, conf, timeout=timeout) as sup:
+                reply = sup.prefetch(tasks)
+            answers = [RobotPrefetch(robot, list(reply.results), reply.active_task, reply.adapter)]
+        else:
+            with FleetSupervisor(conf, timeout=timeout) as fleet:
+                ids = parse_robots(robots) if robots is not None else fleet.serving()
+                if not ids:
+                    fail("no robot is serving", 3)
+                answers = fleet.prefetch(tasks, ids)
+    for a in answers:
+        if as_json:
+            typer.echo(json.dumps(a.to_json(), sort_keys=True))
+            continue
+        if a.error is not None:
+            typer.echo(f"{a.robot:<12} error {a.error}")
+        for r in a.results:
+            line = f"{r.adapter} {r.source}" if r.ok else f"error {r.error}: {r.message}"
+            typer.echo(f"{a.robot:<12} {r.task:<24} {line}")
+    failed = sum(not a.ok for a in answers)
+    if failed:
+        fail(f"the prefetch failed on {failed} robot(s)", EXIT_FAILURE)
+
+
 def _by_code(codes: dict[str, int]) -> str:
     """`` (bad_obs 2, unknown_task 1)`` for the error counts by code (empty without errors)."""
     return f" ({', '.join(f'{c} {n}' for c, n in sorted(codes.items()))})" if codes else ""
@@ -255,6 +305,9 @@ def run(
     as_json: bool = typer.Option(
         False, "--json", help="Print one JSON object per step (task, outcome, episodes, ...) instead of a line."
     ),
+    prefetch: bool = typer.Option(
+        True, "--prefetch/--no-prefetch", help="Prefetch the next step's task while a step runs (and the plan's)."
+    ),
 ) -> None:
     """Run a task plan: each step selects a task, then waits for a duration, a success or N episodes."""
     from supervisor.api import Supervisor, load_plan
@@ -262,6 +315,8 @@ def run(
     conf = _config(connect, mode, zenoh_config, lowlatency)
     with user_errors():
         p = load_plan(plan)
+        if not prefetch:
+            p = p.model_copy(update={"prefetch": False})
         with Supervisor(robot or p.robot or DEFAULT_ROBOT, conf, timeout=timeout) as sup:
             sup.wait_ready(timeout=wait)
 
@@ -271,7 +326,7 @@ def run(
                     return
                 typer.echo(
                     f"{r.task:<24} {r.outcome:<9} {r.elapsed_s:7.1f} s  {r.successes}/{r.episodes} success  "
-                    f"swap {r.swap_ms:.3f} ms  {r.adapter}"
+                    f"swap {r.swap_ms:.3f} ms{' (cached)' if r.cached else ''}  {r.adapter}"
                 )
 
             results = sup.run(p, on_step=on_step)

@@ -15,7 +15,8 @@ the registry, already in the robot's cache, or loaded from its store; or the err
 
 :meth:`FleetSupervisor.rollout` selects on the canaries first and waits for their acks, and
 with ``until_success`` for that many successful ``episode`` reports of the task from each canary
-(within ``window_s``); with ``max_errors``, a canary whose error count grows by more than that
+(within ``window_s``; a report delivered again, the same controller ``run`` and ``episode``, counts
+once, as in a plan's ``until: success`` step); with ``max_errors``, a canary whose error count grows by more than that
 over the window fails too. If a canary fails, every canary that switched is put back on the
 adapter it served before (a select by digest), and the rollout stops: the other robots are
 never touched. Otherwise it selects on the rest.
@@ -39,7 +40,7 @@ from policylib.serve.client import PolicyClient, serving_robots, subscribe_event
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["FleetSupervisor", "RobotAck", "RolloutReport", "parse_robots"]
+__all__ = ["FleetSupervisor", "RobotAck", "RobotPrefetch", "RolloutReport", "parse_robots"]
 
 
 def parse_robots(text: str) -> list[str]:
@@ -82,6 +83,33 @@ class RobotAck:
 
     def to_json(self) -> dict[str, Any]:
         return {**asdict(self), "source": self.source if self.ok else None}
+
+
+@dataclass
+class RobotPrefetch:
+    """One robot's answer to a prefetch: a result per task (digest and source, or the error's code),
+    and its active task and adapter after it (unchanged); or the error of the whole request."""
+
+    robot: str
+    results: list[protocol.PrefetchResult] = field(default_factory=list)
+    active_task: str | None = None
+    adapter: str | None = None
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        """The robot answered and prefetched every task."""
+        return self.error is None and all(r.ok for r in self.results)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "robot": self.robot,
+            "ok": self.ok,
+            "results": [r.model_dump() for r in self.results],
+            "active_task": self.active_task,
+            "adapter": self.adapter,
+            "error": self.error,
+        }
 
 
 @dataclass
@@ -161,6 +189,21 @@ class FleetSupervisor:
         with ThreadPoolExecutor(max_workers=min(16, len(robots))) as pool:
             return list(pool.map(lambda r: self.select_one(r, task), robots))
 
+    def prefetch(self, tasks: Sequence[str], robots: Sequence[str]) -> list[RobotPrefetch]:
+        """Prefetch ``tasks`` on every robot, concurrently (no active task changes); one answer per robot, in order."""
+
+        def one(robot: str) -> RobotPrefetch:
+            try:
+                reply = self._client(robot).prefetch(list(tasks))
+            except ServiceError as e:
+                return RobotPrefetch(robot, error=str(e))
+            return RobotPrefetch(robot, list(reply.results), reply.active_task, reply.adapter)
+
+        if not robots:
+            return []
+        with ThreadPoolExecutor(max_workers=min(16, len(robots))) as pool:
+            return list(pool.map(one, robots))
+
     def errors_of(self, robots: Sequence[str]) -> dict[str, int]:
         """Each robot's error count (``status``); a robot that does not answer is left out."""
         out = {}
@@ -198,10 +241,17 @@ class FleetSupervisor:
         successes = {c: 0 for c in chosen}
         lock, done = threading.Lock(), threading.Event()
 
+        seen: set[tuple[Any, ...]] = set()
+
         def on_event(ev: protocol.Event) -> None:
             extra = ev.model_extra or {}
             if ev.event == "episode" and ev.robot in successes and ev.task == task and extra.get("success"):
+                report_id = (ev.robot, extra.get("run"), extra.get("episode"))
                 with lock:
+                    if None not in report_id[1:]:  # one report per controller run and episode, as plan steps count
+                        if report_id in seen:
+                            return
+                        seen.add(report_id)
                     successes[ev.robot] += 1
                     if all(n >= until_success for n in successes.values()):
                         done.set()

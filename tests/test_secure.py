@@ -25,13 +25,13 @@ from policylib.serve.zconfig import free_port
 
 ROBOT = "robot0"
 KEYS = Keys(ROBOT)
-ENDPOINTS = {"act": KEYS.act, "select": KEYS.select, "status": KEYS.status, "add": KEYS.add}
+ENDPOINTS = {"act": KEYS.act, "select": KEYS.select, "status": KEYS.status, "add": KEYS.add, "prefetch": KEYS.prefetch}
 #: What each role may query (every role may read status).
 ALLOWED = {
     "controller": {"act", "status"},
-    "supervisor": {"select", "status"},
+    "supervisor": {"select", "prefetch", "status"},
     "trainer": {"add", "status"},
-    "operator": {"act", "select", "status", "add"},
+    "operator": {"act", "select", "status", "add", "prefetch"},
 }
 GET_TIMEOUT = 2.0
 

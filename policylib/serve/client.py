@@ -36,7 +36,7 @@ import zenoh
 from policylib.errors import BadReply, ProtocolError, ServiceTimeout, TooLarge
 from policylib.serve import protocol, zconfig
 from policylib.serve.hostqos import SpinBackoff, check_poll_us, poll_recv
-from policylib.serve.protocol import ADD, SELECT, STATUS, Keys
+from policylib.serve.protocol import ADD, PREFETCH, SELECT, STATUS, Keys
 
 logger = logging.getLogger(__name__)
 
@@ -197,7 +197,7 @@ class PolicyClient:
         (after :data:`EMPTY_RETRY_S`, doubling up to :data:`EMPTY_RETRY_MAX_S`), until a reply
         comes or the timeout is spent: right after a server or a router reconnects, zenoh can
         end a query at once with no reply although the server is about to answer
-        (eclipse-zenoh/zenoh#2767). select, status and adapters/add are idempotent, so a repeat is safe.
+        (eclipse-zenoh/zenoh#2767). select, status, prefetch and adapters/add are idempotent, so a repeat is safe.
         :meth:`act` does not repeat: its deadline is one control period.
 
         :raises TooLarge: before anything is sent, a payload above
@@ -245,6 +245,21 @@ class PolicyClient:
         """
         data = self.request(SELECT, protocol.encode(protocol.SelectRequest(task=task)), timeout)
         return protocol.decode_reply(SELECT, data)  # type: ignore[return-value]
+
+    def prefetch(self, tasks: list[str] | tuple[str, ...], timeout: float | None = None) -> protocol.PrefetchReply:
+        """Load and verify ``tasks``' adapters into the robot's cache (fetched from the registry by a
+        ``serve --registry`` robot that lacks them); the active task does not change.
+
+        A task that cannot be prefetched is not an error reply: its result says ``ok: false`` with
+        the error's wire code (:class:`~policylib.serve.protocol.PrefetchResult`).
+
+        :raises RemoteBadRequest: no task, more than :data:`~policylib.serve.protocol.MAX_PREFETCH_TASKS`, a bad name.
+        :raises ServiceTimeout: no reply in time (a fetch included).
+        """
+        data = self.request(
+            PREFETCH, protocol.encode(protocol.PrefetchRequest.model_construct(tasks=list(tasks))), timeout
+        )
+        return protocol.decode_reply(PREFETCH, data)  # type: ignore[return-value]
 
     def status(self, timeout: float | None = None) -> protocol.StatusReply:
         """The server's status (active task, adapter, base, cached tasks, counters)."""

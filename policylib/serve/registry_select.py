@@ -12,7 +12,9 @@
 4. store it (``Store.add_adapter``: whole or not at all) with the signature that passed;
 5. select it (:meth:`~policylib.serve.runtime.Runtime.select`).
 
-A robot never changes its active adapter on its own: only a select fetches. When no registry
+A robot never changes its active adapter on its own: a select fetches and swaps, and a
+``prefetch`` (:mod:`policylib.serve.prefetch`) runs the same registry step (:meth:`RegistrySelect.resolve`)
+and only loads the adapter into the cache. When no registry
 answers, a task the robot holds serves from its store and the reply says ``"registry":
 "unreachable"``; a task it does not hold fails with ``registry_unreachable``. A transfer that
 lies or exceeds a bound fails with ``corrupt_adapter``. Either way nothing was stored and the
@@ -69,10 +71,20 @@ class RegistrySelect:
             adapter was refused (nothing stored).
         :raises UnknownTask: neither the robot nor the registry knows the task.
         """
-        runtime = service.runtime
+        registry, fetched = self.resolve(service, task)
+        return RegistrySelectResult(service.runtime.select(task), registry, fetched)
+
+    def resolve(self, service, task: str) -> tuple[str, bool]:
+        """The registry step of a select of ``task`` (or of a ``prefetch``): fetch, check and store the
+        registry's adapter when the robot lacks the task or holds an older one; never selects.
+
+        :raises: as :meth:`select` (nothing stored on any error).
+        :return: what the select reply's ``registry`` says, and whether the adapter was fetched now.
+        """
+        store = service.runtime.store
         if task.lower().startswith("sha256:"):
-            return RegistrySelectResult(runtime.select(task), LOCAL, False)
-        local = runtime.store.ref(task)
+            return LOCAL, False
+        local = store.ref(task)
         try:
             ref = self.client.ref(task)
         except RegistryUnreachable as e:
@@ -81,19 +93,19 @@ class RegistrySelect:
                     f"robot {service.robot} does not hold {task!r} and cannot fetch it: {e}"
                 ) from None
             logger.warning("serving %s from the local store of robot %s: %s", task, service.robot, e)
-            return RegistrySelectResult(runtime.select(task), UNREACHABLE, False)
+            return UNREACHABLE, False
         except protocol.RemoteUnknownTask as e:
             if local is None:
                 raise UnknownTaskError(f"unknown task {task!r}: not in this robot's store, nor the registry's") from e
-            return RegistrySelectResult(runtime.select(task), LOCAL, False)
+            return LOCAL, False
         if local is not None and str(local) == ref.digest:
-            return RegistrySelectResult(runtime.select(task), CURRENT, False)
+            return CURRENT, False
         older = {h.digest for h in ref.history if h.digest is not None}
         if local is not None and str(local) not in older:
             logger.info("robot %s holds %s at %s, which the registry does not list: served", service.robot, task, local)
-            return RegistrySelectResult(runtime.select(task), LOCAL, False)
+            return LOCAL, False
         self._fetch_and_store(service, task, ref)
-        return RegistrySelectResult(runtime.select(task), FETCHED, True)
+        return FETCHED, True
 
     def _fetch_and_store(self, service, task: str, ref) -> None:
         """Fetch, check and store the ref's adapter (nothing is stored unless every check passes)."""

@@ -13,7 +13,8 @@ request, a flood of acts) reaches the queue, the lock or the state of another.
   msgpack decode, validation, normalization + actor MLP (:meth:`Runtime.act`), encode, reply.
   No store I/O, no info-level logging. Between fast acts the thread busy-polls the channel
   instead of sleeping (:class:`QueryPoller`, ``poll_us``).
-- ``select``, ``status`` and ``adapters/add`` each have their own thread (off the hot path).
+- ``select``, ``status``, ``adapters/add`` and ``prefetch`` (:mod:`policylib.serve.prefetch`) each
+  have their own thread (off the hot path).
   On a server whose config asks for zenoh's low-latency transport, the first of their replies
   above that transport's message limit is logged (:func:`warn_large_reply`).
 """
@@ -37,7 +38,8 @@ from policylib.serve.hostqos import SpinBackoff, poll
 from policylib.serve.inbox import Inbox
 from policylib.serve.intake import check_bundle
 from policylib.serve.options import ServiceOptions
-from policylib.serve.protocol import ACT, ADD, SELECT, STATUS, Keys
+from policylib.serve.prefetch import prefetch
+from policylib.serve.protocol import ACT, ADD, PREFETCH, SELECT, STATUS, Keys
 from policylib.stats import percentiles
 
 logger = logging.getLogger(__name__)
@@ -207,7 +209,12 @@ class RobotService:
                 self._act_queryable = session.declare_queryable(self.keys.act, act_handler)
         except zenoh.ZError as e:
             raise zconfig.session_error(e, self.options.config, f"declare the keys of robot {self.robot}") from None
-        handlers = {SELECT: self._handle_select, STATUS: self._handle_status, ADD: self._handle_add}
+        handlers = {
+            SELECT: self._handle_select,
+            STATUS: self._handle_status,
+            ADD: self._handle_add,
+            PREFETCH: self._handle_prefetch,
+        }
         self._queryables = queryables
         for endpoint, q in zip(endpoints, queryables, strict=True):
             loop: Callable[..., None] = self._act_loop if endpoint == ACT else self._control_loop
@@ -485,3 +492,8 @@ class RobotService:
             raise BadRequest('adapters/add needs a payload: {"task": <name>, "bundle": <bytes>}')
         req = protocol.decode_request(ADD, data)
         return protocol.encode(self.add_adapter(req.task, req.bundle, req.digest, req.signature))
+
+    def _handle_prefetch(self, data: bytes | None) -> bytes:
+        if data is None:
+            raise BadRequest('prefetch needs a payload: {"tasks": [<name>, ...]}')
+        return protocol.encode(prefetch(self, protocol.decode_request(PREFETCH, data)))  # type: ignore[arg-type]

@@ -141,6 +141,21 @@ class Runtime:
         """Verify and cache a task's adapter without activating it."""
         return self.fleet.load(self.store.resolve(task))
 
+    def prefetch(self, task: str) -> tuple[str, str, bool]:
+        """Verify a task's adapter as :meth:`select` would (the store's digest check, the base, the trust
+        policy) and load it into the cache, without activating it: the next select of it is a cache hit.
+
+        :param task: a task name or an adapter digest (or unambiguous digest prefix).
+        :raises UnknownTask, ArtifactError, IncompatibleAdapterError, UntrustedAdapterError: as :meth:`select`;
+            nothing changes.
+        :return: the task it serves as, its adapter digest, and whether it was in the cache already.
+        """
+        digest = str(self.store.resolve(task))
+        name = self._served_as(task, digest)
+        was_cached = self.fleet.is_cached(digest)
+        entry = self.fleet.load(digest)
+        return name or entry.task, digest, was_cached
+
     def pinned_digests(self) -> tuple[str, ...]:
         """The adapters the cache must keep for this robot: the active one and the one being selected."""
         p = self._active
@@ -186,11 +201,7 @@ class Runtime:
         with self._select_lock:
             try:
                 digest = self._pending = str(self.store.resolve(task))
-                name = self._ref_task(task, digest)
-                if self.verify is not None:
-                    signed = self.verify(task, digest, self.base_digest, name)
-                    if signed is not None:
-                        name = signed.statement.task  # a digest select serves the task a trusted statement names
+                name = self._served_as(task, digest)
                 was_cached = self.fleet.is_cached(digest)
                 name = name or self.fleet.load(digest).task  # an adapter no ref names: its metadata's task
                 prepared = self.fleet.build(name, digest, merge=False)
@@ -206,6 +217,18 @@ class Runtime:
             self.fleet.request_fold()  # this select may change what the other robots fold
         logger.info("selected %s (%s) in %.3f ms%s", name, prepared.digest, swap_ms, " (cached)" if was_cached else "")
         return SelectResult(task=name, digest=prepared.digest, swap_ms=swap_ms, cached=was_cached, persisted=persisted)
+
+    def _served_as(self, task: str, digest: str) -> str | None:
+        """The task a select of ``task`` (resolved to ``digest``) serves, after the trust policy's check.
+
+        :raises UntrustedAdapterError: the trust policy refuses the adapter.
+        """
+        name = self._ref_task(task, digest)
+        if self.verify is not None:
+            signed = self.verify(task, digest, self.base_digest, name)
+            if signed is not None:
+                name = signed.statement.task  # a digest select serves the task a trusted statement names
+        return name
 
     def _ref_task(self, requested: str, digest: str) -> str | None:
         """The task a select of ``requested`` serves: a task name as given; for a digest, the task whose

@@ -94,7 +94,7 @@ def role_rules(robot: str, role: str) -> list[Grant]:
 
     - controller: query ``act``; publish on ``events/controller`` (its episode reports), never
       on the server's ``events``;
-    - supervisor: query ``select``; subscribe to ``events/**`` (the server's and the
+    - supervisor: query ``select`` and ``prefetch``; subscribe to ``events/**`` (the server's and the
       controller's events); query the server's liveliness
       token ``alive`` (``policylib robots``, ``status --watch``);
     - trainer: query ``adapters/add``;
@@ -117,7 +117,7 @@ def role_rules(robot: str, role: str) -> list[Grant]:
             Grant(("declare_subscriber",), "egress", (f"{k.events}/**",)),  # who listens: declarations only
         ]
     elif role == "supervisor":
-        grants += _query([k.select])
+        grants += _query([k.select, k.prefetch])
         events = (f"{k.events}/**",)
         grants += [Grant(("declare_subscriber",), "ingress", events), Grant(("put",), "egress", events)]
         grants += [

@@ -16,7 +16,7 @@ the ACL on the identity each TLS handshake proved (``cert_common_names``), defau
 
 - ``<robot>-server``: everything under ``policylib/<robot>/**``, and reading the registry;
 - ``<robot>-controller``: ``act`` and ``status`` of that robot, and its ``events``, nothing else;
-- ``supervisor``: ``select`` and ``status`` of every robot, their events and liveliness tokens;
+- ``supervisor``: ``select``, ``prefetch`` and ``status`` of every robot, their events and liveliness tokens;
 - ``trainer``: the registry's ``publish``, nothing else;
 - ``registry``: answering the registry's keys (it cannot query them);
 - ``operator``: everything under ``policylib/**``.
@@ -91,7 +91,7 @@ def fleet_rules(name: str) -> list[Grant]:
         return _query([rp.registry_key(rp.PUBLISH)])
     if name == "supervisor":
         star = f"{KEY_PREFIX}/*"  # robot ids are one chunk: * matches each
-        grants = _query([f"{star}/select", f"{star}/status"])
+        grants = _query([f"{star}/select", f"{star}/prefetch", f"{star}/status"])
         grants += [Grant(("declare_subscriber",), "ingress", (f"{star}/events/**",))]  # the server's and controller's
         grants += [Grant(("put",), "egress", (f"{star}/events/**",))]
         grants += [

@@ -37,8 +37,10 @@ from policylib.serve.protocol.keys import (
     EVENTS,
     MAX_OBS_VALUES,
     MAX_PAYLOAD,
+    MAX_PREFETCH_TASKS,
     MAX_STR,
     MAX_TASK_LEN,
+    PREFETCH,
     SELECT,
     STATUS,
     KiB,
@@ -89,6 +91,7 @@ UNPACK_LIMITS: dict[str, dict[str, Any]] = {
     SELECT: _unpack_limits(4 * KiB, 64, 16),
     STATUS: _unpack_limits(4 * KiB, 64, 16),
     ADD: _unpack_limits(MAX_PAYLOAD[ADD], 64, 16),
+    PREFETCH: _unpack_limits(4 * KiB, MAX_PREFETCH_TASKS + 1, 16),
     EVENTS: _unpack_limits(4 * KiB, MAX_OBS_VALUES, 64),
 }
 #: msgpack unpack options of each endpoint's replies (read by clients; ``status`` lists many tasks).
@@ -97,6 +100,7 @@ REPLY_LIMITS: dict[str, dict[str, Any]] = {
     SELECT: _unpack_limits(4 * KiB, 64, 16),
     STATUS: _unpack_limits(64 * KiB, 100_000, 100_000),  # tasks and adapters: one entry per task
     ADD: _unpack_limits(4 * KiB, 64, 16),
+    PREFETCH: _unpack_limits(4 * KiB, MAX_PREFETCH_TASKS + 1, 16),
     EVENTS: _unpack_limits(4 * KiB, MAX_OBS_VALUES, 64),
 }
 

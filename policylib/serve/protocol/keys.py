@@ -6,6 +6,7 @@ Key expressions (``<robot>`` is a robot id, see :func:`validate_robot`)::
     policylib/<robot>/select         queryable     {"task"} -> {"task", "adapter", "swap_ms", "cached"}
     policylib/<robot>/status         queryable     {} -> status reply
     policylib/<robot>/adapters/add   queryable     {"task", "bundle", "digest"?} -> {"task", "adapter", "existed"}
+    policylib/<robot>/prefetch       queryable     {"tasks": [...]} -> {"results": [...], "active_task", "adapter"}
     policylib/<robot>/events         publication   the server's event maps ({"event": ..., ...})
     policylib/<robot>/events/controller  publication   the controller's event maps (episode reports)
     policylib/<robot>/alive          liveliness token of a serving robot (see :func:`liveliness_key`)
@@ -34,6 +35,8 @@ ACT = "act"
 SELECT = "select"
 STATUS = "status"
 ADD = "adapters/add"
+#: Load and verify adapters into the cache without changing the active task.
+PREFETCH = "prefetch"
 EVENTS = "events"
 #: Where the controller publishes its events (the access control gives it this key only, so a
 #: controller cannot publish on the server's ``events``).
@@ -43,7 +46,7 @@ SERVER_EVENTS = frozenset({"started", "stopped", "task_switched", "adapter_added
 #: The key suffix of a serving robot's liveliness token.
 ALIVE = "alive"
 #: The queryable endpoints (key suffixes), in documentation order.
-QUERYABLES = (ACT, SELECT, STATUS, ADD)
+QUERYABLES = (ACT, SELECT, STATUS, ADD, PREFETCH)
 
 # --------------------------------------------------------------------------- limits
 
@@ -55,6 +58,7 @@ MAX_PAYLOAD: dict[str, int] = {
     SELECT: 64 * KiB,
     STATUS: 64 * KiB,
     ADD: 16 * MiB,
+    PREFETCH: 64 * KiB,
     EVENTS: 64 * KiB,
     CONTROLLER_EVENTS: 64 * KiB,
 }
@@ -64,6 +68,8 @@ MAX_OBS_VALUES = 1024
 MAX_STR = 1024
 #: Longest task name in a message (the store's task names are at most this long).
 MAX_TASK_LEN = 128
+#: Most tasks one ``prefetch`` request names.
+MAX_PREFETCH_TASKS = 16
 
 # --------------------------------------------------------------------------- keys
 
@@ -115,12 +121,12 @@ class Keys:
 
     :param robot: the robot id.
     :raises BadRequest: an invalid robot id.
-    :ivar act, select, status, add, events: the endpoints' key expressions.
+    :ivar act, select, status, add, prefetch, events: the endpoints' key expressions.
     :ivar controller_events: where the controller publishes its events.
     :ivar alive: the liveliness token's key expression.
     """
 
-    __slots__ = ("robot", "act", "select", "status", "add", "events", "controller_events", "alive")
+    __slots__ = ("robot", "act", "select", "status", "add", "prefetch", "events", "controller_events", "alive")
 
     def __init__(self, robot: str = DEFAULT_ROBOT) -> None:
         self.robot = validate_robot(robot)
@@ -128,6 +134,7 @@ class Keys:
         self.select = key(robot, SELECT)
         self.status = key(robot, STATUS)
         self.add = key(robot, ADD)
+        self.prefetch = key(robot, PREFETCH)
         self.events = key(robot, EVENTS)
         self.controller_events = key(robot, CONTROLLER_EVENTS)
         self.alive = liveliness_key(robot)

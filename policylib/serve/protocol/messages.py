@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import re
 import time
-from typing import Annotated, Any, NamedTuple
+from typing import Annotated, Any, Literal, NamedTuple
 
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
@@ -23,7 +23,9 @@ from policylib.serve.protocol.keys import (
     ACT,
     ADD,
     MAX_OBS_VALUES,
+    MAX_PREFETCH_TASKS,
     MAX_TASK_LEN,
+    PREFETCH,
     PROTOCOL_VERSION,
     SELECT,
     STATUS,
@@ -249,6 +251,39 @@ class AddReply(Message):
     previous: _Digest | None = None
 
 
+class PrefetchRequest(Message):
+    """``prefetch`` request: load and verify these tasks' adapters (task names or digests) into the
+    robot's adapter cache; the active task does not change."""
+
+    tasks: list[_TaskName] = Field(min_length=1, max_length=MAX_PREFETCH_TASKS)
+
+
+class PrefetchResult(Message):
+    """What a ``prefetch`` did for one task: its adapter and where it came from, or the error."""
+
+    task: str
+    ok: bool
+    #: the adapter now in the cache
+    adapter: _Digest | None = None
+    #: ``cached`` (in the cache already), ``loaded`` (read from the robot's store and verified) or
+    #: ``fetched`` (from the registry, verified and stored, then loaded)
+    source: Literal["cached", "loaded", "fetched"] | None = None
+    #: ``serve --registry``: what the registry step said (as a select reply's ``registry``)
+    registry: str | None = None
+    #: the error's wire code (``unknown_task``, ``corrupt_adapter``, ...) and message
+    error: str | None = None
+    message: str | None = None
+
+
+class PrefetchReply(Message):
+    """``prefetch`` reply: one result per task requested, in order, and the active task and adapter
+    after the prefetch (unchanged by it)."""
+
+    results: list[PrefetchResult]
+    active_task: str | None = None
+    adapter: str | None = None
+
+
 class ErrorReply(Message):
     """The payload of every error reply."""
 
@@ -271,6 +306,18 @@ class Event(Message):
 
 
 #: The request model of each queryable endpoint.
-REQUESTS: dict[str, type[Message]] = {ACT: ActRequest, SELECT: SelectRequest, STATUS: StatusRequest, ADD: AddRequest}
+REQUESTS: dict[str, type[Message]] = {
+    ACT: ActRequest,
+    SELECT: SelectRequest,
+    STATUS: StatusRequest,
+    ADD: AddRequest,
+    PREFETCH: PrefetchRequest,
+}
 #: The reply model of each queryable endpoint.
-REPLIES: dict[str, type[Message]] = {ACT: ActReply, SELECT: SelectReply, STATUS: StatusReply, ADD: AddReply}
+REPLIES: dict[str, type[Message]] = {
+    ACT: ActReply,
+    SELECT: SelectReply,
+    STATUS: StatusReply,
+    ADD: AddReply,
+    PREFETCH: PrefetchReply,
+}
