@@ -89,23 +89,66 @@ def test_a_failing_canary_is_restored_and_the_others_are_untouched(fleet):
     assert {r: active(fleet, r) for r in ROBOTS} == before  # the canary back, the others never touched
 
 
-def _report_successes(fleet, robot: str, task: str, stop: threading.Event) -> None:
+def _report_successes(fleet, robot: str, task: str, stop: threading.Event, run: str | None = None) -> None:
+    """A controller's successful episode reports: all ``episode`` 1 (of no ``run``), or each a new
+    episode of ``run``... unless ``run`` is ``"again"``: the same report delivered over and over."""
     with PolicyClient(robot, conf(fleet), timeout=5) as c:
+        n = 0
         while not stop.wait(0.2):
-            c.publish_event("episode", task=task, success=True, steps=10, episode=1)
+            n += 1
+            ids = {} if run is None else {"run": run, "episode": 1 if run == "again" else n}
+            c.publish_event("episode", task=task, success=True, steps=10, **{"episode": 1, **ids})
+
+
+def _with_controller(fleet, robot: str, task: str, run: str | None, action):
+    stop = threading.Event()
+    controller = threading.Thread(target=_report_successes, args=(fleet, robot, task, stop, run), daemon=True)
+    controller.start()
+    try:
+        return action()
+    finally:
+        stop.set()
+        controller.join()
+
+
+def test_until_success_on_the_cli_goes_on_once_the_canary_succeeded(fleet):
+    digest = publish(fleet, "hand-insert-v3", 2.9)
+    args = ["select", "hand-insert-v3", "--robots", "c3,c1,c2", "--canary", "1", "--until-success", "3"]
+    proc = _with_controller(
+        fleet, "c3", "hand-insert-v3", "run-a", lambda: supervisor_run(*args, "--window", "60", *sup_args(fleet))
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads(proc.stdout)
+    assert (report["ok"], report["failure"], report["canaries"]) == (True, None, ["c3"])
+    assert [(a["robot"], a["adapter"]) for a in report["acks"]] == [("c3", digest), ("c1", digest), ("c2", digest)]
+    assert all(active(fleet, r) == ("hand-insert-v3", digest) for r in ROBOTS)
+
+
+def test_a_report_delivered_again_counts_once_and_the_canary_fails(fleet):
+    with FleetSupervisor(conf(fleet)) as sup:
+        for a in sup.select(TASKS[2], ROBOTS):
+            assert a.ok, a.error
+    before = {r: active(fleet, r) for r in ROBOTS}
+    publish(fleet, "door-close-v3", 3.1)
+
+    def rollout():
+        with FleetSupervisor(conf(fleet)) as sup:
+            return sup.rollout("door-close-v3", list(ROBOTS), canaries=["c2"], until_success=2, window_s=2)
+
+    report = _with_controller(fleet, "c2", "door-close-v3", "again", rollout)
+    assert not report.ok and "successful episode(s) did not come from {'c2': 1}" in report.failure
+    assert [(a.robot, a.adapter) for a in report.restored] == [("c2", before["c2"][1])]
+    assert {r: active(fleet, r) for r in ROBOTS} == before  # the canary back, the others never touched
 
 
 def test_a_passing_canary_goes_on_to_the_rest(fleet):
     digest = publish(fleet, "dial-turn-v3", 2.3)
-    stop = threading.Event()
-    controller = threading.Thread(target=_report_successes, args=(fleet, "c2", "dial-turn-v3", stop), daemon=True)
-    controller.start()
-    try:
+
+    def rollout():
         with FleetSupervisor(conf(fleet)) as sup:
-            report = sup.rollout("dial-turn-v3", list(ROBOTS), canaries=["c2"], until_success=2, window_s=30)
-    finally:
-        stop.set()
-        controller.join()
+            return sup.rollout("dial-turn-v3", list(ROBOTS), canaries=["c2"], until_success=2, window_s=30)
+
+    report = _with_controller(fleet, "c2", "dial-turn-v3", None, rollout)
     assert report.ok, report.to_json()
     assert [a.robot for a in report.acks] == ["c2", "c1", "c3"]
     assert {a.adapter for a in report.acks} == {digest}
@@ -127,7 +170,9 @@ def test_robot_lists_and_canaries_are_checked():
         parse_robots("r1,a/b")
     with pytest.raises(ConfigError, match="names no robot"):
         parse_robots(" , ")
-    with FleetSupervisor(zconfig.client_config([zconfig.tcp_endpoint(zconfig.free_port())], mode="peer")) as sup:
+    with FleetSupervisor(
+        zconfig.client_config([zconfig.tcp_endpoint(zconfig.free_port())], mode="peer"), timeout=2
+    ) as sup:
         with pytest.raises(ConfigError, match="non-empty subset"):
             sup.rollout("reach-v3", ["r1"], canaries=["r9"])
         assert sup.select("reach-v3", []) == []
