@@ -203,6 +203,29 @@ def bench_rollout_cmd(
     typer.echo(f"wrote the Rollout section of {out}")
 
 
+@bench_app.command("prefetch")
+def bench_prefetch_cmd(
+    source: list[str] = typer.Option(
+        [], "--source", help="local (the robot's store) or registry (serve --registry); repeatable. Default: both."
+    ),
+    steps: int = typer.Option(20, min=1, help="Cold selects per round (the prefetched plan has one step more)."),
+    rounds: int = typer.Option(2, min=1, help="Rounds per source: a cold plan, then a prefetched one."),
+    duration: float = typer.Option(0.2, min=0.01, help="Seconds each plan step lasts."),
+    note: str | None = typer.Option(None, help="What else ran on the machine."),
+    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Prefetch section is replaced."),
+) -> None:
+    """Select p50/p99 inside a plan (the next task prefetched) against cold selects (adapter not cached)."""
+    from benchmarks.prefetch import SOURCES, run_prefetch_bench
+
+    bad = [s for s in source if s not in SOURCES]
+    if bad:
+        fail(f"--source must be one of {', '.join(SOURCES)}, got {', '.join(bad)}")
+    setup_logging()
+    kw = {"sources": tuple(source)} if source else {}
+    run(run_prefetch_bench, out, steps=steps, rounds=rounds, duration_s=duration, note=note, **kw)
+    typer.echo(f"wrote the Prefetch section of {out}")
+
+
 @bench_app.command("install")
 def bench_install_cmd(
     venv: Path | None = typer.Option(

@@ -29,6 +29,7 @@ SECTIONS: dict[str, tuple[str, str, str | None]] = {
     "serve-rate": ("benchmarks.rate", "markdown", "## Serve at the robot's rate"),
     "rollout": ("benchmarks.rollout", "markdown", "## Rollout: one publish to many robots"),
     "network": ("benchmarks.network_report", "record_markdown", "## Network: real links, real faults"),
+    "prefetch": ("benchmarks.prefetch", "markdown", "## Prefetch: switches inside a plan"),
 }
 
 
