@@ -1,4 +1,4 @@
-"""``policylib-supervisor``: switch tasks, read status, run plans on a robot over Zenoh.
+"""``policylib-supervisor``: switch tasks, prefetch adapters, read status, run plans on a robot over Zenoh.
 
 Exit codes and the error line are those of :mod:`policylib.exitcodes`, the options those of
 :mod:`policylib.cliopts` (the same as ``policylib``'s): an error reply or a plan step that
