@@ -15,7 +15,7 @@ import subprocess
 
 import pytest
 from fleet_helpers import FETCH_DEADLINE, policylib_proc, policylib_run, robot_store, wait_for_log, wait_for_registry
-from service_helpers import EXTRA_TASK, TASKS, build_library, stop_server
+from service_helpers import EXTRA_TASK, TASKS, _variant, build_library, stop_server
 
 from policylib.errors import ConfigError, RegistryUnreachable, RemoteCorruptAdapter, ServiceTimeout
 from policylib.serve import zconfig
@@ -110,6 +110,22 @@ def test_r2s_controller_gets_nothing_from_r1(world):
         assert c.act(OBS).task  # its own robot answers
         with pytest.raises(ServiceTimeout, match="no reply on policylib/r2/select"):
             c.select(TASKS[1], timeout=DENIED)
+
+
+def test_the_supervisor_prefetches_and_a_controller_cannot(world):
+    bundle = _variant(world.lib.extra_bundle, "peg-insert-side-v3", 4.1)
+    reply = publish_adapter(bundle, "peg-insert-side-v3", world.conf("trainer"))
+    with client(world, "r3", "operator") as c:
+        before = c.status()
+    with FleetSupervisor(world.conf("supervisor")) as sup:
+        (answer,) = sup.prefetch(["peg-insert-side-v3"], ["r3"])
+    assert answer.ok, answer.to_json()
+    assert [(r.adapter, r.source) for r in answer.results] == [(reply.adapter, "fetched")]
+    assert (answer.active_task, answer.adapter) == (before.active_task, before.adapter)
+    with client(world, "r3", "r3-controller", timeout=DENIED) as c:
+        with pytest.raises(ServiceTimeout, match="no reply on policylib/r3/prefetch"):
+            c.prefetch(["peg-insert-side-v3"])
+        assert c.act(OBS).adapter == before.adapter  # the prefetch changed nothing it acts with
 
 
 def test_each_role_gets_only_what_the_acl_gives_it(world):
