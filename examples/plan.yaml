@@ -6,6 +6,7 @@
 # bounded by timeout (seconds, default 300) for `until`/`episodes` steps.
 robot: robot0
 repeat: 1
+prefetch: true     # load the next step's adapter while a step runs: every switch is a cached select
 steps:
   - task: window-open-v3
     duration: 10
