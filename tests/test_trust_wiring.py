@@ -10,6 +10,7 @@ that each is refused with ``untrusted_adapter`` while the previous task keeps se
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -203,6 +204,20 @@ def test_select_of_untrusted_adapters_is_refused(world, operator):
         with pytest.raises(RemoteUntrustedAdapter, match=f"untrusted_adapter: .*{reason}"):
             operator.select(task)
         assert_still_serving(operator, TASKS[0])
+
+
+def test_prefetch_verifies_as_a_select_and_keeps_the_active_task(world, operator):
+    cases = world["select_cases"]
+    with role_client(world, "supervisor") as supervisor:  # the supervisor's role may prefetch
+        reply = supervisor.prefetch([*cases, TASKS[0]])
+    *refused, signed = reply.results
+    for r, (task, reason) in zip(refused, cases.items(), strict=True):
+        assert (r.task, r.ok, r.error, r.adapter) == (task, False, "untrusted_adapter", None)
+        assert re.search(reason, r.message), r.message
+    assert (signed.ok, signed.source, signed.adapter) == (True, "cached", world["lib"].adapters[TASKS[0]])
+    assert (reply.active_task, reply.adapter) == (TASKS[0], world["lib"].adapters[TASKS[0]])
+    assert_still_serving(operator, TASKS[0])
+    assert not set(cases) & set(operator.status().cached_tasks)  # nothing refused reached the cache
 
 
 def test_the_store_refuses_a_signature_about_another_adapter(world):
