@@ -231,3 +231,20 @@ def test_a_failing_canary_leaves_the_others_untouched(lab):
     assert after == before
     for r in ("r2", "r3"):
         assert Store(lab.root / f"{r}-store").ref("plate-slide-v3") is None  # never touched: never fetched
+
+
+def test_the_supervisor_prefetches_across_hosts_then_every_select_is_cached(lab):
+    bundle = _variant(lab.lib.bundles[TASKS[0]], "soccer-v3", 3.7)
+    digest = publish_adapter(bundle, "soccer-v3", lab.conf("trainer")).adapter
+    lab.proxies["r3"].set(**LinkFaults(delay_s=0.05).__dict__)  # r3 prefetches over a slow link
+    try:
+        with FleetSupervisor(lab.conf("supervisor"), timeout=60) as sup:
+            assert all(a.ok for a in sup.select(TASKS[0], ROBOTS))
+            answers = sup.prefetch(["soccer-v3"], ROBOTS)
+            acks = sup.select("soccer-v3", ROBOTS)
+    finally:
+        lab.proxies["r3"].set(**LinkFaults().__dict__)
+    for a in answers:  # fetched, verified and stored on every robot; none of them switched
+        assert a.ok and [(r.adapter, r.source) for r in a.results] == [(digest, "fetched")], a.to_json()
+        assert (a.active_task, a.adapter) == (TASKS[0], lab.lib.adapters[TASKS[0]])
+    assert [(a.ok, a.adapter, a.source) for a in acks] == [(True, digest, "cached")] * 3, acks
