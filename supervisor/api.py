@@ -298,7 +298,7 @@ class Supervisor:
         """Prefetch the next step's task: its result as a dict (never raises: the next select will tell)."""
         try:
             (r,) = self.prefetch([task]).results
-        except PolicylibError as e:
+        except Exception as e:  # a thread of its own: whatever goes wrong, the step gets a result
             logger.warning("could not prefetch %s on robot %s: %s", task, self.robot, e)
             return {"task": task, "ok": False, "error": str(e)}
         if not r.ok:

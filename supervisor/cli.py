@@ -306,7 +306,9 @@ def run(
         False, "--json", help="Print one JSON object per step (task, outcome, episodes, ...) instead of a line."
     ),
     prefetch: bool = typer.Option(
-        True, "--prefetch/--no-prefetch", help="Prefetch the next step's task while a step runs (and the plan's)."
+        True,
+        "--prefetch/--no-prefetch",
+        help="Prefetch the next step's task while a step runs; --no-prefetch: never, whatever the plan says.",
     ),
 ) -> None:
     """Run a task plan: each step selects a task, then waits for a duration, a success or N episodes."""
