@@ -252,3 +252,20 @@ def test_prefetch_of_a_corrupt_registry_object_is_refused_and_keeps_the_active_t
         hostile.close()
     store = Store(bare.root / "ph1-store")
     assert store.ref(EXTRA_TASK) is None and not store.has(protocol.bundle_digest(bundle))
+
+
+def test_a_plan_whose_next_task_cannot_be_prefetched_says_so_and_its_select_fails(lib, served, tmp_path):
+    plan = tmp_path / "plan.yaml"
+    plan.write_text(f"steps:\n  - task: {TASKS[1]}\n    duration: 0.2\n  - task: no-such-task-v3\n    duration: 0.2\n")
+    proc = supervisor_run(*sup("run", str(plan), "--json", endpoint=served["endpoint"]))
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    (step,) = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert (step["task"], step["ok"]) == (TASKS[1], True)
+    assert {k: step["prefetch"][k] for k in ("task", "ok", "error")} == {
+        "task": "no-such-task-v3", "ok": False, "error": "unknown_task",
+    }  # fmt: skip
+    warning, error = proc.stderr.strip().splitlines()
+    assert "WARNING supervisor.api: could not prefetch no-such-task-v3 on robot pl1: unknown_task" in warning
+    assert error.startswith("error: unknown_task: unknown task 'no-such-task-v3'"), proc.stderr
+    with client_for(served["endpoint"], ROBOT) as c:
+        serves(c, TASKS[1], lib.adapters[TASKS[1]])
