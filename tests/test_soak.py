@@ -22,9 +22,13 @@ from benchmarks.soak_report import markdown, summarize
 from policylib.errors import ConfigError
 
 
-def test_one_minute_soak(tmp_path):
+@pytest.mark.parametrize(
+    ("minutes", "buckets"), [(1 / 3, 2), pytest.param(1.0, 3, marks=pytest.mark.slow)], ids=["20s", "1min"]
+)
+def test_soak(tmp_path, minutes, buckets):
     out = tmp_path / "benchmarks.md"
-    args = ["--minutes", "1", "--hz", "50", "--bucket", "20", "--switch-every", "4", "--push-every", "10"]
+    args = ["--minutes", f"{minutes:.4f}", "--hz", "50", "--bucket", "10" if buckets == 2 else "20"]
+    args += ["--switch-every", "4", "--push-every", "8"]
     args += ["--floor-seconds", "2"]
     proc = subprocess.run(
         [sys.executable, "-m", "policylib", "bench", "soak", *args, "--malformed-every", "0.25", "--out", str(out)],
@@ -55,7 +59,7 @@ def test_one_minute_soak(tmp_path):
     text = out.read_text()
     assert "<!-- bench:soak:start -->" in text and "<!-- bench:soak:end -->" in text and "## Soak" in text
     assert "| from (s) | acts | misses | act p50 ms | act p99 ms | server errors by code |" in text
-    assert text.count("\n| ") >= 2 + 3  # header, separator, three 20 s buckets
+    assert text.count("\n| ") >= 2 + buckets  # header, separator, one row a bucket
     assert json.loads((tmp_path / "benchmarks" / "soak.json").read_text())["executed"] == ex  # the record
     floor = res["floor"]
     assert floor["hz"] == 50 and floor["seconds"] == 2 and floor["n"] > 0
