@@ -1,4 +1,4 @@
-"""``policylib bench soak`` for one minute: the report's structure, and no bad action executed.
+"""``policylib bench soak`` for 20 s (and one minute with the slow tests): the report's structure, and no bad action executed.
 
 The full soak (``--minutes 60``) is a benchmark; this short one checks that everything runs
 at once (server, fail-safe controller on Meta-World, supervisor, trainer, malformed
