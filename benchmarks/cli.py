@@ -60,6 +60,9 @@ def bench_serve_cmd(
     cpu_latency: bool = typer.Option(
         False, "--cpu-latency", help="With --only rate: repeat the run holding a CPU latency request of 0 µs."
     ),
+    contention: bool = typer.Option(
+        False, "--contention", help="With --only rate: repeat the run beside two CPU-bound processes of its own."
+    ),
     quick: bool = typer.Option(False, "--quick", help="Every row with few requests (a smoke run)."),
     out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Serve sections are replaced."),
     nice: int | None = typer.Option(
@@ -82,7 +85,8 @@ def bench_serve_cmd(
     if only == "rate":
         from benchmarks.rate import run_rate_bench
 
-        res = run(run_rate_bench, out, cpu_latency=cpu_latency, note=note, quick=quick, **({"n": n} if n else {}))
+        kw = {"n": n} if n else {}
+        res = run(run_rate_bench, out, cpu_latency=cpu_latency, contention=contention, note=note, quick=quick, **kw)
     elif only == "load":
         res = run(run_load_bench, out, kw.get("n", 3500), note=note, show=not as_json)
     else:
@@ -203,6 +207,29 @@ def bench_rollout_cmd(
     typer.echo(f"wrote the Rollout section of {out}")
 
 
+@bench_app.command("prefetch")
+def bench_prefetch_cmd(
+    source: list[str] = typer.Option(
+        [], "--source", help="local (the robot's store) or registry (serve --registry); repeatable. Default: both."
+    ),
+    steps: int = typer.Option(20, min=1, help="Cold selects per round (the prefetched plan has one step more)."),
+    rounds: int = typer.Option(2, min=1, help="Rounds per source: a cold plan, then a prefetched one."),
+    duration: float = typer.Option(0.2, min=0.01, help="Seconds each plan step lasts."),
+    note: str | None = typer.Option(None, help="What else ran on the machine."),
+    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Prefetch section is replaced."),
+) -> None:
+    """Select p50/p99 inside a plan (the next task prefetched) against cold selects (adapter not cached)."""
+    from benchmarks.prefetch import SOURCES, run_prefetch_bench
+
+    bad = [s for s in source if s not in SOURCES]
+    if bad:
+        fail(f"--source must be one of {', '.join(SOURCES)}, got {', '.join(bad)}")
+    setup_logging()
+    kw = {"sources": tuple(source)} if source else {}
+    run(run_prefetch_bench, out, steps=steps, rounds=rounds, duration_s=duration, note=note, **kw)
+    typer.echo(f"wrote the Prefetch section of {out}")
+
+
 @bench_app.command("install")
 def bench_install_cmd(
     venv: Path | None = typer.Option(
@@ -251,6 +278,12 @@ def bench_network_cmd(
         Path("docs/benchmarks.md"),
         help="Markdown file whose Network section is replaced; docs/controller.md beside it gets the bounds.",
     ),
+    tls: bool = typer.Option(
+        False,
+        "--tls",
+        help="Over the deployment's transport: mutual TLS and the router's ACL, configs of `policylib secure init` "
+        "(its own sections: Network over TLS, and the bounds over TLS).",
+    ),
 ) -> None:
     """Network: the fail-safe controller over real links (network namespaces, a fault proxy) with real faults.
 
@@ -260,8 +293,8 @@ def bench_network_cmd(
     from benchmarks.network import run_network
 
     setup_logging()
-    rows = run(run_network, out, short=short, hz=hz, only=list(only) or None)
+    rows = run(run_network, out, short=short, hz=hz, only=list(only) or None, tls=tls)
     typer.echo(json.dumps(rows, indent=1, default=str))
-    typer.echo(f"wrote the Network section of {out}")
+    typer.echo(f"wrote the Network{' over TLS' if tls else ''} section of {out}")
     if any(r["audit"]["late_executed"] or r["audit"]["nonfinite_executed"] for r in rows):
         raise typer.Exit(EXIT_FAILURE)
