@@ -79,7 +79,6 @@ __all__ = [
     "emit_json",
     "progress",
     "warn",
-    "unknown_task_message",
     "check_task",
     "read_input",
     "read_parsed",
@@ -157,17 +156,6 @@ def progress(description: str, total: int) -> Iterator[Callable[..., None]]:
 # ----------------------------------------------------------------------------- task names
 
 
-def unknown_task_message(task: str, family: TaskFamily = METAWORLD_V3) -> str:
-    """The message for a name that is not a task of ``family``: the closest names, never all 50.
-
-    :param task: the name given.
-    :param family: the task family (default: Meta-World v3).
-    :return: ``unknown task 'x': not a Meta-World v3 task; did you mean a, b?`` (or, with no
-        close name, the pointer to ``policylib tasks``).
-    """
-    return family.unknown_message(task)
-
-
 def check_task(task: str, *, force: bool = False, forceable: bool = False, family: TaskFamily = METAWORLD_V3) -> str:
     """Refuse a task name that is not a task of ``family`` (Meta-World v3 by default), suggesting the closest names.
 
@@ -182,7 +170,7 @@ def check_task(task: str, *, force: bool = False, forceable: bool = False, famil
     if family.knows(task):
         return task
     if not force:
-        raise UnknownTaskError(unknown_task_message(task, family) + (" (--force accepts it)" if forceable else ""))
+        raise UnknownTaskError(family.unknown_message(task) + (" (--force accepts it)" if forceable else ""))
     warn(f"task {task!r} is not a {family.label} task (accepted with --force)")
     return task
 
