@@ -23,12 +23,14 @@ import pytest
 import safetensors
 import safetensors.numpy
 import safetensors.torch
+import store_helpers as h
 from typer.testing import CliRunner
 
 import adapters_store.readers
 import adapters_store.safetensors_header
 import adapters_store.values
 from adapters_store import Store, digest_of, formats
+from adapters_store.errors import IncompatibleAdapter, NonFiniteValues, ObjectNotFound
 from policylib.cli.app import app
 from policylib.library import LIBRARY_DIR, read_listing
 from policylib.serve import zconfig
@@ -187,3 +189,25 @@ def test_the_fleet_reads_hashes_parses_and_checks_an_adapter_once(monkeypatch, f
         assert fleet.load(files["digest"]) is entry  # a hit reads nothing
     assert counts.side("client") == {"hash": 1, "parse": 1, "read": 1, "values": 1}  # before: parsed 3 times
     assert entry.task == TASK and not entry.mean.flags.writeable
+
+
+def test_a_parsed_object_is_still_validated_and_a_signature_needs_its_adapter(tmp_path):
+    """What the store takes as it is is only an object validated against the base it names."""
+    base = h.make_base()
+    bad_meta = h.adapter_meta(base)
+    tensors = h.adapter_tensors(bad_meta, formats.parse_object(base).meta)
+    tensors["log_std"][0] = np.nan
+    bad = formats.parse_object(h.to_bytes("adapter", bad_meta, tensors), source="bad.safetensors")
+    store = Store(tmp_path / "store", fsync=False)
+    store.add_base(base)
+    with pytest.raises(NonFiniteValues, match="bad.safetensors: tensor 'log_std' has 1 non-finite"):
+        store.add_adapter(bad, "reach")  # parsed, not validated: the store validates it
+    other = h.make_base(seed=1)  # same shapes, another digest: validated against it, not the stored base
+    good = formats.validate_adapter(formats.parse_object(h.make_adapter(other)), formats.parse_object(other).meta)
+    with pytest.raises(IncompatibleAdapter, match="is not in the store"):
+        store.add_adapter(good, "reach")
+    stray = formats.validate_adapter(formats.parse_object(h.make_adapter(base, seed=3)), base)
+    doc = sign_adapter(load_private_key(KEY), KEY.stem, str(stray.digest), "reach", str(digest_of(base)))
+    with pytest.raises(ObjectNotFound, match=f"object {stray.digest} not found in store"):
+        store.add_signature(stray, doc)  # validated, but never stored
+    assert store.add_adapter(stray, "reach").adapter is stray  # stored as it is: not parsed again
