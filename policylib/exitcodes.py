@@ -5,7 +5,8 @@ Exit codes
     0    success (:data:`EXIT_OK`)
     1    failure at run time: an error reply from the robot, a store that is corrupt or locked,
          an I/O error, a plan step or a verification that failed (:data:`EXIT_FAILURE`)
-    2    bad usage or bad input: an unknown option or task, an invalid value, a file that is
+    2    bad usage or bad input: an unknown option or task (the robot's ``unknown_task``
+         reply too), an invalid value, a file that is
          missing or not what it should be, a command whose optional dependencies are not
          installed (:data:`EXIT_USAGE`; typer's own usage errors are 2 as well)
     3    not reachable: no reply from the robot in time, no Zenoh router to connect to
@@ -16,7 +17,8 @@ Exit codes
     for SIGTERM) after saving its checkpoint. A command whose output pipe closes early
     (``policylib adapters show TASK | head``) stops quietly (no error line) with 1.
 
-Every error prints exactly one line, ``error: <message>``, on stderr (:func:`fail`);
+Every error prints exactly one line, ``error: <message>``, on stderr (:func:`fail`; typer's usage
+errors too, through :class:`OneLineErrors`);
 :func:`user_errors` turns the exceptions a user can cause into that line and the right code
 (with ``-v`` the traceback is logged as well); :func:`run_app` is the console-script boundary.
 
@@ -35,8 +37,9 @@ from collections.abc import Callable, Iterator
 from typing import Any, NoReturn, TypeVar
 
 import typer
+from typer.core import TyperGroup
 
-from policylib.errors import NotReachable, PolicylibError
+from policylib.errors import ErrorCode, NotReachable, PolicylibError
 
 __all__ = [
     "EXIT_OK",
@@ -51,12 +54,18 @@ __all__ = [
     "user_errors",
     "run",
     "run_app",
+    "OneLineErrors",
+    "EXIT_INTERRUPTED",
+    "report_interrupt",
+    "require_extra",
 ]
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2
 EXIT_UNREACHABLE = 3
+#: Ctrl-C (128 + SIGINT), after :func:`report_interrupt` printed what was done.
+EXIT_INTERRUPTED = 130
 
 #: The optional dependency groups of ``pip install policylib[...]``: top-level module -> extra.
 EXTRAS: dict[str, str] = {
@@ -105,11 +114,29 @@ def _extra_message(extra: str) -> str:
     return f"this command needs the {_EXTRA_NAMES.get(extra, extra)} extra: pip install 'policylib[{extra}]'"
 
 
+def require_extra(extra: str, modules: tuple[str, ...]) -> None:
+    """Import ``modules`` now, so that a command says which extra it needs before it starts anything.
+
+    :param extra: the extra that provides them (``train``).
+    :param modules: top-level module names.
+    :raises typer.Exit: :data:`EXIT_USAGE`, with the extra to install, if one does not import.
+    """
+    import importlib
+
+    for name in modules:
+        try:
+            importlib.import_module(name)
+        except ImportError as e:
+            log.debug("missing optional dependency %s", name, exc_info=True)
+            fail(_extra_message(missing_extra(e) or extra))
+
+
 def exit_code(exc: BaseException) -> int | None:
     """The exit code for an exception a user can cause, or ``None`` for any other exception.
 
     :param exc: the exception.
-    :return: :data:`EXIT_UNREACHABLE` for no reply or no router, :data:`EXIT_FAILURE` for an
+    :return: :data:`EXIT_UNREACHABLE` for no reply or no router, :data:`EXIT_USAGE` for an
+        ``unknown_task`` reply (the robot does not have the task asked for), :data:`EXIT_FAILURE` for any other
         error reply or a run-time store or I/O failure, :data:`EXIT_USAGE` for bad input and
         for a missing optional dependency.
     """
@@ -123,7 +150,7 @@ def exit_code(exc: BaseException) -> int | None:
     if protocol is not None and isinstance(exc, protocol.ServiceTimeout):
         return EXIT_UNREACHABLE
     if protocol is not None and isinstance(exc, protocol.ServiceError | protocol.BadReply):
-        return EXIT_FAILURE
+        return EXIT_USAGE if getattr(exc, "code", None) == ErrorCode.UNKNOWN_TASK.value else EXIT_FAILURE
     zenoh = sys.modules.get("zenoh")
     if zenoh is not None and isinstance(exc, zenoh.ZError):
         return EXIT_UNREACHABLE if "unable to connect" in str(exc).lower() else EXIT_FAILURE
@@ -181,10 +208,72 @@ def user_errors(catch_all: bool = False) -> Iterator[None]:
         fail(error_message(e), code)
 
 
+@contextlib.contextmanager
+def report_interrupt(summary: Callable[[], str]) -> Iterator[None]:
+    """Ctrl-C inside the block prints ``interrupted: <summary()>`` on stderr and exits 130.
+
+    :param summary: what was done so far (the episodes run, the plan steps finished), called
+        once on the interrupt.
+    :raises typer.Exit: :data:`EXIT_INTERRUPTED`, on Ctrl-C.
+    """
+    try:
+        yield
+    except KeyboardInterrupt:
+        typer.echo(f"interrupted: {' '.join(summary().split())}", err=True)
+        raise typer.Exit(EXIT_INTERRUPTED) from None
+
+
 def run(fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
     """``fn(*args, **kwargs)`` inside :func:`user_errors`."""
     with user_errors():
         return fn(*args, **kwargs)
+
+
+def _hide_flag_types(command: Any, ctx: Any) -> None:
+    """No ``<bool>`` after a flag in help: a flag takes no value (``--json``, not ``--json true``).
+
+    :param command: a typer command or group (its sub-commands too).
+    :param ctx: the top context (its help option names are those of every sub-command's).
+    """
+    for param in command.get_params(ctx):
+        if getattr(param, "is_flag", False) and param.metavar is None:
+            param.metavar = ""
+    for sub in getattr(command, "commands", {}).values():
+        _hide_flag_types(sub, ctx)
+
+
+class OneLineErrors(TyperGroup):
+    """The typer group of ``policylib`` and ``policylib-supervisor``: a usage error (an unknown
+    option or command, a missing or invalid value) is one ``error: <message> (see '<command> --help')``
+    line on stderr and exit code :data:`EXIT_USAGE`, not a boxed panel; flags show no value type.
+
+    Pass it as ``typer.Typer(cls=OneLineErrors)``; it covers the sub-groups of ``add_typer`` too.
+    """
+
+    def make_context(self, *args: Any, **kwargs: Any) -> Any:
+        with _one_line_usage():
+            return super().make_context(*args, **kwargs)
+
+    def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
+        _hide_flag_types(self, ctx)  # before --help can print; after typer added the completion flags
+        return super().parse_args(ctx, args)
+
+    def invoke(self, ctx: Any) -> Any:
+        with _one_line_usage():
+            return super().invoke(ctx)
+
+
+@contextlib.contextmanager
+def _one_line_usage() -> Iterator[None]:
+    """Turn typer's usage errors into :func:`fail`'s line (the help of ``no_args_is_help`` passes)."""
+    try:
+        yield
+    except _USAGE_ERROR as e:
+        if type(e).__name__ == "NoArgsIsHelpError":
+            raise
+        ctx = getattr(e, "ctx", None)
+        hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+        fail(f"{e.format_message().rstrip('.')}{hint}", e.exit_code if e.exit_code else EXIT_FAILURE)
 
 
 def _quiet_broken_pipe() -> NoReturn:

@@ -30,10 +30,11 @@ from policylib.cliopts import (
     check_zenoh_options,
     setup_logging,
 )
-from policylib.exitcodes import EXIT_FAILURE, fail, run_app, user_errors
+from policylib.exitcodes import EXIT_FAILURE, OneLineErrors, fail, report_interrupt, run_app, user_errors
 
 app = typer.Typer(
-    add_completion=False,
+    add_completion=True,
+    cls=OneLineErrors,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     context_settings={"help_option_names": ["-h", "--help"]},
@@ -260,12 +261,15 @@ def run(
     from supervisor.api import Supervisor, load_plan
 
     conf = _config(connect, mode, zenoh_config, lowlatency)
-    with user_errors():
+    done: list[Any] = []
+    p: Any = None  # the plan, once loaded
+    with report_interrupt(lambda: _partial_run(done, p)), user_errors():
         p = load_plan(plan)
         with Supervisor(robot or p.robot or DEFAULT_ROBOT, conf, timeout=timeout) as sup:
             sup.wait_ready(timeout=wait)
 
             def on_step(r: Any) -> None:
+                done.append(r)
                 if as_json:
                     typer.echo(json.dumps(r.to_json(), sort_keys=True))
                     return
@@ -277,6 +281,13 @@ def run(
             results = sup.run(p, on_step=on_step)
     if not all(r.ok for r in results):
         fail(f"{sum(not r.ok for r in results)} step(s) timed out", EXIT_FAILURE)
+
+
+def _partial_run(done: list[Any], plan: Any) -> str:
+    """What an interrupted ``run`` did: the steps finished, their outcomes, the step cut short."""
+    total = len(plan.steps) * plan.repeat if plan is not None else "?"
+    finished = ", ".join(f"{r.task} {r.outcome} {r.successes}/{r.episodes}" for r in done)
+    return f"{len(done)} of {total} plan step(s) done" + (f": {finished}" if finished else "")
 
 
 def main() -> None:

@@ -17,6 +17,7 @@ import importlib.util
 import typer
 
 from policylib.cli import add, demo, interop, library, network, registry, report, serve, store, train, trust
+from policylib.exitcodes import OneLineErrors
 
 #: What ``policylib bench`` says where the benchmarks are not installed.
 BENCH_MISSING = (
@@ -27,6 +28,7 @@ HELP = "LoRA policy libraries for Meta-World robots: train, store, serve."
 
 app = typer.Typer(
     add_completion=True,
+    cls=OneLineErrors,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     context_settings={"help_option_names": ["-h", "--help"]},

@@ -27,9 +27,12 @@ from policylib.cli.common import (
 )
 from policylib.cliopts import LOG_FORMAT_OPTION
 from policylib.errors import ArtifactError
+from policylib.exitcodes import report_interrupt, require_extra
 from policylib.spec import EPISODE_STEPS
 from policylib.stats import percentiles
 
+#: What the demo's controller imports (Meta-World episodes): the ``train`` extra.
+_CONTROLLER_MODULES = ("gymnasium", "mujoco", "metaworld")
 _COLUMNS = ("task", "success", "library", "held-out", "act p50 ms", "act p99 ms", "acts", "switch ms")
 
 
@@ -62,8 +65,14 @@ def demo_cmd(
     from rich.console import Console
 
     setup_logging(verbose, level=logging.WARNING, fmt=log_format)
+    require_extra("train", _CONTROLLER_MODULES)  # before anything is served
     console = Console(width=None if sys.stdout.isatty() else 120)  # full table when piped to a log
-    with user_errors(), tempfile.TemporaryDirectory(prefix="policylib-demo-") as tmp:
+    done: list[Any] = []
+    with (
+        report_interrupt(lambda: _partial_demo(done)),
+        user_errors(),
+        tempfile.TemporaryDirectory(prefix="policylib-demo-") as tmp,
+    ):
         lib_dir = _library_dir(console, Path(tmp), placeholder, library)
         lib_tasks, measured, is_placeholder = read_demo_listing(lib_dir)
         chosen = _choose_tasks(tasks, lib_tasks, lib_dir)
@@ -76,11 +85,18 @@ def demo_cmd(
 
         store = open_library(Path(tmp) / "store", lib_dir)  # a scratch copy: the demo never writes into the library
         results, latency, status = _run(
-            console, store, robot, endpoint, chosen, episodes_per_task, step_timeout, max_steps, seed
+            console, store, robot, endpoint, chosen, episodes_per_task, step_timeout, max_steps, seed, done
         )
         _print_report(console, robot, results, latency, measured, is_placeholder, status)
     if any(r.outcome == "timeout" for r in results):
         raise typer.Exit(EXIT_FAILURE)
+
+
+def _partial_demo(done: list[Any]) -> str:
+    """What an interrupted demo ran: each finished task's successful episodes."""
+    if not done:
+        return "no task finished its episodes"
+    return f"{len(done)} task(s) done: " + ", ".join(f"{r.task} {r.successes}/{r.episodes}" for r in done)
 
 
 def read_demo_listing(directory: Path) -> tuple[list[str], dict[str, tuple[float | None, float | None]], bool]:
@@ -194,8 +210,11 @@ def _run(
     step_timeout: float,
     max_steps: int,
     seed: int,
+    done: list[Any],
 ) -> tuple[list[Any], dict[str, list[float]], Any]:
-    """Serve, control and supervise; return the plan's step results, act latencies and the final status."""
+    """Serve, control and supervise; return the plan's step results, act latencies and the final status.
+
+    ``done`` gets each step's result as it ends (what an interrupt reports)."""
     from policylib.serve import zconfig
     from policylib.serve.client import PolicyClient
     from policylib.serve.controller import Controller
@@ -209,6 +228,7 @@ def _run(
     plan = Plan(robot=robot, steps=[PlanStep(task=t, episodes=episodes_per_task, timeout=step_timeout) for t in chosen])
 
     def on_step(r: Any) -> None:
+        done.append(r)
         console.print(
             f"  {r.task}: {r.successes}/{r.episodes} successful episodes "
             f"(switch {r.swap_ms:.2f} ms{', cached' if r.cached else ''}; {r.outcome})"
