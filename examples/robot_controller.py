@@ -33,13 +33,14 @@ finished episode (default: keep trying), then exits 1.
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import sys
 import time
 from typing import Any
 
-from policylib import make_env
 from policylib.errors import PolicylibError, ServiceTimeout, UnknownTaskError
+from policylib.exitcodes import error_message
 from policylib.serve import (
     CONTROLLER_SPIN_US,
     DEFAULT_ENDPOINT,
@@ -216,12 +217,20 @@ def _make_env(task: str, seed: int) -> Any:
     under another name) is refused with a short message."""
     if task not in METAWORLD_V3_TASKS:
         raise UnknownTaskError(f"the active task {task!r} is not a Meta-World v3 task; select a task by name")
+    from policylib import make_env  # the train extra, checked by main()
+
     return make_env(task, seed, evaluation=True)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:  # Meta-World episodes need the train extra: say so before connecting
+        for module in ("gymnasium", "mujoco", "metaworld"):
+            importlib.import_module(module)
+    except ImportError as e:
+        print(f"error: {error_message(e)} (this example runs Meta-World on the robot)", file=sys.stderr)
+        return 2
     try:
         failsafe = _failsafe(args)
         conf = client_config(args.connect, mode=args.mode, config_file=args.zenoh_config, lowlatency=args.lowlatency)

@@ -78,6 +78,8 @@ EXTRAS: dict[str, str] = {
     "tqdm": "train",
     "ray": "sweep",
     "psutil": "bench",
+    "websockets": "bench",
+    "grpc": "bench",
     "tensorboard": "tensorboard",
 }
 _EXTRA_NAMES = {"train": "training", "sweep": "sweep", "bench": "benchmark", "tensorboard": "TensorBoard"}

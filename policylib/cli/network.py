@@ -5,13 +5,15 @@ serving robots (``policylib/*/alive``, :func:`policylib.serve.client.serving_rob
 each robot's ``status``; ``events`` follows ``policylib/<robot>/events`` (``*``: every robot)
 and prints one line per event (``--json``: one JSON object per line) until Ctrl-C or
 ``--count`` events. Both connect as the other client commands do (``--connect``,
-``--zenoh-mode``, ``--zenoh-config``); a session that reaches nothing exits 3.
+``--zenoh-mode``, ``--zenoh-config``); a session that reaches nothing exits 3 (``robots``) or
+is said to on stderr after a few seconds (``events``, which goes on waiting).
 """
 
 from __future__ import annotations
 
 import json
 import queue
+import time
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -31,6 +33,8 @@ from policylib.cli.common import (
 )
 from policylib.cliopts import LOG_FORMAT_OPTION
 
+#: Seconds after which ``events`` says that its session reaches nothing (it keeps waiting).
+UNREACHED_WARNING_S = 3.0
 #: Hex digits of a digest that the text output shows (``sha256:`` + 12).
 SHORT_DIGEST = 12
 _COLUMNS = ("robot", "active task", "adapter", "acts", "errors", "uptime", "version")
@@ -50,6 +54,20 @@ def _nothing_reached(session: Any, conf: Any) -> None:
 
     if not session.info.routers_zid() and not session.info.peers_zid():
         raise NotReachable(f"nothing reachable ({zconfig.describe_links(conf)}): is a robot or a router running there?")
+
+
+def _warn_unreached(session: Any, conf: Any) -> bool:
+    """Say on stderr that ``events`` still reaches nothing (it goes on waiting); return whether it did."""
+    from policylib.serve import zconfig
+
+    if session.info.routers_zid() or session.info.peers_zid():
+        return True  # reached something: nothing to say, ever
+    typer.echo(
+        f"warning: nothing reachable after {UNREACHED_WARNING_S:g} s ({zconfig.describe_links(conf)}): "
+        "is a robot or a router running there? still waiting; Ctrl-C stops",
+        err=True,
+    )
+    return True
 
 
 # ----------------------------------------------------------------------------- robots
@@ -184,12 +202,14 @@ def events_cmd(
         with zconfig.open_session(conf) as session:
             subscribe_events(session, received.put, robot)
             typer.echo(f"following {key} ({zconfig.describe_links(conf)}); Ctrl-C stops", err=True)
-            shown = 0
+            shown, started, warned = 0, time.monotonic(), False
             try:
                 while count is None or shown < count:
                     try:
                         ev = received.get(timeout=0.25)
                     except queue.Empty:
+                        if not warned and time.monotonic() - started > UNREACHED_WARNING_S:
+                            warned = _warn_unreached(session, conf)
                         continue
                     typer.echo(event_json(ev) if as_json else format_event(ev))
                     shown += 1
