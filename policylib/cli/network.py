@@ -142,7 +142,10 @@ def robots_cmd(
         emit_json(rows)
         return
     if not rows:
-        typer.echo(f"no robot is serving ({zconfig.describe_links(conf)})", err=True)
+        from policylib.serve.client import ACCESS_HINT, guarded
+
+        hint = f"; {ACCESS_HINT}" if guarded(conf) else ""
+        typer.echo(f"no robot is serving ({zconfig.describe_links(conf)}){hint}", err=True)
         return
     table = [[c.upper() for c in _COLUMNS], *(_row_cells(r) for r in rows)]
     full = [r for r in table if len(r) == len(_COLUMNS)]  # an error row's message may overflow

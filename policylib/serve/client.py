@@ -49,6 +49,18 @@ ADD_TIMEOUT = 60.0
 EMPTY_RETRY_S = 0.05
 #: The longest wait between two such repeats.
 EMPTY_RETRY_MAX_S = 0.5
+#: What a query or a view that got nothing says under TLS or access control (a denial looks like silence).
+ACCESS_HINT = (
+    "under access control a query the role may not make gets no reply either: check that this "
+    "program has the config of a role allowed to use it (docs/security.md)"
+)
+
+
+def guarded(config: Any) -> bool:
+    """Whether a Zenoh config has mutual TLS or access control (where a denial looks like silence)."""
+    return config is not None and (zconfig.mtls_enabled(config) or zconfig.acl_enabled(config))
+
+
 #: Seconds a liveliness query for the serving robots waits for answers.
 DISCOVERY_TIMEOUT = 2.0
 #: The liveliness key expression of every serving robot.
@@ -131,7 +143,7 @@ class PolicyClient:
         #: Whether requests are held to :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD`.
         self.lowlatency = bool(lowlatency)
         #: the config turns on mutual TLS or access control: a timeout may be a denial
-        self.guarded = config is not None and (zconfig.mtls_enabled(config) or zconfig.acl_enabled(config))
+        self.guarded = guarded(config)
         self.session = session if session is not None else zconfig.open_session(config)
         self._act_querier = self.session.declare_querier(self.keys.act, timeout=self.timeout)
         self._publisher: Any = None
@@ -174,12 +186,7 @@ class PolicyClient:
             if tries == 1
             else f"within {timeout:g} s ({tries} queries, each ended without a reply)"
         )
-        hint = (
-            "; under access control a query the role may not make gets no reply either: check that this "
-            "program has the config of a role allowed to use it (docs/security.md)"
-            if self.guarded
-            else ""
-        )
+        hint = f"; {ACCESS_HINT}" if self.guarded else ""
         return ServiceTimeout(
             f"no reply on {key} {waited} (is `policylib serve --robot {self.robot}` running and reachable?{hint})"
         )

@@ -87,6 +87,25 @@ def _query(keys: Sequence[str]) -> list[Grant]:
     return [Grant(("query",), "ingress", tuple(keys)), Grant(("reply", "declare_queryable"), "egress", tuple(keys))]
 
 
+def view_grants(prefix: str = f"{KEY_PREFIX}/*") -> list[Grant]:
+    """The grants of the network views (``policylib robots``, ``events``, ``status --watch --robot '*'``):
+    the liveliness tokens and the events of every robot under ``prefix``, asked for with a wildcard.
+
+    Zenoh's ACL allows a wildcard query or subscription only where a rule's key expression
+    includes it, so a rule on ``policylib/robot0/alive`` does not let ``policylib/*/alive`` through.
+
+    :param prefix: the robots' key prefix (``policylib/*``: every robot id, one chunk).
+    :return: the grants (the subscription and the liveliness query in, the events and the tokens out).
+    """
+    alive, events = (f"{prefix}/alive",), (f"{prefix}/events/**",)
+    return [
+        Grant(("declare_subscriber",), "ingress", events),
+        Grant(("put",), "egress", events),
+        Grant(("liveliness_query", "declare_liveliness_subscriber"), "ingress", alive),
+        Grant(("liveliness_token", "reply"), "egress", alive),
+    ]
+
+
 def role_rules(robot: str, role: str) -> list[Grant]:
     """What ``role`` may do on the server of ``robot``.
 
@@ -95,10 +114,12 @@ def role_rules(robot: str, role: str) -> list[Grant]:
     - controller: query ``act``; publish on ``events/controller`` (its episode reports), never
       on the server's ``events``;
     - supervisor: query ``select``; subscribe to ``events/**`` (the server's and the
-      controller's events); query the server's liveliness
-      token ``alive`` (``policylib robots``, ``status --watch``);
+      controller's events) and query the liveliness token ``alive``, by name or with a
+      wildcard for the robot id (:func:`view_grants`: ``policylib robots``, ``events``,
+      ``status --watch --robot '*'``);
     - trainer: query ``adapters/add``;
-    - operator and the server itself: everything under ``policylib/<robot>/**``.
+    - operator and the server itself: everything under ``policylib/<robot>/**`` (the operator
+      the views' wildcards too).
 
     :param robot: the robot id.
     :param role: one of :data:`ROLES` or :data:`SERVER`.
@@ -108,7 +129,8 @@ def role_rules(robot: str, role: str) -> list[Grant]:
     k = Keys(robot)
     if role in ("operator", SERVER):
         everything = (f"{KEY_PREFIX}/{robot}/**",)
-        return [Grant(ALL_MESSAGES, "ingress", everything), Grant(ALL_MESSAGES, "egress", everything)]
+        grants = [Grant(ALL_MESSAGES, "ingress", everything), Grant(ALL_MESSAGES, "egress", everything)]
+        return grants + view_grants() if role == "operator" else grants
     grants = _query([k.status])
     if role == "controller":
         grants += _query([k.act])
@@ -118,12 +140,7 @@ def role_rules(robot: str, role: str) -> list[Grant]:
         ]
     elif role == "supervisor":
         grants += _query([k.select])
-        events = (f"{k.events}/**",)
-        grants += [Grant(("declare_subscriber",), "ingress", events), Grant(("put",), "egress", events)]
-        grants += [
-            Grant(("liveliness_query", "declare_liveliness_subscriber"), "ingress", (k.alive,)),
-            Grant(("liveliness_token", "reply"), "egress", (k.alive,)),
-        ]
+        grants += view_grants(f"{KEY_PREFIX}/{robot}") + view_grants()
     elif role == "trainer":
         grants += _query([k.add])
     else:
