@@ -226,18 +226,29 @@ def test_compose_publish_address_is_the_operators_choice(tmp_path):
 
 @needs_compose
 def test_compose_trust_overlay(tmp_path):
-    missing = _compose_config(tmp_path, COMPOSE, TRUST_OVERLAY)
-    assert missing.returncode != 0 and "TRUST_DIR" in missing.stderr
     keys = tmp_path / "trusted"
     keys.mkdir()
-    out = _compose_config(tmp_path, COMPOSE, TRUST_OVERLAY, TRUST_DIR=str(keys))
+    signing = tmp_path / "alice.key"
+    signing.write_text("")
+    missing = _compose_config(tmp_path, COMPOSE, TRUST_OVERLAY, SIGNING_KEY=str(signing))
+    assert missing.returncode != 0 and "TRUST_DIR" in missing.stderr
+    no_key = _compose_config(tmp_path, COMPOSE, TRUST_OVERLAY, TRUST_DIR=str(keys))
+    assert no_key.returncode != 0 and "SIGNING_KEY" in no_key.stderr
+    out = _compose_config(tmp_path, COMPOSE, TRUST_OVERLAY, TRUST_DIR=str(keys), SIGNING_KEY=str(signing))
     assert out.returncode == 0, out.stderr
     model = json.loads(out.stdout)
     _check_invariants(model)
     server = model["services"]["policy-server"]
-    assert server["command"][-2:] == ["--trust", "/trust"]
+    assert server["command"][-2:] == ["--trust", "/trust"] and "--metrics-port" in server["command"]
     trust = [v for v in server["volumes"] if v["target"] == "/trust"]
     assert trust and trust[0]["source"] == str(keys) and trust[0]["read_only"] is True
+    # the server waits for trust-init, which signs the store with the key before it starts
+    assert server["depends_on"]["trust-init"]["condition"] == "service_completed_successfully"
+    init = model["services"]["trust-init"]
+    assert init["depends_on"]["store-init"]["condition"] == "service_completed_successfully"
+    mounts = {v["target"]: v for v in init["volumes"]}
+    assert mounts["/keys/signing.key"]["source"] == str(signing) and mounts["/keys/signing.key"]["read_only"]
+    assert mounts["/trust"]["source"] == str(keys) and mounts["/data"]["source"] == "store"
 
 
 @needs_compose
