@@ -1,6 +1,9 @@
-"""``policylib bench``: the benchmarks (they print medians and p99, write JSON records and docs/benchmarks.md).
+"""``policylib bench``: the benchmarks (they print medians and p99, write JSON records and a benchmarks.md).
 
 The ``policylib`` command line adds this group when the ``benchmarks`` distribution is installed.
+Each command writes into ``my-runs/docs/benchmarks.md`` (and its records in
+``my-runs/docs/benchmarks/``), into the tracked ``docs/benchmarks.md`` only with ``--docs``, or
+into ``--out`` (:mod:`policylib.cli.outputs`).
 """
 
 from __future__ import annotations
@@ -11,20 +14,24 @@ from pathlib import Path
 import typer
 
 from policylib.cli.common import EXIT_FAILURE, check_task, fail, run, setup_logging
+from policylib.cli.outputs import DOCS_OPTION, docs_output, out_option
 
 bench_app = typer.Typer(
-    no_args_is_help=True, help="Benchmarks (print medians and p99; write JSON records and docs/benchmarks.md)."
+    no_args_is_help=True,
+    help="Benchmarks (print medians and p99; write JSON records and my-runs/docs/benchmarks.md, "
+    "docs/benchmarks.md with --docs).",
 )
-_OUT_HELP = "Markdown file to update."
 
 
 @bench_app.command("train")
 def bench_train_cmd(
     task: str = typer.Option("drawer-open-v3", help="Meta-World task name (see `policylib tasks`)."),
     repeats: int = typer.Option(3, help="PPO update repeats per configuration (rollouts: 6 interleaved rounds)."),
-    out: Path = typer.Option(Path("docs/benchmarks.md"), help=_OUT_HELP),
+    out: Path | None = out_option("benchmarks.md", "Markdown file to update"),
+    docs: bool = DOCS_OPTION,
 ) -> None:
     """Rollout env-steps/s of each rollout backend (LoRA r8, full) vs raw sim, and one PPO update LoRA vs full."""
+    out = docs_output(out, docs, "benchmarks.md")
     from benchmarks.train import bench_train
 
     run(check_task, task)
@@ -38,9 +45,11 @@ def bench_train_cmd(
 @bench_app.command("store")
 def bench_store_cmd(
     n: int = typer.Option(2000, help="Iterations for put/get."),
-    out: Path = typer.Option(Path("docs/benchmarks.md"), help=_OUT_HELP),
+    out: Path | None = out_option("benchmarks.md", "Markdown file to update"),
+    docs: bool = DOCS_OPTION,
 ) -> None:
     """Put / verified get of a rank-8 adapter and store verify throughput vs SB3 PPO.load + VecNormalize.load."""
+    out = docs_output(out, docs, "benchmarks.md")
     from benchmarks.store import run_store_bench
 
     if n <= 0:
@@ -61,7 +70,8 @@ def bench_serve_cmd(
         False, "--cpu-latency", help="With --only rate: repeat the run holding a CPU latency request of 0 µs."
     ),
     quick: bool = typer.Option(False, "--quick", help="Every row with few requests (a smoke run)."),
-    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Serve sections are replaced."),
+    out: Path | None = out_option("benchmarks.md", "Markdown file whose Serve sections are replaced"),
+    docs: bool = DOCS_OPTION,
     nice: int | None = typer.Option(
         None, help="Niceness of the wire rows' processes (echo, server, client); negative values need root."
     ),
@@ -69,6 +79,7 @@ def bench_serve_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON instead of the tables."),
 ) -> None:
     """Serving benchmark: act over Zenoh (plain and mTLS) vs raw echo vs in-process vs SB3, select, memory, load."""
+    out = docs_output(out, docs, "benchmarks.md")
     from benchmarks.serve import QUICK, run_load_bench, run_serve_bench
 
     if only not in ("all", "load", "rate"):
@@ -107,13 +118,15 @@ def bench_soak_cmd(
         min=0.0,
         help="Seconds of the floor measured first: a raw zenoh echo at --hz, same payload sizes (0 skips it).",
     ),
-    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Soak section is replaced."),
+    out: Path | None = out_option("benchmarks.md", "Markdown file whose Soak section is replaced"),
+    docs: bool = DOCS_OPTION,
 ) -> None:
     """Soak: server, fail-safe controller on Meta-World, supervisor, trainer and malformed requests at once.
 
     Before the soak it measures the floor: a raw zenoh-python echo at the controller's rate.
     Exits 1 if any executed action was late, stale or non-finite.
     """
+    out = docs_output(out, docs, "benchmarks.md")
     from benchmarks.soak import run_soak
 
     setup_logging()
@@ -153,12 +166,14 @@ def bench_fleet_cmd(
     ),
     quick: bool = typer.Option(False, "--quick", help="Robot counts 1 and 2, one 2 s block each (a smoke run)."),
     note: str | None = typer.Option(None, help="What else ran on the machine."),
-    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Fleet section is replaced."),
+    out: Path | None = out_option("benchmarks.md", "Markdown file whose Fleet section is replaced"),
+    docs: bool = DOCS_OPTION,
     threads: bool = typer.Option(
         True, "--threads/--no-threads", help="Also run one process with an act thread per robot (serve --no-batch)."
     ),
 ) -> None:
     """Many robots in one server process vs one process per robot: act p50/p99 per robot, resident memory."""
+    out = docs_output(out, docs, "benchmarks.md")
     from benchmarks.fleet import run_fleet_bench
 
     try:
@@ -190,9 +205,11 @@ def bench_rollout_cmd(
     trials: int = typer.Option(3, min=1, help="Trials per robot count and link condition."),
     counts: str = typer.Option("3,10", help="Robot counts, comma-separated (the largest is started)."),
     note: str | None = typer.Option(None, help="What else ran on the machine."),
-    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Rollout section is replaced."),
+    out: Path | None = out_option("benchmarks.md", "Markdown file whose Rollout section is replaced"),
+    docs: bool = DOCS_OPTION,
 ) -> None:
     """One publish reaching 3 and 10 robots in network namespaces, by link condition (root)."""
+    out = docs_output(out, docs, "benchmarks.md")
     from benchmarks.rollout import run_rollout_bench
 
     setup_logging()
@@ -212,10 +229,12 @@ def bench_install_cmd(
     repeat: int = typer.Option(
         5, "--repeat", min=1, help="Timed `serve` starts per install (robot and full alternate)."
     ),
-    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Install section is replaced."),
+    out: Path | None = out_option("benchmarks.md", "Markdown file whose Install section is replaced"),
+    docs: bool = DOCS_OPTION,
     note: str | None = typer.Option(None, help="What else ran on the machine (replaces the default remark)."),
 ) -> None:
     """Robot install (`pip install policylib`, no torch) vs the full one: installed size, `serve` start-up time."""
+    out = docs_output(out, docs, "benchmarks.md")
     from benchmarks.install import WARMUP, run_install_bench
     from policylib.cli.common import progress
 
@@ -227,9 +246,11 @@ def bench_install_cmd(
 
 @bench_app.command("render")
 def bench_render_cmd(
-    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose sections are rendered."),
+    out: Path | None = out_option("benchmarks.md", "Markdown file whose sections are rendered"),
+    docs: bool = DOCS_OPTION,
 ) -> None:
     """Render every section of the document from its JSON record (``<doc dir>/benchmarks/<section>.json``)."""
+    out = docs_output(out, docs, "benchmarks.md")
     from benchmarks.render import render_all
 
     done = render_all(out)
@@ -247,16 +268,17 @@ def bench_network_cmd(
     only: list[str] = typer.Option(
         [], "--only", help="Run only this condition (repeatable): clean, lan, wifi, loss, partition, router, freeze."
     ),
-    out: Path = typer.Option(
-        Path("docs/benchmarks.md"),
-        help="Markdown file whose Network section is replaced; docs/controller.md beside it gets the bounds.",
+    out: Path | None = out_option(
+        "benchmarks.md", "Markdown file whose Network section is replaced; docs/controller.md beside it gets the bounds"
     ),
+    docs: bool = DOCS_OPTION,
 ) -> None:
     """Network: the fail-safe controller over real links (network namespaces, a fault proxy) with real faults.
 
     Needs root, iproute2 and a source checkout (the lab lives in tests/netlab).
     Exits 1 if any executed action was late or non-finite.
     """
+    out = docs_output(out, docs, "benchmarks.md")
     from benchmarks.network import run_network
 
     setup_logging()

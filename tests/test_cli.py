@@ -144,7 +144,8 @@ def test_fail_prints_one_line_and_exits():
     "exc, code",
     [
         (protocol.ServiceTimeout("no reply"), EXIT_UNREACHABLE),
-        (protocol.ServiceError("unknown task", code="unknown_task"), EXIT_FAILURE),
+        (protocol.ServiceError("unknown task", code="unknown_task"), EXIT_USAGE),
+        (protocol.ServiceError("not signed", code="untrusted_adapter"), EXIT_FAILURE),
         (protocol.BadReply("not msgpack"), EXIT_FAILURE),
         (UnknownTaskError("unknown task 'x'"), EXIT_USAGE),
         (ConfigError("r must be > 0"), EXIT_USAGE),

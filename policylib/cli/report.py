@@ -8,11 +8,12 @@ from pathlib import Path
 import typer
 
 from policylib.cli.common import check_task, fail, progress, run, setup_logging
+from policylib.cli.outputs import DOCS_OPTION, docs_output, out_option
 
 report_app = typer.Typer(
     invoke_without_command=True,
     help="The paper's accounting, computed from real models; with no subcommand, "
-    "regenerate docs/reproduction.md from the run records.",
+    "regenerate reproduction.md from the run records (in docs/ with --docs, else my-runs/docs/).",
 )
 
 
@@ -20,14 +21,19 @@ report_app = typer.Typer(
 def report_main(
     ctx: typer.Context,
     runs: Path = typer.Option(Path("runs"), help="Directory of run records (run.json)."),
-    docs: Path = typer.Option(Path("docs"), help="Docs directory to write into."),
+    docs: bool = DOCS_OPTION,
+    out: Path | None = out_option(
+        "", "Docs directory to write reproduction.md and figures/ into (its report/ is read)"
+    ),
 ) -> None:
-    """Regenerate docs/reproduction.md and docs/figures/*.png (when no subcommand is given)."""
+    """Regenerate reproduction.md and figures/*.png (when no subcommand is given): in docs/ with --docs."""
     if ctx.invoked_subcommand is not None:
+        if docs or out is not None:
+            fail(f"--docs and --out go after `report {ctx.invoked_subcommand}`")
         return
     from policylib.report.reproduction import build
 
-    typer.echo(str(run(build, runs, docs, study=run(_study_estimate, runs))))
+    typer.echo(str(run(build, runs, docs_output(out, docs), study=run(_study_estimate, runs))))
 
 
 #: The sweep plan of the paper's whole study, whose cost the reproduction report quotes.
@@ -45,14 +51,22 @@ def _study_estimate(runs: Path) -> list[str] | None:
 
 
 @report_app.command("params")
-def report_params(out: Path = typer.Option(Path("docs/report"), help="Directory for params.md/.json.")) -> None:
+def report_params(
+    out: Path | None = out_option("report", "Directory for params.md/.json"), docs: bool = DOCS_OPTION
+) -> None:
     """Trainable parameters per configuration (paper Table II)."""
     from policylib.report import tables
 
+    out = docs_output(out, docs, "report")
     rows = tables.params_table()
     md = tables.render_params(rows)
     tables.write(out, "params", md, rows)
+    _wrote(out, "params")
     typer.echo(md)
+
+
+def _wrote(out: Path, name: str) -> None:
+    typer.echo(f"wrote {out / name}.md and .json", err=True)
 
 
 @report_app.command("storage")
@@ -61,15 +75,18 @@ def report_storage(
     adapter: Path | None = typer.Option(None, help="Trained rank-8 adapter (full form)."),
     adapter_actor: Path | None = typer.Option(None, help="Trained rank-8 adapter (actor-only form)."),
     full: Path | None = typer.Option(None, help="Trained full fine-tune file."),
-    out: Path = typer.Option(Path("docs/report"), help="Directory for storage.md/.json."),
+    out: Path | None = out_option("report", "Directory for storage.md/.json"),
+    docs: bool = DOCS_OPTION,
 ) -> None:
     """Library storage for N = 2, 5, 10, 50 policies (paper Table III), from real files."""
     from policylib.report import tables
 
+    out = docs_output(out, docs, "report")
     sizes = run(tables.artifact_sizes, base, adapter, adapter_actor, full)
     rows = tables.storage_table(sizes)
     md = tables.render_storage(rows, sizes)
     tables.write(out, "storage", md, {"sizes": sizes, "rows": rows})
+    _wrote(out, "storage")
     typer.echo(md)
 
 
@@ -77,11 +94,13 @@ def report_storage(
 def report_flops(
     task: str = typer.Option("pick-place-v3", help="Meta-World task name (see `policylib tasks`)."),
     config: list[str] | None = typer.Option(None, help="Configurations (lora-1 .. lora-12, full); default all."),
-    out: Path = typer.Option(Path("docs/report"), help="Directory for flops.md/.json."),
+    out: Path | None = out_option("report", "Directory for flops.md/.json"),
+    docs: bool = DOCS_OPTION,
 ) -> None:
     """FLOPs per PPO env step over one real update (paper Table IV), with FlopCounterMode."""
     from policylib.report import tables
 
+    out = docs_output(out, docs, "report")
     run(check_task, task)
     bad = [c for c in (config or []) if c not in tables.configs()]
     if bad:
@@ -95,4 +114,5 @@ def report_flops(
             advance()
     md = tables.render_flops(rows)
     tables.write(out, "flops", md, rows)
+    _wrote(out, "flops")
     typer.echo(md)

@@ -449,11 +449,11 @@ def eval_cmd(
         done.append(success)
         advance()
 
-    typer.echo(f"evaluating {loaded.description} on {task}: {episodes} episodes", err=True)
     with (
         report_interrupt(lambda: _partial_eval(task, done, episodes)),
         progress(f"{task} episodes", episodes) as advance,
     ):
+        typer.echo(f"evaluating {loaded.description} on {task}: {episodes} episodes", err=True)
         res = evaluate(
             make_actor(loaded.policy, loaded.obs_norm),
             task,
