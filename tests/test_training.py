@@ -147,6 +147,7 @@ def test_sigint_then_resume(tiny_base, tiny_hp, tmp_path):
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 128 + signal.SIGINT, err[-2000:]
+    assert f"run the same command with --resume to continue (--out {out})" in err, err[-2000:]
     rec = load_record(out)
     assert rec["status"] == "interrupted" and rec["artifacts"] == {}
     stopped_at = rec["timesteps"]
