@@ -49,6 +49,7 @@ from benchmarks.serve_inproc import GAP_S, check_cost, cold_selects, inproc_act,
 from benchmarks.serve_load import measure_load
 from benchmarks.serve_report import TARGETS, print_load_summary, print_summary
 from benchmarks.serve_wire import MTLS_ROW, set_nice, wire
+from policylib.cli.outputs import DOCS_DIR, SCRATCH_DOCS_DIR
 from policylib.errors import LatencyQosError, PolicylibError
 from policylib.spec import OBS_DIM
 from policylib.stats import percentiles
@@ -362,7 +363,7 @@ def run_load_bench(
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m benchmarks.serve [run] [--n N] [--only load] [--quick] [--block B] [--out FILE] [--json]``."""
+    """``python -m benchmarks.serve [run] [--n N] [--only load] [--quick] [--block B] [--out FILE | --docs] [--json]``."""
     p = argparse.ArgumentParser(prog="python -m benchmarks.serve", description="policylib serving benchmark")
     p.add_argument("cmd", nargs="?", choices=["run"], default="run", help="run the benchmark (the default)")
     p.add_argument("--n", type=int, default=None, help="requests per act row and path (10000; 3500 with --only load)")
@@ -370,9 +371,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--quick", action="store_true", help="every row with few requests (for tests)")
     p.add_argument("--block", type=int, default=LOAD_BLOCK, help="requests per interleaved block (load section)")
     p.add_argument("--note", default=None, help="what else ran on the machine")
-    p.add_argument("--out", type=Path, default=Path("docs/benchmarks.md"))
+    p.add_argument("--out", type=Path, default=None, help=f"markdown file (default: {SCRATCH_DOCS_DIR}/benchmarks.md)")
+    p.add_argument("--docs", action="store_true", help=f"write into the tracked {DOCS_DIR}/benchmarks.md")
     p.add_argument("--json", action="store_true", help="print the figures as JSON instead of tables")
     args = p.parse_args(argv)
+    if args.out is not None and args.docs:
+        p.error("--out and --docs name two places to write: give one")
+    args.out = args.out or (DOCS_DIR if args.docs else SCRATCH_DOCS_DIR) / "benchmarks.md"
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     kw: dict[str, Any] = dict(QUICK) if args.quick else {}
     if args.n is not None:
