@@ -137,10 +137,9 @@ def exit_code(exc: BaseException) -> int | None:
     """The exit code for an exception a user can cause, or ``None`` for any other exception.
 
     :param exc: the exception.
-    :return: :data:`EXIT_UNREACHABLE` for no reply or no router, :data:`EXIT_USAGE` for an
-        ``unknown_task`` reply (the robot does not have the task asked for), :data:`EXIT_FAILURE` for any other
-        error reply or a run-time store or I/O failure, :data:`EXIT_USAGE` for bad input and
-        for a missing optional dependency.
+    :return: :data:`EXIT_UNREACHABLE` for no reply or no router, :data:`EXIT_FAILURE` for an
+        error reply or a run-time store or I/O failure, :data:`EXIT_USAGE` for bad input (an
+        ``unknown_task`` reply too: the robot has no such task) and for a missing optional dependency.
     """
     from adapters_store import errors as se
 
