@@ -48,9 +48,10 @@ def test_bench_store_writes_docs_only_with_docs(tmp_path, monkeypatch):
     assert _files(tmp_path) == {"my-runs/docs/benchmarks.md", "my-runs/docs/benchmarks/store.json"}
     assert "<!-- bench:store:start -->" in (tmp_path / "my-runs/docs/benchmarks.md").read_text()
     assert json.loads((tmp_path / "my-runs/docs/benchmarks/store.json").read_text())
-    res = CliRunner().invoke(app, ["bench", "store", "--n", "5", "--docs"])
-    assert res.exit_code == 0, res.output
-    assert {"docs/benchmarks.md", "docs/benchmarks/store.json"} <= _files(tmp_path)
+    res = CliRunner().invoke(app, ["bench", "render"])  # the records of the scratch mirror, again
+    assert res.exit_code == 0 and "rendered store into my-runs/docs/benchmarks.md" in res.stdout, res.output
+    res = CliRunner().invoke(app, ["bench", "render", "--docs"])  # the tracked docs: no record here
+    assert res.exit_code == EXIT_USAGE and "no benchmark records beside docs/benchmarks.md" in res.stderr
     res = CliRunner().invoke(app, ["bench", "render", "--docs", "--out", "x.md"])
     assert res.exit_code == EXIT_USAGE and "--out and --docs name two places" in res.stderr
 
