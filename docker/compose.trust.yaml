@@ -6,9 +6,9 @@
 # TRUST_DIR is a directory of public keys (*.pub, from `policylib keys generate`); a select
 # or push of an adapter without a valid signature by one of them is refused
 # (untrusted_adapter). The shipped library is signed with the DEMO key only, which no
-# deployment trusts: the one-shot `trust-init` signs every task of the store with
-# SIGNING_KEY (a private key whose .pub is in TRUST_DIR, readable by uid 1000) before the
-# server starts, so START_TASK and the plan's tasks serve. A SIGNING_KEY that is not in
+# deployment trusts: the one-shot `trust-init` (`policylib library sign`) signs every task
+# of the library in the store with SIGNING_KEY (a private key whose .pub is in TRUST_DIR,
+# readable by uid 1000) before the server starts, so START_TASK and the plan's tasks serve. A SIGNING_KEY that is not in
 # TRUST_DIR stops trust-init with one error line, and the server does not start. See
 # docker/README.md.
 
@@ -20,8 +20,8 @@ services:
       dockerfile: docker/Dockerfile
       target: robot
     init: true
-    entrypoint: ["python", "-m", "policylib.library.signing"]
-    command: ["--store", "/data/store", "--key", "/keys/signing.key", "--trust", "/trust"]
+    entrypoint: ["policylib"]
+    command: ["library", "sign", "--store", "/data/store", "--key", "/keys/signing.key", "--trust", "/trust"]
     volumes:
       - store:/data
       - type: bind

@@ -76,6 +76,8 @@ EXTRAS: dict[str, str] = {
     "mujoco": "train",
     "matplotlib": "train",
     "tqdm": "train",
+    "imageio": "train",
+    "imageio_ffmpeg": "train",
     "ray": "sweep",
     "psutil": "bench",
     "websockets": "bench",

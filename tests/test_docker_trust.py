@@ -45,9 +45,10 @@ def _mapped(words: list[str], mounts: dict[str, Path]) -> list[str]:
 
 
 def _trust_init(mounts: dict[str, Path]) -> subprocess.CompletedProcess[str]:
+    """The overlay's ``trust-init`` command (``policylib library sign ...``) with its mounts mapped."""
     words = _mapped(_service("trust-init"), mounts)
-    assert words[:3] == ["python", "-m", "policylib.library.signing"]
-    cmd = [sys.executable, *words[1:]]
+    assert words[:3] == ["policylib", "library", "sign"]
+    cmd = [sys.executable, "-m", *words]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=REPO, env=subprocess_env())
 
 
@@ -90,9 +91,9 @@ def test_without_trust_init_the_server_refuses_its_demo_signed_start_task(deploy
 def test_trust_init_then_the_server_serves_the_start_task_signed_by_the_key(deployment, tmp_path):
     first = _trust_init(deployment)
     assert first.returncode == 0, first.stderr
-    assert "signed 6 task(s)" in first.stderr and START_TASK in first.stderr
+    assert f"signed {START_TASK} as alice" in first.stdout and "6 of 6 tasks signed as alice" in first.stdout
     again = _trust_init(deployment)  # a restart of the one-shot adds nothing
-    assert again.returncode == 0 and "all were signed already" in again.stderr, again.stderr
+    assert again.returncode == 0 and "0 of 6 tasks signed as alice" in again.stdout, again.stderr
     proc, endpoint = _server(deployment, tmp_path / "serve.log")
     try:
         st = None
@@ -116,6 +117,7 @@ def test_trust_init_refuses_a_key_the_server_does_not_trust(deployment, tmp_path
     p = _trust_init({**deployment, "/keys/signing.key": other})
     last = p.stderr.strip().splitlines()[-1]
     assert p.returncode == 2 and last.startswith("error: ") and "is not among the trusted keys (alice" in last, p.stderr
+    assert "signed" not in p.stdout
     missing = _trust_init({**deployment, "/keys/signing.key": tmp_path / "nothing.key"})
     last = missing.stderr.strip().splitlines()[-1]
     assert missing.returncode == 2 and last.startswith("error: ") and "nothing.key" in last, missing.stderr

@@ -8,28 +8,27 @@ policy on; nothing else trusts it by default. Deployments sign their adapters wi
 own keys (``policylib keys generate``, ``policylib sign``) and trust only those.
 
 :func:`sign_library` signs every task of a library's listing into its store (signature
-objects linked to each adapter, ``Store.add_signature``); run ``python -m
-policylib.library.signing`` to sign the shipped library again after a rebuild.
+objects linked to each adapter, ``Store.add_signature``), or into a robot's store
+(``policylib library sign --key KEY``: the shipped library under a deployment's own key);
+run ``python -m policylib.library.signing`` to sign the shipped library again after a rebuild.
 :func:`~policylib.library.seed.seed_store` copies a library's signatures with its adapters.
-:func:`sign_store` signs every task of a store with a deployment's key (``python -m
-policylib.library.signing --store DIR --key NAME.key --trust KEYS``: the bootstrap of a
-server with ``--trust`` on a store seeded from the DEMO-signed library).
 """
 
 from __future__ import annotations
 
 import logging
-import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
-from policylib.errors import ArtifactError, PolicylibError
+from policylib.errors import ArtifactError
 from policylib.library import LIBRARY_DIR, read_listing
-from policylib.library.seed import library_signatures
+from policylib.library.seed import library_signatures, seed_store
 
 if TYPE_CHECKING:
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from adapters_store import Store
 
 __all__ = [
     "DEMO_KEY_DIR",
@@ -37,7 +36,7 @@ __all__ = [
     "DEMO_PUBLIC_KEY",
     "DEMO_SIGNER",
     "sign_library",
-    "sign_store",
+    "check_trusted",
 ]
 
 logger = logging.getLogger(__name__)
@@ -73,80 +72,73 @@ def _load_key(key: Path) -> Ed25519PrivateKey:
 
 
 def sign_library(
-    library: Path = LIBRARY_DIR, key: Path = DEMO_PRIVATE_KEY, signer: str | None = None
+    library: Path = LIBRARY_DIR, key: Path = DEMO_PRIVATE_KEY, signer: str | None = None, store: Store | None = None
 ) -> dict[str, str]:
-    """Sign every task of a library's listing with ``key`` and store the signatures in its store.
+    """Sign every task of a library's listing with ``key`` and store the signatures in a store.
 
     A task whose adapter already carries a signature by this key for that task and base is
-    left as it is, so signing again adds nothing.
+    left as it is, so signing again adds nothing. Signing into a robot's store (``store``)
+    is how a deployment brings the shipped library under its own key: a store that holds
+    no base is seeded from the library first (:func:`~policylib.library.seed.seed_store`),
+    and ``serve --trust KEY.pub`` then accepts the library's tasks.
 
     :param library: library directory (``library.json`` and ``store/``; default: the shipped one).
     :param key: the private key file (default: the DEMO key).
     :param signer: the signer's name (default: the key file's stem).
-    :raises ArtifactError: no listing there.
+    :param store: the store to sign into (default: the library's own store).
+    :raises ArtifactError: no listing there, or ``store`` holds another base or lacks the
+        library's adapters.
     :raises ConfigError: the key cannot be loaded.
     :return: ``{task: signature object digest}`` of the signatures added.
     """
     from adapters_store import Store
-
-    listing = read_listing(library)
-    base = listing["base"]["digest"]
-    tasks = {task: (entry["adapter"], base) for task, entry in listing["tasks"].items()}
-    return _sign_tasks(Store(Path(library) / "store"), tasks, key, signer, str(library))
-
-
-def _sign_tasks(
-    store: Any, tasks: dict[str, tuple[str, str]], key: Path, signer: str | None, where: str
-) -> dict[str, str]:
-    """Sign each ``{task: (adapter digest, base digest)}`` with ``key`` into ``store``, unless signed already."""
     from policylib.trust import key_id, parse_signature, sign_adapter
 
+    listing = read_listing(library)
     private_key = _load_key(key)
     kid, name = key_id(private_key), signer if signer is not None else Path(key).stem
+    base = listing["base"]["digest"]
+    if store is None:
+        store = Store(Path(library) / "store")
+    else:
+        seed_store(store, library)
+        _check_holds(store, listing, library)
     added: dict[str, str] = {}
-    for task, (adapter, base) in sorted(tasks.items()):
+    for task, entry in sorted(listing["tasks"].items()):
+        adapter = entry["adapter"]
         have = [parse_signature(doc).statement for doc in store.signatures(adapter)]
         if any(st.key_id == kid and st.task == task and st.base == base for st in have):
             continue
         added[task] = str(store.add_signature(adapter, sign_adapter(private_key, name, adapter, task, base)))
-    logger.info("signed %d of %d tasks of %s with %s (%s)", len(added), len(tasks), where, name, kid)
+    logger.info("signed %d of %d tasks of %s with %s (%s)", len(added), len(listing["tasks"]), library, name, kid)
     return added
 
 
-def sign_store(store: Path, key: Path, signer: str | None = None, trust: Sequence[Path] = ()) -> dict[str, str]:
-    """Sign the adapter every task of a store points at with ``key`` (its ``base_digest``), in that store.
+def check_trusted(key: Path, trust: Sequence[Path]) -> None:
+    """Refuse to sign with a key that the server will not trust: its signatures would serve nothing.
 
-    This brings a store seeded from the shipped (DEMO-signed) library under a deployment's
-    own key, so that ``policylib serve --trust`` can select its tasks. Signing again adds nothing.
-
-    :param store: the store directory.
     :param key: the private key file (``NAME.key``).
-    :param signer: the signer's name (default: the key file's stem).
-    :param trust: the public keys (files or directories of ``*.pub``) the server will trust:
-        if given, ``key`` must be one of them (else the signatures would serve nothing).
-    :raises ConfigError: the key cannot be loaded, or it is not among ``trust``.
-    :raises ArtifactError: a task points at an object that is not an adapter of a base.
-    :return: ``{task: signature object digest}`` of the signatures added.
+    :param trust: the public keys (files or directories of ``*.pub``) of the server's ``--trust``.
+    :raises ConfigError: the key cannot be loaded, or its public half is not among ``trust``.
     """
-    from adapters_store import Store, formats
     from policylib.errors import ConfigError
     from policylib.trust import TrustSet, key_id
 
-    if trust:
-        kid = key_id(_load_key(key))
-        trusted = TrustSet.from_paths(trust)
-        if kid not in trusted:
-            known = ", ".join(trusted.describe()) or "no key"
-            raise ConfigError(f"{key} ({kid}) is not among the trusted keys ({known}): its signatures would not serve")
-    st = Store(store)
-    tasks: dict[str, tuple[str, str]] = {}
-    for task, digest in st.refs().items():
-        parsed = formats.parse_object(st.get(digest), source=f"{task} ({digest})")
-        base = parsed.meta.get("base_digest")
-        if parsed.kind != formats.KIND_ADAPTER or not isinstance(base, str):
-            raise ArtifactError(f"task {task} of {store} points at {digest}, not an adapter of a base")
-        tasks[task] = (str(digest), base)
-    return _sign_tasks(st, tasks, key, signer, str(store))
+    kid, trusted = key_id(_load_key(key)), TrustSet.from_paths(trust)
+    if kid not in trusted:
+        known = ", ".join(trusted.describe()) or "no key"
+        raise ConfigError(f"{key} ({kid}) is not among the trusted keys ({known}): its signatures would not serve")
+
+
+def _check_holds(store: Store, listing: dict, library: Path) -> None:
+    """Refuse a store that lacks the library's base or one of its adapters (it was seeded from another base)."""
+    missing = [t for t, e in sorted(listing["tasks"].items()) if not store.has(e["adapter"])]
+    if not store.has(listing["base"]["digest"]) or missing:
+        lacks = "base" if not store.has(listing["base"]["digest"]) else f"adapters for {', '.join(missing)}"
+        raise ArtifactError(
+            f"store {store.root} lacks library {library}'s {lacks}: sign into a store seeded from the "
+            "library (a store that holds no base yet is seeded first)"
+        )
 
 
 def _check_signed(library: Path) -> None:
@@ -156,35 +148,8 @@ def _check_signed(library: Path) -> None:
         raise ArtifactError(f"library {library} has unsigned tasks: {', '.join(unsigned)}")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m policylib.library.signing``: sign the shipped library again with the DEMO key;
-    with ``--store DIR --key NAME.key [--trust KEYS]``, sign every task of a store with that key
-    (the bootstrap of a server started with ``--trust``, e.g. ``docker/compose.trust.yaml``).
-    Exit 0, or 2 after one ``error:`` line."""
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m policylib.library.signing", description=main.__doc__)
-    p.add_argument("--store", type=Path, help="Sign every task of this store (default: the shipped library).")
-    p.add_argument("--key", type=Path, help="Private key file (NAME.key); needed with --store.")
-    p.add_argument("--signer", help="Signer's name (default: the key file's stem).")
-    p.add_argument("--trust", type=Path, action="append", default=[], help="A trusted public key or directory.")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    if args.store is None:
-        for task, digest in sign_library().items():
-            logger.info("signed %s: %s", task, digest)
-        _check_signed(LIBRARY_DIR)
-        return 0
-    if args.key is None:
-        p.error("--store needs --key")
-    try:
-        added = sign_store(args.store, args.key, args.signer, args.trust)
-    except (PolicylibError, OSError) as e:
-        sys.stderr.write(f"error: {' '.join(str(e).split())}\n")
-        return 2
-    logger.info("signed %d task(s) of %s: %s", len(added), args.store, ", ".join(added) or "all were signed already")
-    return 0
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    for task, digest in sign_library().items():
+        logger.info("signed %s: %s", task, digest)
+    _check_signed(LIBRARY_DIR)
