@@ -27,16 +27,13 @@ from policylib.cli.common import (
     check_zenoh_options,
     client_config,
     fail,
-    progress,
     read_input,
     run,
     setup_logging,
     warn,
     zenoh_mode_option,
 )
-from policylib.exitcodes import report_interrupt
 from policylib.spec import EVAL_EPISODES, METAWORLD_V3_TASKS, SUCCESS_THRESHOLD
-from policylib.stats import wilson_interval
 
 TASK_HELP = "Meta-World task name, e.g. pick-place-v3 (see `policylib tasks`)."
 _RECORD_KEYS = ("status", "task", "mode", "timesteps", "timesteps_to_success", "env_steps_per_second", "wall_seconds")
@@ -421,17 +418,6 @@ def _check_eval_policy(policy: Path, task: str, force: bool) -> None:
         check_adapter_task(data, str(policy), task, force=force)
 
 
-def _partial_eval(task: str, done: list[bool], episodes: int) -> str:
-    """What an interrupted ``eval`` ran: the episodes done, their success rate and interval."""
-    if not done:
-        return f"{task}: no episode finished of {episodes}"
-    lo, hi = wilson_interval(sum(done), len(done))
-    return (
-        f"{task}: {len(done)} of {episodes} episodes done, success {sum(done) / len(done):.2%} "
-        f"({sum(done)}/{len(done)}), 95% Wilson [{lo:.2%}, {hi:.2%}]"
-    )
-
-
 def eval_cmd(
     policy: Path = typer.Option(..., help="A base/full policy file, or an adapter (then also --base)."),
     task: str = typer.Option(..., help=TASK_HELP),
@@ -467,31 +453,13 @@ def eval_cmd(
     if episodes <= 0:
         fail("--episodes must be > 0")
     run(_check_eval_policy, policy, task, force)
+    from policylib.cli.episodes import run_episodes
     from policylib.files.artifacts import load_policy
-    from policylib.train.evaluate import evaluate, make_actor
+    from policylib.train.evaluate import make_actor
 
     loaded = run(load_policy, policy, base)
-    done: list[bool] = []
-
-    def on_episode(success: bool) -> None:
-        done.append(success)
-        advance()
-
-    with (
-        report_interrupt(lambda: _partial_eval(task, done, episodes)),
-        progress(f"{task} episodes", episodes) as advance,
-    ):
-        typer.echo(f"evaluating {loaded.description} on {task}: {episodes} episodes", err=True)
-        res = run(
-            evaluate,
-            make_actor(loaded.policy, loaded.obs_norm),
-            task,
-            episodes=episodes,
-            seed=seed,
-            on_episode=on_episode,
-            gym_env=gym_env,
-            video=spec,
-        )
+    actor = make_actor(loaded.policy, loaded.obs_norm)
+    res = run_episodes(actor, task, episodes, loaded.description, seed=seed, gym_env=gym_env, video=spec)
     if spec is not None:
         n = min(spec.episodes, res.episodes)
         typer.echo(f"video: {spec.path} ({'the first ' if n > 1 else ''}{n} episode{'s' if n > 1 else ''})", err=True)
