@@ -108,7 +108,7 @@ def test_select_by_task_digest_and_prefix(served):
     st = _status(ep)
     assert (st.active_task, st.adapter) == ("hammer-v3", HAMMER)  # the task its ref names, not the digest
     p = _supervisor("select", "drawr-open-v3", endpoint=ep)
-    assert p.returncode == 1 and "did you mean drawer-open-v3" in p.stderr, p.stderr
+    assert p.returncode == 2 and "did you mean drawer-open-v3" in p.stderr, p.stderr  # an unknown task: bad input
     p = _supervisor("select", DRAWER[7:], endpoint=ep)  # a full digest as bare hex
     assert p.returncode == 0 and DRAWER in p.stdout, p.stderr
     assert (_status(ep).active_task, _status(ep).adapter) == ("drawer-open-v3", DRAWER)
