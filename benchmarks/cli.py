@@ -69,6 +69,9 @@ def bench_serve_cmd(
     cpu_latency: bool = typer.Option(
         False, "--cpu-latency", help="With --only rate: repeat the run holding a CPU latency request of 0 µs."
     ),
+    contention: bool = typer.Option(
+        False, "--contention", help="With --only rate: repeat the run beside two CPU-bound processes of its own."
+    ),
     quick: bool = typer.Option(False, "--quick", help="Every row with few requests (a smoke run)."),
     out: Path | None = out_option("benchmarks.md", "Markdown file whose Serve sections are replaced"),
     docs: bool = DOCS_OPTION,
@@ -93,7 +96,8 @@ def bench_serve_cmd(
     if only == "rate":
         from benchmarks.rate import run_rate_bench
 
-        res = run(run_rate_bench, out, cpu_latency=cpu_latency, note=note, quick=quick, **({"n": n} if n else {}))
+        kw = {"n": n} if n else {}
+        res = run(run_rate_bench, out, cpu_latency=cpu_latency, contention=contention, note=note, quick=quick, **kw)
     elif only == "load":
         res = run(run_load_bench, out, kw.get("n", 3500), note=note, show=not as_json)
     else:
@@ -218,6 +222,29 @@ def bench_rollout_cmd(
         fail(f"--counts must name robot counts >= 1, got {counts!r}")
     run(run_rollout_bench, out, counts=ns, trials=trials, note=note)
     typer.echo(f"wrote the Rollout section of {out}")
+
+
+@bench_app.command("prefetch")
+def bench_prefetch_cmd(
+    source: list[str] = typer.Option(
+        [], "--source", help="local (the robot's store) or registry (serve --registry); repeatable. Default: both."
+    ),
+    steps: int = typer.Option(20, min=1, help="Cold selects per round (the prefetched plan has one step more)."),
+    rounds: int = typer.Option(2, min=1, help="Rounds per source: a cold plan, then a prefetched one."),
+    duration: float = typer.Option(0.2, min=0.01, help="Seconds each plan step lasts."),
+    note: str | None = typer.Option(None, help="What else ran on the machine."),
+    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Prefetch section is replaced."),
+) -> None:
+    """Select p50/p99 inside a plan (the next task prefetched) against cold selects (adapter not cached)."""
+    from benchmarks.prefetch import SOURCES, run_prefetch_bench
+
+    bad = [s for s in source if s not in SOURCES]
+    if bad:
+        fail(f"--source must be one of {', '.join(SOURCES)}, got {', '.join(bad)}")
+    setup_logging()
+    kw = {"sources": tuple(source)} if source else {}
+    run(run_prefetch_bench, out, steps=steps, rounds=rounds, duration_s=duration, note=note, **kw)
+    typer.echo(f"wrote the Prefetch section of {out}")
 
 
 @bench_app.command("install")

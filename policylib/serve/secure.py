@@ -113,7 +113,7 @@ def role_rules(robot: str, role: str) -> list[Grant]:
 
     - controller: query ``act``; publish on ``events/controller`` (its episode reports), never
       on the server's ``events``;
-    - supervisor: query ``select``; subscribe to ``events/**`` (the server's and the
+    - supervisor: query ``select`` and ``prefetch``; subscribe to ``events/**`` (the server's and the
       controller's events) and query the liveliness token ``alive``, by name or with a
       wildcard for the robot id (:func:`view_grants`: ``policylib robots``, ``events``,
       ``status --watch --robot '*'``);
@@ -139,7 +139,7 @@ def role_rules(robot: str, role: str) -> list[Grant]:
             Grant(("declare_subscriber",), "egress", (f"{k.events}/**",)),  # who listens: declarations only
         ]
     elif role == "supervisor":
-        grants += _query([k.select])
+        grants += _query([k.select, k.prefetch])
         grants += view_grants(f"{KEY_PREFIX}/{robot}") + view_grants()
     elif role == "trainer":
         grants += _query([k.add])
