@@ -9,6 +9,7 @@ from typing import Any
 import typer
 
 from policylib.cli.common import JSON_OPTION, fail, run, setup_logging, user_errors
+from policylib.cli.outputs import DOCS_OPTION, docs_output, out_option
 from policylib.report.heldout import HELDOUT_EPISODES, HELDOUT_SECOND_SEED, HELDOUT_SEED
 from policylib.spec import SUCCESS_THRESHOLD
 
@@ -112,7 +113,8 @@ def library_sign(
 
 @library_app.command("frames")
 def library_frames_cmd(
-    out: Path = typer.Option(Path("docs/img"), "--out", help="Directory to write <task>.png into.", file_okay=False),
+    out: Path | None = out_option("img", "Directory to write <task>.png into"),
+    docs: bool = DOCS_OPTION,
     task: list[str] | None = typer.Option(None, "--task", help="Only this task of the library (repeatable)."),
     size: int = typer.Option(240, help="Width and height of each frame in pixels."),
     seed: int = typer.Option(1000, help="Evaluation seed of the episode."),
@@ -125,6 +127,7 @@ def library_frames_cmd(
     from policylib.library import LIBRARY_DIR
     from policylib.report.frames import library_frames
 
+    out = docs_output(out, docs, "img")
     out.mkdir(parents=True, exist_ok=True)
     done = run(library_frames, out, library or LIBRARY_DIR, task or None, size, seed)
     for t, d in done.items():
