@@ -26,7 +26,6 @@ from policylib.cli.common import (
     check_zenoh_options,
     client_config,
     fail,
-    progress,
     read_parsed,
     run,
     setup_logging,
@@ -451,21 +450,13 @@ def eval_cmd(
     if episodes <= 0:
         fail("--episodes must be > 0")
     run(_check_eval_policy, policy, task, force)
+    from policylib.cli.episodes import run_episodes
     from policylib.files.artifacts import load_policy
-    from policylib.train.evaluate import evaluate, make_actor
+    from policylib.train.evaluate import make_actor
 
     loaded = run(load_policy, policy, base)
-    with progress(f"{task} episodes", episodes) as advance:
-        res = run(
-            evaluate,
-            make_actor(loaded.policy, loaded.obs_norm),
-            task,
-            episodes=episodes,
-            seed=seed,
-            on_episode=lambda _: advance(),
-            gym_env=gym_env,
-            video=spec,
-        )
+    actor = make_actor(loaded.policy, loaded.obs_norm)
+    res = run_episodes(actor, task, episodes, loaded.description, seed=seed, gym_env=gym_env, video=spec)
     if spec is not None:
         n = min(spec.episodes, res.episodes)
         typer.echo(f"video: {spec.path} ({'the first ' if n > 1 else ''}{n} episode{'s' if n > 1 else ''})", err=True)
