@@ -38,6 +38,7 @@ Nothing here imports torch; only :mod:`json`, :mod:`struct` and :mod:`numpy`.
 from __future__ import annotations
 
 import json
+import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -88,6 +89,7 @@ __all__ = [
     "adapter_meta_v2",
     "adapter_meta_version",
     "upgrade_adapter_meta",
+    "upgrade_adapter",
     "make_metadata",
     "read_header",
     "parse_object",
@@ -458,3 +460,30 @@ def validate_object(
     if base is None:
         raise IncompatibleAdapter(f"{w}cannot validate adapter without its base {parsed.meta.get('base_digest')!r}")
     return validate_adapter(data, base, source=source)
+
+
+def upgrade_adapter(data: bytes | bytearray | memoryview, *, source: str | None = None) -> bytes:
+    """Return a format version 2 copy of an adapter file (a version 2 file comes back as it is).
+
+    Only the header changes: the meta gets the version 2 layout
+    (:func:`upgrade_adapter_meta`) and the version stamp says ``"2"``; the tensor data
+    section is copied byte for byte, so the adapter computes exactly what it did.
+
+    :param data: the adapter file bytes (format version 1 or 2).
+    :param source: file name or digest for error messages.
+    :return: the version 2 file bytes.
+    :raises InvalidObject: (a subclass) ``data`` is not a well-formed adapter.
+    """
+    parsed = parse_object(data, source=source)
+    if parsed.kind != KIND_ADAPTER:
+        raise BadMetadata(f"{where(source)}wrong kind: expected an adapter, got {parsed.kind!r}")
+    if parsed.version == FORMAT_V2:
+        return bytes(data)
+    metadata = {**parsed.metadata, **make_metadata(KIND_ADAPTER, upgrade_adapter_meta(parsed.meta))}
+    entries = {
+        n: {"dtype": t.dtype, "shape": list(t.shape), "data_offsets": list(t.offsets)}
+        for n, t in parsed.tensors.items()
+    }
+    header = json.dumps({"__metadata__": metadata, **entries}, separators=(",", ":")).encode()
+    header += b" " * (-len(header) % 8)  # safetensors aligns the data section to 8 bytes
+    return struct.pack("<Q", len(header)) + header + bytes(data[parsed.data_offset :])

@@ -7,9 +7,11 @@ import os
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from adapters_store import Store, formats
+from adapters_store.errors import BadMetadata
 from policylib.errors import ArtifactError
 from policylib.library import LIBRARY_DIR, listing_path, open_library, read_listing
 from policylib.library.seed import read_object, seed_store
@@ -71,6 +73,61 @@ def test_selection_matches_a_recount_of_the_committed_records(listing):
         assert (sel["runs_considered"], sel["runs_reached_bar"]) == (len(finished), len(solved)), (task, stale)
         assert entry["runs_considered"] == len(finished) and sel["rule"] and sel["statement"]
         assert sel["policylib_versions"] == sorted({r["policylib_version"] for r in finished})
+
+
+V1_ADAPTER = Path(__file__).parent / "data" / "basketball-v3.format-v1.safetensors"
+
+
+def test_shipped_adapters_are_format_v2(listing):
+    """Every shipped adapter, current or in a task's history, is format version 2, and the listing names its ``r``."""
+    objects = [p.read_bytes() for p in sorted((LIBRARY_DIR / "store" / "objects").rglob("*")) if p.is_file()]
+    parsed = [formats.parse_object(data) for data in objects if not data.startswith(b"{")]  # not a signature
+    adapters = [p for p in parsed if p.kind == "adapter"]
+    assert len(adapters) == 8 and all(p.version == formats.FORMAT_V2 and "rank" not in p.meta for p in adapters)
+    for entry in listing["tasks"].values():
+        assert formats.parse_object(read_object(entry["adapter"])).lora_config["r"] == entry["r"]
+        assert "rank" not in entry
+
+
+def test_a_format_v1_adapter_still_serves_as_its_v2_upgrade(tmp_path, listing):
+    """The basketball adapter as it shipped in format version 1 (flat ``rank``/``targets``) still validates,
+    is taken by a store, upgrades to exactly the shipped version 2 object, and acts bit for bit like it."""
+    from adapters_store.names import digest_of
+    from policylib.serve.runtime import Runtime
+
+    v1 = V1_ADAPTER.read_bytes()
+    base = read_object(listing["base"]["digest"])
+    parsed = formats.validate_adapter(v1, base)
+    assert parsed.version == formats.FORMAT_V1 and parsed.meta["rank"] == 8 and parsed.lora_config["r"] == 8
+    v2 = formats.upgrade_adapter(v1)
+    assert str(digest_of(v2)) == listing["tasks"]["basketball-v3"]["adapter"]  # the shipped object is its upgrade
+    assert formats.upgrade_adapter(v2) == v2
+    store = Store(tmp_path / "store")
+    store.put(base, kind="base")
+    store.add_adapter(v1, "basketball-v1")
+    store.add_adapter(v2, "basketball-v3")
+    obs = np.random.default_rng(0).normal(size=(20, 39)).astype(np.float32)
+    for merge in (False, True):
+        rt = Runtime(store, merge=merge)
+        acts = {}
+        for task in ("basketball-v1", "basketball-v3"):
+            rt.select(task)
+            rt.settle(10)
+            acts[task] = np.stack([rt.act(o).action for o in obs])
+        rt.close()
+        assert np.array_equal(acts["basketball-v1"], acts["basketball-v3"]), merge
+    with pytest.raises(BadMetadata, match="wrong kind: expected an adapter, got 'base'"):
+        formats.upgrade_adapter(base)
+
+
+def test_an_older_listing_names_the_rank_r(tmp_path, listing):
+    """A listing written with the older key ``rank`` reads as ``r``."""
+    old = {
+        **listing,
+        "tasks": {t: {("rank" if k == "r" else k): v for k, v in e.items()} for t, e in listing["tasks"].items()},
+    }
+    tmp_path.joinpath("library.json").write_text(json.dumps(old))
+    assert read_listing(tmp_path)["tasks"] == listing["tasks"]
 
 
 def test_shipped_artifacts_stay_small(listing):

@@ -100,7 +100,7 @@ def library_list(
         if m.verdict == BELOW_BAR:
             below.append((task, m))
         typer.echo(
-            f"{task:32s} r{e['rank']:<2d} success {_pct(e.get('eval_success'))}  {_heldout(e)}  "
+            f"{task:32s} r{e['r']:<2d} success {_pct(e.get('eval_success'))}  {_heldout(e)}  "
             f"{_MARKS.get(m.verdict, m.verdict).format(bar=bar)}  {e['adapter']}"
         )
         sel = e.get("selection") or {}

@@ -53,15 +53,20 @@ def read_listing(library: Path = LIBRARY_DIR) -> dict[str, Any]:
 
     :param library: library directory (default: the shipped one).
     :raises ArtifactError: the listing is missing or unreadable.
-    :return: the listing: ``{"base": {"digest", ...}, "success_bar", "tasks": {task: {"adapter", ...}}}``.
+    :return: the listing: ``{"base": {"digest", ...}, "success_bar", "tasks": {task: {"adapter", "r", ...}}}``
+        (an entry's LoRA rank is ``r``; the ``rank`` of older listings is read as ``r``).
     """
     p = listing_path(library)
     try:
-        return json.loads(p.read_text())
+        listing = json.loads(p.read_text())
     except FileNotFoundError:
         raise ArtifactError(f"no policy library at {library} (missing {LISTING_FILE})") from None
     except (OSError, ValueError) as e:
         raise ArtifactError(f"unreadable library listing {p}: {e}") from None
+    for entry in (listing.get("tasks") or {}).values():
+        if isinstance(entry, dict) and "rank" in entry:  # older listings name it "rank"
+            entry.setdefault("r", entry.pop("rank"))
+    return listing
 
 
 def open_library(root: Path | None = None, library: Path = LIBRARY_DIR) -> Store:

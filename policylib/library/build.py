@@ -107,7 +107,7 @@ def _plan(base_run: Path, adapter_runs: list[Path]) -> _Plan:
     adapters: dict[str, bytes] = {}
     for task, (run, _rec) in best.items():
         f = run / "adapter.actor.safetensors"
-        adapters[task] = _read_bytes(f, "")
+        adapters[task] = formats.upgrade_adapter(_read_bytes(f, ""), source=str(f))  # the library ships version 2
         formats.validate_adapter(adapters[task], base_bytes, source=str(f))
     return _Plan(base_file, base_rec, by_task, best, adapters)
 
@@ -116,7 +116,7 @@ def _task_entry(run: Path, rec: dict[str, Any], data: bytes, selection: dict[str
     fe = rec.get("final_eval") or {}
     return {
         "adapter": str(digest_of(data)),
-        "rank": rec["rank"],
+        "r": rec["rank"],
         "size_bytes": len(data),
         "eval_success": fe.get("success_rate"),
         "eval_episodes": fe.get("episodes"),

@@ -111,7 +111,7 @@ def build_placeholder_library(
         res = store.add_adapter(path, task)
         entries[task] = {
             "adapter": str(res.digest),
-            "rank": r,
+            "r": r,
             "size_bytes": res.size,
             "eval_success": None,
             "reached_bar": False,

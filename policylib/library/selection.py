@@ -141,7 +141,7 @@ def _chosen_record(entry: dict[str, Any], task: str, records: list[dict[str, Any
         if run and _run_of(r) == run:
             return r
     for r in records:
-        if (r["task"], r["mode"], r.get("rank"), r.get("seed")) == (task, "lora", entry.get("rank"), entry.get("seed")):
+        if (r["task"], r["mode"], r.get("rank"), r.get("seed")) == (task, "lora", entry.get("r"), entry.get("seed")):
             return r
     return None
 

@@ -94,7 +94,7 @@ def heldout_lines(library: Path = LIBRARY_DIR) -> list[str]:
         "|---|---|---|---|---|---|---|",
     ]
     rows = [("base", listing["base"]["task"], listing["base"])]
-    rows += [(f"adapter r{e.get('rank')}", task, e) for task, e in listing.get("tasks", {}).items()]
+    rows += [(f"adapter r{e.get('r')}", task, e) for task, e in listing.get("tasks", {}).items()]
     for kind, task, e in rows:
         m = mark_of(e, bar)
         pooled = m.figure().removeprefix("held-out ") if m.episodes else "not measured"
