@@ -270,7 +270,7 @@ def seeded_store(dest: Path) -> tuple[Path, str]:
     """A store at ``dest`` seeded with the shipped library, and the task a timed start selects.
 
     :param dest: the store's directory (created).
-    :raises ArtifactError: the shipped library is missing or unreadable.
+    :raises AdapterError: the shipped library is missing or unreadable.
     :return: ``(dest, task)``: the library's first task.
     """
     from adapters_store import Store

@@ -172,5 +172,5 @@ def cold_selects(store_dir: Path, n: int) -> dict[str, float]:
         if i > 0:
             if r.cached:
                 raise ServingError("a select with an empty cache budget was served from the cache")
-            swaps.append(r.swap_ms / 1e3)
+            swaps.append(r.select_ms / 1e3)
     return percentiles(swaps, 1e3)

@@ -54,7 +54,7 @@ EXPLANATION = (
     "work (decode, `Runtime.act`, encode, client decode) weighs more against it. "
     "The mTLS row adds TLS encryption of every message on both ends and the server's access-control check of "
     "each query and reply to the act row. "
-    "Select times are measured by the server (`swap_ms` in the reply: everything up to the reference swap). "
+    "Select times are measured by the server (`select_ms` in the reply: everything up to the reference swap). "
     "The memory per SB3 policy counts the whole torch module (actor and critic), which is what loading a "
     "policy per task holds."
 )

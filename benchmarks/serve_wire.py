@@ -206,7 +206,7 @@ def _cached_selects(client: Any, n_select: int) -> tuple[list[float], list[float
         if i >= 2:  # both adapters are cached from the third select on
             if not ack.cached:
                 raise ServingError("a select of an adapter selected before was not served from the cache")
-            swaps.append(ack.swap_ms / 1e3)
+            swaps.append(ack.select_ms / 1e3)
     return swaps, rtts
 
 

@@ -372,11 +372,11 @@ def run_soak(
     :param warmup_s: RSS growth is measured from then (default: 5 minutes, or a fifth of a shorter run).
     :param seed: seed of the Meta-World envs.
     :param floor_s: seconds of the floor measured before the soak (:mod:`benchmarks.soak_floor`); 0 skips it.
-    :raises ArtifactError: no library, or one with fewer than two Meta-World tasks.
+    :raises AdapterError: no library, or one with fewer than two Meta-World tasks.
     :raises ConfigError: a negative ``floor_s``.
     :return: the report (``buckets``, ``executed``, ``rss``, ``totals``, ``targets``, ``floor``, ...).
     """
-    from policylib.errors import ArtifactError, ConfigError
+    from policylib.errors import AdapterError, ConfigError
     from policylib.library import LIBRARY_DIR, open_library, read_listing
     from policylib.serve import zconfig
     from policylib.serve.client import PolicyClient
@@ -387,7 +387,7 @@ def run_soak(
     library = Path(library or LIBRARY_DIR)
     tasks = [t for t in sorted(read_listing(library).get("tasks") or {}) if t in METAWORLD_V3_TASKS]
     if len(tasks) < 2:
-        raise ArtifactError(f"the library at {library} needs at least two Meta-World tasks to switch between")
+        raise AdapterError(f"the library at {library} needs at least two Meta-World tasks to switch between")
     cfg = {
         "minutes": minutes,
         "hz": hz,

@@ -9,10 +9,11 @@ exception into the code of its error reply (``internal`` for anything without on
 .. code-block:: text
 
     PolicylibError
-    ├── UnknownTaskError          unknown_task
+    ├── UnknownTaskError          bad_request   (not a task of the family; a store without the task's
+    │                                            ref raises the store's UnknownTask: unknown_task)
     ├── ConfigError               bad_request
     │   └── LatencyQosError
-    ├── ArtifactError             corrupt_adapter
+    ├── AdapterError              corrupt_adapter   (ArtifactError: its older name, for one release)
     │   └── IncompatibleAdapterError  incompatible_adapter
     ├── UntrustedAdapterError     untrusted_adapter
     ├── CheckpointError
@@ -68,9 +69,13 @@ class PolicylibError(Exception):
 
 
 class UnknownTaskError(PolicylibError, ValueError):
-    """A task name that Meta-World does not know."""
+    """A name that is not a task of the family (Meta-World's v3 tasks, or a base's own family).
 
-    code: ClassVar[str] = ErrorCode.UNKNOWN_TASK.value
+    Its wire code is ``bad_request``: the request names no task at all. ``unknown_task`` is the
+    code of a real task that a store has no adapter for (the store's ``UnknownTask``: no ref).
+    """
+
+    code: ClassVar[str] = ErrorCode.BAD_REQUEST.value
 
 
 class ConfigError(PolicylibError, ValueError):
@@ -83,13 +88,17 @@ class LatencyQosError(ConfigError):
     """A CPU latency request or CPU pinning that cannot be made (no device, no permission, bad CPU list)."""
 
 
-class ArtifactError(PolicylibError):
-    """A policy or adapter file that cannot be used (corrupt, truncated, not safetensors)."""
+class AdapterError(PolicylibError):
+    """An adapter or base file, or a library of them, that cannot be used (corrupt, truncated, not safetensors)."""
 
     code: ClassVar[str] = ErrorCode.CORRUPT_ADAPTER.value
 
 
-class IncompatibleAdapterError(ArtifactError):
+#: The older name of :class:`AdapterError`, kept for one release.
+ArtifactError = AdapterError
+
+
+class IncompatibleAdapterError(AdapterError):
     """An adapter that does not belong to the given base (digest or shapes differ)."""
 
     code: ClassVar[str] = ErrorCode.INCOMPATIBLE_ADAPTER.value

@@ -130,7 +130,7 @@ class StepResult:
 
     task: str
     adapter: str
-    swap_ms: float
+    select_ms: float
     cached: bool
     outcome: str
     elapsed_s: float
@@ -192,7 +192,7 @@ class Supervisor:
 
     def select(self, task: str, timeout: float | None = None) -> protocol.SelectReply:
         """Switch the robot to ``task`` (a task name, a digest or an unambiguous digest prefix);
-        returns the acknowledgement (digest, swap time).
+        returns the acknowledgement (digest, select time).
 
         A digest prefix is resolved to the full digest first (:meth:`resolve`), never sent as
         a task name; an unknown task's error names the robot's closest task names.
@@ -268,7 +268,7 @@ class Supervisor:
     def _run_step(self, step: PlanStep, events: queue.Queue) -> StepResult:
         ack = self.select(step.task)
         t0 = time.monotonic()
-        while True:  # reports from before the acknowledged switch do not count
+        while True:  # reports from before the acknowledged select do not count
             try:
                 events.get_nowait()
             except queue.Empty:
@@ -276,7 +276,7 @@ class Supervisor:
         res = StepResult(
             task=step.task,
             adapter=ack.adapter,
-            swap_ms=ack.swap_ms,
+            select_ms=ack.select_ms,
             cached=ack.cached,
             outcome="duration",
             elapsed_s=0.0,

@@ -1,4 +1,4 @@
-"""``policylib-supervisor``: switch tasks, read status, run plans on a robot over Zenoh.
+"""``policylib-supervisor``: select tasks, read status, run plans on a robot over Zenoh.
 
 Exit codes and the error line are those of :mod:`policylib.exitcodes`, the options those of
 :mod:`policylib.cliopts` (the same as ``policylib``'s): an error reply or a plan step that
@@ -103,9 +103,9 @@ def select(
         None, "--max-errors", min=0, help="--canary: most new error replies a canary may send over --window."
     ),
 ) -> None:
-    """Switch the robot's active task; print the adapter digest and the swap time.
+    """Select the robot's active task; print the adapter digest and the select time.
 
-    With ``--robots r1,r2`` or ``--all``, on many robots at once: one line per robot (digest, swap
+    With ``--robots r1,r2`` or ``--all``, on many robots at once: one line per robot (digest, select
     time, fetched/cached/loaded). With ``--canary K`` the first K go first; a canary that fails
     (an error, too few successes, too many errors) is put back on its previous adapter and the
     others are never touched (exit 1).
@@ -121,7 +121,7 @@ def select(
     if as_json:
         _emit_json(ack.model_dump())
         return
-    typer.echo(f"{ack.task} {ack.adapter} swap {ack.swap_ms:.3f} ms{' (cached)' if ack.cached else ''}")
+    typer.echo(f"{ack.task} {ack.adapter} select {ack.select_ms:.3f} ms{' (cached)' if ack.cached else ''}")
     if ack.warning:
         typer.echo(f"warning: selected {ack.warning}", err=True)
 
@@ -149,7 +149,7 @@ def _fleet_select(
         _emit_json(report.to_json())
     else:
         for a in report.acks:
-            line = f"{a.adapter} swap {a.swap_ms:.3f} ms {a.source}" if a.ok else f"error {a.error}"
+            line = f"{a.adapter} select {a.select_ms:.3f} ms {a.source}" if a.ok else f"error {a.error}"
             typer.echo(f"{a.robot:<12} {'canary ' if a.robot in report.canaries else ''}{line}")
         for a in report.restored:
             typer.echo(f"{a.robot:<12} restored {a.adapter if a.ok else 'FAILED: ' + str(a.error)}")
@@ -271,7 +271,7 @@ def run(
                     return
                 typer.echo(
                     f"{r.task:<24} {r.outcome:<9} {r.elapsed_s:7.1f} s  {r.successes}/{r.episodes} success  "
-                    f"swap {r.swap_ms:.3f} ms  {r.adapter}"
+                    f"select {r.select_ms:.3f} ms  {r.adapter}"
                 )
 
             results = sup.run(p, on_step=on_step)

@@ -10,13 +10,13 @@
         report.ok, report.canaries, [a.source for a in report.acks]
 
 :meth:`FleetSupervisor.select` sends the selects concurrently over one session and returns one
-:class:`RobotAck` per robot: the digest, the swap time, and whether the adapter was fetched from
+:class:`RobotAck` per robot: the digest, the select time, and whether the adapter was fetched from
 the registry, already in the robot's cache, or loaded from its store; or the error.
 
 :meth:`FleetSupervisor.rollout` selects on the canaries first and waits for their acks, and
 with ``until_success`` for that many successful ``episode`` reports of the task from each canary
 (within ``window_s``); with ``max_errors``, a canary whose error count grows by more than that
-over the window fails too. If a canary fails, every canary that switched is put back on the
+over the window fails too. If a canary fails, every canary that took the new adapter is put back on the
 adapter it served before (a select by digest), and the rollout stops: the other robots are
 never touched. Otherwise it selects on the rest.
 """
@@ -68,7 +68,7 @@ class RobotAck:
     ok: bool
     task: str | None = None
     adapter: str | None = None
-    swap_ms: float | None = None
+    select_ms: float | None = None
     cached: bool = False
     fetched: bool = False
     registry: str | None = None
@@ -152,7 +152,7 @@ class FleetSupervisor:
             a = client.select(task)
         except ServiceError as e:
             return RobotAck(robot, False, task=task, error=str(e))
-        return RobotAck(robot, True, a.task, a.adapter, a.swap_ms, a.cached, a.fetched, a.registry, previous)
+        return RobotAck(robot, True, a.task, a.adapter, a.select_ms, a.cached, a.fetched, a.registry, previous)
 
     def select(self, task: str, robots: Sequence[str]) -> list[RobotAck]:
         """Select ``task`` on every robot, concurrently; one ack (or error) per robot, in order."""
@@ -238,7 +238,7 @@ class FleetSupervisor:
         return None
 
     def _restore(self, acks: Sequence[RobotAck]) -> list[RobotAck]:
-        """Put each canary that switched back on the adapter it served before."""
+        """Put each canary that took the new adapter back on the adapter it served before."""
         back = [a for a in acks if a.ok and a.previous and a.previous != a.adapter]
         with ThreadPoolExecutor(max_workers=max(1, min(16, len(back)))) as pool:
             return list(pool.map(lambda a: self.select_one(a.robot, str(a.previous)), back))

@@ -16,7 +16,7 @@ from adapters_store.errors import CorruptObject, InvalidName, LockTimeout, Unkno
 from policylib import __version__
 from policylib.cli import common
 from policylib.cli.common import EXIT_FAILURE, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE
-from policylib.errors import ArtifactError, ConfigError, UnknownTaskError
+from policylib.errors import AdapterError, ConfigError, UnknownTaskError
 from policylib.serve import protocol, zconfig
 
 
@@ -148,7 +148,7 @@ def test_fail_prints_one_line_and_exits():
         (protocol.BadReply("not msgpack"), EXIT_FAILURE),
         (UnknownTaskError("unknown task 'x'"), EXIT_USAGE),
         (ConfigError("r must be > 0"), EXIT_USAGE),
-        (ArtifactError("not a base"), EXIT_USAGE),
+        (AdapterError("not a base"), EXIT_USAGE),
         (InvalidName("invalid task name"), EXIT_USAGE),
         (UnknownTask("no task"), EXIT_USAGE),
         (CorruptObject("digest mismatch"), EXIT_FAILURE),
@@ -309,7 +309,7 @@ def test_an_adapter_of_another_task_is_refused(tmp_path):
     assert p.stderr.startswith(f"warning: {hammer} is an adapter for hammer-v3; using it for drawer-open-v3 (--force)")
     data = (tmp_path / "hammer-v3.actor.safetensors").read_bytes()
     common.check_adapter_task(data, "a", "hammer-v3")  # what finetune --publish checks before the push
-    with pytest.raises(ArtifactError, match="a is an adapter for hammer-v3, not for --task reach-v3"):
+    with pytest.raises(AdapterError, match="a is an adapter for hammer-v3, not for --task reach-v3"):
         common.check_adapter_task(data, "a", "reach-v3")
     with pytest.raises(UnknownTaskError, match="did you mean reach-v3"):
         common.check_task("reach-v4")

@@ -60,7 +60,7 @@ def test_select_on_every_robot_reports_fetched_then_cached(fleet):
     acks = json.loads(first.stdout)["acks"]
     assert sorted(a["robot"] for a in acks) == sorted(ROBOTS)
     assert {(a["adapter"], a["source"]) for a in acks} == {(digest, "fetched")}
-    assert all(a["swap_ms"] > 0 for a in acks)
+    assert all(a["select_ms"] > 0 for a in acks)
     again = supervisor_run("select", "button-press-v3", "--robots", ",".join(ROBOTS), *sup_args(fleet))
     assert again.returncode == 0, again.stderr
     assert {(a["adapter"], a["source"]) for a in json.loads(again.stdout)["acks"]} == {(digest, "cached")}

@@ -12,7 +12,7 @@ import pytest
 
 from adapters_store import Store, formats
 from adapters_store.errors import BadMetadata
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.library import LIBRARY_DIR, listing_path, open_library, read_listing
 from policylib.library.seed import read_object, seed_store
 
@@ -170,24 +170,24 @@ def test_a_damaged_library_is_refused(tmp_path, listing):
     obj = lib / "store" / "objects" / "sha256" / entry["adapter"][7:9] / entry["adapter"][9:]
     os.chmod(obj, 0o644)
     obj.write_bytes(obj.read_bytes()[:-1] + b"!")
-    with pytest.raises(ArtifactError, match="corrupt library object .* does not hash to"):
+    with pytest.raises(AdapterError, match="corrupt library object .* does not hash to"):
         open_library(tmp_path / "s1", lib)
     obj.unlink()
-    with pytest.raises(ArtifactError, match=f"lacks object {entry['adapter']}"):
+    with pytest.raises(AdapterError, match=f"lacks object {entry['adapter']}"):
         read_object(entry["adapter"], lib)
     bad = dict(listing, tasks={task: dict(entry, adapter="sha256:nope")})
     listing_path(lib).write_text(json.dumps(bad))
-    with pytest.raises(ArtifactError, match="lists a malformed digest"):
+    with pytest.raises(AdapterError, match="lists a malformed digest"):
         open_library(tmp_path / "s2", lib)
 
 
 def test_missing_library(tmp_path):
-    with pytest.raises(ArtifactError, match="no policy library"):
+    with pytest.raises(AdapterError, match="no policy library"):
         read_listing(tmp_path)
-    with pytest.raises(ArtifactError, match="no policy library"):
+    with pytest.raises(AdapterError, match="no policy library"):
         open_library(tmp_path / "s", tmp_path)
     (tmp_path / "library.json").write_text("{not json")
-    with pytest.raises(ArtifactError, match="unreadable library listing"):
+    with pytest.raises(AdapterError, match="unreadable library listing"):
         read_listing(tmp_path)
 
 

@@ -3,7 +3,7 @@ import pytest
 import torch
 import torch.nn as nn
 
-from policylib.errors import ArtifactError, ConfigError
+from policylib.errors import AdapterError, ConfigError
 from policylib.lora.config import LoraConfig
 from policylib.lora.layer import LoRALinear, inject_lora, lora_layers
 from policylib.spec import HEAD_TARGETS, PAPER_LORA_TARGETS
@@ -159,7 +159,7 @@ def test_lora_config_rejects(settings, match):
 
 
 def test_lora_config_from_bad_meta():
-    with pytest.raises(ArtifactError, match="adapter metadata: .*lora_config.r"):
+    with pytest.raises(AdapterError, match="adapter metadata: .*lora_config.r"):
         LoraConfig.from_meta({"lora_config": {"r": 0, "lora_alpha": 1.0, "target_modules": ["action_net"]}})
-    with pytest.raises(ArtifactError, match="adapter metadata: .*'targets'"):
+    with pytest.raises(AdapterError, match="adapter metadata: .*'targets'"):
         LoraConfig.from_meta({"rank": 2, "lora_alpha": 1.0})

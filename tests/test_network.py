@@ -150,16 +150,18 @@ def test_events_prints_one_line_per_event(server, client):
             proc.wait()
     assert proc.returncode == 0
     events = [json.loads(line) for line in out.splitlines()]
-    assert len(events) == 2 and {e["event"] for e in events} == {"task_switched"}
+    # a select publishes task_selected and, for one release, task_switched (its older name), with the same fields
+    assert len(events) == 2 and {e["event"] for e in events} <= set(protocol.SELECTED_EVENTS)
     assert all(e["robot"] == ROBOT and e["adapter"].startswith("sha256:") for e in events)
+    assert all(e["select_ms"] == e["swap_ms"] > 0 for e in events)
 
 
 def test_an_event_as_a_line():
     from policylib.cli.network import format_event
 
-    ev = protocol.decode_event(protocol.encode_event("task_switched", robot="r", task="reach-v3", adapter=HAMMER))
+    ev = protocol.decode_event(protocol.encode_event("task_selected", robot="r", task="reach-v3", adapter=HAMMER))
     line = format_event(ev)
-    assert line.endswith(f" r task_switched task=reach-v3 adapter={HAMMER[:19]}")
+    assert line.endswith(f" r task_selected task=reach-v3 adapter={HAMMER[:19]}")
 
 
 def test_events_refuses_an_invalid_robot():

@@ -152,8 +152,8 @@ def test_canonical_act_request_fast_path_agrees_with_msgpack(obs):
 def test_control_messages_round_trip(task, swap, cached, bundle):
     sel = P.SelectRequest(task=task)
     assert P.decode_request(P.SELECT, P.encode(sel)) == sel
-    rep = P.SelectReply(task=task, adapter=DIGEST, swap_ms=swap, cached=cached)
-    assert P.decode_reply(P.SELECT, P.encode(rep)) == rep
+    rep = P.SelectReply(task=task, adapter=DIGEST, select_ms=swap, cached=cached)
+    assert P.decode_reply(P.SELECT, P.encode(rep)) == rep and rep.swap_ms == swap  # the older name, sent beside it
     add = P.AddRequest(task=task, bundle=bundle, digest=P.bundle_digest(bundle))
     assert P.decode_request(P.ADD, P.encode(add)) == add
     assert P.decode_request(P.ADD, P.encode(P.AddRequest(task=task, bundle=bundle))).digest is None
@@ -334,6 +334,16 @@ def test_control_decode_errors(endpoint, obj, match):
         P.decode_request(endpoint, msgpack.packb(obj))
 
 
+def test_a_select_reply_of_an_older_server_is_read():
+    """A reply naming the select time only ``swap_ms`` (the older name) reads as ``select_ms``; a new one sends both."""
+    old = P.decode_reply(P.SELECT, msgpack.packb({"task": "t", "adapter": DIGEST, "swap_ms": 1.5, "cached": True}))
+    assert (old.select_ms, old.swap_ms, old.cached) == (1.5, 1.5, True)
+    sent = msgpack.unpackb(P.encode(P.SelectReply(task="t", adapter=DIGEST, select_ms=0.25)))
+    assert (sent["select_ms"], sent["swap_ms"]) == (0.25, 0.25)
+    with pytest.raises(P.BadReply, match="select_ms"):
+        P.decode_reply(P.SELECT, msgpack.packb({"task": "t", "adapter": DIGEST}))
+
+
 def test_bad_replies_are_bad_reply():
     with pytest.raises(P.BadReply, match="malformed act reply"):
         P.decode_act_reply(msgpack.packb({"action": b"\x00" * 12, "task": "t", "adapter": DIGEST}))
@@ -388,14 +398,14 @@ def test_error_code_mapping():
         pe.RemoteUnknownTask("x"): "internal",  # a client-side error inside the server is the server's failure
         se.UnknownTask("x"): "unknown_task",
         se.ObjectNotFound("x"): "unknown_task",
-        pe.UnknownTaskError("x"): "unknown_task",
+        pe.UnknownTaskError("x"): "bad_request",  # not a task at all; a task without an adapter is unknown_task
         se.InvalidName("x"): "bad_request",
         se.IncompatibleAdapter("x"): "incompatible_adapter",
         pe.IncompatibleAdapterError("x"): "incompatible_adapter",
         se.CorruptObject("x"): "corrupt_adapter",
         se.NotSafetensors("x"): "corrupt_adapter",
         se.NonFiniteValues("x"): "corrupt_adapter",
-        pe.ArtifactError("x"): "corrupt_adapter",
+        pe.AdapterError("x"): "corrupt_adapter",
         P.BadRequest("x"): "bad_request",
         P.BadObservation("x"): "bad_obs",
         P.TooLarge("x"): "too_large",

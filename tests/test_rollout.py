@@ -62,6 +62,21 @@ def _torch_forward(policy, obs: np.ndarray, seed: int):
     return actions.numpy(), values.numpy()[:, 0], log_probs.numpy()
 
 
+def _plain_mlp(policy, obs: np.ndarray, activation: str) -> np.ndarray:
+    """The rollout's action means as computed before it ran on the serving actor: ``x @ W^T + b`` per layer."""
+    from policylib.files.artifacts import plain_state_dict
+
+    state = {k: v.detach().numpy() for k, v in plain_state_dict(policy).items()}
+    n = len({k.split(".")[2] for k in state if k.startswith("mlp_extractor.policy_net.")})
+    x = obs.astype(np.float32)
+    for name in [*(f"mlp_extractor.policy_net.{2 * i}" for i in range(n)), "action_net"]:
+        x = x @ np.ascontiguousarray(state[f"{name}.weight"].T)
+        x += state[f"{name}.bias"]
+        if name != "action_net":
+            x = np.tanh(x) if activation == "tanh" else np.maximum(x, np.float32(0.0))
+    return x
+
+
 def _numpy_forward(model: RolloutPPO, obs: np.ndarray, seed: int):
     actor = NumpyActor(model.policy)
     torch.manual_seed(seed)
@@ -83,6 +98,7 @@ def test_numpy_actor_matches_the_torch_policy(lora, activation):
         for got, want in zip(_numpy_forward(model, obs, seed), expected, strict=True):
             assert got.shape == want.shape and got.dtype == np.float32
             np.testing.assert_allclose(got, want, atol=ATOL, rtol=0)
+        assert np.array_equal(NumpyActor(model.policy).mean(obs), _plain_mlp(model.policy, obs, activation))
         # after an update the next snapshot (LoRA merged again) follows the new weights
         cb = _started(model)
         model.collect_rollouts(model.env, cb, model.rollout_buffer, n_rollout_steps=model.n_steps)

@@ -10,7 +10,7 @@ from service_helpers import TASKS, build_library
 
 from adapters_store import Store
 from adapters_store.errors import StoreError
-from policylib.errors import ArtifactError, BadObservation, NoActiveTask, TaskMismatch
+from policylib.errors import AdapterError, BadObservation, NoActiveTask, TaskMismatch
 from policylib.serve import protocol
 from policylib.serve.runtime import Runtime
 
@@ -104,7 +104,7 @@ def test_act_errors_and_failed_select_keep_the_active_task(lib):
             rt.act(o)
     with pytest.raises(StoreError, match="no-such-task"):
         rt.select("no-such-task")
-    with pytest.raises(ArtifactError, match="expected an adapter, got 'base'") as e:
+    with pytest.raises(AdapterError, match="expected an adapter, got 'base'") as e:
         rt.select(lib.base)  # a stored object that is not an adapter: corrupt_adapter on the wire
     assert protocol.code_of(e.value) == "corrupt_adapter"
     assert rt.active.task == TASKS[0]

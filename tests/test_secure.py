@@ -226,13 +226,14 @@ def test_a_controller_cannot_publish_server_events(pki, server):
         assert _replies(sup, KEYS.status) == [b"ok"]  # the declaration has reached the server
         ctl = PolicyClient(ROBOT, session=ctl_session)
         assert _wait_for(lambda: _replies(ctl_session, KEYS.status) == [b"ok"])
-        ctl_session.put(KEYS.events, protocol.encode_event("task_switched", robot=ROBOT, task="forged-v3"))
-        ctl.publish_event("task_switched", task="forged-v3")  # on events/controller: a server kind, ignored
+        ctl_session.put(KEYS.events, protocol.encode_event("task_selected", robot=ROBOT, task="forged-v3"))
+        for kind in protocol.SELECTED_EVENTS:  # on events/controller: server kinds (and the older name), ignored
+            ctl.publish_event(kind, task="forged-v3")
         ctl.publish_event("episode", task="reach-v3", success=True, steps=10)
         assert done.wait(10.0), "the supervisor did not receive the controller's episode"
-        server.session.put(KEYS.events, protocol.encode_event("task_switched", robot=ROBOT, task="real-v3"))
-        assert _wait_for(lambda: heard.count("task_switched") == 1)
-    assert heard == ["episode", "task_switched"]  # the server's own task_switched only
+        server.session.put(KEYS.events, protocol.encode_event("task_selected", robot=ROBOT, task="real-v3"))
+        assert _wait_for(lambda: heard.count("task_selected") == 1)
+    assert heard == ["episode", "task_selected"]  # the server's own task_selected only
 
 
 def test_controller_cannot_subscribe_to_events(pki, server):

@@ -102,9 +102,9 @@ def test_select_by_task_digest_and_prefix(served):
     p = _supervisor("select", "drawer-open-v3", "--json", endpoint=ep)
     assert p.returncode == 0, p.stderr
     ack = json.loads(p.stdout)
-    assert ack["task"] == "drawer-open-v3" and ack["adapter"] == DRAWER and ack["swap_ms"] > 0
+    assert ack["task"] == "drawer-open-v3" and ack["adapter"] == DRAWER and ack["select_ms"] > 0
     p = _supervisor("select", HAMMER[:14], endpoint=ep)  # sha256: and 7 hex digits, resolved by the status
-    assert p.returncode == 0 and p.stdout.startswith(f"hammer-v3 {HAMMER} swap "), p.stderr
+    assert p.returncode == 0 and p.stdout.startswith(f"hammer-v3 {HAMMER} select "), p.stderr
     st = _status(ep)
     assert (st.active_task, st.adapter) == ("hammer-v3", HAMMER)  # the task its ref names, not the digest
     p = _supervisor("select", "drawr-open-v3", endpoint=ep)

@@ -76,7 +76,7 @@ def test_status_act_select_round_trip(lib, client):
     obs = obs_batch(5)
     for task in (TASKS[1], TASKS[0]):
         ack = client.select(task)
-        assert ack.task == task and ack.adapter == lib.adapters[task] and ack.swap_ms >= 0
+        assert ack.task == task and ack.adapter == lib.adapters[task] and ack.select_ms >= 0
         want = offline_actions(lib.store_dir, task, obs)
         for i, o in enumerate(obs):
             r = client.act(o, task=task, seq=100 + i)
@@ -442,7 +442,7 @@ def test_supervisor_cli(lib, server, client):  # client: waits until the server 
 
     ok = run("select", TASKS[2], "--robot", "r1", "--connect", server["endpoint"])
     assert ok.returncode == 0, ok.stderr
-    assert ok.stdout.startswith(f"{TASKS[2]} {lib.adapters[TASKS[2]]} swap ") and " ms" in ok.stdout
+    assert ok.stdout.startswith(f"{TASKS[2]} {lib.adapters[TASKS[2]]} select ") and " ms" in ok.stdout
     st = run("status", "--robot", "r1", "--connect", server["endpoint"], "--json")
     assert st.returncode == 0 and json.loads(st.stdout)["active_task"] == TASKS[2]
     from policylib.serve.hostqos import auto_poll_us

@@ -26,11 +26,11 @@ from policylib.cli.common import (
     user_errors,
 )
 from policylib.cliopts import LOG_FORMAT_OPTION
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.spec import EPISODE_STEPS
 from policylib.stats import percentiles
 
-_COLUMNS = ("task", "success", "library", "held-out", "act p50 ms", "act p99 ms", "acts", "switch ms")
+_COLUMNS = ("task", "success", "library", "held-out", "act p50 ms", "act p99 ms", "acts", "select ms")
 
 
 def demo_cmd(
@@ -87,14 +87,14 @@ def read_demo_listing(directory: Path) -> tuple[list[str], dict[str, tuple[float
     """Tasks, measured success per task (early stopping, held-out), and the placeholder flag of a listing.
 
     :param directory: a library directory (``library.json`` and ``store/``).
-    :raises ArtifactError: no listing or store there (the message says what to do).
+    :raises AdapterError: no listing or store there (the message says what to do).
     :return: ``(sorted tasks, {task: (eval_success, heldout.success), None where absent}, placeholder)``.
     """
     from policylib.library import listing_path, read_listing
 
     directory = Path(directory)
     if not listing_path(directory).is_file() or not (directory / "store" / "store.json").is_file():
-        raise ArtifactError(
+        raise AdapterError(
             f"no policy library at {directory} (needs library.json and store/); run "
             "`policylib demo --placeholder` for a placeholder library of random adapters, "
             "or build the real one with `policylib library build`"
@@ -135,7 +135,7 @@ def _choose_tasks(tasks: list[str] | None, lib_tasks: list[str], lib_dir: Path) 
     for t in chosen:
         check_task(t)
     if not chosen:
-        raise ArtifactError(f"the library at {lib_dir} lists no tasks")
+        raise AdapterError(f"the library at {lib_dir} lists no tasks")
     return chosen
 
 
@@ -211,7 +211,7 @@ def _run(
     def on_step(r: Any) -> None:
         console.print(
             f"  {r.task}: {r.successes}/{r.episodes} successful episodes "
-            f"(switch {r.swap_ms:.2f} ms{', cached' if r.cached else ''}; {r.outcome})"
+            f"(select {r.select_ms:.2f} ms{', cached' if r.cached else ''}; {r.outcome})"
         )
 
     # the controller polls for each action's reply, as examples/robot_controller.py does
@@ -260,7 +260,7 @@ def _print_report(
             f"{lat['p50']:.3f}",
             f"{lat['p99']:.3f}",
             str(lat["n"]),
-            f"{r.swap_ms:.2f}",
+            f"{r.select_ms:.2f}",
         )
     console.print(table)
     console.print(
@@ -269,6 +269,6 @@ def _print_report(
         "act: round trip over Zenoh as seen by the controller (server in this process)."
     )
     console.print(
-        f"server: {st.served} requests served, {st.errors} error replies (task_mismatch when a switch "
+        f"server: {st.served} requests served, {st.errors} error replies (task_mismatch when a select "
         f"interrupts an episode), cached tasks {', '.join(st.cached_tasks)}"
     )

@@ -176,7 +176,7 @@ def serving_store(store: Path | None) -> Any:
     while it holds no base, seeded from the shipped library (logged).
 
     :param store: the ``--store`` value.
-    :raises ArtifactError: the shipped library is unreadable.
+    :raises AdapterError: the shipped library is unreadable.
     :return: the :class:`adapters_store.Store`.
     """
     from adapters_store import Store

@@ -26,7 +26,7 @@ import weakref
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 
 if TYPE_CHECKING:
     from adapters_store import Store
@@ -52,7 +52,7 @@ def read_listing(library: Path = LIBRARY_DIR) -> dict[str, Any]:
     """Read a library listing.
 
     :param library: library directory (default: the shipped one).
-    :raises ArtifactError: the listing is missing or unreadable.
+    :raises AdapterError: the listing is missing or unreadable.
     :return: the listing: ``{"base": {"digest", ...}, "success_bar", "tasks": {task: {"adapter", "r", ...}}}``
         (an entry's LoRA rank is ``r``; the ``rank`` of older listings is read as ``r``).
     """
@@ -60,9 +60,9 @@ def read_listing(library: Path = LIBRARY_DIR) -> dict[str, Any]:
     try:
         listing = json.loads(p.read_text())
     except FileNotFoundError:
-        raise ArtifactError(f"no policy library at {library} (missing {LISTING_FILE})") from None
+        raise AdapterError(f"no policy library at {library} (missing {LISTING_FILE})") from None
     except (OSError, ValueError) as e:
-        raise ArtifactError(f"unreadable library listing {p}: {e}") from None
+        raise AdapterError(f"unreadable library listing {p}: {e}") from None
     for entry in (listing.get("tasks") or {}).values():
         if isinstance(entry, dict) and "rank" in entry:  # older listings name it "rank"
             entry.setdefault("r", entry.pop("rank"))
@@ -82,7 +82,7 @@ def open_library(root: Path | None = None, library: Path = LIBRARY_DIR) -> Store
 
     :param root: store directory to copy the library into (created if missing).
     :param library: library directory (``store/`` and ``library.json``).
-    :raises ArtifactError: no library there, or an object of it fails verification.
+    :raises AdapterError: no library there, or an object of it fails verification.
     :return: the store at ``root`` (or at the temporary directory).
     """
     from adapters_store import Store

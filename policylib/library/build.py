@@ -20,7 +20,7 @@ from typing import Any
 
 from adapters_store import formats
 from adapters_store.names import digest_of
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.library import LIBRARY_DIR, listing_path, read_listing
 from policylib.library.marks import HELDOUT_KEYS, apply_mark
 from policylib.library.paths import portable_path
@@ -41,14 +41,14 @@ def _read_record(run: Path) -> dict[str, Any]:
     try:
         rec = json.loads(p.read_text())
     except OSError as e:
-        raise ArtifactError(f"{run} is not a run directory: cannot read {p}: {e.strerror or e}") from None
+        raise AdapterError(f"{run} is not a run directory: cannot read {p}: {e.strerror or e}") from None
     except ValueError as e:
-        raise ArtifactError(f"unreadable run record {p}: {e}") from None
+        raise AdapterError(f"unreadable run record {p}: {e}") from None
     missing = _RECORD_KEYS - set(rec)
     if rec.get("mode") == "base":
         missing -= {"base_digest"}
     if missing:
-        raise ArtifactError(f"run record {p} lacks {', '.join(sorted(missing))}")
+        raise AdapterError(f"run record {p} lacks {', '.join(sorted(missing))}")
     return rec
 
 
@@ -56,7 +56,7 @@ def _read_bytes(path: Path, what: str) -> bytes:
     try:
         return path.read_bytes()
     except OSError as e:
-        raise ArtifactError(f"cannot read {what}{path}: {e.strerror or e}") from None
+        raise AdapterError(f"cannot read {what}{path}: {e.strerror or e}") from None
 
 
 def _all(plan: _Plan) -> list[tuple[Path, dict]]:
@@ -101,7 +101,7 @@ def _plan(base_run: Path, adapter_runs: list[Path]) -> _Plan:
             logger.info("skipping %s (%s, %s)", run, rec["mode"], rec["status"])
             continue
         if rec["base_digest"] != base_digest:
-            raise ArtifactError(f"{run} was trained on base {rec['base_digest']}, not {base_digest}")
+            raise AdapterError(f"{run} was trained on base {rec['base_digest']}, not {base_digest}")
         by_task.setdefault(rec["task"], []).append((run, rec))
     best = {task: _best_run(runs) for task, runs in sorted(by_task.items())}
     adapters: dict[str, bytes] = {}
@@ -144,7 +144,7 @@ def _previous(out: Path) -> dict[str, Any]:
     """The listing a build replaces (empty when there is none or it is unreadable)."""
     try:
         return read_listing(out)
-    except ArtifactError:
+    except AdapterError:
         return {}
 
 
@@ -165,7 +165,7 @@ def build_library(
     :param out: library directory to write (default: the shipped one).
     :param records: the directory of run records the selection is recounted from (default:
         the records of ``adapter_runs`` alone).
-    :raises ArtifactError: a missing or unreadable record or file, or an adapter of another base.
+    :raises AdapterError: a missing or unreadable record or file, or an adapter of another base.
     :return: the listing written to ``out/library.json``.
     """
     from adapters_store import Store

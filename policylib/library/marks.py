@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.library import LIBRARY_DIR, read_listing
 from policylib.spec import SUCCESS_THRESHOLD
 from policylib.stats import wilson_interval
@@ -138,7 +138,7 @@ def adapter_marks(library: Path = LIBRARY_DIR) -> dict[str, tuple[str, Mark]]:
     """
     try:
         listing = read_listing(library)
-    except ArtifactError:  # a missing or unreadable listing marks nothing
+    except AdapterError:  # a missing or unreadable listing marks nothing
         return {}
     bar = float(listing.get("success_bar", SUCCESS_THRESHOLD))
     return {

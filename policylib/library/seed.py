@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 from adapters_store.errors import InvalidName
 from adapters_store.names import Digest, digest_of
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.library import LIBRARY_DIR, read_listing
 
 if TYPE_CHECKING:
@@ -32,21 +32,21 @@ def read_object(digest: str, library: Path = LIBRARY_DIR) -> bytes:
 
     :param digest: the object's digest (``sha256:<64 hex>``).
     :param library: library directory (default: the shipped one).
-    :raises ArtifactError: malformed digest, missing or unreadable object, or bytes that do
+    :raises AdapterError: malformed digest, missing or unreadable object, or bytes that do
         not hash to ``digest``.
     :return: the object's bytes.
     """
     try:
         d = Digest(digest)
     except InvalidName as e:
-        raise ArtifactError(f"library {library} lists a malformed digest: {e}") from None
+        raise AdapterError(f"library {library} lists a malformed digest: {e}") from None
     path = Path(library) / "store" / "objects" / "sha256" / d.hex[:2] / d.hex[2:]
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise ArtifactError(f"library {library} lacks object {d}: cannot read {path}: {e.strerror or e}") from None
+        raise AdapterError(f"library {library} lacks object {d}: cannot read {path}: {e.strerror or e}") from None
     if digest_of(data) != d:
-        raise ArtifactError(f"corrupt library object {path}: its content does not hash to {d}")
+        raise AdapterError(f"corrupt library object {path}: its content does not hash to {d}")
     return data
 
 
@@ -55,7 +55,7 @@ def library_signatures(adapter: str, library: Path = LIBRARY_DIR) -> list[bytes]
 
     :param adapter: the adapter's digest.
     :param library: library directory (default: the shipped one).
-    :raises ArtifactError: a linked signature object is missing or corrupt.
+    :raises AdapterError: a linked signature object is missing or corrupt.
     :return: the documents (empty if the adapter has none).
     """
     links = Path(library) / "store" / "refs" / "signatures" / Digest(adapter).hex
@@ -75,7 +75,7 @@ def seed_store(store: Store, library: Path = LIBRARY_DIR) -> int:
 
     :param store: the store to fill.
     :param library: library directory (``store/`` and ``library.json``).
-    :raises ArtifactError: no listing there, or an object is missing or corrupt.
+    :raises AdapterError: no listing there, or an object is missing or corrupt.
     :return: the number of tasks added (0 when the store already holds a base).
     """
     if store.list_objects(kind="base"):

@@ -154,7 +154,7 @@ def recount_listing(library: Path = LIBRARY_DIR, records_root: Path = Path("runs
 
     :param library: library directory (default: the shipped one).
     :param records_root: the directory of run records.
-    :raises ArtifactError: no library listing there.
+    :raises AdapterError: no library listing there.
     :return: the listing written.
     """
     from adapters_store.fsio import atomic_write_text

@@ -19,7 +19,7 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.library import LIBRARY_DIR, read_listing
 from policylib.library.seed import library_signatures
 
@@ -77,7 +77,7 @@ def sign_library(
     :param library: library directory (``library.json`` and ``store/``; default: the shipped one).
     :param key: the private key file (default: the DEMO key).
     :param signer: the signer's name (default: the key file's stem).
-    :raises ArtifactError: no listing there.
+    :raises AdapterError: no listing there.
     :raises ConfigError: the key cannot be loaded.
     :return: ``{task: signature object digest}`` of the signatures added.
     """
@@ -104,7 +104,7 @@ def _check_signed(library: Path) -> None:
     listing = read_listing(library)
     unsigned = [t for t, e in listing["tasks"].items() if not library_signatures(e["adapter"], library)]
     if unsigned:
-        raise ArtifactError(f"library {library} has unsigned tasks: {', '.join(unsigned)}")
+        raise AdapterError(f"library {library} has unsigned tasks: {', '.join(unsigned)}")
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from adapters_store import formats
 from adapters_store.errors import StoreError
-from policylib.errors import ArtifactError, ConfigError
+from policylib.errors import AdapterError, ConfigError
 from policylib.spec import HEAD_TARGETS, PAPER_LORA_TARGETS, is_critic
 
 #: Module names a LoRA target may have: the hidden Linear layers of the actor and critic, and the heads.
@@ -158,11 +158,11 @@ class LoraConfig(BaseModel):
         """The LoRA settings recorded in an adapter's metadata (either format version).
 
         :param meta: the adapter's decoded ``policylib.meta`` object.
-        :raises ArtifactError: if the metadata holds no valid LoRA settings.
+        :raises AdapterError: if the metadata holds no valid LoRA settings.
         :return: the settings.
         """
         try:
             settings = formats.lora_config(meta)
             return cls(**settings)
         except (StoreError, ConfigError) as e:
-            raise ArtifactError(f"adapter metadata: {e}") from None
+            raise AdapterError(f"adapter metadata: {e}") from None

@@ -238,7 +238,7 @@ def evaluate_library(
     :raises ConfigError: ``episodes`` below 1, a first seed below :data:`HELDOUT_SEED`, or a
         range that overlaps the policies' other held-out range.
     :raises UnknownTaskError: a task that names no policy of the library.
-    :raises ArtifactError: no library there, or an object of it fails verification.
+    :raises AdapterError: no library there, or an object of it fails verification.
     :return: the new records, ``{"base" or task: heldout record}``.
     """
     from adapters_store.fsio import atomic_write_text

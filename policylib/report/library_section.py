@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.library import LIBRARY_DIR, read_listing
 from policylib.library.marks import HELDOUT_KEYS, mark_of
 from policylib.report.heldout import HELDOUT_SECOND_SEED, HELDOUT_SEED
@@ -84,7 +84,7 @@ def heldout_lines(library: Path = LIBRARY_DIR) -> list[str]:
     lines = ["## Shipped library: held-out evaluation", ""]
     try:
         listing = read_listing(library)
-    except ArtifactError as e:
+    except AdapterError as e:
         return [*lines, f"No library listing: {e}."]
     bar = float(listing.get("success_bar", SUCCESS_THRESHOLD))
     lines += _intro(bar)

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.library import LIBRARY_DIR
 from policylib.report import figures
 from policylib.report.findings import paper_findings, previous_verdicts, render_findings
@@ -46,7 +46,7 @@ def _base_heldout(record: dict[str, Any], library: Path) -> str:
 
     try:
         base = read_listing(library)["base"]
-    except (ArtifactError, KeyError):
+    except (AdapterError, KeyError):
         return ""
     if base.get("digest") not in (record.get("artifacts") or {}).values():
         return ""

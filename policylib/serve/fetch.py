@@ -27,7 +27,7 @@ from typing import Any
 
 import zenoh
 
-from policylib.errors import ArtifactError, RegistryUnreachable, ServiceError
+from policylib.errors import AdapterError, RegistryUnreachable, ServiceError
 from policylib.serve import protocol, zconfig
 from policylib.serve.protocol import registry as rp
 
@@ -46,7 +46,7 @@ EMPTY_ANSWER_GRACE = 1.0
 _ZENOH_TIMEOUT = b"Timeout"
 
 
-class BadTransfer(ArtifactError):
+class BadTransfer(AdapterError):
     """A registry's transfer that lies: another size, object or offset, a wrong length, a wrong digest."""
 
 

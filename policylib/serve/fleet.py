@@ -35,7 +35,7 @@ import numpy as np
 
 from adapters_store import formats
 from adapters_store.errors import IncompatibleAdapter, StoreError
-from policylib.errors import ArtifactError, IncompatibleAdapterError
+from policylib.errors import AdapterError, IncompatibleAdapterError
 from policylib.family import BaseSpec
 from policylib.serve.actor import Actor
 
@@ -53,12 +53,12 @@ def find_base(store) -> str:
     """The digest of the only base in ``store``.
 
     :param store: an :class:`adapters_store.Store`.
-    :raises ArtifactError: none, or several (choose one with ``--base``).
+    :raises AdapterError: none, or several (choose one with ``--base``).
     :return: the base's digest.
     """
     bases = [str(d) for d in store.list_objects(kind="base")]
     if len(bases) != 1:
-        raise ArtifactError(
+        raise AdapterError(
             f"the store {store.root} holds {len(bases)} bases; choose one with --base "
             f"({', '.join(bases) or 'none: add one with policylib add-base'})"
         )
@@ -115,7 +115,7 @@ class Fleet:
     :param store: an :class:`adapters_store.Store`.
     :param base_digest: the base to hold; default: the only base in the store.
     :param cache_bytes: byte budget of the adapter cache (no robot's active adapter is evicted).
-    :raises ArtifactError: the base is missing, ambiguous or not a valid base.
+    :raises AdapterError: the base is missing, ambiguous or not a valid base.
     """
 
     def __init__(self, store, base_digest: str | None = None, *, cache_bytes: int = DEFAULT_CACHE_BYTES) -> None:
@@ -126,7 +126,7 @@ class Fleet:
         try:
             parsed = formats.validate_base(data)
         except StoreError as e:
-            raise ArtifactError(f"base {self.base_digest}: {e}") from None
+            raise AdapterError(f"base {self.base_digest}: {e}") from None
         self.base_meta = parsed.meta
         t = _np_tensors(data)
         self.obs_dim = int(self.base_meta["obs_dim"])
@@ -176,7 +176,7 @@ class Fleet:
 
         :raises UnknownTask, StoreError: the store has no such object, or it fails its digest.
         :raises IncompatibleAdapterError: an adapter of another base.
-        :raises ArtifactError: not a usable adapter (a base, bad tensors or metadata).
+        :raises AdapterError: not a usable adapter (a base, bad tensors or metadata).
         """
         with self._cache_lock:
             hit = self._cache.get(digest)
@@ -196,7 +196,7 @@ class Fleet:
         except IncompatibleAdapter as e:  # another base's shapes or kind
             raise IncompatibleAdapterError(f"adapter {digest}: {e}") from None
         except StoreError as e:  # not a usable adapter (e.g. a base, bad tensors or metadata)
-            raise ArtifactError(f"adapter {digest}: {e}") from None
+            raise AdapterError(f"adapter {digest}: {e}") from None
         meta = parsed.meta
         if meta["base_digest"] != self.base_digest:
             raise IncompatibleAdapterError(

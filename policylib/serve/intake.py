@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from adapters_store import formats
-from policylib.errors import ArtifactError, DigestMismatch, IncompatibleAdapterError
+from policylib.errors import AdapterError, DigestMismatch, IncompatibleAdapterError
 from policylib.serve import protocol
 
 __all__ = ["check_bundle"]
@@ -26,7 +26,7 @@ def check_bundle(bundle: bytes, digest: str | None, base_digest: str, base_meta:
     :param base_digest: the digest of the base the robot serves.
     :param base_meta: that base's metadata.
     :raises DigestMismatch: the bytes do not hash to ``digest``.
-    :raises ArtifactError: not an adapter file.
+    :raises AdapterError: not an adapter file.
     :raises IncompatibleAdapterError: trained on another base.
     :raises adapters_store.StoreError: invalid tensors or metadata.
     :return: the bundle's digest.
@@ -37,7 +37,7 @@ def check_bundle(bundle: bytes, digest: str | None, base_digest: str, base_meta:
     source = f"pushed bundle {got[:19]}"
     parsed = formats.parse_object(bundle, source=source)
     if parsed.kind != formats.KIND_ADAPTER:
-        raise ArtifactError(f"{source} is a {parsed.kind!r} file, not an adapter")
+        raise AdapterError(f"{source} is a {parsed.kind!r} file, not an adapter")
     bd = parsed.meta.get("base_digest")
     if bd != base_digest:
         raise IncompatibleAdapterError(f"adapter was trained on base {bd}, this robot serves base {base_digest}")

@@ -102,7 +102,7 @@ class ServerMetrics:
     # -- hooks ---------------------------------------------------------------------------
     def observe_event(self, robot: str, event: str, fields: Mapping[str, Any]) -> None:
         """Count what an event says (a robot's select, cache hit or miss); called by the robot's publisher."""
-        if event == "task_switched" and robot in self._cache:
+        if event == "task_selected" and robot in self._cache:
             with self._lock:
                 self._cache[robot]["hit" if fields.get("cached") else "miss"] += 1
 

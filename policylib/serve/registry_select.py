@@ -25,7 +25,8 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-from policylib.errors import RegistryUnreachable, ServiceError, UnknownTaskError, UntrustedAdapterError
+from adapters_store.errors import UnknownTask
+from policylib.errors import RegistryUnreachable, ServiceError, UntrustedAdapterError
 from policylib.serve import protocol
 from policylib.serve.fetch import DEFAULT_FETCH_DEADLINE, RegistryClient
 from policylib.serve.intake import check_bundle
@@ -65,7 +66,7 @@ class RegistrySelect:
         """Select ``task`` on ``service``'s robot, fetching it first when the registry has a newer one.
 
         :raises RegistryUnreachable: the robot lacks the task and no registry answered, or the fetch stalled.
-        :raises BadTransfer, ArtifactError, IncompatibleAdapterError, UntrustedAdapterError: the fetched
+        :raises BadTransfer, AdapterError, IncompatibleAdapterError, UntrustedAdapterError: the fetched
             adapter was refused (nothing stored).
         :raises UnknownTask: neither the robot nor the registry knows the task.
         """
@@ -84,7 +85,7 @@ class RegistrySelect:
             return RegistrySelectResult(runtime.select(task), UNREACHABLE, False)
         except protocol.RemoteUnknownTask as e:
             if local is None:
-                raise UnknownTaskError(f"unknown task {task!r}: not in this robot's store, nor the registry's") from e
+                raise UnknownTask(f"unknown task {task!r}: not in this robot's store, nor the registry's") from e
             return RegistrySelectResult(runtime.select(task), LOCAL, False)
         if local is not None and str(local) == ref.digest:
             return RegistrySelectResult(runtime.select(task), CURRENT, False)

@@ -346,19 +346,21 @@ class RobotService:
         warning = self.bar_warning(r.task, r.digest)
         if warning is not None:
             logger.warning("robot %s selected %s", self.robot, warning)
-        self.publish(
-            "task_switched",
-            task=r.task,
-            adapter=r.digest,
-            swap_ms=r.swap_ms,
-            cached=r.cached,
-            previous=prev.task if prev else None,
+        selected = {
+            "task": r.task,
+            "adapter": r.digest,
+            "select_ms": r.select_ms,
+            "swap_ms": r.select_ms,  # the older name, for one release
+            "cached": r.cached,
+            "previous": prev.task if prev else None,
             **({"fetched": fetched, "registry": registry} if via is not None else {}),
-        )
+        }
+        for event in protocol.SELECTED_EVENTS:  # the event, then its older name, for one release
+            self.publish(event, **selected)
         reply = protocol.SelectReply(
             task=r.task,
             adapter=r.digest,
-            swap_ms=r.swap_ms,
+            select_ms=r.select_ms,
             cached=r.cached,
             warning=warning,
             fetched=fetched,
@@ -455,7 +457,7 @@ class RobotService:
         :param bundle: the adapter file's bytes.
         :param digest: the sha256 digest announced with it (checked when given).
         :param signature: its detached signature document, stored with it.
-        :raises DigestMismatch, ArtifactError, IncompatibleAdapterError: see
+        :raises DigestMismatch, AdapterError, IncompatibleAdapterError: see
             :func:`policylib.serve.intake.check_bundle`.
         :raises UntrustedAdapterError: refused by the trust policy
             (:meth:`policylib.serve.trustcheck.AdapterTrust.accept_push`).

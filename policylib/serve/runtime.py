@@ -1,4 +1,4 @@
-"""The policy a robot serves: one active adapter over the frozen base, switched by :meth:`Runtime.select`.
+"""The policy a robot serves: one active adapter over the frozen base, chosen by :meth:`Runtime.select`.
 
 - The base and the adapter cache live in a :class:`~policylib.serve.fleet.Fleet`, shared by
   every robot of the process (a runtime made without one gets a fleet of its own): the base's
@@ -53,13 +53,13 @@ __all__ = [
 
 @dataclass(frozen=True)
 class SelectResult:
-    """The outcome of :meth:`Runtime.select`: the active task, its adapter, the swap time, a cache
+    """The outcome of :meth:`Runtime.select`: the active task, its adapter, the select time, a cache
     hit, and whether the persisted state names the task (``False`` without a ``state_file``, or
     after a persist failure that ``must_persist=False`` tolerated)."""
 
     task: str
     digest: str
-    swap_ms: float
+    select_ms: float
     cached: bool
     persisted: bool = False
 
@@ -175,7 +175,7 @@ class Runtime:
             previous task keeps serving. ``False``: the task serves anyway and the failure is
             logged (``persisted`` is then ``False``): what ``policylib serve --task`` does at start.
         :raises StorageError: the state could not be written (a full disk, a read-only file system).
-        :raises UnknownTask, ArtifactError, IncompatibleAdapterError: the task's adapter cannot serve.
+        :raises UnknownTask, AdapterError, IncompatibleAdapterError: the task's adapter cannot serve.
         :return: the outcome.
         """
         return self._select(task, "required" if must_persist else "best_effort")
@@ -200,12 +200,16 @@ class Runtime:
                 self._active = self._unmerged = prepared  # the swap: one reference assignment
             finally:
                 self._pending = None
-            swap_ms = (time.perf_counter() - t0) * 1e3
+            select_ms = (time.perf_counter() - t0) * 1e3
             self.fleet.evict()  # the previous task is now evictable
         if any(rt.merge for rt in self.fleet.robots()):
             self.fleet.request_fold()  # this select may change what the other robots fold
-        logger.info("selected %s (%s) in %.3f ms%s", name, prepared.digest, swap_ms, " (cached)" if was_cached else "")
-        return SelectResult(task=name, digest=prepared.digest, swap_ms=swap_ms, cached=was_cached, persisted=persisted)
+        logger.info(
+            "selected %s (%s) in %.3f ms%s", name, prepared.digest, select_ms, " (cached)" if was_cached else ""
+        )
+        return SelectResult(
+            task=name, digest=prepared.digest, select_ms=select_ms, cached=was_cached, persisted=persisted
+        )
 
     def _ref_task(self, requested: str, digest: str) -> str | None:
         """The task a select of ``requested`` serves: a task name as given; for a digest, the task whose

@@ -16,8 +16,8 @@ events and counters. One zenoh session carries them all.
 - ``select``, ``status`` and ``adapters/add`` each have their own thread per robot (off the hot
   path). A select prepares the new policy completely, then swaps one reference; an act
   in flight finishes with the policy it started with.
-- ``events`` carries ``started``, ``task_switched``, ``adapter_added``, ``error`` and ``stopped``
-  publications (and the controller's ``episode`` reports, published by the controller).
+- ``events`` carries ``started``, ``task_selected`` (and ``task_switched``, its older name, for
+  one release), ``adapter_added``, ``error`` and ``stopped`` publications (and the controller's ``episode`` reports, published by the controller).
 - While it serves, the session holds the liveliness token ``policylib/<robot>/alive`` of each
   robot, and the loss and return of its router or peers are logged
   (:mod:`policylib.serve.presence`).

@@ -4,7 +4,7 @@ Per step, PPO's rollout needs a sampled action for each env; the value and the
 log-probability of each step are only needed once the rollout is complete. So:
 
 - :class:`NumpyActor` computes ``mean = action_net(pi_mlp(obs))`` for all envs in one
-  batched forward from a NumPy snapshot of the actor (LoRA folded into the weights, see
+  batched forward of the serving actor (:class:`~policylib.serve.actor.Actor`) over a NumPy snapshot of the actor (LoRA folded into the weights, see
   :meth:`~policylib.lora.policy.LoRAActorCriticPolicy.merged_state_dict`), taken at the start of
   every rollout, so after every update; the action is ``mean + eps * exp(log_std)``.
 - :class:`DeferredRolloutBuffer` stores the step, and at the end of the rollout computes all
@@ -41,24 +41,11 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from policylib.errors import ConfigError
 from policylib.files.artifacts import plain_state_dict
-from policylib.serve.actor import ACTIVATIONS
+from policylib.serve.actor import ACTIVATIONS, Actor
+from policylib.serve.batch import act_batch
 from policylib.train.config import RolloutBackend, check_backend
 
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
-
-Layers = list[tuple[np.ndarray, np.ndarray]]
-
-
-def _layers(state: dict[str, torch.Tensor], prefix: str) -> Layers:
-    """The ``(weight.T, bias)`` pairs of the Linear layers ``prefix.<i>``, in order, as float32 NumPy."""
-    idx = sorted({int(k[len(prefix) :].split(".")[0]) for k in state if k.startswith(prefix)})
-    return [_linear(state, f"{prefix}{i}") for i in idx]
-
-
-def _linear(state: dict[str, torch.Tensor], name: str) -> tuple[np.ndarray, np.ndarray]:
-    w = state[f"{name}.weight"].detach().to(torch.float32).numpy()
-    b = state[f"{name}.bias"].detach().to(torch.float32).numpy()
-    return np.ascontiguousarray(w.T), b.copy()
 
 
 def _check_supported(policy: ActorCriticPolicy) -> str:
@@ -86,24 +73,18 @@ class NumpyActor:
     """
 
     def __init__(self, policy: ActorCriticPolicy) -> None:
-        self._act = ACTIVATIONS[_check_supported(policy)]
         state = plain_state_dict(policy)
-        self.layers = _layers(state, "mlp_extractor.policy_net.")
-        self.head = _linear(state, "action_net")
+        inf = np.float32(np.inf)  # the observations come normalized, and the sampled actions are clipped later
+        self.actor = Actor(state, 0.0, 1.0, inf, 0.0, -inf, inf, activation=_check_supported(policy))
         self.log_std = state["log_std"].detach().to(torch.float32).numpy().copy()
         self.std = np.exp(self.log_std)
         self._two_var = 2 * self.std * self.std
 
     def mean(self, obs: np.ndarray) -> np.ndarray:
-        """The deterministic actions ``(n, act_dim)`` of observations ``(n, obs_dim)``."""
+        """The deterministic actions ``(n, act_dim)`` of observations ``(n, obs_dim)``: the serving actor's
+        batched pass (:func:`~policylib.serve.batch.act_batch`), without normalization or bounds."""
         x = np.asarray(obs, dtype=np.float32)
-        for w, b in self.layers:
-            x = x @ w
-            x += b
-            self._act(x, out=x)
-        out = x @ self.head[0]
-        out += self.head[1]
-        return out
+        return act_batch([0] * len(x), [self.actor] * len(x), x)
 
     def sample(self, obs: np.ndarray, eps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Sampled actions ``mean + eps * std`` ``(n, act_dim)``, and their means.

@@ -3,7 +3,7 @@
 Key expressions (``<robot>`` is a robot id, see :func:`validate_robot`)::
 
     policylib/<robot>/act            queryable     act request -> act reply
-    policylib/<robot>/select         queryable     {"task"} -> {"task", "adapter", "swap_ms", "cached"}
+    policylib/<robot>/select         queryable     {"task"} -> {"task", "adapter", "select_ms", "cached"}
     policylib/<robot>/status         queryable     {} -> status reply
     policylib/<robot>/adapters/add   queryable     {"task", "bundle", "digest"?} -> {"task", "adapter", "existed"}
     policylib/<robot>/events         publication   the server's event maps ({"event": ..., ...})
@@ -39,7 +39,9 @@ EVENTS = "events"
 #: controller cannot publish on the server's ``events``).
 CONTROLLER_EVENTS = "events/controller"
 #: The event kinds only the server emits; a subscriber ignores them on :data:`CONTROLLER_EVENTS`.
-SERVER_EVENTS = frozenset({"started", "stopped", "task_switched", "adapter_added", "error"})
+SERVER_EVENTS = frozenset({"started", "stopped", "task_selected", "task_switched", "adapter_added", "error"})
+#: What a select publishes: ``task_selected``, then ``task_switched``, its older name, for one release.
+SELECTED_EVENTS = ("task_selected", "task_switched")
 #: The key suffix of a serving robot's liveliness token.
 ALIVE = "alive"
 #: The queryable endpoints (key suffixes), in documentation order.

@@ -15,7 +15,7 @@ import time
 from typing import Annotated, Any, NamedTuple
 
 import numpy as np
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 from policylib import __version__
 from policylib.errors import BadObservation
@@ -155,11 +155,24 @@ class SelectRequest(Message):
     task: _TaskName
 
 
+def _select_time(data: Any) -> Any:
+    """Either name of the select time gives both (``swap_ms`` is the older name, sent for one release)."""
+    if isinstance(data, dict):
+        if "select_ms" not in data and "swap_ms" in data:
+            return {**data, "select_ms": data["swap_ms"]}
+        if "swap_ms" not in data and "select_ms" in data:
+            return {**data, "swap_ms": data["select_ms"]}
+    return data
+
+
 class SelectReply(Message):
-    """``select`` reply, sent once the new adapter serves. ``swap_ms``: server-side time."""
+    """``select`` reply, sent once the new adapter serves. ``select_ms``: server-side select time
+    (``swap_ms``, the older name of the same figure, is sent beside it for one release, and a
+    reply that has only ``swap_ms`` is read)."""
 
     task: str
     adapter: _Digest
+    select_ms: float
     swap_ms: float
     cached: bool = False
     #: set when the shipped library marks the selected adapter below its success bar (names the figure)
@@ -169,6 +182,8 @@ class SelectReply(Message):
     #: ``serve --registry``: ``fetched``, ``current`` (held already), ``local`` (the registry does not
     #: list the robot's adapter) or ``unreachable`` (no registry answered: served from the robot's store)
     registry: str | None = None
+
+    _both_names = model_validator(mode="before")(_select_time)
 
 
 class StatusRequest(Message):
@@ -257,8 +272,8 @@ class ErrorReply(Message):
 
 
 class Event(Message):
-    """A publication on ``events``. Known kinds: ``started``, ``task_switched``,
-    ``adapter_added``, ``error``, ``stopped`` (from the server) and ``episode`` (from the controller:
+    """A publication on ``events``. Known kinds: ``started``, ``task_selected`` (and ``task_switched``, its
+    older name, published beside it for one release), ``adapter_added``, ``error``, ``stopped`` (from the server) and ``episode`` (from the controller:
     ``task``, ``success``, ``steps``, ...). Extra keys are kept.
     """
 
