@@ -104,14 +104,14 @@ def mem_adapters(store_dir: Path, count: int) -> dict[str, Any]:
         raise ConfigError(f"only {len(tasks)} mem-* tasks in {store_dir}")
     before = _rss()
     for t in tasks:
-        rt.preload(t)
+        rt.fleet.preload(t)
     after = _rss()
     return {
         "count": count,
         "rss_before": before,
         "rss_after": after,
-        "tensor_bytes": rt.cache_nbytes(),
-        "base_actor_bytes": rt.base_nbytes,
+        "tensor_bytes": rt.fleet.cache_nbytes(),
+        "base_actor_bytes": rt.fleet.base_nbytes,
     }
 
 

@@ -326,14 +326,17 @@ def test_bad_policy_is_never_sent_and_the_controller_stops(lib, store_copy):
 
     endpoint = zconfig.tcp_endpoint(zconfig.free_port())
     config = zconfig.server_config(listen=[endpoint])
-    with PolicyServer(store_copy, robot="k7", config=config, task=TASKS[0], merge=False) as server:
+    with PolicyServer(store_copy, robot="k7", config=config, task=TASKS[0]) as server:
         rt = server.service("k7").runtime
+        assert rt.settle(30)  # the fold thread has swapped in its folded copy
         p = rt.active
-        entry, norm = rt.preload(TASKS[0]), rt.preload(TASKS[0]).meta["obs_norm"]
+        entry, norm = rt.fleet.preload(TASKS[0]), rt.fleet.preload(TASKS[0]).meta["obs_norm"]
         # normalization statistics that no validated adapter can have: every action is NaN
         nan_mean = entry.mean * np.float32(np.nan)
-        args = (nan_mean, entry.var, norm["clip"], norm["epsilon"], rt._low, rt._high)
-        rt._active = dataclasses.replace(p, actor=Actor(rt._base_actor, *args, lowrank=entry.lowrank, merge=False))
+        args = (nan_mean, entry.var, norm["clip"], norm["epsilon"], rt.fleet.low, rt.fleet.high)
+        rt.apply_fold(
+            {p.digest: dataclasses.replace(p, actor=Actor(rt.fleet.base_actor, *args, lowrank=entry.lowrank))}
+        )
         with pytest.raises(BadPolicyError, match="non-finite action"):
             rt.act(np.zeros(OBS_DIM, np.float32))
         _bad_policy_over_the_wire(endpoint)

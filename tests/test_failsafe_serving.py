@@ -119,9 +119,10 @@ def test_serve_on_a_full_disk_refuses_selects_and_keeps_serving(lib, tmp_path, c
 def test_a_non_finite_action_is_never_returned(lib):
     from policylib.serve.actor import Actor
 
-    rt = Runtime(Store(lib.store_dir), merge=False)
+    rt = Runtime(Store(lib.store_dir))
     rt.select(TASKS[0])
-    entry = rt.preload(TASKS[0])
+    assert rt.settle(30)  # the fold thread has swapped in its folded copy
+    entry = rt.fleet.preload(TASKS[0])
     norm = entry.meta["obs_norm"]
     obs = np.zeros(OBS_DIM, np.float32)
     good = rt.act(obs).action
@@ -130,12 +131,14 @@ def test_a_non_finite_action_is_never_returned(lib):
         name = next(iter(lowrank))
         a, b = lowrank[name]
         lowrank[name] = (a, b * np.float32(poison))  # values that no validated adapter can hold
-        bad = Actor(rt._base_actor, entry.mean, entry.var, norm["clip"], norm["epsilon"], rt._low, rt._high, lowrank=lowrank, merge=False)  # fmt: skip
-        rt._active = dataclasses.replace(rt.active, actor=bad)
+        bad = Actor(rt.fleet.base_actor, entry.mean, entry.var, norm["clip"], norm["epsilon"], rt.fleet.low, rt.fleet.high, lowrank=lowrank)  # fmt: skip
+        rt.apply_fold({rt.active.digest: dataclasses.replace(rt.active, actor=bad)})  # a folded copy gone wrong
+        assert rt.active.actor is bad
         with pytest.raises(BadPolicyError, match=f"the policy of {TASKS[0]} .* computed a non-finite action"):
             rt.act(obs)
     rt.select(TASKS[0])
-    assert np.array_equal(rt.act(obs).action, good)
+    assert rt.settle(30) and np.array_equal(rt.act(obs).action, good)
+    rt.close()
 
 
 def _remount(path: Path, mode: str) -> None:

@@ -191,7 +191,7 @@ def test_the_fold_rule_and_the_shared_cache(lib):
 
 def test_the_cache_never_evicts_an_active_adapter_of_any_robot(lib):
     store = Store(lib.store_dir)
-    one = Runtime(store, merge=False).preload(TASKS[0]).nbytes
+    one = Runtime(store, merge=False).fleet.preload(TASKS[0]).nbytes
     fleet = Fleet(store, cache_bytes=one)
     robots = [Runtime(fleet=fleet, merge=False) for _ in TASKS]
     for rt, task in zip(robots, TASKS, strict=True):

@@ -119,15 +119,15 @@ def test_close_stops_merging(lib):
 
 def test_cache_is_lru_within_its_byte_budget_and_pins_the_active_adapter(lib):
     store = Store(lib.store_dir)
-    one = Runtime(store, merge=False).preload(TASKS[0]).nbytes
+    one = Runtime(store, merge=False).fleet.preload(TASKS[0]).nbytes
     rt = Runtime(store, cache_bytes=2 * one, merge=False)
     for t in TASKS:
         assert not rt.select(t).cached
-    assert rt.cached() == [TASKS[1], TASKS[2]] and rt.cache_nbytes() <= 2 * one
+    assert rt.fleet.cached() == [TASKS[1], TASKS[2]] and rt.fleet.cache_nbytes() <= 2 * one
     assert rt.select(TASKS[1]).cached  # a hit moves it to the most recent end
-    rt.preload(TASKS[0])
-    assert rt.cached() == [TASKS[1], TASKS[0]]  # TASKS[2] was least recent; TASKS[1] is active
+    rt.fleet.preload(TASKS[0])
+    assert rt.fleet.cached() == [TASKS[1], TASKS[0]]  # TASKS[2] was least recent; TASKS[1] is active
     zero = Runtime(store, cache_bytes=0, merge=False)
     for i in range(6):
         r = zero.select(TASKS[i % 2])
-        assert not r.cached and zero.cached() == [TASKS[i % 2]]  # only the active one stays
+        assert not r.cached and zero.fleet.cached() == [TASKS[i % 2]]  # only the active one stays

@@ -171,8 +171,8 @@ def _base_actor(runtime: Any) -> Any:
 
     from policylib.serve.actor import Actor
 
-    meta = runtime.base_meta
-    t = load(runtime.store.get(runtime.base_digest))
+    meta = runtime.fleet.base_meta
+    t = load(runtime.fleet.store.get(runtime.fleet.base_digest))
     space = meta.get("action_space") or {}
     return Actor(
         t,

@@ -29,7 +29,7 @@ import resource
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -38,6 +38,9 @@ from adapters_store.errors import IncompatibleAdapter, StoreError
 from policylib.errors import AdapterError, IncompatibleAdapterError
 from policylib.family import BaseSpec
 from policylib.serve.actor import Actor
+
+if TYPE_CHECKING:
+    from policylib.serve.runtime import Runtime
 
 logger = logging.getLogger(__name__)
 
@@ -147,7 +150,7 @@ class Fleet:
         self.base_nbytes = sum(v.nbytes for v in self.base_actor.values())
         self._cache: OrderedDict[str, CachedAdapter] = OrderedDict()
         self._cache_lock = threading.Lock()  # guards the cache index and the robot list
-        self._robots: list[Any] = []  # the attached Runtime objects
+        self._robots: list[Runtime] = []
         self._folded: dict[str, PreparedPolicy] = {}  # replaced whole by the fold thread, read anywhere
         self._fold_cv = threading.Condition()
         self._fold_pending = self._fold_busy = self._closed = False
@@ -155,13 +158,13 @@ class Fleet:
         logger.info("base %s loaded (%d actor bytes)", self.base_digest, self.base_nbytes)
 
     # -- robots ------------------------------------------------------------------------
-    def attach(self, runtime: Any) -> None:
+    def attach(self, runtime: Runtime) -> None:
         """Register a robot's :class:`~policylib.serve.runtime.Runtime`: its active adapter is pinned in the cache and counts for the fold rule."""
         with self._cache_lock:
             if runtime not in self._robots:
                 self._robots.append(runtime)
 
-    def robots(self) -> list[Any]:
+    def robots(self) -> list[Runtime]:
         """The attached runtimes, in attach order."""
         with self._cache_lock:
             return list(self._robots)
@@ -188,6 +191,10 @@ class Fleet:
             self._cache[digest] = entry
             self._evict(keep=digest)  # the adapter being selected stays until the swap
         return entry
+
+    def preload(self, task: str) -> CachedAdapter:
+        """Verify and cache a task's adapter (resolved in the store) without activating it for any robot."""
+        return self.load(self.store.resolve(task))
 
     def _read(self, digest: str) -> CachedAdapter:
         data = self.store.get(digest)  # verified size + sha256

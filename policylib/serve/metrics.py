@@ -198,7 +198,7 @@ class ServerMetrics:
                     {
                         "task": active.task if active else "",
                         "adapter": active.digest if active else "",
-                        "base": str(svc.runtime.base_digest),
+                        "base": str(svc.runtime.fleet.base_digest),
                     },
                 )
                 up.add_metric([r], self.server.uptime_s())

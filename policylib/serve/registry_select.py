@@ -73,7 +73,7 @@ class RegistrySelect:
         runtime = service.runtime
         if task.lower().startswith("sha256:"):
             return RegistrySelectResult(runtime.select(task), LOCAL, False)
-        local = runtime.store.ref(task)
+        local = runtime.fleet.store.ref(task)
         try:
             ref = self.client.ref(task)
         except RegistryUnreachable as e:
@@ -100,16 +100,16 @@ class RegistrySelect:
         """Fetch, check and store the ref's adapter (nothing is stored unless every check passes)."""
         runtime, trust = service.runtime, service.options.trust
         bundle = self.client.fetch(ref.digest, ref.size, self.deadline_s)
-        digest = check_bundle(bundle, ref.digest, runtime.base_digest, runtime.base_meta)
+        digest = check_bundle(bundle, ref.digest, runtime.fleet.base_digest, runtime.fleet.base_meta)
         try:
             documents = self.client.signatures(digest)
         except (RegistryUnreachable, ServiceError) as e:
             logger.warning("no signatures of %s from the registry: %s", digest, e)
             documents = []
-        keep = self._trusted(trust, task, digest, runtime.base_digest, documents)
-        res = runtime.store.add_adapter(bundle, task, source=f"fetched {digest[:19]}")
+        keep = self._trusted(trust, task, digest, runtime.fleet.base_digest, documents)
+        res = runtime.fleet.store.add_adapter(bundle, task, source=f"fetched {digest[:19]}")
         for document in keep:
-            runtime.store.add_signature(digest, document)
+            runtime.fleet.store.add_signature(digest, document)
         logger.info("robot %s stored %s for %s from the registry (%d bytes)", service.robot, digest, task, len(bundle))
         service.publish("adapter_added", task=task, adapter=digest, previous=res.previous, size=len(bundle))
 

@@ -262,7 +262,7 @@ class RobotService:
         np.seterr(invalid="ignore")  # this thread only: a NaN/Inf obs is an error reply, not also a warning
         runtime = self.runtime
         reply_key = zenoh.KeyExpr(self.keys.act)
-        decode, obs_dim = protocol.decode_act, runtime.obs_dim
+        decode, obs_dim = protocol.decode_act, runtime.fleet.obs_dim
         limit = protocol.MAX_PAYLOAD[ACT]
         served = self.served
         encode = protocol.ActReplyEncoder("", "")  # replaced on the first act of each adapter
@@ -406,8 +406,8 @@ class RobotService:
             robot=self.robot,
             active_task=active.task if active else None,
             adapter=active.digest if active else None,
-            base=self.runtime.base_digest,
-            cached_tasks=self.runtime.cached(),
+            base=self.runtime.fleet.base_digest,
+            cached_tasks=self.runtime.fleet.cached(),
             tasks=sorted(refs or ()),
             adapters=refs,
             served=sum(self.served.values()),
@@ -465,12 +465,12 @@ class RobotService:
         :return: the reply (stored digest, whether it was stored already).
         """
         store, trust = self.options.store, self.options.trust
-        got = check_bundle(bundle, digest, self.runtime.base_digest, self.runtime.base_meta)
-        new_signature = trust.accept_push(task, got, self.runtime.base_digest, signature)
+        got = check_bundle(bundle, digest, self.runtime.fleet.base_digest, self.runtime.fleet.base_meta)
+        new_signature = trust.accept_push(task, got, self.runtime.fleet.base_digest, signature)
         res = store.add_adapter(bundle, task)
         if new_signature is not None:
             store.add_signature(got, new_signature)
-        self.runtime.preload(task)  # verified, loadable, and the next select is a cache hit
+        self.runtime.fleet.preload(task)  # verified, loadable, and the next select is a cache hit
         logger.info(
             "added adapter %s for task %s (%d bytes%s)",
             res.digest,

@@ -75,6 +75,9 @@ class ActResult(NamedTuple):
 class Runtime:
     """One robot's active policy over a shared base and adapter cache.
 
+    What the robots of a process share (the store, the base and its sizes, the cache) is the
+    :attr:`fleet`'s, read there: a runtime holds only its own active task and state.
+
     :param store: an :class:`adapters_store.Store` (ignored when ``fleet`` is given: the fleet's).
     :param base_digest: the base to hold; default: the only base in the store (ignored with ``fleet``).
     :param cache_bytes: byte budget of the adapter cache (ignored with ``fleet``).
@@ -113,33 +116,10 @@ class Runtime:
         self._active: PreparedPolicy | None = None
         self._unmerged: PreparedPolicy | None = None  # the active adapter's policy of this runtime's own
         self._pending: str | None = None  # the digest being selected (pinned in the cache until the swap)
-        self._obs_shape = (self.obs_dim,)
-        self._zeros = np.zeros(self.obs_dim, np.float32)
-        self._act_zeros = np.zeros(self.act_dim, np.float32)
+        self._obs_shape = (self.fleet.obs_dim,)
+        self._zeros = np.zeros(self.fleet.obs_dim, np.float32)
+        self._act_zeros = np.zeros(self.fleet.act_dim, np.float32)
         self.fleet.attach(self)
-
-    # -- the shared part -----------------------------------------------------------------
-    store = property(lambda self: self.fleet.store, doc="The store the fleet reads.")
-    base_digest = property(lambda self: self.fleet.base_digest, doc="The base's digest.")
-    base_meta = property(lambda self: self.fleet.base_meta, doc="The base's metadata.")
-    obs_dim = property(lambda self: self.fleet.obs_dim, doc="Observation size.")
-    act_dim = property(lambda self: self.fleet.act_dim, doc="Action size.")
-    base_nbytes = property(lambda self: self.fleet.base_nbytes, doc="Bytes of the base's actor weights.")
-    cache_bytes = property(lambda self: self.fleet.cache_bytes, doc="The adapter cache's byte budget.")
-    _base_actor = property(lambda self: self.fleet.base_actor)
-    _low = property(lambda self: self.fleet.low)
-    _high = property(lambda self: self.fleet.high)
-
-    def cached(self) -> list[str]:
-        """The tasks of the fleet's cached adapters, least recently used first."""
-        return self.fleet.cached()
-
-    def cache_nbytes(self) -> int:
-        return self.fleet.cache_nbytes()
-
-    def preload(self, task: str) -> CachedAdapter:
-        """Verify and cache a task's adapter without activating it."""
-        return self.fleet.load(self.store.resolve(task))
 
     def pinned_digests(self) -> tuple[str, ...]:
         """The adapters the cache must keep for this robot: the active one and the one being selected."""
@@ -152,7 +132,7 @@ class Runtime:
 
         :param merge: fold the LoRA terms into private weights (default: the runtime's ``merge``).
         """
-        return self.fleet.build(task, self.store.resolve(task), self.merge if merge is None else merge)
+        return self.fleet.build(task, self.fleet.store.resolve(task), self.merge if merge is None else merge)
 
     def select(self, task: str, *, must_persist: bool = True) -> SelectResult:
         """Make ``task`` active. On failure the previous task stays active and the error propagates.
@@ -185,10 +165,10 @@ class Runtime:
         t0 = time.perf_counter()
         with self._select_lock:
             try:
-                digest = self._pending = str(self.store.resolve(task))
+                digest = self._pending = str(self.fleet.store.resolve(task))
                 name = self._ref_task(task, digest)
                 if self.verify is not None:
-                    signed = self.verify(task, digest, self.base_digest, name)
+                    signed = self.verify(task, digest, self.fleet.base_digest, name)
                     if signed is not None:
                         name = signed.statement.task  # a digest select serves the task a trusted statement names
                 was_cached = self.fleet.is_cached(digest)
@@ -216,7 +196,7 @@ class Runtime:
         ref points at it (the active task if it is one of several), or ``None`` when no ref does."""
         if not requested.lower().startswith("sha256:"):
             return requested
-        tasks = sorted(self.store.tasks_for(digest))
+        tasks = sorted(self.fleet.store.tasks_for(digest))
         active = self._active.task if self._active is not None else None
         return active if active in tasks else (tasks[0] if tasks else None)
 
@@ -299,7 +279,7 @@ class Runtime:
         if task is not None and task != p.task:
             raise TaskMismatch(f"active task is {p.task!r}, request is for {task!r}")
         if obs.shape != self._obs_shape:
-            raise BadObservation(f"observation must have {self.obs_dim} values, got shape {obs.shape}")
+            raise BadObservation(f"observation must have {self.fleet.obs_dim} values, got shape {obs.shape}")
         s = float(obs.dot(self._zeros))  # NaN/Inf anywhere makes the dot NaN
         if s != s:
             raise BadObservation("observation contains NaN or Inf")
@@ -318,7 +298,7 @@ class Runtime:
         try:
             self.state_file.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_text(
-                self.state_file, json.dumps({"active_task": task, "base": self.base_digest, "time": time.time()})
+                self.state_file, json.dumps({"active_task": task, "base": self.fleet.base_digest, "time": time.time()})
             )
         except OSError as e:
             prev = self._active.task if self._active is not None else None
