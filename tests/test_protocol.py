@@ -145,15 +145,15 @@ def test_canonical_act_request_fast_path_agrees_with_msgpack(obs):
 @FAST
 @given(
     task=st.text(min_size=1, max_size=128),
-    swap=st.floats(allow_nan=False),
+    select_ms=st.floats(allow_nan=False),
     cached=st.booleans(),
     bundle=st.binary(min_size=1, max_size=2000),
 )
-def test_control_messages_round_trip(task, swap, cached, bundle):
+def test_control_messages_round_trip(task, select_ms, cached, bundle):
     sel = P.SelectRequest(task=task)
     assert P.decode_request(P.SELECT, P.encode(sel)) == sel
-    rep = P.SelectReply(task=task, adapter=DIGEST, select_ms=swap, cached=cached)
-    assert P.decode_reply(P.SELECT, P.encode(rep)) == rep and rep.swap_ms == swap  # the older name, sent beside it
+    rep = P.SelectReply(task=task, adapter=DIGEST, select_ms=select_ms, cached=cached)
+    assert P.decode_reply(P.SELECT, P.encode(rep)) == rep and rep.swap_ms == select_ms  # the older name, beside it
     add = P.AddRequest(task=task, bundle=bundle, digest=P.bundle_digest(bundle))
     assert P.decode_request(P.ADD, P.encode(add)) == add
     assert P.decode_request(P.ADD, P.encode(P.AddRequest(task=task, bundle=bundle))).digest is None
