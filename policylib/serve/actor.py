@@ -22,8 +22,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-#: The MLP activations by SB3 name, each called ``f(x, out=x)`` (in place, float32); the serving
-#: actor's and the training rollouts' (:class:`policylib.train.rollout.NumpyActor`).
+#: The MLP activations by SB3 name, each called ``f(x, out=x)`` (in place, float32). The training
+#: rollouts run this actor too (:class:`policylib.train.rollout.NumpyActor`).
 ACTIVATIONS = {"tanh": np.tanh, "relu": lambda x, out: np.maximum(x, np.float32(0.0), out=out)}
 
 

@@ -29,7 +29,7 @@ import resource
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -38,9 +38,6 @@ from adapters_store.errors import IncompatibleAdapter, StoreError
 from policylib.errors import AdapterError, IncompatibleAdapterError
 from policylib.family import BaseSpec
 from policylib.serve.actor import Actor
-
-if TYPE_CHECKING:
-    from policylib.serve.runtime import Runtime
 
 logger = logging.getLogger(__name__)
 
@@ -112,6 +109,20 @@ class PreparedPolicy:
     lock: threading.Lock = field(default_factory=threading.Lock, compare=False)
 
 
+class FleetRuntime(Protocol):
+    """What the fleet needs of a robot's :class:`~policylib.serve.runtime.Runtime`: its active policy, the
+    adapters to keep, whether it folds, and the swap to a folded copy."""
+
+    merge: bool
+
+    @property
+    def active(self) -> PreparedPolicy | None: ...
+
+    def pinned_digests(self) -> tuple[str, ...]: ...
+
+    def apply_fold(self, folded: dict[str, PreparedPolicy]) -> None: ...
+
+
 class Fleet:
     """The frozen base, the adapter cache and the folded copies shared by the robots of one process.
 
@@ -150,28 +161,28 @@ class Fleet:
         self.base_nbytes = sum(v.nbytes for v in self.base_actor.values())
         self._cache: OrderedDict[str, CachedAdapter] = OrderedDict()
         self._cache_lock = threading.Lock()  # guards the cache index and the robot list
-        self._robots: list[Runtime] = []
+        self._runtimes: list[FleetRuntime] = []
         self._folded: dict[str, PreparedPolicy] = {}  # replaced whole by the fold thread, read anywhere
         self._fold_cv = threading.Condition()
         self._fold_pending = self._fold_busy = self._closed = False
         self._folder: threading.Thread | None = None
         logger.info("base %s loaded (%d actor bytes)", self.base_digest, self.base_nbytes)
 
-    # -- robots ------------------------------------------------------------------------
-    def attach(self, runtime: Runtime) -> None:
+    # -- runtimes ----------------------------------------------------------------------
+    def attach(self, runtime: FleetRuntime) -> None:
         """Register a robot's :class:`~policylib.serve.runtime.Runtime`: its active adapter is pinned in the cache and counts for the fold rule."""
         with self._cache_lock:
-            if runtime not in self._robots:
-                self._robots.append(runtime)
+            if runtime not in self._runtimes:
+                self._runtimes.append(runtime)
 
-    def robots(self) -> list[Runtime]:
+    def runtimes(self) -> list[FleetRuntime]:
         """The attached runtimes, in attach order."""
         with self._cache_lock:
-            return list(self._robots)
+            return list(self._runtimes)
 
     def _pinned(self) -> set[str]:
         """Digests no eviction may drop: every robot's active adapter and the one it is selecting."""
-        return {d for rt in self._robots for d in rt.pinned_digests()}
+        return {d for rt in self._runtimes for d in rt.pinned_digests()}
 
     # -- the adapter cache -------------------------------------------------------------
     def load(self, digest: str) -> CachedAdapter:
@@ -307,14 +318,14 @@ class Fleet:
 
     def _refold(self) -> None:
         """Build the folded copies the rule asks for, drop the others, and swap each robot accordingly."""
-        robots = self.robots()
+        runtimes = self.runtimes()
         serving: dict[str, str] = {}  # digest -> a task name serving it
-        for rt in robots:
+        for rt in runtimes:
             p = rt.active
             if p is not None:
                 serving.setdefault(p.digest, p.task)
         wanted = set(serving) if len(serving) <= FOLD_MAX_ADAPTERS else set()
-        wanted &= {p.digest for rt in robots if rt.merge and (p := rt.active) is not None}
+        wanted &= {p.digest for rt in runtimes if rt.merge and (p := rt.active) is not None}
         folded = {d: f for d, f in self._folded.items() if d in wanted}
         for d in sorted(wanted - set(folded)):
             try:
@@ -322,7 +333,7 @@ class Fleet:
             except Exception as e:  # e.g. the adapter's object was removed meanwhile
                 logger.warning("could not fold %s (%s); it keeps serving unmerged: %s", serving[d], d, e)
         self._folded = folded
-        for rt in robots:
+        for rt in runtimes:
             rt.apply_fold(folded)
 
     def settle(self, timeout: float | None = None) -> bool:
@@ -342,7 +353,7 @@ class Fleet:
     # -- memory ------------------------------------------------------------------------
     def fold_users(self, actor: Actor) -> int:
         """How many robots act with ``actor`` (a folded copy)."""
-        return sum(1 for rt in self.robots() if (p := rt.active) is not None and p.actor is actor)
+        return sum(1 for rt in self.runtimes() if (p := rt.active) is not None and p.actor is actor)
 
     def memory(self) -> dict[str, int]:
         """Bytes held once for the whole process: ``base`` (actor weights), ``adapters`` (the cache),

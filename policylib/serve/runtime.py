@@ -182,7 +182,7 @@ class Runtime:
                 self._pending = None
             select_ms = (time.perf_counter() - t0) * 1e3
             self.fleet.evict()  # the previous task is now evictable
-        if any(rt.merge for rt in self.fleet.robots()):
+        if any(rt.merge for rt in self.fleet.runtimes()):
             self.fleet.request_fold()  # this select may change what the other robots fold
         logger.info(
             "selected %s (%s) in %.3f ms%s", name, prepared.digest, select_ms, " (cached)" if was_cached else ""
