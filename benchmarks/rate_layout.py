@@ -100,7 +100,7 @@ def layout_figures(store_dir: Path, task: str, obs: np.ndarray, n: int = 300) ->
             if name == "untransposed":
                 nbytes = act.nbytes
             elif name == "unmerged":
-                nbytes = rt.base_nbytes + act.nbytes_private
+                nbytes = rt.fleet.base_nbytes + act.nbytes_private
             else:
                 nbytes = act.nbytes_private
             _time(act, obs, 50, None)  # warm-up

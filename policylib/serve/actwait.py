@@ -280,7 +280,7 @@ def warm_up(runtime: Any, payload: bytes) -> None:
     p = runtime.active
     if p is None:
         return
-    obs, _seq, _task = protocol.decode_act(payload, runtime.obs_dim)
+    obs, _seq, _task = protocol.decode_act(payload, runtime.fleet.obs_dim)
     with p.lock:
         action = p.actor.act_into(obs)
         protocol.ActReplyEncoder(p.task, p.digest)(action)
