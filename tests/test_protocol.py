@@ -427,11 +427,15 @@ def test_error_code_mapping():
 def test_every_error_code_has_a_class_and_a_remote_class():
     import inspect
 
+    from adapters_store.errors import UnknownTask
     from policylib import errors as pe
+    from policylib.serve.protocol.errors import foreign_codes
 
     classes = [c for _, c in inspect.getmembers(pe, inspect.isclass) if issubclass(c, pe.PolicylibError)]
     server_side = {c.__dict__["code"] for c in classes if "code" in c.__dict__ and not issubclass(c, pe.ServiceError)}
-    assert server_side == set(P.ERROR_CODES) - {"internal"}
+    # unknown_task (a task without an adapter) is the store's UnknownTask alone: no policylib class has it
+    assert server_side == set(P.ERROR_CODES) - {"internal", "unknown_task"}
+    assert foreign_codes()[UnknownTask] == "unknown_task"
     assert set(P.REMOTE_ERRORS) == set(P.ERROR_CODES)
     for code, cls in P.REMOTE_ERRORS.items():
         assert cls.__module__ == "policylib.errors" and cls.code == code
