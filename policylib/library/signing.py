@@ -17,6 +17,7 @@ run ``python -m policylib.library.signing`` to sign the shipped library again af
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -35,6 +36,7 @@ __all__ = [
     "DEMO_PUBLIC_KEY",
     "DEMO_SIGNER",
     "sign_library",
+    "check_trusted",
 ]
 
 logger = logging.getLogger(__name__)
@@ -110,6 +112,22 @@ def sign_library(
         added[task] = str(store.add_signature(adapter, sign_adapter(private_key, name, adapter, task, base)))
     logger.info("signed %d of %d tasks of %s with %s (%s)", len(added), len(listing["tasks"]), library, name, kid)
     return added
+
+
+def check_trusted(key: Path, trust: Sequence[Path]) -> None:
+    """Refuse to sign with a key that the server will not trust: its signatures would serve nothing.
+
+    :param key: the private key file (``NAME.key``).
+    :param trust: the public keys (files or directories of ``*.pub``) of the server's ``--trust``.
+    :raises ConfigError: the key cannot be loaded, or its public half is not among ``trust``.
+    """
+    from policylib.errors import ConfigError
+    from policylib.trust import TrustSet, key_id
+
+    kid, trusted = key_id(_load_key(key)), TrustSet.from_paths(trust)
+    if kid not in trusted:
+        known = ", ".join(trusted.describe()) or "no key"
+        raise ConfigError(f"{key} ({kid}) is not among the trusted keys ({known}): its signatures would not serve")
 
 
 def _check_holds(store: Store, listing: dict, library: Path) -> None:
