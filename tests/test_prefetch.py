@@ -258,7 +258,7 @@ def test_a_plan_whose_next_task_cannot_be_prefetched_says_so_and_its_select_fail
     plan = tmp_path / "plan.yaml"
     plan.write_text(f"steps:\n  - task: {TASKS[1]}\n    duration: 0.2\n  - task: no-such-task-v3\n    duration: 0.2\n")
     proc = supervisor_run(*sup("run", str(plan), "--json", endpoint=served["endpoint"]))
-    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert proc.returncode == 2, proc.stdout + proc.stderr  # the failed select: an unknown task, bad input
     (step,) = [json.loads(line) for line in proc.stdout.splitlines()]
     assert (step["task"], step["ok"]) == (TASKS[1], True)
     assert {k: step["prefetch"][k] for k in ("task", "ok", "error")} == {
