@@ -38,6 +38,7 @@ Nothing here imports torch; only :mod:`json`, :mod:`struct` and :mod:`numpy`.
 from __future__ import annotations
 
 import json
+import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -90,6 +91,7 @@ __all__ = [
     "adapter_meta_v2",
     "adapter_meta_version",
     "upgrade_adapter_meta",
+    "upgrade_adapter",
     "make_metadata",
     "read_header",
     "parse_object",
@@ -124,9 +126,8 @@ class ParsedObject:
     """An object parsed once: its bytes, digest, metadata and tensors, and whether it was validated.
 
     :func:`parse_object` makes one; :func:`validate_base` and :func:`validate_adapter` continue
-    from it (the header is not parsed again) and return it validated. Every step of an
-    adapter's way in takes this object: the store (:meth:`Store.add_adapter
-    <adapters_store.Store.add_adapter>`), the trust check and the serving side's adapter cache.
+    from it (not parsing again) and return it validated. Every step of an adapter's way in
+    takes it: ``Store.add_adapter``, the trust check and the serving side's adapter cache.
 
     :ivar kind: ``"base"`` or ``"adapter"``.
     :ivar meta: the decoded ``policylib.meta`` JSON object, as stored.
@@ -137,8 +138,7 @@ class ParsedObject:
     :ivar version: the declared format version (one of :data:`FORMAT_VERSIONS`).
     :ivar data: the file's bytes.
     :ivar source: the name its messages use (a file name, a digest).
-    :ivar base_meta: the meta of the base it was validated against (``None``: not validated;
-        a base validated as a base holds its own meta).
+    :ivar base_meta: the meta of the base it was validated against (``None``: not validated; a base's own).
     """
 
     kind: str
@@ -470,3 +470,30 @@ def validate_adapter(
     _check_adapter_shapes(parsed, base_meta, cfg, w)
     check_values(parsed.data, parsed.tensors, parsed.data_offset, w)
     return replace(parsed, base_meta=base_meta)
+
+
+def upgrade_adapter(data: bytes | bytearray | memoryview, *, source: str | None = None) -> bytes:
+    """Return a format version 2 copy of an adapter file (a version 2 file comes back as it is).
+
+    Only the header changes: the meta gets the version 2 layout
+    (:func:`upgrade_adapter_meta`) and the version stamp says ``"2"``; the tensor data
+    section is copied byte for byte, so the adapter computes exactly what it did.
+
+    :param data: the adapter file bytes (format version 1 or 2).
+    :param source: file name or digest for error messages.
+    :return: the version 2 file bytes.
+    :raises InvalidObject: (a subclass) ``data`` is not a well-formed adapter.
+    """
+    parsed = parse_object(data, source=source)
+    if parsed.kind != KIND_ADAPTER:
+        raise BadMetadata(f"{where(source)}wrong kind: expected an adapter, got {parsed.kind!r}")
+    if parsed.version == FORMAT_V2:
+        return bytes(data)
+    metadata = {**parsed.metadata, **make_metadata(KIND_ADAPTER, upgrade_adapter_meta(parsed.meta))}
+    entries = {
+        n: {"dtype": t.dtype, "shape": list(t.shape), "data_offsets": list(t.offsets)}
+        for n, t in parsed.tensors.items()
+    }
+    header = json.dumps({"__metadata__": metadata, **entries}, separators=(",", ":")).encode()
+    header += b" " * (-len(header) % 8)  # safetensors aligns the data section to 8 bytes
+    return struct.pack("<Q", len(header)) + header + bytes(data[parsed.data_offset :])

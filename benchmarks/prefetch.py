@@ -13,8 +13,8 @@ shipped adapter (its ``lora_B`` scaled), under a task name of its own. Two sourc
 Each round runs one plan of ``steps`` duration steps with ``prefetch: false`` (every select
 cold) and one of ``steps + 1`` steps with prefetch on (each step prefetches the next step's task
 while it runs; the first select of that plan is cold and not counted). Rounds alternate the two
-plans. Figures: the select's round trip as the supervisor sees it (``select_ms``) and the robot's
-own time in the select after any fetch (``swap_ms``), p50 and p99, and how many of the selects the robot said were cache hits.
+plans. Figures: the select's round trip as the supervisor sees it (``round_trip_ms``) and the robot's
+own time in the select after any fetch (``select_ms``), p50 and p99, and how many of the selects the robot said were cache hits.
 No controller acts meanwhile.
 """
 
@@ -45,12 +45,12 @@ SOURCES: dict[str, str] = {
 HEADER = (
     "source",
     "selects",
-    "cold select ms p50",
+    "cold round trip ms p50",
     "cold p99",
     "in a plan p50",
     "in a plan p99",
-    "cold swap ms p99",
-    "in a plan swap p99",
+    "cold robot select ms p99",
+    "in a plan robot select p99",
     "cached (cold / plan)",
 )
 
@@ -150,8 +150,8 @@ def _run_source(source: str, root: Path, steps: int, rounds: int, duration_s: fl
 def _row(step: Any) -> dict[str, Any]:
     return {
         "task": step.task,
+        "round_trip_ms": step.round_trip_ms,
         "select_ms": step.select_ms,
-        "swap_ms": step.swap_ms,
         "cached": step.cached,
         "elapsed_s": step.elapsed_s,
         "prefetch": (step.prefetch or {}).get("source"),
@@ -208,8 +208,8 @@ def rows(results: list[dict[str, Any]]) -> list[list[Any]]:
     out = []
     for res in results:
         cold, plan = res["cold"], res["plan"]
-        c_sel, p_sel = (percentiles([s["select_ms"] for s in v]) for v in (cold, plan))
-        c_swap, p_swap = (percentiles([s["swap_ms"] for s in v]) for v in (cold, plan))
+        c_sel, p_sel = (percentiles([s["round_trip_ms"] for s in v]) for v in (cold, plan))
+        c_swap, p_swap = (percentiles([s["select_ms"] for s in v]) for v in (cold, plan))
         cached = f"{sum(s['cached'] for s in cold)}/{len(cold)} / {sum(s['cached'] for s in plan)}/{len(plan)}"
         out.append([res["source"], f"{len(cold)} + {len(plan)}", f"{c_sel['p50']:.2f}", f"{c_sel['p99']:.2f}",
                     f"{p_sel['p50']:.2f}", f"{p_sel['p99']:.2f}", f"{c_swap['p99']:.2f}", f"{p_swap['p99']:.2f}",
@@ -229,7 +229,7 @@ def markdown(r: dict[str, Any]) -> str:
         f"Each of {r['rounds']} rounds runs a plan of {r['steps']} steps of {r['duration_s']:g} s with "
         "`prefetch: false` (*cold*), then one with prefetch on (*in a plan*: each step prefetches the next "
         f"step's task while it runs; its first select, cold, is not counted). {sources}. "
-        "*select ms*: the round trip the supervisor sees; *swap ms*: the robot's own time in the select after "
+        "*round trip ms*: what the supervisor sees; *robot select ms*: the robot's own time in the select after "
         "any fetch (the adapter's load on a miss, building the policy, writing the state file); *cached*: "
         "selects whose ack said `cached`. No controller acts meanwhile.",
         "",

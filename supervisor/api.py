@@ -18,7 +18,7 @@ first of: ``duration`` seconds elapsed, the controller reported a successful epi
 
 While a step runs, the supervisor prefetches the next step's task (``prefetch``: the robot
 loads and verifies its adapter, fetching it from the registry if it must, without changing
-the active task), so every switch inside a plan is a cached select; ``prefetch: false`` in
+the active task), so every select inside a plan is a cached one; ``prefetch: false`` in
 the plan (or ``run --no-prefetch``) turns that off. Each step's result names the prefetch it
 started (``prefetch``: the next task, its source or its error); a prefetch that fails is
 logged and the next select does the work itself.
@@ -140,21 +140,22 @@ class StepResult:
 
     :ivar outcome: ``duration``, ``success``, ``episodes`` (the step's end condition was
         met) or ``timeout`` (an ``until``/``episodes`` step ran out of time).
-    :ivar select_ms: the select's round trip, as the supervisor saw it (``swap_ms``: the robot's side).
+    :ivar select_ms: the robot's own time in the select (its reply's ``select_ms``).
+    :ivar round_trip_ms: the select's round trip, as the supervisor saw it.
     :ivar prefetch: the prefetch of the next step's task started during this step (``task``, ``ok``,
         ``source`` or ``error``), ``None`` when none was.
     """
 
     task: str
     adapter: str
-    swap_ms: float
+    select_ms: float
     cached: bool
     outcome: str
     elapsed_s: float
     episodes: int = 0
     successes: int = 0
     reports: list[dict] = field(default_factory=list)
-    select_ms: float = 0.0
+    round_trip_ms: float = 0.0
     prefetch: dict[str, Any] | None = None
 
     @property
@@ -211,7 +212,7 @@ class Supervisor:
 
     def select(self, task: str, timeout: float | None = None) -> protocol.SelectReply:
         """Switch the robot to ``task`` (a task name, a digest or an unambiguous digest prefix);
-        returns the acknowledgement (digest, swap time).
+        returns the acknowledgement (digest, select time).
 
         A digest prefix is resolved to the full digest first (:meth:`resolve`), never sent as
         a task name; an unknown task's error names the robot's closest task names.
@@ -308,7 +309,7 @@ class Supervisor:
     def _run_step(self, step: PlanStep, events: queue.Queue, following: str | None = None) -> StepResult:
         s0 = time.perf_counter()
         ack = self.select(step.task)
-        select_ms = (time.perf_counter() - s0) * 1e3
+        round_trip_ms = (time.perf_counter() - s0) * 1e3
         ahead: queue.Queue[dict[str, Any]] | None = None
         if following is not None and following != step.task:  # load the next adapter while this step runs
             ahead = queue.Queue(1)
@@ -316,7 +317,7 @@ class Supervisor:
                 target=lambda: ahead.put(self._prefetch_next(following)), daemon=True, name="policylib-prefetch"
             ).start()
         t0 = time.monotonic()
-        while True:  # reports from before the acknowledged switch do not count
+        while True:  # reports from before the acknowledged select do not count
             try:
                 events.get_nowait()
             except queue.Empty:
@@ -324,11 +325,11 @@ class Supervisor:
         res = StepResult(
             task=step.task,
             adapter=ack.adapter,
-            swap_ms=ack.swap_ms,
+            select_ms=ack.select_ms,
             cached=ack.cached,
             outcome="duration",
             elapsed_s=0.0,
-            select_ms=select_ms,
+            round_trip_ms=round_trip_ms,
         )
         deadline = t0 + step.deadline_s
         end_by_event = step.until is not None or step.episodes is not None

@@ -18,7 +18,7 @@ def test_bench_prefetch_small(tmp_path):
     (local,) = res["results"]
     assert [s["cached"] for s in local["cold"]] == [False, False]  # never loaded, no prefetch
     assert [(s["cached"], s["prefetch"]) for s in local["plan"]] == [(True, "loaded"), (True, None)]
-    assert all(s["select_ms"] >= s["swap_ms"] > 0 for s in local["cold"] + local["plan"])
+    assert all(s["round_trip_ms"] >= s["select_ms"] > 0 for s in local["cold"] + local["plan"])
     record = json.loads(record_path(md, "prefetch").read_text())
     assert record["results"] == json.loads(json.dumps(res["results"]))
     text = md.read_text()

@@ -7,7 +7,7 @@ import pytest
 from conftest import run_cli
 
 from adapters_store import Store
-from policylib.errors import ArtifactError, ConfigError, UntrustedAdapterError
+from policylib.errors import AdapterError, ConfigError, UntrustedAdapterError
 from policylib.library import LIBRARY_DIR, read_listing
 from policylib.library.seed import seed_store
 from policylib.library.signing import DEMO_PUBLIC_KEY, sign_library
@@ -60,7 +60,7 @@ def test_sign_refuses_a_store_of_another_base(tmp_path):
     adapters = [e["adapter"] for e in read_listing(PENDULUM_LIBRARY)["tasks"].values()]
     before = [store.signatures(a) for a in adapters]
     private, _ = generate_key("alice", tmp_path / "keys")
-    with pytest.raises(ArtifactError, match=r"lacks library .*'s base: sign into a store seeded from the library"):
+    with pytest.raises(AdapterError, match=r"lacks library .*'s base: sign into a store seeded from the library"):
         sign_library(key=private, store=store)
     assert [store.signatures(a) for a in adapters] == before  # nothing signed, nothing lost
 

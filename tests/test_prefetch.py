@@ -164,7 +164,7 @@ def test_run_prefetches_the_next_step_so_every_switch_is_cached(lib, served, tmp
     assert [s["prefetch"] and (s["prefetch"]["task"], s["prefetch"]["source"]) for s in steps] == [
         (tasks[1], "loaded"), (tasks[2], "loaded"), None,
     ]  # fmt: skip
-    assert all(s["select_ms"] >= s["swap_ms"] for s in steps)
+    assert all(s["round_trip_ms"] >= s["select_ms"] for s in steps)
 
 
 def test_run_without_prefetch_selects_cold(lib, served, tmp_path):
@@ -258,7 +258,7 @@ def test_a_plan_whose_next_task_cannot_be_prefetched_says_so_and_its_select_fail
     plan = tmp_path / "plan.yaml"
     plan.write_text(f"steps:\n  - task: {TASKS[1]}\n    duration: 0.2\n  - task: no-such-task-v3\n    duration: 0.2\n")
     proc = supervisor_run(*sup("run", str(plan), "--json", endpoint=served["endpoint"]))
-    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert proc.returncode == 2, proc.stdout + proc.stderr  # the failed select: an unknown task, bad input
     (step,) = [json.loads(line) for line in proc.stdout.splitlines()]
     assert (step["task"], step["ok"]) == (TASKS[1], True)
     assert {k: step["prefetch"][k] for k in ("task", "ok", "error")} == {

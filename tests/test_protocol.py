@@ -145,15 +145,15 @@ def test_canonical_act_request_fast_path_agrees_with_msgpack(obs):
 @FAST
 @given(
     task=st.text(min_size=1, max_size=128),
-    swap=st.floats(allow_nan=False),
+    select_ms=st.floats(allow_nan=False),
     cached=st.booleans(),
     bundle=st.binary(min_size=1, max_size=2000),
 )
-def test_control_messages_round_trip(task, swap, cached, bundle):
+def test_control_messages_round_trip(task, select_ms, cached, bundle):
     sel = P.SelectRequest(task=task)
     assert P.decode_request(P.SELECT, P.encode(sel)) == sel
-    rep = P.SelectReply(task=task, adapter=DIGEST, swap_ms=swap, cached=cached)
-    assert P.decode_reply(P.SELECT, P.encode(rep)) == rep
+    rep = P.SelectReply(task=task, adapter=DIGEST, select_ms=select_ms, cached=cached)
+    assert P.decode_reply(P.SELECT, P.encode(rep)) == rep and rep.swap_ms == select_ms  # the older name, beside it
     add = P.AddRequest(task=task, bundle=bundle, digest=P.bundle_digest(bundle))
     assert P.decode_request(P.ADD, P.encode(add)) == add
     assert P.decode_request(P.ADD, P.encode(P.AddRequest(task=task, bundle=bundle))).digest is None
@@ -334,6 +334,16 @@ def test_control_decode_errors(endpoint, obj, match):
         P.decode_request(endpoint, msgpack.packb(obj))
 
 
+def test_a_select_reply_of_an_older_server_is_read():
+    """A reply naming the select time only ``swap_ms`` (the older name) reads as ``select_ms``; a new one sends both."""
+    old = P.decode_reply(P.SELECT, msgpack.packb({"task": "t", "adapter": DIGEST, "swap_ms": 1.5, "cached": True}))
+    assert (old.select_ms, old.swap_ms, old.cached) == (1.5, 1.5, True)
+    sent = msgpack.unpackb(P.encode(P.SelectReply(task="t", adapter=DIGEST, select_ms=0.25)))
+    assert (sent["select_ms"], sent["swap_ms"]) == (0.25, 0.25)
+    with pytest.raises(P.BadReply, match="select_ms"):
+        P.decode_reply(P.SELECT, msgpack.packb({"task": "t", "adapter": DIGEST}))
+
+
 def test_bad_replies_are_bad_reply():
     with pytest.raises(P.BadReply, match="malformed act reply"):
         P.decode_act_reply(msgpack.packb({"action": b"\x00" * 12, "task": "t", "adapter": DIGEST}))
@@ -388,14 +398,14 @@ def test_error_code_mapping():
         pe.RemoteUnknownTask("x"): "internal",  # a client-side error inside the server is the server's failure
         se.UnknownTask("x"): "unknown_task",
         se.ObjectNotFound("x"): "unknown_task",
-        pe.UnknownTaskError("x"): "unknown_task",
+        pe.UnknownTaskError("x"): "bad_request",  # not a task at all; a task without an adapter is unknown_task
         se.InvalidName("x"): "bad_request",
         se.IncompatibleAdapter("x"): "incompatible_adapter",
         pe.IncompatibleAdapterError("x"): "incompatible_adapter",
         se.CorruptObject("x"): "corrupt_adapter",
         se.NotSafetensors("x"): "corrupt_adapter",
         se.NonFiniteValues("x"): "corrupt_adapter",
-        pe.ArtifactError("x"): "corrupt_adapter",
+        pe.AdapterError("x"): "corrupt_adapter",
         P.BadRequest("x"): "bad_request",
         P.BadObservation("x"): "bad_obs",
         P.TooLarge("x"): "too_large",
@@ -417,11 +427,15 @@ def test_error_code_mapping():
 def test_every_error_code_has_a_class_and_a_remote_class():
     import inspect
 
+    from adapters_store.errors import UnknownTask
     from policylib import errors as pe
+    from policylib.serve.protocol.errors import foreign_codes
 
     classes = [c for _, c in inspect.getmembers(pe, inspect.isclass) if issubclass(c, pe.PolicylibError)]
     server_side = {c.__dict__["code"] for c in classes if "code" in c.__dict__ and not issubclass(c, pe.ServiceError)}
-    assert server_side == set(P.ERROR_CODES) - {"internal"}
+    # unknown_task (a task without an adapter) is the store's UnknownTask alone: no policylib class has it
+    assert server_side == set(P.ERROR_CODES) - {"internal", "unknown_task"}
+    assert foreign_codes()[UnknownTask] == "unknown_task"
     assert set(P.REMOTE_ERRORS) == set(P.ERROR_CODES)
     for code, cls in P.REMOTE_ERRORS.items():
         assert cls.__module__ == "policylib.errors" and cls.code == code

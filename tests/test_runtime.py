@@ -10,7 +10,7 @@ from service_helpers import TASKS, build_library
 
 from adapters_store import Store
 from adapters_store.errors import StoreError
-from policylib.errors import ArtifactError, BadObservation, NoActiveTask, TaskMismatch
+from policylib.errors import AdapterError, BadObservation, NoActiveTask, TaskMismatch
 from policylib.serve import protocol
 from policylib.serve.runtime import Runtime
 
@@ -104,7 +104,7 @@ def test_act_errors_and_failed_select_keep_the_active_task(lib):
             rt.act(o)
     with pytest.raises(StoreError, match="no-such-task"):
         rt.select("no-such-task")
-    with pytest.raises(ArtifactError, match="expected an adapter, got 'base'") as e:
+    with pytest.raises(AdapterError, match="expected an adapter, got 'base'") as e:
         rt.select(lib.base)  # a stored object that is not an adapter: corrupt_adapter on the wire
     assert protocol.code_of(e.value) == "corrupt_adapter"
     assert rt.active.task == TASKS[0]
@@ -119,15 +119,15 @@ def test_close_stops_merging(lib):
 
 def test_cache_is_lru_within_its_byte_budget_and_pins_the_active_adapter(lib):
     store = Store(lib.store_dir)
-    one = Runtime(store, merge=False).preload(TASKS[0]).nbytes
+    one = Runtime(store, merge=False).fleet.preload(TASKS[0]).nbytes
     rt = Runtime(store, cache_bytes=2 * one, merge=False)
     for t in TASKS:
         assert not rt.select(t).cached
-    assert rt.cached() == [TASKS[1], TASKS[2]] and rt.cache_nbytes() <= 2 * one
+    assert rt.fleet.cached() == [TASKS[1], TASKS[2]] and rt.fleet.cache_nbytes() <= 2 * one
     assert rt.select(TASKS[1]).cached  # a hit moves it to the most recent end
-    rt.preload(TASKS[0])
-    assert rt.cached() == [TASKS[1], TASKS[0]]  # TASKS[2] was least recent; TASKS[1] is active
+    rt.fleet.preload(TASKS[0])
+    assert rt.fleet.cached() == [TASKS[1], TASKS[0]]  # TASKS[2] was least recent; TASKS[1] is active
     zero = Runtime(store, cache_bytes=0, merge=False)
     for i in range(6):
         r = zero.select(TASKS[i % 2])
-        assert not r.cached and zero.cached() == [TASKS[i % 2]]  # only the active one stays
+        assert not r.cached and zero.fleet.cached() == [TASKS[i % 2]]  # only the active one stays

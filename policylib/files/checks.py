@@ -14,7 +14,7 @@ from typing import Any
 
 from adapters_store import formats
 from adapters_store.formats import ParsedObject
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.family import TaskFamily, default_family, family_of
 from policylib.trust import load_private_key, sign_adapter
 from policylib.trust.statement import check_covers
@@ -41,7 +41,7 @@ def check_adapter_task(adapter: ParsedObject, task: str, *, force: bool = False)
     :param adapter: the parsed adapter file (its ``source`` names it in the message).
     :param task: the ``--task`` value.
     :param force: accept a mismatch.
-    :raises ArtifactError: the metadata names another task (a file that is not an adapter, or names
+    :raises AdapterError: the metadata names another task (a file that is not an adapter, or names
         no task, passes: the store or the robot refuses it with its own message).
     :return: the warning to give when ``force`` accepts a mismatch, else ``None``.
     """
@@ -49,7 +49,7 @@ def check_adapter_task(adapter: ParsedObject, task: str, *, force: bool = False)
     if not isinstance(named, str) or named == task:
         return None
     if not force:
-        raise ArtifactError(
+        raise AdapterError(
             f"{adapter.source} is an adapter for {named}, not for --task {task} (--force uses it for {task} anyway)"
         )
     return f"{adapter.source} is an adapter for {named}; using it for {task} (--force)"
@@ -58,14 +58,14 @@ def check_adapter_task(adapter: ParsedObject, task: str, *, force: bool = False)
 def signed_fields(adapter: ParsedObject) -> tuple[str, str]:
     """The task and base digest a signature of ``adapter`` names (with its digest).
 
-    :raises ArtifactError: a base rather than an adapter, or metadata without task or base.
+    :raises AdapterError: a base rather than an adapter, or metadata without task or base.
     :return: ``(task, base_digest)`` of its metadata.
     """
     if adapter.kind != formats.KIND_ADAPTER:
-        raise ArtifactError(f"{adapter.source} is a {adapter.kind!r} file, not an adapter: only adapters are signed")
+        raise AdapterError(f"{adapter.source} is a {adapter.kind!r} file, not an adapter: only adapters are signed")
     task, base = adapter.meta.get("task"), adapter.meta.get("base_digest")
     if not isinstance(task, str) or not isinstance(base, str):
-        raise ArtifactError(f"{adapter.source} has no task or base_digest in its metadata")
+        raise AdapterError(f"{adapter.source} has no task or base_digest in its metadata")
     return task, base
 
 
@@ -73,7 +73,7 @@ def check_signature_covers(document: bytes, adapter: ParsedObject, task: str) ->
     """Refuse a signature that is not about this adapter, its base and ``task``
     (:func:`policylib.trust.check_covers`).
 
-    :raises ArtifactError: not an adapter, or metadata without task or base.
+    :raises AdapterError: not an adapter, or metadata without task or base.
     :raises UntrustedAdapterError: malformed, or a statement about another adapter, task or base.
     """
     check_covers(document, adapter.digest, signed_fields(adapter)[1], task)
@@ -91,7 +91,7 @@ def sign_adapter_file(
     :param task: the task the signature is for (default: the task in the adapter's metadata;
         give the task name the adapter is published under when it differs).
     :raises ConfigError: the key cannot be loaded, or an invalid signer or task name.
-    :raises ArtifactError: not an adapter.
+    :raises AdapterError: not an adapter.
     :return: the signature document and the task it covers.
     """
     named, base = signed_fields(adapter)

@@ -141,7 +141,7 @@ def _chosen_record(entry: dict[str, Any], task: str, records: list[dict[str, Any
         if run and _run_of(r) == run:
             return r
     for r in records:
-        if (r["task"], r["mode"], r.get("rank"), r.get("seed")) == (task, "lora", entry.get("rank"), entry.get("seed")):
+        if (r["task"], r["mode"], r.get("rank"), r.get("seed")) == (task, "lora", entry.get("r"), entry.get("seed")):
             return r
     return None
 
@@ -154,7 +154,7 @@ def recount_listing(library: Path = LIBRARY_DIR, records_root: Path = Path("runs
 
     :param library: library directory (default: the shipped one).
     :param records_root: the directory of run records.
-    :raises ArtifactError: no library listing there.
+    :raises AdapterError: no library listing there.
     :return: the listing written.
     """
     from adapters_store.fsio import atomic_write_text

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.library import LIBRARY_DIR, read_listing
 from policylib.library.seed import library_signatures, seed_store
 
@@ -86,7 +86,7 @@ def sign_library(
     :param key: the private key file (default: the DEMO key).
     :param signer: the signer's name (default: the key file's stem).
     :param store: the store to sign into (default: the library's own store).
-    :raises ArtifactError: no listing there, or ``store`` holds another base or lacks the
+    :raises AdapterError: no listing there, or ``store`` holds another base or lacks the
         library's adapters.
     :raises ConfigError: the key cannot be loaded.
     :return: ``{task: signature object digest}`` of the signatures added.
@@ -135,7 +135,7 @@ def _check_holds(store: Store, listing: dict, library: Path) -> None:
     missing = [t for t, e in sorted(listing["tasks"].items()) if not store.has(e["adapter"])]
     if not store.has(listing["base"]["digest"]) or missing:
         lacks = "base" if not store.has(listing["base"]["digest"]) else f"adapters for {', '.join(missing)}"
-        raise ArtifactError(
+        raise AdapterError(
             f"store {store.root} lacks library {library}'s {lacks}: sign into a store seeded from the "
             "library (a store that holds no base yet is seeded first)"
         )
@@ -145,7 +145,7 @@ def _check_signed(library: Path) -> None:
     listing = read_listing(library)
     unsigned = [t for t, e in listing["tasks"].items() if not library_signatures(e["adapter"], library)]
     if unsigned:
-        raise ArtifactError(f"library {library} has unsigned tasks: {', '.join(unsigned)}")
+        raise AdapterError(f"library {library} has unsigned tasks: {', '.join(unsigned)}")
 
 
 if __name__ == "__main__":

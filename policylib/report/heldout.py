@@ -171,8 +171,8 @@ def _base_actor(runtime: Any) -> Any:
 
     from policylib.serve.actor import Actor
 
-    meta = runtime.base_meta
-    t = load(runtime.store.get(runtime.base_digest))
+    meta = runtime.fleet.base_meta
+    t = load(runtime.fleet.store.get(runtime.fleet.base_digest))
     space = meta.get("action_space") or {}
     return Actor(
         t,
@@ -238,7 +238,7 @@ def evaluate_library(
     :raises ConfigError: ``episodes`` below 1, a first seed below :data:`HELDOUT_SEED`, or a
         range that overlaps the policies' other held-out range.
     :raises UnknownTaskError: a task that names no policy of the library.
-    :raises ArtifactError: no library there, or an object of it fails verification.
+    :raises AdapterError: no library there, or an object of it fails verification.
     :return: the new records, ``{"base" or task: heldout record}``.
     """
     from adapters_store.fsio import atomic_write_text

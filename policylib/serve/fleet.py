@@ -29,14 +29,14 @@ import resource
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from adapters_store import formats
 from adapters_store.errors import IncompatibleAdapter, StoreError
 from adapters_store.formats import ParsedObject
-from policylib.errors import ArtifactError, IncompatibleAdapterError
+from policylib.errors import AdapterError, IncompatibleAdapterError
 from policylib.family import BaseSpec
 from policylib.serve.actor import Actor
 
@@ -54,12 +54,12 @@ def find_base(store) -> str:
     """The digest of the only base in ``store``.
 
     :param store: an :class:`adapters_store.Store`.
-    :raises ArtifactError: none, or several (choose one with ``--base``).
+    :raises AdapterError: none, or several (choose one with ``--base``).
     :return: the base's digest.
     """
     bases = [str(d) for d in store.list_objects(kind="base")]
     if len(bases) != 1:
-        raise ArtifactError(
+        raise AdapterError(
             f"the store {store.root} holds {len(bases)} bases; choose one with --base "
             f"({', '.join(bases) or 'none: add one with policylib add-base'})"
         )
@@ -104,13 +104,27 @@ class PreparedPolicy:
     lock: threading.Lock = field(default_factory=threading.Lock, compare=False)
 
 
+class FleetRuntime(Protocol):
+    """What the fleet needs of a robot's :class:`~policylib.serve.runtime.Runtime`: its active policy, the
+    adapters to keep, whether it folds, and the swap to a folded copy."""
+
+    merge: bool
+
+    @property
+    def active(self) -> PreparedPolicy | None: ...
+
+    def pinned_digests(self) -> tuple[str, ...]: ...
+
+    def apply_fold(self, folded: dict[str, PreparedPolicy]) -> None: ...
+
+
 class Fleet:
     """The frozen base, the adapter cache and the folded copies shared by the robots of one process.
 
     :param store: an :class:`adapters_store.Store`.
     :param base_digest: the base to hold; default: the only base in the store.
     :param cache_bytes: byte budget of the adapter cache (no robot's active adapter is evicted).
-    :raises ArtifactError: the base is missing, ambiguous or not a valid base.
+    :raises AdapterError: the base is missing, ambiguous or not a valid base.
     """
 
     def __init__(self, store, base_digest: str | None = None, *, cache_bytes: int = DEFAULT_CACHE_BYTES) -> None:
@@ -121,7 +135,7 @@ class Fleet:
         try:
             parsed = formats.validate_base(data)
         except StoreError as e:
-            raise ArtifactError(f"base {self.base_digest}: {e}") from None
+            raise AdapterError(f"base {self.base_digest}: {e}") from None
         self.base_meta = parsed.meta
         t = parsed.arrays()
         self.obs_dim = int(self.base_meta["obs_dim"])
@@ -142,28 +156,28 @@ class Fleet:
         self.base_nbytes = sum(v.nbytes for v in self.base_actor.values())
         self._cache: OrderedDict[str, CachedAdapter] = OrderedDict()
         self._cache_lock = threading.Lock()  # guards the cache index and the robot list
-        self._robots: list[Any] = []  # the attached Runtime objects
+        self._runtimes: list[FleetRuntime] = []
         self._folded: dict[str, PreparedPolicy] = {}  # replaced whole by the fold thread, read anywhere
         self._fold_cv = threading.Condition()
         self._fold_pending = self._fold_busy = self._closed = False
         self._folder: threading.Thread | None = None
         logger.info("base %s loaded (%d actor bytes)", self.base_digest, self.base_nbytes)
 
-    # -- robots ------------------------------------------------------------------------
-    def attach(self, runtime: Any) -> None:
+    # -- runtimes ----------------------------------------------------------------------
+    def attach(self, runtime: FleetRuntime) -> None:
         """Register a robot's :class:`~policylib.serve.runtime.Runtime`: its active adapter is pinned in the cache and counts for the fold rule."""
         with self._cache_lock:
-            if runtime not in self._robots:
-                self._robots.append(runtime)
+            if runtime not in self._runtimes:
+                self._runtimes.append(runtime)
 
-    def robots(self) -> list[Any]:
+    def runtimes(self) -> list[FleetRuntime]:
         """The attached runtimes, in attach order."""
         with self._cache_lock:
-            return list(self._robots)
+            return list(self._runtimes)
 
     def _pinned(self) -> set[str]:
         """Digests no eviction may drop: every robot's active adapter and the one it is selecting."""
-        return {d for rt in self._robots for d in rt.pinned_digests()}
+        return {d for rt in self._runtimes for d in rt.pinned_digests()}
 
     # -- the adapter cache -------------------------------------------------------------
     def load(self, digest: str, adapter: ParsedObject | None = None) -> CachedAdapter:
@@ -174,7 +188,7 @@ class Fleet:
 
         :raises UnknownTask, StoreError: the store has no such object, or it fails its digest.
         :raises IncompatibleAdapterError: an adapter of another base.
-        :raises ArtifactError: not a usable adapter (a base, bad tensors or metadata).
+        :raises AdapterError: not a usable adapter (a base, bad tensors or metadata).
         """
         with self._cache_lock:
             hit = self._cache.get(digest)
@@ -187,6 +201,14 @@ class Fleet:
             self._evict(keep=digest)  # the adapter being selected stays until the swap
         return entry
 
+    def preload(self, task: str, adapter: ParsedObject | None = None) -> CachedAdapter:
+        """Verify and cache a task's adapter (resolved in the store) without activating it for any robot.
+
+        :param adapter: the adapter the task names, already validated against this base (a push
+            just stored it): cached as it is, not read back from the store.
+        """
+        return self.load(self.store.resolve(task), adapter)
+
     def _read(self, digest: str, adapter: ParsedObject | None) -> CachedAdapter:
         if adapter is not None and adapter.digest == digest and adapter.base_meta == self.base_meta:
             if adapter.meta["base_digest"] == self.base_digest:  # validated against this very base
@@ -197,7 +219,7 @@ class Fleet:
         except IncompatibleAdapter as e:  # another base's shapes or kind
             raise IncompatibleAdapterError(f"adapter {digest}: {e}") from None
         except StoreError as e:  # not a usable adapter (e.g. a base, bad tensors or metadata)
-            raise ArtifactError(f"adapter {digest}: {e}") from None
+            raise AdapterError(f"adapter {digest}: {e}") from None
         meta = parsed.meta
         if meta["base_digest"] != self.base_digest:
             raise IncompatibleAdapterError(
@@ -305,14 +327,14 @@ class Fleet:
 
     def _refold(self) -> None:
         """Build the folded copies the rule asks for, drop the others, and swap each robot accordingly."""
-        robots = self.robots()
+        runtimes = self.runtimes()
         serving: dict[str, str] = {}  # digest -> a task name serving it
-        for rt in robots:
+        for rt in runtimes:
             p = rt.active
             if p is not None:
                 serving.setdefault(p.digest, p.task)
         wanted = set(serving) if len(serving) <= FOLD_MAX_ADAPTERS else set()
-        wanted &= {p.digest for rt in robots if rt.merge and (p := rt.active) is not None}
+        wanted &= {p.digest for rt in runtimes if rt.merge and (p := rt.active) is not None}
         folded = {d: f for d, f in self._folded.items() if d in wanted}
         for d in sorted(wanted - set(folded)):
             try:
@@ -320,7 +342,7 @@ class Fleet:
             except Exception as e:  # e.g. the adapter's object was removed meanwhile
                 logger.warning("could not fold %s (%s); it keeps serving unmerged: %s", serving[d], d, e)
         self._folded = folded
-        for rt in robots:
+        for rt in runtimes:
             rt.apply_fold(folded)
 
     def settle(self, timeout: float | None = None) -> bool:
@@ -340,7 +362,7 @@ class Fleet:
     # -- memory ------------------------------------------------------------------------
     def fold_users(self, actor: Actor) -> int:
         """How many robots act with ``actor`` (a folded copy)."""
-        return sum(1 for rt in self.robots() if (p := rt.active) is not None and p.actor is actor)
+        return sum(1 for rt in self.runtimes() if (p := rt.active) is not None and p.actor is actor)
 
     def memory(self) -> dict[str, int]:
         """Bytes held once for the whole process: ``base`` (actor weights), ``adapters`` (the cache),

@@ -102,7 +102,7 @@ class ServerMetrics:
     # -- hooks ---------------------------------------------------------------------------
     def observe_event(self, robot: str, event: str, fields: Mapping[str, Any]) -> None:
         """Count what an event says (a robot's select, cache hit or miss); called by the robot's publisher."""
-        if event == "task_switched" and robot in self._cache:
+        if event == "task_selected" and robot in self._cache:
             with self._lock:
                 self._cache[robot]["hit" if fields.get("cached") else "miss"] += 1
 
@@ -198,7 +198,7 @@ class ServerMetrics:
                     {
                         "task": active.task if active else "",
                         "adapter": active.digest if active else "",
-                        "base": str(svc.runtime.base_digest),
+                        "base": str(svc.runtime.fleet.base_digest),
                     },
                 )
                 up.add_metric([r], self.server.uptime_s())

@@ -27,7 +27,8 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-from policylib.errors import RegistryUnreachable, ServiceError, UnknownTaskError, UntrustedAdapterError
+from adapters_store.errors import UnknownTask
+from policylib.errors import RegistryUnreachable, ServiceError, UntrustedAdapterError
 from policylib.serve import protocol
 from policylib.serve.fetch import DEFAULT_FETCH_DEADLINE, RegistryClient
 from policylib.serve.intake import check_bundle
@@ -67,7 +68,7 @@ class RegistrySelect:
         """Select ``task`` on ``service``'s robot, fetching it first when the registry has a newer one.
 
         :raises RegistryUnreachable: the robot lacks the task and no registry answered, or the fetch stalled.
-        :raises BadTransfer, ArtifactError, IncompatibleAdapterError, UntrustedAdapterError: the fetched
+        :raises BadTransfer, AdapterError, IncompatibleAdapterError, UntrustedAdapterError: the fetched
             adapter was refused (nothing stored).
         :raises UnknownTask: neither the robot nor the registry knows the task.
         """
@@ -81,7 +82,7 @@ class RegistrySelect:
         :raises: as :meth:`select` (nothing stored on any error).
         :return: what the select reply's ``registry`` says, and whether the adapter was fetched now.
         """
-        store = service.runtime.store
+        store = service.runtime.fleet.store
         if task.lower().startswith("sha256:"):
             return LOCAL, False
         local = store.ref(task)
@@ -96,7 +97,7 @@ class RegistrySelect:
             return UNREACHABLE, False
         except protocol.RemoteUnknownTask as e:
             if local is None:
-                raise UnknownTaskError(f"unknown task {task!r}: not in this robot's store, nor the registry's") from e
+                raise UnknownTask(f"unknown task {task!r}: not in this robot's store, nor the registry's") from e
             return LOCAL, False
         if local is not None and str(local) == ref.digest:
             return CURRENT, False
@@ -111,7 +112,7 @@ class RegistrySelect:
         """Fetch, check and store the ref's adapter (nothing is stored unless every check passes)."""
         runtime, trust = service.runtime, service.options.trust
         bundle = self.client.fetch(ref.digest, ref.size, self.deadline_s)
-        adapter = check_bundle(bundle, ref.digest, runtime.base_digest, runtime.base_meta)
+        adapter = check_bundle(bundle, ref.digest, runtime.fleet.base_digest, runtime.fleet.base_meta)
         digest = str(adapter.digest)
         try:
             documents = self.client.signatures(digest)
@@ -119,9 +120,9 @@ class RegistrySelect:
             logger.warning("no signatures of %s from the registry: %s", digest, e)
             documents = []
         keep = self._trusted(trust, task, adapter, documents)
-        res = runtime.store.add_adapter(adapter, task, source=f"fetched {digest[:19]}")
+        res = runtime.fleet.store.add_adapter(adapter, task, source=f"fetched {digest[:19]}")
         for document in keep:
-            runtime.store.add_signature(adapter, document)
+            runtime.fleet.store.add_signature(adapter, document)
         logger.info("robot %s stored %s for %s from the registry (%d bytes)", service.robot, digest, task, len(bundle))
         service.publish("adapter_added", task=task, adapter=digest, previous=res.previous, size=len(bundle))
 

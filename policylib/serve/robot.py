@@ -241,7 +241,7 @@ class RobotService:
         np.seterr(invalid="ignore")  # this thread only: a NaN/Inf obs is an error reply, not also a warning
         runtime = self.runtime
         reply_key = zenoh.KeyExpr(self.keys.act)
-        decode, obs_dim = protocol.decode_act, runtime.obs_dim
+        decode, obs_dim = protocol.decode_act, runtime.fleet.obs_dim
         limit = protocol.MAX_PAYLOAD[ACT]
         served = self.served
         encode = protocol.ActReplyEncoder("", "")  # replaced on the first act of each adapter
@@ -330,19 +330,21 @@ class RobotService:
         warning = self.bar_warning(r.task, r.digest)
         if warning is not None:
             logger.warning("robot %s selected %s", self.robot, warning)
-        self.publish(
-            "task_switched",
-            task=r.task,
-            adapter=r.digest,
-            swap_ms=r.swap_ms,
-            cached=r.cached,
-            previous=prev.task if prev else None,
+        selected = {
+            "task": r.task,
+            "adapter": r.digest,
+            "select_ms": r.select_ms,
+            "swap_ms": r.select_ms,  # the older name, for one release
+            "cached": r.cached,
+            "previous": prev.task if prev else None,
             **({"fetched": fetched, "registry": registry} if via is not None else {}),
-        )
+        }
+        for event in protocol.SELECTED_EVENTS:  # the event, then its older name, for one release
+            self.publish(event, **selected)
         reply = protocol.SelectReply(
             task=r.task,
             adapter=r.digest,
-            swap_ms=r.swap_ms,
+            select_ms=r.select_ms,
             cached=r.cached,
             warning=warning,
             fetched=fetched,
@@ -388,8 +390,8 @@ class RobotService:
             robot=self.robot,
             active_task=active.task if active else None,
             adapter=active.digest if active else None,
-            base=self.runtime.base_digest,
-            cached_tasks=self.runtime.cached(),
+            base=self.runtime.fleet.base_digest,
+            cached_tasks=self.runtime.fleet.cached(),
             tasks=sorted(refs or ()),
             adapters=refs,
             served=sum(self.served.values()),
@@ -439,7 +441,7 @@ class RobotService:
         :param bundle: the adapter file's bytes.
         :param digest: the sha256 digest announced with it (checked when given).
         :param signature: its detached signature document, stored with it.
-        :raises DigestMismatch, ArtifactError, IncompatibleAdapterError: see
+        :raises DigestMismatch, AdapterError, IncompatibleAdapterError: see
             :func:`policylib.serve.intake.check_bundle`.
         :raises UntrustedAdapterError: refused by the trust policy
             (:meth:`policylib.serve.trustcheck.AdapterTrust.accept_push`).
@@ -447,12 +449,12 @@ class RobotService:
         :return: the reply (stored digest, whether it was stored already).
         """
         store, trust = self.options.store, self.options.trust
-        adapter = check_bundle(bundle, digest, self.runtime.base_digest, self.runtime.base_meta)
+        adapter = check_bundle(bundle, digest, self.runtime.fleet.base_digest, self.runtime.fleet.base_meta)
         new_signature = trust.accept_push(task, adapter, signature)
         res = store.add_adapter(adapter, task)
         if new_signature is not None:
             store.add_signature(adapter, new_signature)
-        self.runtime.preload(task, adapter)  # verified, loadable, and the next select is a cache hit
+        self.runtime.fleet.preload(task, adapter)  # verified, loadable, and the next select is a cache hit
         logger.info(
             "added adapter %s for task %s (%d bytes%s)",
             res.digest,

@@ -1,4 +1,4 @@
-"""The policy a robot serves: one active adapter over the frozen base, switched by :meth:`Runtime.select`.
+"""The policy a robot serves: one active adapter over the frozen base, chosen by :meth:`Runtime.select`.
 
 - The base and the adapter cache live in a :class:`~policylib.serve.fleet.Fleet`, shared by
   every robot of the process (a runtime made without one gets a fleet of its own): the base's
@@ -30,7 +30,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from adapters_store.formats import ParsedObject
 from adapters_store.fsio import atomic_write_text
 from policylib.errors import BadObservation, BadPolicyError, NoActiveTask, StorageError, TaskMismatch
 from policylib.serve.fleet import DEFAULT_CACHE_BYTES, CachedAdapter, Fleet, PreparedPolicy, find_base
@@ -54,13 +53,13 @@ __all__ = [
 
 @dataclass(frozen=True)
 class SelectResult:
-    """The outcome of :meth:`Runtime.select`: the active task, its adapter, the swap time, a cache
+    """The outcome of :meth:`Runtime.select`: the active task, its adapter, the select time, a cache
     hit, and whether the persisted state names the task (``False`` without a ``state_file``, or
     after a persist failure that ``must_persist=False`` tolerated)."""
 
     task: str
     digest: str
-    swap_ms: float
+    select_ms: float
     cached: bool
     persisted: bool = False
 
@@ -75,6 +74,9 @@ class ActResult(NamedTuple):
 
 class Runtime:
     """One robot's active policy over a shared base and adapter cache.
+
+    What the robots of a process share (the store, the base and its sizes, the cache) is the
+    :attr:`fleet`'s, read there: a runtime holds only its own active task and state.
 
     :param store: an :class:`adapters_store.Store` (ignored when ``fleet`` is given: the fleet's).
     :param base_digest: the base to hold; default: the only base in the store (ignored with ``fleet``).
@@ -114,48 +116,21 @@ class Runtime:
         self._active: PreparedPolicy | None = None
         self._unmerged: PreparedPolicy | None = None  # the active adapter's policy of this runtime's own
         self._pending: str | None = None  # the digest being selected (pinned in the cache until the swap)
-        self._obs_shape = (self.obs_dim,)
-        self._zeros = np.zeros(self.obs_dim, np.float32)
-        self._act_zeros = np.zeros(self.act_dim, np.float32)
+        self._obs_shape = (self.fleet.obs_dim,)
+        self._zeros = np.zeros(self.fleet.obs_dim, np.float32)
+        self._act_zeros = np.zeros(self.fleet.act_dim, np.float32)
         self.fleet.attach(self)
-
-    # -- the shared part -----------------------------------------------------------------
-    store = property(lambda self: self.fleet.store, doc="The store the fleet reads.")
-    base_digest = property(lambda self: self.fleet.base_digest, doc="The base's digest.")
-    base_meta = property(lambda self: self.fleet.base_meta, doc="The base's metadata.")
-    obs_dim = property(lambda self: self.fleet.obs_dim, doc="Observation size.")
-    act_dim = property(lambda self: self.fleet.act_dim, doc="Action size.")
-    base_nbytes = property(lambda self: self.fleet.base_nbytes, doc="Bytes of the base's actor weights.")
-    cache_bytes = property(lambda self: self.fleet.cache_bytes, doc="The adapter cache's byte budget.")
-    _base_actor = property(lambda self: self.fleet.base_actor)
-    _low = property(lambda self: self.fleet.low)
-    _high = property(lambda self: self.fleet.high)
-
-    def cached(self) -> list[str]:
-        """The tasks of the fleet's cached adapters, least recently used first."""
-        return self.fleet.cached()
-
-    def cache_nbytes(self) -> int:
-        return self.fleet.cache_nbytes()
-
-    def preload(self, task: str, adapter: ParsedObject | None = None) -> CachedAdapter:
-        """Verify and cache a task's adapter without activating it.
-
-        :param adapter: the adapter the task names, already validated against this base (a push
-            just stored it): cached as it is, not read back from the store.
-        """
-        return self.fleet.load(self.store.resolve(task), adapter)
 
     def prefetch(self, task: str) -> tuple[str, str, bool]:
         """Verify a task's adapter as :meth:`select` would (the store's digest check, the base, the trust
         policy) and load it into the cache, without activating it: the next select of it is a cache hit.
 
         :param task: a task name or an adapter digest (or unambiguous digest prefix).
-        :raises UnknownTask, ArtifactError, IncompatibleAdapterError, UntrustedAdapterError: as :meth:`select`;
+        :raises UnknownTask, AdapterError, IncompatibleAdapterError, UntrustedAdapterError: as :meth:`select`;
             nothing changes.
         :return: the task it serves as, its adapter digest, and whether it was in the cache already.
         """
-        digest = str(self.store.resolve(task))
+        digest = str(self.fleet.store.resolve(task))
         name = self._served_as(task, digest)
         was_cached = self.fleet.is_cached(digest)
         entry = self.fleet.load(digest)
@@ -172,7 +147,7 @@ class Runtime:
 
         :param merge: fold the LoRA terms into private weights (default: the runtime's ``merge``).
         """
-        return self.fleet.build(task, self.store.resolve(task), self.merge if merge is None else merge)
+        return self.fleet.build(task, self.fleet.store.resolve(task), self.merge if merge is None else merge)
 
     def select(self, task: str, *, must_persist: bool = True) -> SelectResult:
         """Make ``task`` active. On failure the previous task stays active and the error propagates.
@@ -195,7 +170,7 @@ class Runtime:
             previous task keeps serving. ``False``: the task serves anyway and the failure is
             logged (``persisted`` is then ``False``): what ``policylib serve --task`` does at start.
         :raises StorageError: the state could not be written (a full disk, a read-only file system).
-        :raises UnknownTask, ArtifactError, IncompatibleAdapterError: the task's adapter cannot serve.
+        :raises UnknownTask, AdapterError, IncompatibleAdapterError: the task's adapter cannot serve.
         :return: the outcome.
         """
         return self._select(task, "required" if must_persist else "best_effort")
@@ -205,7 +180,7 @@ class Runtime:
         t0 = time.perf_counter()
         with self._select_lock:
             try:
-                digest = self._pending = str(self.store.resolve(task))
+                digest = self._pending = str(self.fleet.store.resolve(task))
                 name = self._served_as(task, digest)
                 was_cached = self.fleet.is_cached(digest)
                 name = name or self.fleet.load(digest).task  # an adapter no ref names: its metadata's task
@@ -216,12 +191,16 @@ class Runtime:
                 self._active = self._unmerged = prepared  # the swap: one reference assignment
             finally:
                 self._pending = None
-            swap_ms = (time.perf_counter() - t0) * 1e3
+            select_ms = (time.perf_counter() - t0) * 1e3
             self.fleet.evict()  # the previous task is now evictable
-        if any(rt.merge for rt in self.fleet.robots()):
+        if any(rt.merge for rt in self.fleet.runtimes()):
             self.fleet.request_fold()  # this select may change what the other robots fold
-        logger.info("selected %s (%s) in %.3f ms%s", name, prepared.digest, swap_ms, " (cached)" if was_cached else "")
-        return SelectResult(task=name, digest=prepared.digest, swap_ms=swap_ms, cached=was_cached, persisted=persisted)
+        logger.info(
+            "selected %s (%s) in %.3f ms%s", name, prepared.digest, select_ms, " (cached)" if was_cached else ""
+        )
+        return SelectResult(
+            task=name, digest=prepared.digest, select_ms=select_ms, cached=was_cached, persisted=persisted
+        )
 
     def _served_as(self, task: str, digest: str) -> str | None:
         """The task a select of ``task`` (resolved to ``digest``) serves, after the trust policy's check.
@@ -230,7 +209,7 @@ class Runtime:
         """
         name = self._ref_task(task, digest)
         if self.verify is not None:
-            signed = self.verify(task, digest, self.base_digest, name)
+            signed = self.verify(task, digest, self.fleet.base_digest, name)
             if signed is not None:
                 name = signed.statement.task  # a digest select serves the task a trusted statement names
         return name
@@ -240,7 +219,7 @@ class Runtime:
         ref points at it (the active task if it is one of several), or ``None`` when no ref does."""
         if not requested.lower().startswith("sha256:"):
             return requested
-        tasks = sorted(self.store.tasks_for(digest))
+        tasks = sorted(self.fleet.store.tasks_for(digest))
         active = self._active.task if self._active is not None else None
         return active if active in tasks else (tasks[0] if tasks else None)
 
@@ -323,7 +302,7 @@ class Runtime:
         if task is not None and task != p.task:
             raise TaskMismatch(f"active task is {p.task!r}, request is for {task!r}")
         if obs.shape != self._obs_shape:
-            raise BadObservation(f"observation must have {self.obs_dim} values, got shape {obs.shape}")
+            raise BadObservation(f"observation must have {self.fleet.obs_dim} values, got shape {obs.shape}")
         s = float(obs.dot(self._zeros))  # NaN/Inf anywhere makes the dot NaN
         if s != s:
             raise BadObservation("observation contains NaN or Inf")
@@ -342,7 +321,7 @@ class Runtime:
         try:
             self.state_file.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_text(
-                self.state_file, json.dumps({"active_task": task, "base": self.base_digest, "time": time.time()})
+                self.state_file, json.dumps({"active_task": task, "base": self.fleet.base_digest, "time": time.time()})
             )
         except OSError as e:
             prev = self._active.task if self._active is not None else None
