@@ -176,7 +176,7 @@ def test_push_reads_hashes_parses_and_checks_once_per_side(monkeypatch, files):
     assert counts.side("server") == {"hash": 1, "parse": 1, "values": 1}  # before: 6, 11, 3, and 3 reads
     store = Store(files["store"], read_only=True)
     assert store.ref(TASK) == files["digest"] and len(store.signatures(files["digest"])) == 1
-    assert srv.service(ROBOT).runtime.cached() == [TASK]  # cached from the pushed bytes, not read back
+    assert srv.service(ROBOT).runtime.fleet.cached() == [TASK]  # cached from the pushed bytes, not read back
 
 
 def test_the_fleet_reads_hashes_parses_and_checks_an_adapter_once(monkeypatch, files):
