@@ -452,7 +452,7 @@ def test_supervisor_cli(lib, server, client):  # client: waits until the server 
     want = f"act polling  {auto_poll_us()[0]:g} µs window" if auto_poll_us()[0] else "act polling  off"
     assert text.returncode == 0 and f"active task  {TASKS[2]}" in text.stdout and want in text.stdout
     bad = run("select", "no-such-task-v3", "--robot", "r1", "--connect", server["endpoint"])
-    assert bad.returncode == 1 and bad.stderr.strip().count("\n") == 0
+    assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0  # an unknown task is a usage error
     assert bad.stderr.startswith("error: unknown_task: unknown task 'no-such-task-v3'")
     gone = run("select", TASKS[0], "--robot", "nobody", "--connect", server["endpoint"], "--timeout", "1")
     assert gone.returncode == 3 and gone.stderr.startswith("error: timeout: no reply on policylib/nobody/select")
