@@ -40,7 +40,6 @@ import time
 from typing import Any
 
 from policylib.errors import PolicylibError, ServiceTimeout, UnknownTaskError
-from policylib.exitcodes import error_message
 from policylib.serve import (
     CONTROLLER_SPIN_US,
     DEFAULT_ENDPOINT,
@@ -229,7 +228,10 @@ def main(argv: list[str] | None = None) -> int:
         for module in ("gymnasium", "mujoco", "metaworld"):
             importlib.import_module(module)
     except ImportError as e:
-        print(f"error: {error_message(e)} (this example runs Meta-World on the robot)", file=sys.stderr)
+        print(
+            f"error: {e.name} is not installed: pip install 'policylib[train]' (this example runs Meta-World on the robot)",
+            file=sys.stderr,
+        )
         return 2
     try:
         failsafe = _failsafe(args)

@@ -6,7 +6,7 @@ import struct
 import numpy as np
 import pytest
 
-from policylib.errors import ArtifactError, IncompatibleAdapterError
+from policylib.errors import AdapterError, IncompatibleAdapterError
 from policylib.files.artifacts import build_policy, load_adapter, load_base, load_policy
 from policylib.train.evaluate import make_actor
 
@@ -95,7 +95,7 @@ def test_adapter_on_other_base_is_rejected(files, tmp_path):
 def test_not_safetensors(tmp_path):
     p = tmp_path / "junk.safetensors"
     p.write_bytes(b"this is not a safetensors file at all")
-    with pytest.raises(ArtifactError, match="junk.safetensors"):
+    with pytest.raises(AdapterError, match="junk.safetensors"):
         load_base(p)
 
 
@@ -103,7 +103,7 @@ def test_truncated(files, tmp_path):
     data = files["base"].read_bytes()
     p = tmp_path / "trunc.safetensors"
     p.write_bytes(data[: len(data) // 2])
-    with pytest.raises(ArtifactError, match="trunc.safetensors"):
+    with pytest.raises(AdapterError, match="trunc.safetensors"):
         load_base(p)
 
 
@@ -113,7 +113,7 @@ def test_corrupt_header(files, tmp_path):
     data[8 + n // 2] = ord("{")
     p = tmp_path / "corrupt.safetensors"
     p.write_bytes(bytes(data))
-    with pytest.raises(ArtifactError):
+    with pytest.raises(AdapterError):
         load_base(p)
 
 
@@ -128,17 +128,25 @@ def test_nan_values_rejected(files, tmp_path):
     t["action_net.bias"][0] = np.nan
     p = tmp_path / "nan.safetensors"
     p.write_bytes(save(t, metadata=header["__metadata__"]))
-    with pytest.raises(ArtifactError, match="(?i)finite|nan"):
+    with pytest.raises(AdapterError, match="(?i)finite|nan"):
         load_base(p)
 
 
 def test_missing_file():
-    with pytest.raises(ArtifactError, match="not found"):
+    with pytest.raises(AdapterError, match="not found"):
         load_base("/nonexistent/base.safetensors")
 
 
 def test_adapter_given_as_base(files):
-    with pytest.raises(ArtifactError):
+    with pytest.raises(AdapterError):
         load_base(files["adapter"])
-    with pytest.raises(ArtifactError, match="pass --base"):
+    with pytest.raises(AdapterError, match="pass --base"):
         load_policy(files["adapter"])
+
+
+def test_the_older_name_of_the_adapter_error_still_catches_it():
+    from policylib.errors import ArtifactError
+
+    with pytest.raises(ArtifactError, match="older name"):
+        raise AdapterError("older name")
+    assert AdapterError.code == "corrupt_adapter"

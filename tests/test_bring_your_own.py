@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.serve import zconfig
 from tests.conftest import run_cli
 
@@ -52,10 +52,10 @@ def test_import_refuses_what_it_cannot_serve(tmp_path):
     from policylib.files.sb3 import import_sb3
 
     zip_path, _ = _sb3_model(tmp_path, "CartPole-v1")
-    with pytest.raises(ArtifactError, match="only flat Box action spaces can be imported"):
+    with pytest.raises(AdapterError, match="only flat Box action spaces can be imported"):
         import_sb3(zip_path, tmp_path / "b.safetensors")
     zip_path, _ = _sb3_model(tmp_path, use_sde=True)
-    with pytest.raises(ArtifactError, match="gSDE policies"):
+    with pytest.raises(AdapterError, match="gSDE policies"):
         import_sb3(zip_path, tmp_path / "b.safetensors")
 
 

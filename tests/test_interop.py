@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.files.artifacts import build_policy, load_adapter, load_base
 from tests.conftest import run_cli
 
@@ -38,11 +38,11 @@ def test_export_then_ppo_load_reproduces_actions(tiny_base, tiny_adapter, tmp_pa
 def test_import_bad_files(tmp_path):
     from policylib.files.sb3 import import_sb3
 
-    with pytest.raises(ArtifactError, match="not found"):
+    with pytest.raises(AdapterError, match="not found"):
         import_sb3(tmp_path / "missing.zip", tmp_path / "o.safetensors")
     junk = tmp_path / "junk.zip"
     junk.write_bytes(b"PK not really")
-    with pytest.raises(ArtifactError, match="not a loadable SB3 PPO zip"):
+    with pytest.raises(AdapterError, match="not a loadable SB3 PPO zip"):
         import_sb3(junk, tmp_path / "o.safetensors")
     p = run_cli("import-base", str(junk), "--out", str(tmp_path / "o.safetensors"), check=False)
     assert p.returncode == 2 and "not a loadable SB3 PPO zip" in p.stderr

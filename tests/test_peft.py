@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from adapters_store import formats
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.files.artifacts import load_adapter, load_base
 from policylib.files.peft import EXTRAS, PEFT_CONFIG, PEFT_WEIGHTS, SIGNATURE, peft_key, read_peft
 from tests.conftest import run_cli
@@ -143,7 +143,7 @@ def test_import_peft_without_extras_takes_the_base(shipped, tmp_path):
     shutil.copytree(shipped / "peft", d)
     (d / EXTRAS).unlink()
     b = load_base(shipped / "base.safetensors")
-    with pytest.raises(ArtifactError, match="has no policylib_extras.safetensors"):
+    with pytest.raises(AdapterError, match="has no policylib_extras.safetensors"):
         read_peft(d, b, None)
     data = read_peft(d, b, TASK)
     a = load_adapter(data, b)
@@ -165,23 +165,23 @@ def _edit(shipped: Path, tmp_path: Path, **config) -> Path:
 
 
 def test_read_peft_refuses_what_it_cannot_turn_into_an_adapter(shipped, tmp_path):
-    with pytest.raises(ArtifactError, match="not a directory"):
+    with pytest.raises(AdapterError, match="not a directory"):
         read_peft(tmp_path / "missing")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(ArtifactError, match="no adapter_config.json"):
+    with pytest.raises(AdapterError, match="no adapter_config.json"):
         read_peft(tmp_path / "empty")
-    with pytest.raises(ArtifactError, match="use_dora=True is not supported"):
+    with pytest.raises(AdapterError, match="use_dora=True is not supported"):
         read_peft(_edit(shipped, tmp_path / "1", use_dora=True))
-    with pytest.raises(ArtifactError, match="only PEFT LoRA adapters"):
+    with pytest.raises(AdapterError, match="only PEFT LoRA adapters"):
         read_peft(_edit(shipped, tmp_path / "2", peft_type="IA3"))
-    with pytest.raises(ArtifactError, match="unknown module name"):
+    with pytest.raises(AdapterError, match="unknown module name"):
         read_peft(_edit(shipped, tmp_path / "3", target_modules=["action_net.x"]))
-    with pytest.raises(ArtifactError, match="no tensor base_model.model.mlp_extractor.value_net.0.lora_A.weight"):
+    with pytest.raises(AdapterError, match="no tensor base_model.model.mlp_extractor.value_net.0.lora_A.weight"):
         read_peft(_edit(shipped, tmp_path / "4", target_modules=["mlp_extractor.value_net.0"]))
     d = tmp_path / "5"
     shutil.copytree(shipped / "peft", d)
     (d / PEFT_WEIGHTS).write_bytes(b"not safetensors")
-    with pytest.raises(ArtifactError, match="not a safetensors file"):
+    with pytest.raises(AdapterError, match="not a safetensors file"):
         read_peft(d)
 
 

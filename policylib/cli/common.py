@@ -33,7 +33,7 @@ from policylib.cliopts import (
     setup_logging,
     zenoh_mode_option,
 )
-from policylib.errors import ArtifactError, UnknownTaskError
+from policylib.errors import AdapterError, UnknownTaskError
 from policylib.exitcodes import (
     EXIT_FAILURE,
     EXIT_OK,
@@ -179,7 +179,7 @@ def read_input(path: Path) -> bytes:
     """Read an input file given on the command line (bounded; a FIFO or a device is refused).
 
     :param path: the file.
-    :raises ArtifactError: ``no such file: PATH``, or a directory.
+    :raises AdapterError: ``no such file: PATH``, or a directory.
     :raises adapters_store.BadInputFile: not a regular file, too large, or unreadable.
     :return: its bytes.
     """
@@ -187,9 +187,9 @@ def read_input(path: Path) -> bytes:
 
     p = Path(path)
     if not p.exists() and not p.is_symlink():
-        raise ArtifactError(f"no such file: {p}")
+        raise AdapterError(f"no such file: {p}")
     if p.is_dir():
-        raise ArtifactError(f"cannot read {p}: is a directory")
+        raise AdapterError(f"cannot read {p}: is a directory")
     return read_input_file(p)
 
 
@@ -197,7 +197,7 @@ def read_parsed(path: Path) -> ParsedObject:
     """Read a base or adapter file given on the command line (:func:`read_input`) and parse it, once:
     what the checks of :mod:`policylib.files.checks`, the store and a push take.
 
-    :raises ArtifactError, adapters_store.BadInputFile: see :func:`read_input`.
+    :raises AdapterError, adapters_store.BadInputFile: see :func:`read_input`.
     :raises adapters_store.InvalidObject: not a safetensors object of policylib.
     """
     from adapters_store import formats

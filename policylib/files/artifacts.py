@@ -28,7 +28,7 @@ from adapters_store import formats
 from adapters_store.errors import StoreError
 from adapters_store.fsio import atomic_write_bytes
 from adapters_store.names import digest_of
-from policylib.errors import ArtifactError, IncompatibleAdapterError
+from policylib.errors import AdapterError, IncompatibleAdapterError
 from policylib.family import space_meta
 from policylib.lora.config import LoraConfig
 from policylib.lora.policy import LoRAActorCriticPolicy, activation_class
@@ -270,7 +270,7 @@ def save_adapter(
     :param base_digest: digest of the base the policy was trained on.
     :param extra: more metadata; must hold ``task``.
     :param actor_only: drop critic tensors (the deployable form; serving needs only the actor).
-    :raises ArtifactError: if the metadata has no ``task`` or breaks the adapter schema.
+    :raises AdapterError: if the metadata has no ``task`` or breaks the adapter schema.
     :return: the file's digest.
     """
     cfg = policy.lora_config.actor_only() if actor_only else policy.lora_config
@@ -278,13 +278,13 @@ def save_adapter(
     tensors.update(obs_norm.tensors())
     more = dict(extra or {})
     if "task" not in more:
-        raise ArtifactError("adapter metadata needs a 'task'")
+        raise AdapterError("adapter metadata needs a 'task'")
     try:
         meta = formats.adapter_meta_v2(
             **cfg.to_meta(), base_digest=base_digest, actor_only=bool(actor_only), obs_norm=obs_norm.meta(), **more
         )
     except StoreError as e:
-        raise ArtifactError(f"{path}: {e}") from None
+        raise AdapterError(f"{path}: {e}") from None
     return _write(path, tensors, formats.KIND_ADAPTER, meta)
 
 
@@ -301,8 +301,8 @@ def _read_bytes(source: Path | bytes, what: str) -> tuple[bytes, str]:
         return read_input_file(path, what=f"the {what} file"), str(path)
     except BadInputFile as e:
         if not path.exists():
-            raise ArtifactError(f"{what} file not found: {path}") from None
-        raise ArtifactError(f"cannot read {what} file {path}: {e.reason}") from None
+            raise AdapterError(f"{what} file not found: {path}") from None
+        raise AdapterError(f"cannot read {what} file {path}: {e.reason}") from None
 
 
 def _tensors(data: bytes) -> dict[str, torch.Tensor]:
@@ -315,14 +315,14 @@ def load_base(source: Path | bytes) -> BaseArtifact:
     """Read and validate a base file (path or bytes).
 
     :param source: the file, or its bytes.
-    :raises ArtifactError: not safetensors, truncated, wrong kind, bad tensors or metadata.
+    :raises AdapterError: not safetensors, truncated, wrong kind, bad tensors or metadata.
     :return: the loaded base.
     """
     data, where = _read_bytes(source, "base")
     try:
         parsed = formats.validate_base(data)
     except StoreError as e:
-        raise ArtifactError(f"{where}: {e}") from None
+        raise AdapterError(f"{where}: {e}") from None
     return BaseArtifact(digest=str(digest_of(data)), meta=parsed.meta, tensors=_tensors(data), size=len(data))
 
 
@@ -332,16 +332,16 @@ def load_adapter(source: Path | bytes, base: BaseArtifact) -> AdapterArtifact:
     :param source: the file, or its bytes.
     :param base: the base it must belong to.
     :raises IncompatibleAdapterError: the adapter names another base, or does not fit this one.
-    :raises ArtifactError: the file is not an adapter at all.
+    :raises AdapterError: the file is not an adapter at all.
     :return: the loaded adapter.
     """
     data, where = _read_bytes(source, "adapter")
     try:
         parsed = formats.parse_object(data)
     except StoreError as e:
-        raise ArtifactError(f"{where}: {e}") from None
+        raise AdapterError(f"{where}: {e}") from None
     if parsed.kind != formats.KIND_ADAPTER:
-        raise ArtifactError(f"{where}: expected an adapter, found a {parsed.kind!r} file")
+        raise AdapterError(f"{where}: expected an adapter, found a {parsed.kind!r} file")
     if parsed.meta.get("base_digest") != base.digest:
         raise IncompatibleAdapterError(
             f"{where}: adapter was trained on base {parsed.meta.get('base_digest')}, not {base.digest}"
@@ -378,7 +378,7 @@ def build_policy(base: BaseArtifact, adapter: AdapterArtifact | None = None) -> 
 
     :param base: the base.
     :param adapter: an adapter of that base (loaded with :func:`load_adapter`), or ``None``.
-    :raises ArtifactError: if the base's tensors do not fit its own architecture.
+    :raises AdapterError: if the base's tensors do not fit its own architecture.
     :return: the policy, in evaluation mode.
     """
     obs_space, act_space = spaces_from_meta(base.meta)
@@ -390,7 +390,7 @@ def build_policy(base: BaseArtifact, adapter: AdapterArtifact | None = None) -> 
         state["log_std"] = adapter.tensors["log_std"].clone()
     missing, unexpected = policy.load_state_dict(state, strict=False)
     if unexpected or any(not is_critic(k) for k in missing):
-        raise ArtifactError(f"base tensors do not fit the policy: missing {missing}, unexpected {unexpected}")
+        raise AdapterError(f"base tensors do not fit the policy: missing {missing}, unexpected {unexpected}")
     policy.set_training_mode(False)
     return policy
 
@@ -410,7 +410,7 @@ def load_policy(path: Path, base: Path | None = None) -> LoadedPolicy:
 
     :param path: a base, full fine-tune or adapter file.
     :param base: the base an adapter was trained on (required for an adapter).
-    :raises ArtifactError: unreadable files, or an adapter without ``base``.
+    :raises AdapterError: unreadable files, or an adapter without ``base``.
     :raises IncompatibleAdapterError: an adapter of another base.
     :return: the policy and its normalization.
     """
@@ -418,12 +418,12 @@ def load_policy(path: Path, base: Path | None = None) -> LoadedPolicy:
     try:
         parsed = formats.parse_object(data)
     except StoreError as e:
-        raise ArtifactError(f"{where}: {e}") from None
+        raise AdapterError(f"{where}: {e}") from None
     if parsed.kind == formats.KIND_BASE:
         b = load_base(data)
         return LoadedPolicy(build_policy(b), b.obs_norm, f"base {b.digest}", b.meta)
     if base is None:
-        raise ArtifactError(f"{where} is an adapter; pass --base with the base it was trained on")
+        raise AdapterError(f"{where} is an adapter; pass --base with the base it was trained on")
     b = load_base(base)
     a = load_adapter(data, b)
     return LoadedPolicy(build_policy(b, a), a.obs_norm, f"adapter {a.digest} on base {b.digest}", a.meta)

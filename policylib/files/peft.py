@@ -33,7 +33,7 @@ import torch
 from adapters_store import formats
 from adapters_store.errors import StoreError
 from adapters_store.fsio import atomic_write_bytes
-from policylib.errors import ArtifactError, ConfigError
+from policylib.errors import AdapterError, ConfigError
 from policylib.files.artifacts import OBS_RMS_MEAN, OBS_RMS_VAR, AdapterArtifact, BaseArtifact, encode_object
 from policylib.lora.config import LoraConfig
 from policylib.spec import is_critic
@@ -115,12 +115,12 @@ def export_peft(adapter: AdapterArtifact, raw: bytes, out: Path, card: str, sign
     :param out: the directory to write (created; files already there are replaced).
     :param card: the model card (``README.md``) text.
     :param signature: the adapter's detached signature document, copied as ``adapter.sig``.
-    :raises ArtifactError: ``out`` exists and is not a directory.
+    :raises AdapterError: ``out`` exists and is not a directory.
     :return: ``out``.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ArtifactError(f"{out} exists and is not a directory")
+        raise AdapterError(f"{out} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     cfg = adapter.lora_config
     weights = {}
@@ -146,19 +146,19 @@ def _read_config(d: Path) -> LoraConfig:
     try:
         doc = json.loads(p.read_text())
     except FileNotFoundError:
-        raise ArtifactError(f"{d} is not a PEFT adapter directory: no {PEFT_CONFIG}") from None
+        raise AdapterError(f"{d} is not a PEFT adapter directory: no {PEFT_CONFIG}") from None
     except (OSError, ValueError) as e:
-        raise ArtifactError(f"unreadable {p}: {e}") from None
+        raise AdapterError(f"unreadable {p}: {e}") from None
     if not isinstance(doc, dict) or doc.get("peft_type") != "LORA":
-        raise ArtifactError(f"{p}: only PEFT LoRA adapters can be imported (peft_type {doc.get('peft_type')!r})")
+        raise AdapterError(f"{p}: only PEFT LoRA adapters can be imported (peft_type {doc.get('peft_type')!r})")
     for key, plain in _UNSUPPORTED.items():
         if doc.get(key, plain) not in (plain, None, {}):
-            raise ArtifactError(f"{p}: {key}={doc[key]!r} is not supported (policylib's LoRA needs {key}={plain!r})")
+            raise AdapterError(f"{p}: {key}={doc[key]!r} is not supported (policylib's LoRA needs {key}={plain!r})")
     targets = doc.get("target_modules")
     try:
         return LoraConfig(r=doc.get("r"), lora_alpha=doc.get("lora_alpha"), target_modules=targets)
     except ConfigError as e:
-        raise ArtifactError(f"{p}: {e}") from None
+        raise AdapterError(f"{p}: {e}") from None
 
 
 def _load_tensors(p: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -168,19 +168,19 @@ def _load_tensors(p: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
     try:
         data = p.read_bytes()
     except OSError as e:
-        raise ArtifactError(f"cannot read {p}: {e.strerror or e}") from None
+        raise AdapterError(f"cannot read {p}: {e.strerror or e}") from None
     try:
         _, metadata, _ = formats.read_header(data, source=str(p))
         tensors = load(data)
     except (StoreError, SafetensorError) as e:
-        raise ArtifactError(f"{p}: not a safetensors file: {e}") from None
+        raise AdapterError(f"{p}: not a safetensors file: {e}") from None
     return tensors, metadata
 
 
 def _lora_tensors(d: Path, cfg: LoraConfig) -> dict[str, torch.Tensor]:
     weights, _ = _load_tensors(d / PEFT_WEIGHTS) if (d / PEFT_WEIGHTS).is_file() else (None, None)
     if weights is None:
-        raise ArtifactError(f"{d} is not a PEFT adapter directory: no {PEFT_WEIGHTS}")
+        raise AdapterError(f"{d} is not a PEFT adapter directory: no {PEFT_WEIGHTS}")
     out: dict[str, torch.Tensor] = {}
     for t in cfg.target_modules:
         for which in ("lora_A", "lora_B"):
@@ -188,7 +188,7 @@ def _lora_tensors(d: Path, cfg: LoraConfig) -> dict[str, torch.Tensor]:
             # PEFT saves without the adapter name; a ".default" inside the key is the same tensor.
             v = weights.get(key, weights.get(key.replace(f".{which}.", f".{which}.default.")))
             if v is None:
-                raise ArtifactError(f"{d / PEFT_WEIGHTS}: no tensor {key}")
+                raise AdapterError(f"{d / PEFT_WEIGHTS}: no tensor {key}")
             out[f"{t}.{which}"] = v.to(torch.float32)
     return out
 
@@ -221,7 +221,7 @@ def _fresh_meta(cfg: LoraConfig, base_digest: str, task: str, old: Mapping[str, 
             **keep,
         )
     except StoreError as e:
-        raise ArtifactError(f"the imported adapter's metadata is invalid: {e}") from None
+        raise AdapterError(f"the imported adapter's metadata is invalid: {e}") from None
 
 
 def read_peft(directory: Path, base: BaseArtifact | None = None, task: str | None = None) -> bytes:
@@ -234,20 +234,20 @@ def read_peft(directory: Path, base: BaseArtifact | None = None, task: str | Non
     :param base: the base; needed when the directory has no extras file (its ``log_std`` and
         observation statistics are used, and its digest is the adapter's base).
     :param task: the task; needed without the extras file, else the exported adapter's task.
-    :raises ArtifactError: not a PEFT LoRA directory, unsupported settings, missing tensors,
+    :raises AdapterError: not a PEFT LoRA directory, unsupported settings, missing tensors,
         or no extras file and no ``base`` or ``task``.
     :return: the adapter file's bytes.
     """
     d = Path(directory)
     if not d.is_dir():
-        raise ArtifactError(f"not a directory: {d}")
+        raise AdapterError(f"not a directory: {d}")
     cfg = _read_config(d)
     lora = _lora_tensors(d, cfg)
     if (d / EXTRAS).is_file():
         extras, md = _load_tensors(d / EXTRAS)
         missing = [k for k in _EXTRA_TENSORS if k not in extras]
         if missing or HEADER_KEY not in md:
-            raise ArtifactError(f"{d / EXTRAS}: missing {missing or [HEADER_KEY]}")
+            raise AdapterError(f"{d / EXTRAS}: missing {missing or [HEADER_KEY]}")
         header = md[HEADER_KEY]
         tensors = {**lora, **{k: extras[k] for k in _EXTRA_TENSORS}}
         exact = _exact_bytes(header, tensors)
@@ -255,13 +255,13 @@ def read_peft(directory: Path, base: BaseArtifact | None = None, task: str | Non
             old_md = json.loads(header).get("__metadata__", {})
             old = json.loads(old_md[formats.META_KEY])
         except (ValueError, KeyError, TypeError) as e:
-            raise ArtifactError(f"{d / EXTRAS}: unreadable adapter header: {e}") from None
+            raise AdapterError(f"{d / EXTRAS}: unreadable adapter header: {e}") from None
         if exact is not None and (task is None or task == old.get("task")):
             return exact
         meta = _fresh_meta(cfg, old.get("base_digest", ""), task or old.get("task", ""), old, old.get("obs_norm", {}))
         return encode_object(tensors, formats.KIND_ADAPTER, meta)
     if base is None or task is None:
-        raise ArtifactError(
+        raise AdapterError(
             f"{d} has no {EXTRAS} (log_std and observation statistics): give the task and a base to take them from"
         )
     norm = base.obs_norm

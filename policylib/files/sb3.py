@@ -19,7 +19,7 @@ import numpy as np
 from gymnasium import spaces
 
 from adapters_store.bounds import MAX_OBS_CLIP
-from policylib.errors import ArtifactError
+from policylib.errors import AdapterError
 from policylib.family import METAWORLD_V3, default_family
 from policylib.files.artifacts import (
     AdapterArtifact,
@@ -60,7 +60,7 @@ def import_sb3(
     :param vecnormalize: the run's ``VecNormalize`` pickle (trusted), for the observation statistics.
     :param extra: more metadata (``task``, ...).
     :return: the base's digest.
-    :raises ArtifactError: unreadable file, non-Box spaces or a policy that is not an MLP
+    :raises AdapterError: unreadable file, non-Box spaces or a policy that is not an MLP
         ``ActorCriticPolicy``.
     """
     from stable_baselines3 import PPO
@@ -68,18 +68,18 @@ def import_sb3(
 
     model_zip = Path(model_zip)
     if not model_zip.is_file():
-        raise ArtifactError(f"SB3 model not found: {model_zip}")
+        raise AdapterError(f"SB3 model not found: {model_zip}")
     try:
         model = PPO.load(model_zip, device="cpu")
     except Exception as e:  # SB3 raises many kinds on a bad zip
-        raise ArtifactError(f"{model_zip} is not a loadable SB3 PPO zip: {e}") from None
+        raise AdapterError(f"{model_zip} is not a loadable SB3 PPO zip: {e}") from None
     policy = model.policy
     if type(policy) is not ActorCriticPolicy or len(policy.observation_space.shape) != 1:
-        raise ArtifactError(f"{model_zip}: only MlpPolicy on flat Box observations can be imported")
+        raise AdapterError(f"{model_zip}: only MlpPolicy on flat Box observations can be imported")
     if not isinstance(policy.action_space, spaces.Box) or len(policy.action_space.shape) != 1:
-        raise ArtifactError(f"{model_zip}: only flat Box action spaces can be imported, got {policy.action_space}")
+        raise AdapterError(f"{model_zip}: only flat Box action spaces can be imported, got {policy.action_space}")
     if policy.use_sde or policy.squash_output:
-        raise ArtifactError(f"{model_zip}: gSDE policies (use_sde=True) cannot be imported: train with use_sde=False")
+        raise AdapterError(f"{model_zip}: gSDE policies (use_sde=True) cannot be imported: train with use_sde=False")
     if vecnormalize is not None:
         norm = _load_vecnormalize(Path(vecnormalize), policy.observation_space)
     else:
@@ -101,14 +101,14 @@ def _load_vecnormalize(path: Path, obs_space: spaces.Box) -> ObsNorm:
     import pickle
 
     if not path.is_file():
-        raise ArtifactError(f"VecNormalize file not found: {path}")
+        raise AdapterError(f"VecNormalize file not found: {path}")
     try:
         with open(path, "rb") as f:
             vn = pickle.load(f)  # noqa: S301 — trusted SB3 file, by contract of import-base
     except Exception as e:
-        raise ArtifactError(f"{path} is not a VecNormalize pickle: {e}") from None
+        raise AdapterError(f"{path} is not a VecNormalize pickle: {e}") from None
     if not hasattr(vn, "obs_rms") or np.shape(vn.obs_rms.mean) != obs_space.shape:
-        raise ArtifactError(f"{path}: VecNormalize statistics do not match the model's observation space")
+        raise AdapterError(f"{path}: VecNormalize statistics do not match the model's observation space")
     return ObsNorm.from_vecnormalize(vn)
 
 
@@ -122,14 +122,14 @@ def export_sb3(
     :param adapter: an adapter of ``base`` to merge in, or ``None``.
     :param ppo_kwargs: the PPO hyperparameters recorded in the zip
         (:meth:`policylib.train.hyperparams.PPOHyperparams.ppo_kwargs` of the task).
-    :raises ArtifactError: if ``base`` is actor-only.
+    :raises AdapterError: if ``base`` is actor-only.
     :return: (zip path, vecnormalize path).
     """
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     if base.actor_only:
-        raise ArtifactError("an actor-only base cannot be exported as a full SB3 PPO model")
+        raise AdapterError("an actor-only base cannot be exported as a full SB3 PPO model")
     obs_space, act_space = spaces_from_meta(base.meta)
     venv = DummyVecEnv([_spaces_env_class(obs_space, act_space)])
     model = PPO(
