@@ -233,11 +233,13 @@ def bench_prefetch_cmd(
     rounds: int = typer.Option(2, min=1, help="Rounds per source: a cold plan, then a prefetched one."),
     duration: float = typer.Option(0.2, min=0.01, help="Seconds each plan step lasts."),
     note: str | None = typer.Option(None, help="What else ran on the machine."),
-    out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown file whose Prefetch section is replaced."),
+    out: Path | None = out_option("benchmarks.md", "Markdown file whose Prefetch section is replaced"),
+    docs: bool = DOCS_OPTION,
 ) -> None:
     """Select p50/p99 inside a plan (the next task prefetched) against cold selects (adapter not cached)."""
     from benchmarks.prefetch import SOURCES, run_prefetch_bench
 
+    out = docs_output(out, docs, "benchmarks.md")
     bad = [s for s in source if s not in SOURCES]
     if bad:
         fail(f"--source must be one of {', '.join(SOURCES)}, got {', '.join(bad)}")

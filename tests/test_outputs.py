@@ -69,3 +69,14 @@ def test_report_writes_docs_only_with_docs(tmp_path, monkeypatch):
     res = CliRunner().invoke(app, ["report", "--docs", "storage"])
     assert res.exit_code == EXIT_USAGE and "--docs and --out go after `report storage`" in res.stderr
     assert not (tmp_path / "docs").exists()
+
+
+def test_every_bench_command_and_library_frames_take_docs():
+    pytest.importorskip("benchmarks.cli")
+    import typer.main
+
+    group = typer.main.get_command(app)
+    commands = [("bench", n, c) for n, c in group.commands["bench"].commands.items()]
+    commands.append(("library", "frames", group.commands["library"].commands["frames"]))
+    missing = [f"{g} {n}" for g, n, c in commands if "docs" not in {p.name for p in c.params}]
+    assert not missing, f"write into the tracked docs without --docs: {missing}"
