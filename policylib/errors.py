@@ -17,7 +17,6 @@ exception into the code of its error reply (``internal`` for anything without on
     │   └── IncompatibleAdapterError  incompatible_adapter
     ├── UntrustedAdapterError     untrusted_adapter
     ├── CheckpointError
-    ├── RenderError               (no offscreen OpenGL for a video or a frame)
     ├── NetworkError              (a Zenoh session that cannot open, listen or declare)
     │   ├── BadEndpoint           (also a ConfigError: a malformed or unusable endpoint)
     │   ├── AddressInUse
@@ -80,7 +79,8 @@ class UnknownTaskError(PolicylibError, ValueError):
 
 
 class ConfigError(PolicylibError, ValueError):
-    """An invalid training or service configuration value (r <= 0, bad YAML, ...)."""
+    """An invalid training or service configuration value (r <= 0, bad YAML, ...), or a
+    ``MUJOCO_GL`` that names no OpenGL back-end able to render offscreen."""
 
     code: ClassVar[str] = ErrorCode.BAD_REQUEST.value
 
@@ -120,10 +120,6 @@ class CheckpointError(PolicylibError):
 
 
 # --------------------------------------------------------------------------- network
-
-
-class RenderError(PolicylibError):
-    """MuJoCo cannot render offscreen: ``MUJOCO_GL`` names no usable OpenGL back-end."""
 
 
 class NetworkError(PolicylibError):

@@ -12,7 +12,7 @@ import pytest
 from conftest import run_cli
 from PIL import Image
 
-from policylib.errors import ConfigError, RenderError
+from policylib.errors import ConfigError
 from policylib.library import open_library
 from policylib.report.frames import library_frames
 from policylib.serve.runtime import Runtime
@@ -105,7 +105,7 @@ def test_video_requests_are_checked_before_anything_runs(tmp_path, monkeypatch):
     monkeypatch.delenv("MUJOCO_GL")
     assert offscreen_gl() == "egl" and os.environ["MUJOCO_GL"] == "egl"  # the default, set for MuJoCo
     monkeypatch.setenv("MUJOCO_GL", "bogus")
-    with pytest.raises(RenderError, match="MUJOCO_GL='bogus' is not one of egl, osmesa, glfw"):
+    with pytest.raises(ConfigError, match="MUJOCO_GL='bogus' is not one of egl, osmesa, glfw"):
         offscreen_gl()
 
 

@@ -39,7 +39,7 @@ def library_frames(
     :param seed: the evaluation seed of the episode.
     :raises ConfigError: ``out`` is not a directory.
     :raises UnknownTaskError: a task the library does not hold.
-    :raises RenderError: no offscreen OpenGL.
+    :raises ConfigError: no offscreen OpenGL.
     :return: ``{task: {"path", "success", "steps"}}``.
     """
     from policylib.train.video import VideoSpec, check_video

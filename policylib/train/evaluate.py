@@ -142,7 +142,7 @@ def evaluate(
         Meta-World tasks only); the file is written when the evaluation ends.
     :raises UnknownTaskError: if Meta-World does not know ``task``.
     :raises ConfigError: a video of a ``gym_env``.
-    :raises RenderError: the video's OpenGL back-end cannot render.
+    :raises ConfigError: the video's OpenGL back-end cannot render.
     :return: the per-episode outcomes.
     """
     max_failures = episodes if abort_below is None else episodes - math.ceil(abort_below * episodes - 1e-9)

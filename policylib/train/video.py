@@ -9,7 +9,7 @@ MuJoCo renders offscreen through the OpenGL back-end that ``MUJOCO_GL`` names:
 
 :func:`offscreen_gl` settles the back-end before MuJoCo loads (it must run before the first
 ``import mujoco``: MuJoCo reads the variable then), and a back-end that cannot render is
-one :class:`~policylib.errors.RenderError`. :class:`EpisodeVideo` wraps an evaluation env:
+one :class:`~policylib.errors.ConfigError`. :class:`EpisodeVideo` wraps an evaluation env:
 it renders the first episodes every few steps (and the step an episode succeeds or ends),
 draws the task, the episode, the step and the success on each frame, and writes them as an
 MP4 (imageio-ffmpeg), a GIF or, for a ``.png`` path, the last frame alone.
@@ -26,7 +26,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from policylib.errors import ConfigError, RenderError
+from policylib.errors import ConfigError
 
 __all__ = [
     "CAMERA",
@@ -58,7 +58,7 @@ _HINT = "MUJOCO_GL=egl needs libEGL and Mesa (Debian: libegl1 libgl1-mesa-dri), 
 def offscreen_gl() -> str:
     """The OpenGL back-end MuJoCo will render with: ``$MUJOCO_GL``, else :data:`DEFAULT_GL` (then set).
 
-    :raises RenderError: ``MUJOCO_GL`` names no back-end that can render.
+    :raises ConfigError: ``MUJOCO_GL`` names no back-end that can render.
     :return: ``egl``, ``osmesa`` or ``glfw``.
     """
     raw = os.environ.get("MUJOCO_GL", "")
@@ -67,7 +67,7 @@ def offscreen_gl() -> str:
         os.environ["MUJOCO_GL"] = DEFAULT_GL
         return DEFAULT_GL
     if gl not in GL_BACKENDS:
-        raise RenderError(f"no offscreen OpenGL: MUJOCO_GL={raw!r} is not one of {', '.join(GL_BACKENDS)}; {_HINT}")
+        raise ConfigError(f"no offscreen OpenGL: MUJOCO_GL={raw!r} is not one of {', '.join(GL_BACKENDS)}; {_HINT}")
     return gl
 
 
@@ -103,7 +103,7 @@ def check_video(spec: VideoSpec) -> str:
 
     :raises ConfigError: an unknown suffix, a missing directory, a bad size, episode count or stride.
     :raises ImportError: an MP4 without imageio-ffmpeg (the ``train`` extra).
-    :raises RenderError: no usable ``MUJOCO_GL``.
+    :raises ConfigError: no usable ``MUJOCO_GL``.
     :return: the OpenGL back-end.
     """
     suffix = spec.path.suffix.lower()
@@ -201,7 +201,7 @@ class EpisodeVideo(gym.Wrapper):
     :param env: the env to record.
     :param task: the task drawn on the frames.
     :param spec: what to record.
-    :raises RenderError: (at the first frame) the OpenGL back-end cannot render.
+    :raises ConfigError: (at the first frame) the OpenGL back-end cannot render.
     """
 
     def __init__(self, env: gym.Env, task: str, spec: VideoSpec) -> None:
@@ -222,7 +222,7 @@ class EpisodeVideo(gym.Wrapper):
             if self.writer.count:
                 raise
             reason = " ".join(str(e).split()) or type(e).__name__
-            raise RenderError(
+            raise ConfigError(
                 f"no offscreen OpenGL with MUJOCO_GL={os.environ.get('MUJOCO_GL', '')}: {reason}; {_HINT}"
             ) from e
         frame = np.flipud(frame)  # Meta-World's cameras render upside down
