@@ -34,6 +34,7 @@ def _section(text: str, name: str) -> str:
     return text[text.index(start) : text.index(end)]
 
 
+@pytest.mark.slow  # its load pass runs CPU-bound processes beside the other tests
 def test_bench_serve_small(tmp_path):
     md = tmp_path / "benchmarks.md"
     md.write_text("# Benchmarks\n\nkept text\n")

@@ -62,5 +62,5 @@ def test_the_deploy_walkthrough_runs_as_written(tmp_path):
     assert p.returncode == 0, out[-4000:]
     assert "tasks signed as alice" in out and "serving robot robot0" in out, out[-4000:]
     assert "is signed by alice" in out  # the server checked the push against the trusted key
-    assert re.search(r"drawer-open-v3 sha256:[0-9a-f]{64} swap", out), out[-4000:]  # the select's reply
+    assert re.search(r"drawer-open-v3 sha256:[0-9a-f]{64} select", out), out[-4000:]  # the select's reply
     assert "untrusted_adapter" not in out and (tmp_path / "keys" / "alice.pub").is_file()

@@ -91,7 +91,7 @@ def test_events_of_every_robot_under_the_roles_config(secure_server, role):
             follower.kill()
             follower.wait()
     event = json.loads(out.splitlines()[0])
-    assert event["robot"] == ROBOT and event["event"] == "task_switched" and event["task"] == "window-open-v3", err
+    assert event["robot"] == ROBOT and event["event"] == "task_selected" and event["task"] == "window-open-v3", err
 
 
 def test_a_role_without_the_views_is_told_it_may_not_be_allowed(secure_server):
