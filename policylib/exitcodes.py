@@ -32,6 +32,7 @@ import contextlib
 import logging
 import os
 import re
+import signal
 import sys
 from collections.abc import Callable, Iterator
 from typing import Any, NoReturn, TypeVar
@@ -221,9 +222,23 @@ def report_interrupt(summary: Callable[[], str]) -> Iterator[None]:
     """
     try:
         yield
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, ImportError) as e:
+        if not _interrupted(e):
+            raise
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the report and the exit are not interrupted again
         typer.echo(f"interrupted: {' '.join(summary().split())}", err=True)
         raise typer.Exit(EXIT_INTERRUPTED) from None
+
+
+def _interrupted(exc: BaseException | None) -> bool:
+    """Whether ``exc`` is a Ctrl-C, or an error an extension raised because one landed in its
+    initialisation (MuJoCo's import turns it into ``ImportError: initialization failed``)."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False
 
 
 def run(fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
@@ -303,6 +318,13 @@ def run_app(app: Callable[[], Any]) -> None:
             sys.stdout.flush()
     except BrokenPipeError:
         _quiet_broken_pipe()
+    except SystemExit as e:
+        if e.code != EXIT_INTERRUPTED:
+            raise
+        # A Ctrl-C that landed in Python code run from C (an extension's import) leaves CPython's
+        # unhandled-interrupt flag set, and the interpreter would then end by SIGINT instead of 130.
+        sys.stderr.flush()
+        os._exit(EXIT_INTERRUPTED)
     except ImportError as e:
         extra = missing_extra(e)
         if extra is None:

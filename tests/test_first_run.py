@@ -250,3 +250,23 @@ def test_events_says_when_it_reaches_nothing():
         stop_server(proc)
     assert warning.startswith("warning: nothing reachable after 3 s") and endpoint in warning, warning
     assert "is a robot or a router running there?" in warning
+
+
+def test_an_import_failed_by_a_ctrl_c_is_reported_as_the_interrupt_and_other_import_errors_pass():
+
+    from policylib.exitcodes import report_interrupt
+
+    def failed_by_ctrl_c():
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise ImportError("initialization failed") from None  # as MuJoCo's import does
+
+    with pytest.raises(typer.Exit) as info:
+        with report_interrupt(lambda: "nothing done"):
+            failed_by_ctrl_c()
+    assert info.value.exit_code == EXIT_INTERRUPTED
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # the handler ignores later ones
+    with pytest.raises(ImportError, match="no module named x"):
+        with report_interrupt(lambda: "nothing done"):
+            raise ImportError("no module named x")
