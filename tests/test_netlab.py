@@ -104,9 +104,11 @@ def test_the_proxy_holds_every_chunk_for_at_least_its_delay():
 def test_stalls_lose_and_duplicate_nothing():
     with _echo_server() as target, FaultProxy(target, faults=LinkFaults(stall_rate_hz=50, stall_s=0.02), seed=1) as p:
         with socket.create_connection(p.address) as c:
-            for _ in range(20):
+            n = 0
+            while n < 20 or (p.stats.stalls == 0 and n < 2000):  # stalls come at random times
                 _roundtrip(c, 5000)
-        assert p.stats.stalls > 0 and p.stats.bytes == 2 * 20 * 5000
+                n += 1
+        assert p.stats.stalls > 0 and p.stats.bytes == 2 * n * 5000
 
 
 def test_a_throttled_link_takes_at_least_size_over_rate():
