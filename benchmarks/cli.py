@@ -13,8 +13,10 @@ from pathlib import Path
 
 import typer
 
-from policylib.cli.common import EXIT_FAILURE, check_task, fail, run, setup_logging
+from policylib.cli.common import check_task
 from policylib.cli.outputs import DOCS_OPTION, docs_output, out_option
+from policylib.cliopts import setup_logging
+from policylib.exitcodes import EXIT_FAILURE, fail, run
 
 bench_app = typer.Typer(
     no_args_is_help=True,

@@ -15,8 +15,8 @@ from benchmarks.serve import QUICK, run_serve_bench
 from benchmarks.serve_load import CONDITIONS, LOAD_ROWS, interleaved
 from benchmarks.serve_wire import MTLS_ROW
 from policylib.cli.app import app
-from policylib.cli.common import EXIT_USAGE
 from policylib.errors import ServiceTimeout
+from policylib.exitcodes import EXIT_USAGE
 from policylib.serve.zconfig import free_port
 
 

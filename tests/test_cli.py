@@ -14,10 +14,10 @@ from typer.testing import CliRunner
 
 from adapters_store import formats
 from adapters_store.errors import CorruptObject, InvalidName, LockTimeout, UnknownTask
-from policylib import __version__
+from policylib import __version__, cliopts, exitcodes
 from policylib.cli import common
-from policylib.cli.common import EXIT_FAILURE, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE
 from policylib.errors import AdapterError, ConfigError, UnknownTaskError
+from policylib.exitcodes import EXIT_FAILURE, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE
 from policylib.files.checks import check_adapter_task
 from policylib.serve import protocol, zconfig
 
@@ -133,12 +133,12 @@ def test_fail_prints_one_line_and_exits():
 
     @app.command()
     def boom() -> None:
-        common.fail("two\n  lines", EXIT_UNREACHABLE)
+        exitcodes.fail("two\n  lines", EXIT_UNREACHABLE)
 
     res = CliRunner().invoke(app, [])
     assert res.exit_code == EXIT_UNREACHABLE and res.stderr == "error: two lines\n"
     with pytest.raises(typer.Exit) as info:
-        common.fail("bad value")
+        exitcodes.fail("bad value")
     assert info.value.exit_code == EXIT_USAGE
 
 
@@ -162,36 +162,36 @@ def test_fail_prints_one_line_and_exits():
     ],
 )
 def test_exit_code_of_each_error(exc, code):
-    assert common.exit_code(exc) == code
+    assert exitcodes.exit_code(exc) == code
 
 
 def test_user_errors_maps_and_passes_through():
-    with pytest.raises(typer.Exit) as info, common.user_errors():
+    with pytest.raises(typer.Exit) as info, exitcodes.user_errors():
         raise protocol.ServiceTimeout("no reply on policylib/r/act within 1 s")
     assert info.value.exit_code == EXIT_UNREACHABLE
-    with pytest.raises(RuntimeError, match="a bug"), common.user_errors():
+    with pytest.raises(RuntimeError, match="a bug"), exitcodes.user_errors():
         raise RuntimeError("a bug")
-    with pytest.raises(typer.Exit) as info, common.user_errors(catch_all=True):
+    with pytest.raises(typer.Exit) as info, exitcodes.user_errors(catch_all=True):
         raise RuntimeError("a bug")
     assert info.value.exit_code == EXIT_FAILURE
 
 
 def test_default_robot_is_the_protocol_default():
-    assert common.DEFAULT_ROBOT == protocol.DEFAULT_ROBOT
+    assert cliopts.DEFAULT_ROBOT == protocol.DEFAULT_ROBOT
 
 
 def test_user_errors_lets_an_exit_through():
-    with pytest.raises(typer.Exit) as info, common.user_errors(catch_all=True):
+    with pytest.raises(typer.Exit) as info, exitcodes.user_errors(catch_all=True):
         raise typer.Exit(EXIT_UNREACHABLE)
     assert info.value.exit_code == EXIT_UNREACHABLE
 
 
 def test_a_missing_extra_names_the_extra_to_install():
     exc = ModuleNotFoundError("No module named 'torch'", name="torch")
-    assert common.exit_code(exc) == EXIT_USAGE
-    assert common.error_message(exc) == "this command needs the training extra: pip install 'policylib[train]'"
-    assert "policylib[sweep]" in common.error_message(ModuleNotFoundError("x", name="ray.tune"))
-    assert common.exit_code(ModuleNotFoundError("x", name="not_an_extra")) is None
+    assert exitcodes.exit_code(exc) == EXIT_USAGE
+    assert exitcodes.error_message(exc) == "this command needs the training extra: pip install 'policylib[train]'"
+    assert "policylib[sweep]" in exitcodes.error_message(ModuleNotFoundError("x", name="ray.tune"))
+    assert exitcodes.exit_code(ModuleNotFoundError("x", name="not_an_extra")) is None
 
 
 # --------------------------------------------------------------------------- the robot install (no torch)

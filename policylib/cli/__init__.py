@@ -1,2 +1,3 @@
 """The ``policylib`` command line: the app in :mod:`policylib.cli.app`, one module per command
-group, and the exit codes, error line, logging and shared options in :mod:`policylib.cli.common`."""
+group, the exit codes and error line in :mod:`policylib.exitcodes`, logging and the shared
+options in :mod:`policylib.cliopts`, and the rest the commands share in :mod:`policylib.cli.common`."""

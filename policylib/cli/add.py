@@ -13,17 +13,10 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from policylib.cli.common import (
-    FORCE_OPTION,
-    JSON_OPTION,
-    check_task,
-    emit_json,
-    read_input,
-    read_parsed,
-    user_errors,
-    warn,
-)
+from policylib.cli.common import FORCE_OPTION, check_task, emit_json, read_input, read_parsed, warn
 from policylib.cli.store import STORE_HELP, open_store
+from policylib.cliopts import JSON_OPTION
+from policylib.exitcodes import user_errors
 
 if TYPE_CHECKING:
     from adapters_store.formats import ParsedObject

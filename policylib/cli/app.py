@@ -7,7 +7,7 @@ Each group lives in its own module (:mod:`~policylib.cli.train`, :mod:`~policyli
 :mod:`~policylib.cli.network`, :mod:`~policylib.cli.trust`,
 and ``policylib.cli.sweep`` when installed); ``policylib bench`` is the group of the
 ``benchmarks`` distribution (a checkout's ``benchmarks/``, not in the robot wheel); exit codes and the error line are those of
-:mod:`policylib.cli.common`.
+:mod:`policylib.exitcodes`.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def _add_bench() -> None:
 
         @app.command("bench", context_settings=settings, help="Benchmarks (not installed here).")
         def _missing() -> None:
-            from policylib.cli.common import fail
+            from policylib.exitcodes import fail
 
             fail(BENCH_MISSING)
 

@@ -1,11 +1,11 @@
-"""What every command of ``policylib`` shares: exit codes, the error line, logging, the common
-options, the check of task names and the reading of input files (the checks of an adapter
-are :mod:`policylib.files.checks`).
+"""What the commands of ``policylib`` share beyond the exit codes and the options: the client's
+zenoh config, warnings, JSON output, progress bars, the check of task names and the reading of
+input files (the checks of an adapter are :mod:`policylib.files.checks`).
 
-The exit codes, :func:`fail` and :func:`user_errors` are those of :mod:`policylib.exitcodes`,
-the options and :func:`setup_logging` those of :mod:`policylib.cliopts` (re-exported here);
-``policylib-supervisor`` uses the same two modules. Every error prints exactly one line,
-``error: <message>``, on stderr.
+The exit codes, :func:`~policylib.exitcodes.fail` and :func:`~policylib.exitcodes.user_errors`
+are :mod:`policylib.exitcodes`, the options and :func:`~policylib.cliopts.setup_logging`
+:mod:`policylib.cliopts`; ``policylib-supervisor`` uses the same two modules. Every error
+prints exactly one line, ``error: <message>``, on stderr.
 """
 
 from __future__ import annotations
@@ -19,70 +19,13 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
-from policylib.cliopts import (
-    CONNECT_OPTION,
-    DEFAULT_ROBOT,
-    JSON_OPTION,
-    ROBOT_HELP,
-    ROBOT_OPTION,
-    VERBOSE_OPTION,
-    ZENOH_CONFIG_OPTION,
-    ZENOH_MODE_OPTION,
-    ZENOH_MODES,
-    check_zenoh_options,
-    setup_logging,
-    zenoh_mode_option,
-)
+from policylib.cliopts import check_zenoh_options
 from policylib.errors import AdapterError, UnknownTaskError
-from policylib.exitcodes import (
-    EXIT_FAILURE,
-    EXIT_OK,
-    EXIT_UNREACHABLE,
-    EXIT_USAGE,
-    error_message,
-    exit_code,
-    fail,
-    run,
-    run_app,
-    user_errors,
-)
+from policylib.exitcodes import run
 from policylib.family import METAWORLD_V3, TaskFamily
 
 if TYPE_CHECKING:
     from adapters_store.formats import ParsedObject
-
-__all__ = [
-    "EXIT_OK",
-    "EXIT_FAILURE",
-    "EXIT_USAGE",
-    "EXIT_UNREACHABLE",
-    "DEFAULT_ROBOT",
-    "ZENOH_MODES",
-    "ROBOT_HELP",
-    "ROBOT_OPTION",
-    "CONNECT_OPTION",
-    "ZENOH_MODE_OPTION",
-    "ZENOH_CONFIG_OPTION",
-    "VERBOSE_OPTION",
-    "JSON_OPTION",
-    "FORCE_OPTION",
-    "fail",
-    "exit_code",
-    "error_message",
-    "user_errors",
-    "run",
-    "run_app",
-    "setup_logging",
-    "zenoh_mode_option",
-    "check_zenoh_options",
-    "client_config",
-    "emit_json",
-    "progress",
-    "warn",
-    "check_task",
-    "read_input",
-    "read_parsed",
-]
 
 log = logging.getLogger("policylib.cli")
 

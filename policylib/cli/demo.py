@@ -17,17 +17,10 @@ from typing import Any
 
 import typer
 
-from policylib.cli.common import (
-    EXIT_FAILURE,
-    ROBOT_OPTION,
-    VERBOSE_OPTION,
-    check_task,
-    setup_logging,
-    user_errors,
-)
-from policylib.cliopts import LOG_FORMAT_OPTION
+from policylib.cli.common import check_task
+from policylib.cliopts import LOG_FORMAT_OPTION, ROBOT_OPTION, VERBOSE_OPTION, setup_logging
 from policylib.errors import AdapterError
-from policylib.exitcodes import report_interrupt, require_extra
+from policylib.exitcodes import EXIT_FAILURE, report_interrupt, require_extra, user_errors
 from policylib.spec import EPISODE_STEPS
 from policylib.stats import percentiles
 

@@ -7,8 +7,8 @@ from typing import Any
 
 import typer
 
-from policylib.cli.common import progress, run
-from policylib.exitcodes import report_interrupt
+from policylib.cli.common import progress
+from policylib.exitcodes import report_interrupt, run
 from policylib.stats import wilson_interval
 
 __all__ = ["partial_eval", "run_episodes"]

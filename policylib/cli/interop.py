@@ -14,7 +14,9 @@ import typer
 if TYPE_CHECKING:
     from policylib.files.artifacts import BaseArtifact
 
-from policylib.cli.common import FORCE_OPTION, JSON_OPTION, check_task, fail, read_input, run, user_errors, warn
+from policylib.cli.common import FORCE_OPTION, check_task, read_input, warn
+from policylib.cliopts import JSON_OPTION
+from policylib.exitcodes import fail, run, user_errors
 
 
 def import_base_cmd(

@@ -8,8 +8,9 @@ from typing import Any
 
 import typer
 
-from policylib.cli.common import JSON_OPTION, fail, run, setup_logging, user_errors
 from policylib.cli.outputs import DOCS_OPTION, docs_output, out_option
+from policylib.cliopts import JSON_OPTION, setup_logging
+from policylib.exitcodes import fail, run, user_errors
 from policylib.report.heldout import HELDOUT_EPISODES, HELDOUT_SECOND_SEED, HELDOUT_SEED
 from policylib.spec import SUCCESS_THRESHOLD
 

@@ -20,18 +20,17 @@ from typing import Any
 
 import typer
 
-from policylib.cli.common import (
+from policylib.cli.common import client_config, emit_json
+from policylib.cliopts import (
     CONNECT_OPTION,
     JSON_OPTION,
+    LOG_FORMAT_OPTION,
     VERBOSE_OPTION,
     ZENOH_CONFIG_OPTION,
     ZENOH_MODE_OPTION,
-    client_config,
-    emit_json,
     setup_logging,
-    user_errors,
 )
-from policylib.cliopts import LOG_FORMAT_OPTION
+from policylib.exitcodes import user_errors
 
 #: Seconds after which ``events`` says that its session reaches nothing (it keeps waiting).
 UNREACHED_WARNING_S = 3.0

@@ -10,21 +10,19 @@ from pathlib import Path
 
 import typer
 
-from policylib.cli.common import (
+from policylib.cli.common import FORCE_OPTION, client_config, emit_json
+from policylib.cli.serve import INSECURE_HELP, LISTEN_HELP
+from policylib.cliopts import (
     CONNECT_OPTION,
-    FORCE_OPTION,
     JSON_OPTION,
+    LOG_FORMAT_OPTION,
     VERBOSE_OPTION,
     ZENOH_CONFIG_OPTION,
     ZENOH_MODE_OPTION,
     check_zenoh_options,
-    client_config,
-    emit_json,
-    run,
     setup_logging,
 )
-from policylib.cli.serve import INSECURE_HELP, LISTEN_HELP
-from policylib.cliopts import LOG_FORMAT_OPTION
+from policylib.exitcodes import run
 
 registry_app = typer.Typer(
     no_args_is_help=True, help="The registry: a store served read-only to many robots over Zenoh."
@@ -81,8 +79,8 @@ def publish_cmd(
 
     Robots started with ``serve --registry`` fetch it at their next select of the task.
     """
-    from policylib.cli.common import fail
     from policylib.cli.serve import checked_adapter
+    from policylib.exitcodes import fail
     from policylib.serve.registry import publish_adapter
 
     if sign_key is not None and signature is not None:

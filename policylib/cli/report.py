@@ -7,8 +7,10 @@ from pathlib import Path
 
 import typer
 
-from policylib.cli.common import check_task, fail, progress, run, setup_logging
+from policylib.cli.common import check_task, progress
 from policylib.cli.outputs import DOCS_OPTION, docs_output, out_option
+from policylib.cliopts import setup_logging
+from policylib.exitcodes import fail, run
 
 report_app = typer.Typer(
     invoke_without_command=True,

@@ -15,26 +15,21 @@ from typing import Any
 
 import typer
 
-from policylib.cli.common import (
+from policylib.cli.common import FORCE_OPTION, check_task, client_config, emit_json, read_parsed, warn
+from policylib.cliopts import (
     CONNECT_OPTION,
     DEFAULT_ROBOT,
-    FORCE_OPTION,
     JSON_OPTION,
+    LOG_FORMAT_OPTION,
+    LOWLATENCY_OPTION,
     ROBOT_OPTION,
     VERBOSE_OPTION,
     ZENOH_CONFIG_OPTION,
     ZENOH_MODE_OPTION,
-    check_task,
     check_zenoh_options,
-    client_config,
-    emit_json,
-    fail,
-    read_parsed,
-    run,
     setup_logging,
-    warn,
 )
-from policylib.cliopts import LOG_FORMAT_OPTION, LOWLATENCY_OPTION
+from policylib.exitcodes import fail, run
 from policylib.serve.hostqos import MAX_POLL_US, SERVE_POLL_US
 
 LISTEN_HELP = "Zenoh endpoint to listen on (repeatable). Default for a peer: tcp/127.0.0.1:7447."

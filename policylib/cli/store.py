@@ -25,13 +25,9 @@ from typing import Any
 import typer
 
 from adapters_store import DEFAULT_GRACE_SECONDS, Store, StoreError
-from policylib.cli.common import (
-    EXIT_FAILURE,
-    JSON_OPTION,
-    emit_json,
-    fail,
-    user_errors,
-)
+from policylib.cli.common import emit_json
+from policylib.cliopts import JSON_OPTION
+from policylib.exitcodes import EXIT_FAILURE, fail, user_errors
 
 __all__ = ["STORE_HELP", "adapters_app", "open_store"]
 

@@ -15,23 +15,18 @@ from typing import Any
 
 import typer
 
-from policylib.cli.common import (
+from policylib.cli.common import check_task, client_config, read_parsed, warn
+from policylib.cliopts import (
     CONNECT_OPTION,
-    EXIT_FAILURE,
     JSON_OPTION,
     ROBOT_OPTION,
     VERBOSE_OPTION,
     ZENOH_CONFIG_OPTION,
-    check_task,
     check_zenoh_options,
-    client_config,
-    fail,
-    read_parsed,
-    run,
     setup_logging,
-    warn,
     zenoh_mode_option,
 )
+from policylib.exitcodes import EXIT_FAILURE, fail, run
 from policylib.spec import EVAL_EPISODES, METAWORLD_V3_TASKS, SUCCESS_THRESHOLD
 
 TASK_HELP = "Meta-World task name, e.g. pick-place-v3 (see `policylib tasks`)."

@@ -17,7 +17,7 @@ from typing import Any
 
 import typer
 
-from policylib.cli.common import fail, run, user_errors
+from policylib.exitcodes import fail, run, user_errors
 
 __all__ = [
     "keys_app",
@@ -219,7 +219,7 @@ def secure_router_cmd(
     ),
 ) -> None:
     """Run the fleet's Zenoh router (mTLS and the per-robot ACL) until SIGTERM/SIGINT."""
-    from policylib.cli.common import setup_logging
+    from policylib.cliopts import setup_logging
     from policylib.serve.secure_fleet import run_router
 
     setup_logging(False)
