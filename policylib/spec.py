@@ -101,18 +101,6 @@ CRITIC_PREFIXES: tuple[str, ...] = ("mlp_extractor.value_net", "value_net")
 PAPER_RANKS: tuple[int, ...] = (1, 2, 4, 8, 12)
 
 
-def closest_tasks(name: str, n: int = 3) -> list[str]:
-    """The Meta-World v3 task names closest to ``name`` (for "did you mean ...?"), best first.
-
-    :param name: a task name that is not in :data:`METAWORLD_V3_TASKS`.
-    :param n: most names to return.
-    :return: up to ``n`` names (``difflib`` similarity of at least 0.6), possibly none.
-    """
-    import difflib
-
-    return difflib.get_close_matches(name, METAWORLD_V3_TASKS, n=n, cutoff=0.6)
-
-
 def is_critic(name: str) -> bool:
     """Whether a parameter or module name belongs to the critic."""
     return any(name == p or name.startswith(p + ".") for p in CRITIC_PREFIXES)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import REPO
 
 from adapters_store import Store, formats
 from adapters_store.errors import BadMetadata
@@ -61,9 +62,9 @@ def test_marks_follow_the_heldout_intervals(listing):
 
 def test_selection_matches_a_recount_of_the_committed_records(listing):
     """Every task states the runs it was chosen among, as the records in runs/ count them."""
-    from policylib.report.records import REPO_RUNS, config_name, load_records
+    from policylib.library.selection import config_name, load_run_records
 
-    records = load_records(REPO_RUNS)
+    records = load_run_records(REPO / "runs")
     for task, entry in listing["tasks"].items():
         sel = entry["selection"]
         same = [r for r in records if r["task"] == task and config_name(r) == sel["config"]]

@@ -135,7 +135,8 @@ def test_mean_curve_carries_each_run_forward():
 
 
 def test_records_name_the_rank_either_way():
-    from policylib.report.records import config_name, lora_r, wilson95
+    from policylib.library.selection import config_name, lora_r
+    from policylib.report.records import wilson95
     from policylib.stats import wilson_interval
 
     flat = {"mode": "lora", "rank": 4, "config": {"rank": 4}}

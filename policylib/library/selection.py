@@ -23,7 +23,7 @@ from policylib.library.marks import apply_mark
 from policylib.library.paths import portable_path
 from policylib.spec import SUCCESS_THRESHOLD
 
-__all__ = ["RULE", "config_name", "load_run_records", "recount_listing", "selection_of"]
+__all__ = ["RULE", "config_name", "load_run_records", "lora_r", "recount_listing", "selection_of"]
 
 logger = logging.getLogger(__name__)
 
@@ -34,25 +34,25 @@ RULE = (
 )
 
 
-def config_name(record: dict[str, Any]) -> str:
-    """The configuration of a run record: ``lora-<r>``, ``full``, ``scratch`` or ``base``, with
-    ``+<preset>`` for a run of a named recipe (``lora-8+lora-hi-lr``).
+def lora_r(record: dict[str, Any]) -> int | None:
+    """LoRA ``r`` of a run record: ``lora_config.r`` (top level or in ``config``), else the flat ``rank``.
 
-    ``r`` is read from ``lora_config.r`` (top level or in ``config``), else the flat ``rank``.
+    :return: ``None`` when the record has neither (not a LoRA run).
     """
     config = record.get("config") or {}
-    name = record["mode"]
-    if name == "lora":
-        r = None
-        for holder in (record, config):
-            lc = holder.get("lora_config")
-            if isinstance(lc, dict) and lc.get("r") is not None:
-                r = int(lc["r"])
-                break
-        if r is None:
-            r = record.get("rank", config.get("rank"))
-        name = f"lora-{r}"
-    preset = record.get("preset") or config.get("preset")
+    for holder in (record, config):
+        lc = holder.get("lora_config")
+        if isinstance(lc, dict) and lc.get("r") is not None:
+            return int(lc["r"])
+    r = record.get("rank", config.get("rank"))
+    return None if r is None else int(r)
+
+
+def config_name(record: dict[str, Any]) -> str:
+    """The configuration of a run record: ``lora-<r>`` (:func:`lora_r`), ``full``, ``scratch`` or
+    ``base``, with ``+<preset>`` for a run of a named recipe (``lora-8+lora-hi-lr``)."""
+    name = f"lora-{lora_r(record)}" if record["mode"] == "lora" else record["mode"]
+    preset = record.get("preset") or (record.get("config") or {}).get("preset")
     return f"{name}+{preset}" if preset else name
 
 

@@ -8,7 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from policylib.report.records import BUDGET, PAPER_TASKS, Summary, config_name, mean_curve
+from policylib.library.selection import config_name
+from policylib.report.records import BUDGET, PAPER_TASKS, Summary, mean_curve
 from policylib.spec import EVAL_EPISODES, SUCCESS_THRESHOLD
 
 

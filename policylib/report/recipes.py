@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from policylib.library.selection import config_name
 from policylib.report.findings import AGREES, DISAGREES, Counts, greater
-from policylib.report.records import config_name
 
 __all__ = ["recipe_lines"]
 

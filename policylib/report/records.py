@@ -1,20 +1,17 @@
-"""Run records (``runs/**/run.json``) as the report reads them.
-
-A record names its LoRA rank either as ``lora_config: {"r": ...}`` (at the top level or in
-``config``) or as the flat key ``rank``; :func:`lora_r` reads both.
+"""Run records (``runs/**/run.json``) as the report reads them: loaded by
+:func:`policylib.library.selection.load_run_records`, named by their configuration with
+:func:`policylib.library.selection.config_name`.
 """
 
 from __future__ import annotations
 
 import logging
 from collections import defaultdict
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from policylib.library.selection import config_name as selection_config_name
-from policylib.library.selection import load_run_records
+from policylib.library.selection import config_name
 from policylib.stats import wilson_interval
 
 logger = logging.getLogger(__name__)
@@ -30,42 +27,12 @@ PAPER_TASKS = [
 ]
 #: Runs per configuration in the paper.
 PAPER_RUNS_PER_CONFIG = 100
-#: The committed run records of this checkout.
-REPO_RUNS = Path(__file__).resolve().parents[2] / "runs"
 #: Timestep budget of a fine-tune.
 BUDGET = 2_000_000
 
 #: Per (task, configuration): ``runs``, ``solved``, ``failed``, ``in_progress``, ``tts`` (timesteps to
 #: success of the solved runs) and ``final`` (final evaluation success rates).
 Summary = dict[tuple[str, str], dict[str, Any]]
-
-
-def load_records(root: Path = Path("runs")) -> list[dict[str, Any]]:
-    """Every readable ``run.json`` under ``root`` (sorted by path), each with its path under ``_path``.
-
-    Unreadable records are skipped with a warning (:func:`policylib.library.selection.load_run_records`).
-    """
-    return load_run_records(root)
-
-
-def lora_r(record: dict[str, Any]) -> int | None:
-    """LoRA ``r`` of a run record: ``lora_config.r`` (top level or in ``config``), else the flat ``rank``.
-
-    :return: ``None`` when the record has neither (not a LoRA run).
-    """
-    config = record.get("config") or {}
-    for holder in (record, config):
-        lc = holder.get("lora_config")
-        if isinstance(lc, dict) and lc.get("r") is not None:
-            return int(lc["r"])
-    r = record.get("rank", config.get("rank"))
-    return None if r is None else int(r)
-
-
-def config_name(r: dict[str, Any]) -> str:
-    """The configuration of a run record: ``lora-<r>``, ``full``, ``scratch`` or ``base``, with
-    ``+<preset>`` for a named recipe (:func:`policylib.library.selection.config_name`)."""
-    return selection_config_name(r)
 
 
 def wilson95(final_eval: dict[str, Any]) -> tuple[float | None, float | None]:

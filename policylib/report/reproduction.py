@@ -17,12 +17,13 @@ import numpy as np
 
 from policylib.errors import AdapterError
 from policylib.library import LIBRARY_DIR
+from policylib.library.selection import load_run_records
 from policylib.report import figures
 from policylib.report.findings import paper_findings, previous_verdicts, render_findings
 from policylib.report.flops import flops_discussion
 from policylib.report.library_section import heldout_lines
 from policylib.report.recipes import recipe_lines
-from policylib.report.records import BUDGET, PAPER_RUNS_PER_CONFIG, Summary, load_records, summarize, wilson95
+from policylib.report.records import BUDGET, PAPER_RUNS_PER_CONFIG, Summary, summarize, wilson95
 from policylib.report.versions import version_lines, version_text, versions_by_config
 from policylib.spec import EVAL_EPISODES, SUCCESS_THRESHOLD
 from policylib.stats import wilson_interval
@@ -151,7 +152,7 @@ def build(
         ``policylib sweep --dry-run`` estimate), quoted in its own section when given.
     :return: the path of the markdown file.
     """
-    records = load_records(runs)
+    records = load_run_records(runs)
     summary = summarize(records)
     md = docs / "reproduction.md"
     previous = previous_verdicts(md.read_text()) if md.is_file() else None

@@ -15,8 +15,8 @@ import json
 from collections import defaultdict
 from typing import Any
 
+from policylib.library.selection import config_name, lora_r
 from policylib.report.findings import AGREES, Counts, greater
-from policylib.report.records import config_name
 from policylib.spec import PAPER_LORA_TARGETS
 
 __all__ = ["learning_settings", "version_lines", "versions_by_config"]
@@ -41,8 +41,7 @@ def learning_settings(record: dict[str, Any]) -> dict[str, str]:
         if isinstance(lc, dict):
             scaling, targets = lc["lora_alpha"] / lc["r"], lc["target_modules"]
         else:
-            r = record.get("rank", cfg.get("rank"))
-            scaling = 1.0 if cfg.get("lora_alpha") is None else cfg["lora_alpha"] / r
+            scaling = 1.0 if cfg.get("lora_alpha") is None else cfg["lora_alpha"] / lora_r(record)
             targets = cfg.get("lora_targets") or list(PAPER_LORA_TARGETS)
         out["LoRA scaling"] = f"{scaling:g}"
         out["LoRA targets"] = ",".join(targets)
