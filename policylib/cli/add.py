@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 import typer
 
 from policylib.cli.common import FORCE_OPTION, check_task, emit_json, read_input, read_parsed, warn
-from policylib.cli.store import STORE_HELP, open_store
+from policylib.cli.store import STORE_OPTION, existing_store, open_store
 from policylib.cliopts import JSON_OPTION
 from policylib.exitcodes import user_errors
 
@@ -33,7 +33,7 @@ def add_adapter_cmd(
         help="Task to point at the adapter: a Meta-World v3 task, or a task of the adapter's base's family "
         "(another name needs --force; any name follows the pattern ^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$, no '..').",
     ),
-    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
+    store: Path | None = STORE_OPTION,
     dry_run: bool = typer.Option(False, "--dry-run", help="Validate only; write nothing."),
     json: bool = JSON_OPTION,
     base: Path | None = typer.Option(
@@ -67,7 +67,7 @@ def add_adapter_cmd(
 
 def add_base_cmd(
     file: Path = typer.Argument(..., help="Base policy file (.safetensors) to validate and store.", show_default=False),
-    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
+    store: Path | None = STORE_OPTION,
     json: bool = JSON_OPTION,
 ) -> None:
     """Validate a base policy and store it."""
@@ -83,14 +83,10 @@ def add_base_cmd(
 def _stored_base_meta(adapter: ParsedObject, store: Path | None) -> dict | None:
     """The metadata of the adapter's base if ``store`` holds it (``None`` otherwise)."""
     from adapters_store import formats
-    from adapters_store.layout import default_root
 
     digest = adapter.meta.get("base_digest")
-    root = Path(store).expanduser() if store is not None else default_root()
-    if not isinstance(digest, str) or not (root / "store.json").is_file():
-        return None
-    st = open_store(root, read_only=True)
-    return formats.parse_object(st.get(digest)).meta if st.has(digest) else None
+    st = existing_store(store) if isinstance(digest, str) else None
+    return formats.parse_object(st.get(digest)).meta if st is not None and st.has(digest) else None
 
 
 def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool, store: Path | None):

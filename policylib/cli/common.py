@@ -70,6 +70,18 @@ def warn(message: str | None) -> None:
     log.debug("warning: %s", message)
 
 
+def print_table(header: list[str], rows: list[list[str]]) -> None:
+    """Print ``rows`` in columns under ``header`` (nothing without rows); the last cell of a row
+    shorter than the header (an error message) may overflow its column."""
+    if not rows:
+        return
+    table = [header, *rows]
+    fits = [[r[i] for r in table if i < len(r) - 1 or len(r) == len(header)] for i in range(len(header))]
+    widths = [max(map(len, cells)) for cells in fits]
+    for r in table:
+        typer.echo("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=False)).rstrip())
+
+
 def emit_json(obj: Any) -> None:
     """Print ``obj`` as indented JSON on stdout (what ``--json`` prints)."""
     typer.echo(json.dumps(obj, indent=2, sort_keys=True, default=str))

@@ -79,18 +79,15 @@ def export_cmd(
 
 def _signature_of(adapter: Path, digest: str) -> bytes | None:
     """The adapter's signature: the ``.sig`` beside its file, else one the default store holds."""
-    from adapters_store import Store
-    from adapters_store.layout import default_root
+    from policylib.cli.store import existing_store
     from policylib.cli.trust import read_signature, signature_path
 
     sig = signature_path(adapter)
     if sig.is_file():
         return read_signature(sig)
-    root = default_root()
-    if (root / "store.json").is_file():
-        docs = Store(root).signatures(digest)
-        return docs[0] if docs else None
-    return None
+    st = existing_store(None)
+    docs = st.signatures(digest) if st is not None else []
+    return docs[0] if docs else None
 
 
 def _heldout(digest: str) -> dict | None:
@@ -171,15 +168,11 @@ def import_peft_cmd(
 
 def _base_for(base_bytes: bytes | None, store: Path | None) -> BaseArtifact | None:
     """The base to take log_std and statistics from when a PEFT directory has no extras: --base, else the store's only base."""
-    from adapters_store import Store
-    from adapters_store.layout import default_root
+    from policylib.cli.store import existing_store
     from policylib.files.artifacts import load_base
 
     if base_bytes is not None:
         return load_base(base_bytes)
-    root = Path(store).expanduser() if store is not None else default_root()
-    if not (root / "store.json").is_file():
-        return None
-    st = Store(root)
-    bases = st.list_objects("base")
+    st = existing_store(store)
+    bases = st.list_objects("base") if st is not None else []
     return load_base(st.get(bases[0])) if len(bases) == 1 else None

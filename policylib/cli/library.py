@@ -9,18 +9,12 @@ from typing import Any
 import typer
 
 from policylib.cli.outputs import DOCS_OPTION, docs_output, out_option
+from policylib.cli.store import STORE_OPTION
 from policylib.cliopts import JSON_OPTION, setup_logging
 from policylib.exitcodes import fail, run, user_errors
 from policylib.report.heldout import HELDOUT_EPISODES, HELDOUT_SECOND_SEED, HELDOUT_SEED
 from policylib.spec import SUCCESS_THRESHOLD
 
-#: ``--store`` of the commands that write into a store.
-_STORE: Any = typer.Option(
-    None,
-    "--store",
-    help="Store directory (default: $POLICYLIB_STORE, else the user data dir's policylib/store).",
-    file_okay=False,
-)
 #: ``--library`` of every command.
 _LIBRARY: Any = typer.Option(None, help="Library directory (default: the package's policylib/library/data).")
 
@@ -65,7 +59,7 @@ def library_recount(
 
 @library_app.command("seed")
 def library_seed(
-    store: Path | None = _STORE,
+    store: Path | None = STORE_OPTION,
     library: Path = _LIBRARY,
 ) -> None:
     """Copy the library's base and adapters into a store that holds no base (what `serve` does on a fresh robot)."""
@@ -86,7 +80,7 @@ def library_seed(
 def library_sign(
     key: Path = typer.Option(..., "--key", help="Your private key file (NAME.key, from `policylib keys generate`)."),
     signer: str | None = typer.Option(None, "--signer", help="The signer's name (default: the key file's stem)."),
-    store: Path | None = _STORE,
+    store: Path | None = STORE_OPTION,
     library: Path = _LIBRARY,
     trust: list[Path] | None = typer.Option(
         None, "--trust", help="The server's trusted keys (as serve --trust): refuse a --key that is not one of them."

@@ -20,7 +20,7 @@ from typing import Any
 
 import typer
 
-from policylib.cli.common import client_config, emit_json
+from policylib.cli.common import client_config, emit_json, print_table
 from policylib.cliopts import (
     CONNECT_OPTION,
     JSON_OPTION,
@@ -90,19 +90,8 @@ def robot_rows(session: Any, timeout: float) -> list[dict[str, Any]]:
         except ServiceError as e:
             rows.append({"robot": robot, "error": str(e)})
             continue
-        rows.append(
-            {
-                "robot": robot,
-                "active_task": st.active_task,
-                "adapter": st.adapter,
-                "base": st.base,
-                "acts": st.acts,
-                "errors": st.errors,
-                "uptime_s": round(st.uptime_s, 1),
-                "listeners": st.listeners,
-                "version": st.version,
-            }
-        )
+        shown = st.model_dump(include={"active_task", "adapter", "base", "acts", "errors", "listeners", "version"})
+        rows.append({"robot": robot, **shown, "uptime_s": round(st.uptime_s, 1)})
     return rows
 
 
@@ -146,11 +135,7 @@ def robots_cmd(
         hint = f"; {ACCESS_HINT}" if guarded(conf) else ""
         typer.echo(f"no robot is serving ({zconfig.describe_links(conf)}){hint}", err=True)
         return
-    table = [[c.upper() for c in _COLUMNS], *(_row_cells(r) for r in rows)]
-    full = [r for r in table if len(r) == len(_COLUMNS)]  # an error row's message may overflow
-    widths = [max(len(r[i]) for r in (table if i == 0 else full)) for i in range(len(_COLUMNS))]
-    for cells in table:
-        typer.echo("  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=False)).rstrip())
+    print_table([c.upper() for c in _COLUMNS], [_row_cells(r) for r in rows])  # an error row's message may overflow
 
 
 # ----------------------------------------------------------------------------- events

@@ -25,11 +25,11 @@ from typing import Any
 import typer
 
 from adapters_store import DEFAULT_GRACE_SECONDS, Store, StoreError
-from policylib.cli.common import emit_json
+from policylib.cli.common import emit_json, print_table
 from policylib.cliopts import JSON_OPTION
 from policylib.exitcodes import EXIT_FAILURE, fail, user_errors
 
-__all__ = ["STORE_HELP", "adapters_app", "open_store"]
+__all__ = ["STORE_OPTION", "adapters_app", "existing_store", "open_store"]
 
 log = logging.getLogger(__name__)
 
@@ -41,9 +41,17 @@ adapters_app = typer.Typer(
 )
 
 STORE_HELP = "Store directory (default: $POLICYLIB_STORE, else the user data dir's policylib/store)."
+#: ``--store DIR``.
+STORE_OPTION: Any = typer.Option(None, "--store", help=STORE_HELP, file_okay=False)
 _TARGET_HELP = (
     "Task name, or digest: sha256:<64 hex> or the hex digits alone, or an unambiguous prefix of 4+ hex digits."
 )
+
+
+def _root(store: Path | None) -> Path:
+    from adapters_store.layout import default_root
+
+    return Path(store).expanduser() if store is not None else default_root()
 
 
 def open_store(store: Path | None, *, create: bool = False, read_only: bool = False) -> Store:
@@ -55,15 +63,19 @@ def open_store(store: Path | None, *, create: bool = False, read_only: bool = Fa
         read-only commands and dry runs.
     :raises typer.Exit: no store there and not ``create`` (exit 2).
     """
-    from adapters_store.layout import default_root
-
-    root = Path(store).expanduser() if store is not None else default_root()
+    root = _root(store)
     if not create and not (root / "store.json").is_file():
         fail(
             f"no store at {root}: `policylib library seed --store {root}` copies the shipped library into it, "
             "add-base and add-adapter create it"
         )
     return Store(root, read_only=read_only)
+
+
+def existing_store(store: Path | None) -> Store | None:
+    """The store at ``store`` (default: the user's), opened read-only, or ``None`` if there is none."""
+    root = _root(store)
+    return Store(root, read_only=True) if (root / "store.json").is_file() else None
 
 
 def _target(st: Store, target: str) -> str:
@@ -84,23 +96,9 @@ def _when(t: Any) -> str:
         return "?"
 
 
-def _table(rows: list[list[str]], header: list[str]) -> None:
-    if not rows:
-        return
-    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
-    for r in [header, *rows]:
-        typer.echo("  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=False)).rstrip())
-
-
-# ---------------------------------------------------------------------------- top-level commands
-
-
-# ---------------------------------------------------------------------------- adapters sub-commands
-
-
 @adapters_app.command("list")
 def list_cmd(
-    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
+    store: Path | None = STORE_OPTION,
     all_objects: bool = typer.Option(False, "--all", "-a", help="List every object, not only task refs."),
     json: bool = JSON_OPTION,
 ) -> None:
@@ -109,50 +107,39 @@ def list_cmd(
         st = open_store(store, read_only=True)
         refs = st.refs()
         if all_objects:
-            by_digest: dict[str, list[str]] = {}
-            for t, d in refs.items():
-                by_digest.setdefault(d, []).append(t)
-            items = []
-            for d in st.objects():
-                try:
-                    inf = st.info(d)
-                    kind, size, base = inf.kind, inf.size, inf.base_digest
-                except StoreError as e:
-                    kind, size, base = "corrupt", 0, None
-                    log.debug("cannot read %s: %s", d, e)
-                items.append(
-                    {"digest": d, "kind": kind, "size": size, "base_digest": base, "tasks": by_digest.get(d, [])}
-                )
-            if json:
-                emit_json(items)
-                return
-            if not items:
-                typer.echo(f"no objects in {st.root}")
-            _table(
-                [[i["digest"], i["kind"], str(i["size"]), ",".join(i["tasks"]) or "-"] for i in items],
-                ["DIGEST", "KIND", "SIZE", "TASKS"],
-            )
-            return
-        rows = []
-        for t, d in refs.items():
-            try:
-                inf = st.info(d)
-                kind, size = inf.kind, inf.size
-            except StoreError:
-                kind, size = "MISSING/CORRUPT", 0
-            rows.append({"task": t, "digest": d, "kind": kind, "size": size})
+            items = [_object(st, d, [t for t, r in refs.items() if r == d]) for d in st.objects()]
+            header = ["DIGEST", "KIND", "SIZE", "TASKS"]
+            cells = [[i["digest"], i["kind"], str(i["size"]), ",".join(i["tasks"]) or "-"] for i in items]
+        else:
+            items = [{"task": t, **_object(st, d)} for t, d in refs.items()]
+            header, cells = ["TASK", "KIND", "DIGEST"], [[i["task"], i["kind"], i["digest"]] for i in items]
         if json:
-            emit_json(rows)
+            emit_json(items)
             return
-        if not rows:
-            typer.echo(f"no tasks in {st.root}")
-        _table([[r["task"], r["kind"], r["digest"]] for r in rows], ["TASK", "KIND", "DIGEST"])
+        if not items:
+            typer.echo(f"no {'objects' if all_objects else 'tasks'} in {st.root}")
+        print_table(header, cells)
+
+
+def _object(st: Store, digest: str, tasks: list[str] | None = None) -> dict[str, Any]:
+    """``list``'s facts of an object: digest, kind and size, and with ``tasks`` (``--all``) its base and tasks.
+
+    An object that cannot be read is ``corrupt`` (``MISSING/CORRUPT`` as a task's).
+    """
+    try:
+        inf = st.info(digest)
+        kind, size, base = inf.kind, inf.size, inf.base_digest
+    except StoreError as e:
+        kind, size, base = "corrupt" if tasks is not None else "MISSING/CORRUPT", 0, None
+        log.debug("cannot read %s: %s", digest, e)
+    facts = {"digest": digest, "kind": kind, "size": size}
+    return facts if tasks is None else {**facts, "base_digest": base, "tasks": tasks}
 
 
 @adapters_app.command("show")
 def show_cmd(
     target: str = typer.Argument(..., metavar="TASK-or-DIGEST", help=_TARGET_HELP),
-    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
+    store: Path | None = STORE_OPTION,
     trust: list[Path] | None = typer.Option(
         None, "--trust", help="Verify the signatures against these public keys (NAME.pub files or directories)."
     ),
@@ -218,7 +205,7 @@ def export_cmd(
     target: str | None = typer.Argument(None, metavar="[TASK-or-DIGEST]", help=_TARGET_HELP, show_default=False),
     out: Path = typer.Option(..., "--out", "-o", help="File to write (replaced atomically if it exists)."),
     base: bool = typer.Option(False, "--base", help="Export the store's base (the only one; else give its digest)."),
-    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
+    store: Path | None = STORE_OPTION,
     json: bool = JSON_OPTION,
 ) -> None:
     """Write one object of the store (an adapter, or the base with --base) to a file, verified.
@@ -261,7 +248,7 @@ def _export_digest(st: Store, target: str | None, base: bool) -> str:
 @adapters_app.command("history")
 def history_cmd(
     task: str = typer.Argument(..., help="Task name."),
-    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
+    store: Path | None = STORE_OPTION,
     json: bool = JSON_OPTION,
 ) -> None:
     """Show the history of a task's ref, oldest first."""
@@ -273,7 +260,8 @@ def history_cmd(
             emit_json({"task": task, "current": current, "entries": entries})
             return
         typer.echo(f"task {task}: current {current or 'unset'}")
-        _table(
+        print_table(
+            ["TIME", "ACTION", "DIGEST", "PREVIOUS"],
             [
                 [
                     _when(e.get("time")),
@@ -283,7 +271,6 @@ def history_cmd(
                 ]
                 for e in entries
             ],
-            ["TIME", "ACTION", "DIGEST", "PREVIOUS"],
         )
 
 
@@ -296,7 +283,7 @@ def rollback_cmd(
         metavar="DIGEST",
         help="Digest (or unique prefix) from the task's history; default: undo the last change.",
     ),
-    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
+    store: Path | None = STORE_OPTION,
     json: bool = JSON_OPTION,
 ) -> None:
     """Point TASK back at an earlier version."""
@@ -313,7 +300,7 @@ def rollback_cmd(
 @adapters_app.command("rm")
 def rm_cmd(
     task: str = typer.Argument(..., help="Task name whose ref to remove (objects are kept until gc)."),
-    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
+    store: Path | None = STORE_OPTION,
     json: bool = JSON_OPTION,
 ) -> None:
     """Remove a task's ref (history is kept, so `rollback` can restore it)."""
@@ -327,7 +314,7 @@ def rm_cmd(
 
 @adapters_app.command("verify")
 def verify_cmd(
-    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
+    store: Path | None = STORE_OPTION,
     quarantine: bool = typer.Option(False, "--quarantine", help="Move corrupt objects to quarantine/."),
     repair: bool = typer.Option(
         False, "--repair", help="First drop history lines whose change never took effect (as each ref's state says)."
@@ -371,7 +358,7 @@ def gc_cmd(
         False, "--prune-history", help="Do not count objects named only in task histories as referenced."
     ),
     dry_run: bool = typer.Option(False, "--dry-run", help="Report what would be removed; remove nothing."),
-    store: Path | None = typer.Option(None, "--store", help=STORE_HELP, file_okay=False),
+    store: Path | None = STORE_OPTION,
     json: bool = JSON_OPTION,
 ) -> None:
     """Remove unreferenced objects older than the grace period."""
