@@ -42,25 +42,6 @@ from typer.core import TyperGroup
 
 from policylib.errors import ErrorCode, NotReachable, PolicylibError
 
-__all__ = [
-    "EXIT_OK",
-    "EXIT_FAILURE",
-    "EXIT_USAGE",
-    "EXIT_UNREACHABLE",
-    "EXTRAS",
-    "fail",
-    "exit_code",
-    "error_message",
-    "missing_extra",
-    "user_errors",
-    "run",
-    "run_app",
-    "OneLineErrors",
-    "EXIT_INTERRUPTED",
-    "report_interrupt",
-    "require_extra",
-]
-
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2

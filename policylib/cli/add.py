@@ -21,8 +21,6 @@ from policylib.exitcodes import user_errors
 if TYPE_CHECKING:
     from adapters_store.formats import ParsedObject
 
-__all__ = ["add_adapter_cmd", "add_base_cmd"]
-
 
 def add_adapter_cmd(
     file: Path = typer.Argument(..., help="Adapter file (.safetensors) to validate and store.", show_default=False),

@@ -11,8 +11,6 @@ from policylib.cli.common import progress
 from policylib.exitcodes import report_interrupt, run
 from policylib.stats import wilson_interval
 
-__all__ = ["partial_eval", "run_episodes"]
-
 
 def partial_eval(task: str, done: list[bool], episodes: int) -> str:
     """What an interrupted evaluation ran: the episodes done, their success rate and interval.

@@ -16,8 +16,6 @@ import typer
 
 from policylib.exitcodes import fail
 
-__all__ = ["DOCS_DIR", "SCRATCH_DOCS_DIR", "DOCS_OPTION", "docs_output", "out_option"]
-
 #: The tracked docs directory (relative to the working directory, a checkout's root).
 DOCS_DIR = Path("docs")
 #: The mirror of ``docs/`` that reports and benchmarks write into by default (``my-runs/`` is git-ignored).

@@ -29,8 +29,6 @@ from policylib.cli.common import emit_json, print_table
 from policylib.cliopts import JSON_OPTION
 from policylib.exitcodes import EXIT_FAILURE, fail, user_errors
 
-__all__ = ["STORE_OPTION", "adapters_app", "existing_store", "open_store"]
-
 log = logging.getLogger(__name__)
 
 adapters_app = typer.Typer(

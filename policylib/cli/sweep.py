@@ -29,8 +29,6 @@ from rich.table import Table
 
 from policylib.exitcodes import EXIT_UNREACHABLE, fail
 
-__all__ = ["ProgressLines", "sweep_cmd"]
-
 logger = logging.getLogger(__name__)
 
 #: Seconds between two progress reports when the output is not a terminal.

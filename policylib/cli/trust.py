@@ -19,16 +19,6 @@ import typer
 
 from policylib.exitcodes import fail, run, user_errors
 
-__all__ = [
-    "keys_app",
-    "read_signature",
-    "secure_app",
-    "sign_cmd",
-    "signature_path",
-    "signer_line",
-    "write_signature",
-]
-
 keys_app = typer.Typer(
     name="keys",
     help="Ed25519 signing keys for adapter signatures.",

@@ -19,8 +19,6 @@ from policylib.family import TaskFamily, default_family, family_of
 from policylib.trust import load_private_key, sign_adapter
 from policylib.trust.statement import check_covers
 
-__all__ = ["adapter_family", "check_adapter_task", "check_signature_covers", "sign_adapter_file", "signed_fields"]
-
 
 def adapter_family(adapter: ParsedObject, base_meta: Mapping[str, Any] | None = None) -> TaskFamily:
     """The task family an adapter's task must belong to: its base's (``base_meta``), else

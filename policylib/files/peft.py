@@ -40,18 +40,6 @@ from policylib.spec import is_critic
 
 logger = logging.getLogger(__name__)
 
-__all__ = [
-    "PEFT_CONFIG",
-    "PEFT_WEIGHTS",
-    "EXTRAS",
-    "CARD",
-    "SIGNATURE",
-    "peft_key",
-    "peft_config",
-    "export_peft",
-    "read_peft",
-]
-
 PEFT_CONFIG = "adapter_config.json"
 PEFT_WEIGHTS = "adapter_model.safetensors"
 EXTRAS = "policylib_extras.safetensors"

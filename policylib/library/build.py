@@ -27,8 +27,6 @@ from policylib.library.paths import portable_path
 from policylib.library.selection import load_run_records, selection_of
 from policylib.spec import SUCCESS_THRESHOLD
 
-__all__ = ["SUCCESS_BAR", "build_library"]
-
 logger = logging.getLogger(__name__)
 
 #: Success rate an adapter must reach to count as at the bar in the listing.

@@ -29,20 +29,6 @@ from policylib.library import LIBRARY_DIR, read_listing
 from policylib.spec import SUCCESS_THRESHOLD
 from policylib.stats import wilson_interval
 
-__all__ = [
-    "AT_BAR",
-    "BELOW_BAR",
-    "HELDOUT_KEYS",
-    "NOT_MEASURED",
-    "UNDECIDED",
-    "Mark",
-    "adapter_mark_json",
-    "adapter_marks",
-    "apply_mark",
-    "below_bar_adapters",
-    "mark_of",
-]
-
 AT_BAR, BELOW_BAR, UNDECIDED, NOT_MEASURED = "at bar", "below bar", "undecided", "not measured"
 #: The keys of an entry's held-out sets: the first range, and a second independent one.
 HELDOUT_KEYS: tuple[str, ...] = ("heldout", "heldout_second")

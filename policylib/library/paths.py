@@ -11,8 +11,6 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-__all__ = ["portable_path", "repo_root"]
-
 
 @functools.lru_cache(maxsize=64)
 def _root_of(directory: Path) -> Path | None:

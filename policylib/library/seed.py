@@ -22,8 +22,6 @@ from policylib.library import LIBRARY_DIR, read_listing
 if TYPE_CHECKING:
     from adapters_store import Store
 
-__all__ = ["library_signatures", "read_object", "seed_store"]
-
 logger = logging.getLogger(__name__)
 
 

@@ -23,8 +23,6 @@ from policylib.library.marks import apply_mark
 from policylib.library.paths import portable_path
 from policylib.spec import SUCCESS_THRESHOLD
 
-__all__ = ["RULE", "config_name", "load_run_records", "lora_r", "recount_listing", "selection_of"]
-
 logger = logging.getLogger(__name__)
 
 #: The rule that picks a task's run among the runs given to ``policylib library build``.

@@ -30,15 +30,6 @@ if TYPE_CHECKING:
 
     from adapters_store import Store
 
-__all__ = [
-    "DEMO_KEY_DIR",
-    "DEMO_PRIVATE_KEY",
-    "DEMO_PUBLIC_KEY",
-    "DEMO_SIGNER",
-    "sign_library",
-    "check_trusted",
-]
-
 logger = logging.getLogger(__name__)
 
 #: The DEMO signer's name: it says what it is wherever a signature by it is shown.

@@ -15,8 +15,6 @@ from pathlib import Path
 from policylib.errors import ConfigError, UnknownTaskError
 from policylib.library import LIBRARY_DIR, read_listing
 
-__all__ = ["FRAME_SIZE", "library_frames"]
-
 logger = logging.getLogger(__name__)
 
 #: Width and height of the README's frames (small files).

@@ -50,17 +50,6 @@ from policylib.library.marks import HELDOUT_KEYS
 from policylib.spec import EVAL_EPISODES, SUCCESS_THRESHOLD
 from policylib.stats import wilson_interval
 
-__all__ = [
-    "HELDOUT_EPISODES",
-    "HELDOUT_SEED",
-    "HELDOUT_SECOND_SEED",
-    "BASE",
-    "heldout_passes",
-    "heldout_record",
-    "library_policies",
-    "evaluate_library",
-]
-
 logger = logging.getLogger(__name__)
 
 #: First seed of the held-out evaluation envs (pass ``k`` uses ``HELDOUT_SEED + k``).

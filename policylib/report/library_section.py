@@ -19,8 +19,6 @@ from policylib.report.heldout import HELDOUT_SECOND_SEED, HELDOUT_SEED
 from policylib.spec import EVAL_EPISODES, SUCCESS_THRESHOLD
 from policylib.stats import wilson_interval
 
-__all__ = ["heldout_lines"]
-
 
 def _early_stopping_text(entry: dict[str, Any]) -> str:
     """``50/50 [93%, 100%]``: the early-stopping evaluation recorded when the library was built."""

@@ -13,8 +13,6 @@ from typing import Any
 from policylib.library.selection import config_name
 from policylib.report.findings import AGREES, DISAGREES, Counts, greater
 
-__all__ = ["recipe_lines"]
-
 #: The target of the recipe: solved runs out of five at r=8 on both hard tasks.
 TARGET = (
     "at r=8, at least 4 of 5 seeds reach the bar on basketball and peg-unplug-side within 2M steps, and the adapters "

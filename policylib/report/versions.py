@@ -19,8 +19,6 @@ from policylib.library.selection import config_name, lora_r
 from policylib.report.findings import AGREES, Counts, greater
 from policylib.spec import PAPER_LORA_TARGETS
 
-__all__ = ["learning_settings", "version_lines", "versions_by_config"]
-
 _UNRECORDED = "not recorded"
 
 
