@@ -22,6 +22,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 from gymnasium import spaces
+from safetensors.torch import load as load_tensors
+from safetensors.torch import save
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 
 from adapters_store import formats
@@ -105,8 +107,8 @@ class ObsNorm:
 
 
 @dataclass(frozen=True)
-class BaseArtifact:
-    """A loaded, validated base (or full fine-tune) policy file."""
+class _Artifact:
+    """A loaded, validated file: its digest, metadata, tensors and size in bytes."""
 
     digest: str
     meta: dict[str, Any]
@@ -117,6 +119,10 @@ class BaseArtifact:
     def obs_norm(self) -> ObsNorm:
         return ObsNorm.from_tensors(self.tensors, self.meta["obs_norm"])
 
+
+class BaseArtifact(_Artifact):
+    """A loaded, validated base (or full fine-tune) policy file."""
+
     @property
     def actor_only(self) -> bool:
         return bool(self.meta.get("actor_only", False))
@@ -126,14 +132,8 @@ class BaseArtifact:
         return {k: v for k, v in self.tensors.items() if not k.startswith("obs_rms.")}
 
 
-@dataclass(frozen=True)
-class AdapterArtifact:
+class AdapterArtifact(_Artifact):
     """A loaded, validated LoRA adapter file."""
-
-    digest: str
-    meta: dict[str, Any]
-    tensors: dict[str, torch.Tensor]
-    size: int = 0
 
     @property
     def task(self) -> str:
@@ -148,10 +148,6 @@ class AdapterArtifact:
     def base_digest(self) -> str:
         return self.meta["base_digest"]
 
-    @property
-    def obs_norm(self) -> ObsNorm:
-        return ObsNorm.from_tensors(self.tensors, self.meta["obs_norm"])
-
     def delta_weights(self) -> dict[str, torch.Tensor]:
         """``scaling * lora_B @ lora_A`` per target, keyed by the target's module name."""
         cfg = self.lora_config
@@ -162,15 +158,15 @@ class AdapterArtifact:
 
 # ---------------------------------------------------------------------------------------
 # writing
+def tensor_bytes(tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str]) -> bytes:
+    """The safetensors bytes of ``tensors`` (as float32) under the header ``metadata``."""
+    return save({k: v.detach().to(torch.float32).contiguous() for k, v in tensors.items()}, metadata=dict(metadata))
+
+
 def encode_object(tensors: Mapping[str, torch.Tensor], kind: str, meta: Mapping[str, Any]) -> bytes:
     """The safetensors bytes of an object of ``kind`` (float32 tensors, ``meta`` stamped by
     :func:`adapters_store.formats.make_metadata`); not validated."""
-    from safetensors.torch import save
-
-    return save(
-        {k: v.detach().to(torch.float32).contiguous() for k, v in tensors.items()},
-        metadata=formats.make_metadata(kind, meta),
-    )
+    return tensor_bytes(tensors, formats.make_metadata(kind, meta))
 
 
 def _write(path: Path, tensors: Mapping[str, torch.Tensor], kind: str, meta: Mapping[str, Any]) -> str:
@@ -305,10 +301,11 @@ def _read_bytes(source: Path | bytes, what: str) -> tuple[bytes, str]:
         raise AdapterError(f"cannot read {what} file {path}: {e.reason}") from None
 
 
-def _tensors(data: bytes) -> dict[str, torch.Tensor]:
-    from safetensors.torch import load
-
-    return load(data)
+def _parse(data: bytes, where: str) -> formats.ParsedObject:
+    try:
+        return formats.parse_object(data)
+    except StoreError as e:
+        raise AdapterError(f"{where}: {e}") from None
 
 
 def load_base(source: Path | bytes) -> BaseArtifact:
@@ -323,7 +320,7 @@ def load_base(source: Path | bytes) -> BaseArtifact:
         parsed = formats.validate_base(data)
     except StoreError as e:
         raise AdapterError(f"{where}: {e}") from None
-    return BaseArtifact(digest=str(digest_of(data)), meta=parsed.meta, tensors=_tensors(data), size=len(data))
+    return BaseArtifact(digest=str(digest_of(data)), meta=parsed.meta, tensors=load_tensors(data), size=len(data))
 
 
 def load_adapter(source: Path | bytes, base: BaseArtifact) -> AdapterArtifact:
@@ -336,10 +333,7 @@ def load_adapter(source: Path | bytes, base: BaseArtifact) -> AdapterArtifact:
     :return: the loaded adapter.
     """
     data, where = _read_bytes(source, "adapter")
-    try:
-        parsed = formats.parse_object(data)
-    except StoreError as e:
-        raise AdapterError(f"{where}: {e}") from None
+    parsed = _parse(data, where)
     if parsed.kind != formats.KIND_ADAPTER:
         raise AdapterError(f"{where}: expected an adapter, found a {parsed.kind!r} file")
     if parsed.meta.get("base_digest") != base.digest:
@@ -350,7 +344,7 @@ def load_adapter(source: Path | bytes, base: BaseArtifact) -> AdapterArtifact:
         parsed = formats.validate_adapter(parsed, base.meta)
     except StoreError as e:
         raise IncompatibleAdapterError(f"{where}: {e}") from None
-    return AdapterArtifact(digest=str(parsed.digest), meta=parsed.meta, tensors=_tensors(data), size=len(data))
+    return AdapterArtifact(digest=str(parsed.digest), meta=parsed.meta, tensors=load_tensors(data), size=len(data))
 
 
 # ---------------------------------------------------------------------------------------
@@ -415,11 +409,7 @@ def load_policy(path: Path, base: Path | None = None) -> LoadedPolicy:
     :return: the policy and its normalization.
     """
     data, where = _read_bytes(path, "policy")
-    try:
-        parsed = formats.parse_object(data)
-    except StoreError as e:
-        raise AdapterError(f"{where}: {e}") from None
-    if parsed.kind == formats.KIND_BASE:
+    if _parse(data, where).kind == formats.KIND_BASE:
         b = load_base(data)
         return LoadedPolicy(build_policy(b), b.obs_norm, f"base {b.digest}", b.meta)
     if base is None:

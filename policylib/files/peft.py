@@ -34,7 +34,15 @@ from adapters_store import formats
 from adapters_store.errors import StoreError
 from adapters_store.fsio import atomic_write_bytes
 from policylib.errors import AdapterError, ConfigError
-from policylib.files.artifacts import OBS_RMS_MEAN, OBS_RMS_VAR, AdapterArtifact, BaseArtifact, encode_object
+from policylib.files.artifacts import (
+    OBS_RMS_MEAN,
+    OBS_RMS_VAR,
+    AdapterArtifact,
+    BaseArtifact,
+    encode_object,
+    load_tensors,
+    tensor_bytes,
+)
 from policylib.lora.config import LoraConfig
 from policylib.spec import is_critic
 
@@ -76,23 +84,10 @@ def peft_config(cfg: LoraConfig) -> dict[str, Any]:
         "lora_alpha": cfg.lora_alpha,
         "target_modules": list(cfg.target_modules),
         "lora_dropout": 0.0,
-        "bias": "none",
-        "fan_in_fan_out": False,
-        "use_rslora": False,
-        "use_dora": False,
         "init_lora_weights": True,
         "inference_mode": True,
-        "modules_to_save": None,
-        "rank_pattern": {},
-        "alpha_pattern": {},
+        **_UNSUPPORTED,  # each at the value of plain LoRA
     }
-
-
-def _save_tensors(path: Path, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str]) -> None:
-    from safetensors.torch import save
-
-    data = save({k: v.detach().to(torch.float32).contiguous() for k, v in tensors.items()}, metadata=dict(metadata))
-    atomic_write_bytes(path, data)
 
 
 def export_peft(adapter: AdapterArtifact, raw: bytes, out: Path, card: str, signature: bytes | None = None) -> Path:
@@ -115,10 +110,11 @@ def export_peft(adapter: AdapterArtifact, raw: bytes, out: Path, card: str, sign
     for t in cfg.target_modules:
         weights[peft_key(t, "lora_A")] = adapter.tensors[f"{t}.lora_A"]
         weights[peft_key(t, "lora_B")] = adapter.tensors[f"{t}.lora_B"]
-    _save_tensors(out / PEFT_WEIGHTS, weights, {"format": "pt"})
+    atomic_write_bytes(out / PEFT_WEIGHTS, tensor_bytes(weights, {"format": "pt"}))
     (n,) = struct.unpack("<Q", raw[:8])
     header = raw[8 : 8 + n].decode("utf-8")
-    _save_tensors(out / EXTRAS, {k: adapter.tensors[k] for k in _EXTRA_TENSORS}, {HEADER_KEY: header})
+    extras = {k: adapter.tensors[k] for k in _EXTRA_TENSORS}
+    atomic_write_bytes(out / EXTRAS, tensor_bytes(extras, {HEADER_KEY: header}))
     atomic_write_bytes(out / PEFT_CONFIG, (json.dumps(peft_config(cfg), indent=2) + "\n").encode())
     atomic_write_bytes(out / CARD, card.encode("utf-8"))
     if signature is not None:
@@ -151,7 +147,6 @@ def _read_config(d: Path) -> LoraConfig:
 
 def _load_tensors(p: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
     from safetensors import SafetensorError
-    from safetensors.torch import load
 
     try:
         data = p.read_bytes()
@@ -159,7 +154,7 @@ def _load_tensors(p: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
         raise AdapterError(f"cannot read {p}: {e.strerror or e}") from None
     try:
         _, metadata, _ = formats.read_header(data, source=str(p))
-        tensors = load(data)
+        tensors = load_tensors(data)
     except (StoreError, SafetensorError) as e:
         raise AdapterError(f"{p}: not a safetensors file: {e}") from None
     return tensors, metadata
