@@ -109,19 +109,15 @@ def read_demo_listing(directory: Path) -> tuple[list[str], dict[str, tuple[float
             "or build the real one with `policylib library build`"
         )
     lib = read_listing(directory)
-    raw = lib.get("tasks") or {}
-    if isinstance(raw, list):  # a list of names or of {"task": ...} objects
-        raw = {(t if isinstance(t, str) else t["task"]): ({} if isinstance(t, str) else t) for t in raw}
+    tasks = lib.get("tasks") or {}
 
     def number(v: Any) -> float | None:
         return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else None
 
-    success: dict[str, tuple[float | None, float | None]] = {}
-    for task, entry in raw.items():
-        v = entry.get("eval_success", entry.get("success")) if isinstance(entry, dict) else entry
-        held = (entry.get("heldout") or {}).get("success") if isinstance(entry, dict) else None
-        success[task] = (number(v), number(held))
-    return sorted(raw), success, bool(lib.get("placeholder", False))
+    success = {
+        t: (number(e.get("eval_success")), number((e.get("heldout") or {}).get("success"))) for t, e in tasks.items()
+    }
+    return sorted(tasks), success, bool(lib.get("placeholder", False))
 
 
 def _library_dir(console: Any, tmp: Path, placeholder: bool, library: Path | None) -> Path:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -61,14 +62,16 @@ def report_params(
 
     out = docs_output(out, docs, "report")
     rows = tables.params_table()
-    md = tables.render_params(rows)
-    tables.write(out, "params", md, rows)
-    _wrote(out, "params")
-    typer.echo(md)
+    _write(out, "params", tables.render_params(rows), rows)
 
 
-def _wrote(out: Path, name: str) -> None:
+def _write(out: Path, name: str, md: str, data: Any) -> None:
+    """Write ``<name>.md`` and ``<name>.json`` into ``out``, say so on stderr, and print the table."""
+    from policylib.report import tables
+
+    tables.write(out, name, md, data)
     typer.echo(f"wrote {out / name}.md and .json", err=True)
+    typer.echo(md)
 
 
 @report_app.command("storage")
@@ -86,10 +89,7 @@ def report_storage(
     out = docs_output(out, docs, "report")
     sizes = run(tables.artifact_sizes, base, adapter, adapter_actor, full)
     rows = tables.storage_table(sizes)
-    md = tables.render_storage(rows, sizes)
-    tables.write(out, "storage", md, {"sizes": sizes, "rows": rows})
-    _wrote(out, "storage")
-    typer.echo(md)
+    _write(out, "storage", tables.render_storage(rows, sizes), {"sizes": sizes, "rows": rows})
 
 
 @report_app.command("flops")
@@ -114,7 +114,4 @@ def report_flops(
         for c in chosen:  # one real rollout and update each
             rows += tables.flops_table(task, [c])
             advance()
-    md = tables.render_flops(rows)
-    tables.write(out, "flops", md, rows)
-    _wrote(out, "flops")
-    typer.echo(md)
+    _write(out, "flops", tables.render_flops(rows), rows)

@@ -112,11 +112,15 @@ def env_spec(
     return spec
 
 
-def check_env_task(task: str, base: Path | None) -> None:
-    """Check ``task`` against the task family of ``base`` (any valid name without a base)."""
+def check_env_task(task: str, base: Path | None, gym_env: Any) -> None:
+    """Check ``task``: a Meta-World task, or with ``--env`` (``gym_env``) a task of the family of
+    ``base`` (any valid name without a base)."""
     from adapters_store.names import validate_task_name
     from policylib.family import family_of
 
+    if gym_env is None:
+        run(check_task, task)
+        return
     run(validate_task_name, task)
     if base is not None:
         run(check_task, task, family=family_of(run(read_parsed, base).meta))
@@ -309,7 +313,8 @@ def finetune_cmd(
     """
     setup_logging(verbose)
     _check_finetune(mode, rank, publish, zenoh_mode, zenoh_config, sign_key)
-    gym_env = _check_finetune_task(task, mode, base, env_spec(env, env_kwargs, success_key, success_return))
+    gym_env = env_spec(env, env_kwargs, success_key, success_return)
+    check_env_task(task, base if mode != "scratch" else None, gym_env)
     from policylib.train.config import TrainConfig, check_backend, with_preset
 
     run(check_backend, rollout)
@@ -358,15 +363,6 @@ def _check_bar(rec: dict[str, Any], threshold: float, force: bool, adapter: Path
             code=EXIT_FAILURE,
         )
     warn(f"publishing an adapter that {what} (--force)")
-
-
-def _check_finetune_task(task: str, mode: str, base: Path | None, gym_env: Any) -> Any:
-    """Check ``task`` (a Meta-World task, or one of the base's family with ``--env``); return ``gym_env``."""
-    if gym_env is None:
-        run(check_task, task)
-    else:
-        check_env_task(task, base if mode != "scratch" else None)
-    return gym_env
 
 
 def _publish(
@@ -438,10 +434,7 @@ def eval_cmd(
     """
     spec = _video_spec(video, video_episodes, video_every, video_size)
     gym_env = env_spec(env, env_kwargs, success_key, success_return)
-    if gym_env is None:
-        run(check_task, task)
-    else:
-        check_env_task(task, base or policy)
+    check_env_task(task, base or policy, gym_env)
     if episodes <= 0:
         fail("--episodes must be > 0")
     run(_check_eval_policy, policy, task, force)
