@@ -345,9 +345,8 @@ def finetune_cmd(
     document = _sign(adapter, sign_key, task) if sign_key is not None else None
     if publish:
         _check_bar(rec, success_threshold, force, Path(adapter.source), task)
-        _publish(
-            adapter, task, robot, client_config(connect, zenoh_mode, zenoh_config), publish_timeout, document, force
-        )
+        conf = client_config(connect, zenoh_mode, zenoh_config)
+        _publish(adapter, task, robot, conf, publish_timeout, document, force)
 
 
 def _check_bar(rec: dict[str, Any], threshold: float, force: bool, adapter: Path, task: str) -> None:
