@@ -36,7 +36,6 @@ __all__ = [
     "LOG_FORMAT_ENV",
     "JsonFormatter",
     "log_format",
-    "zenoh_mode_option",
     "check_zenoh_options",
     "setup_logging",
 ]
@@ -109,16 +108,6 @@ def log_format(value: str | None = None) -> str:
 JSON_OPTION: Any = typer.Option(False, "--json", help=JSON_HELP)
 #: ``--lowlatency``.
 LOWLATENCY_OPTION: Any = typer.Option(False, "--lowlatency", help=LOWLATENCY_HELP)
-
-
-def zenoh_mode_option(*names: str, help: str = ZENOH_MODE_HELP) -> Any:
-    """The zenoh mode option under other names (``finetune``, whose ``--mode`` is the training mode).
-
-    :param names: option names, e.g. ``"--zenoh-mode"``.
-    :param help: help text.
-    :return: the typer option.
-    """
-    return typer.Option(None, *names, help=help)
 
 
 def check_zenoh_options(mode: str | None, config_file: Path | None, *, mode_flag: str = "--zenoh-mode") -> None:

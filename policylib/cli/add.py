@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from policylib.cli.common import FORCE_OPTION, check_task, emit_json, read_input, read_parsed, warn
+from policylib.cli.common import FORCE_OPTION, check_task, emit_json, print_result, read_input, read_parsed, warn
 from policylib.cli.store import STORE_OPTION, existing_store, open_store
 from policylib.cliopts import JSON_OPTION
 from policylib.exitcodes import user_errors
@@ -72,10 +72,7 @@ def add_base_cmd(
     with user_errors(catch_all=True):
         data = read_input(file)
         res = open_store(store, create=True).add_base(data, source=str(file))
-        if json:
-            emit_json(res.to_json())
-            return
-        typer.echo(f"stored base {res.digest}{' (already stored)' if res.existed else ''}")
+        print_result(json, res.to_json(), f"stored base {res.digest}{' (already stored)' if res.existed else ''}")
 
 
 def _stored_base_meta(adapter: ParsedObject, store: Path | None) -> dict | None:

@@ -87,6 +87,14 @@ def emit_json(obj: Any) -> None:
     typer.echo(json.dumps(obj, indent=2, sort_keys=True, default=str))
 
 
+def print_result(as_json: bool, obj: Any, text: str) -> None:
+    """What a command prints on success: ``obj`` as JSON with ``--json`` (:func:`emit_json`), else ``text``."""
+    if as_json:
+        emit_json(obj)
+    else:
+        typer.echo(text)
+
+
 @contextlib.contextmanager
 def progress(description: str, total: int) -> Iterator[Callable[..., None]]:
     """A rich progress bar on stderr for the block (none when stderr is not a terminal).

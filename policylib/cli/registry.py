@@ -10,7 +10,7 @@ from pathlib import Path
 
 import typer
 
-from policylib.cli.common import FORCE_OPTION, client_config, emit_json
+from policylib.cli.common import FORCE_OPTION, client_config, print_result
 from policylib.cli.serve import INSECURE_HELP, LISTEN_HELP
 from policylib.cliopts import (
     CONNECT_OPTION,
@@ -88,7 +88,4 @@ def publish_cmd(
     conf = client_config(connect, mode, zenoh_config, mode_flag="--mode")
     adapter, document = checked_adapter(file, task, force, sign_key, signature)
     reply = run(publish_adapter, adapter, task, conf, signature=document, timeout=timeout)
-    if json:
-        emit_json(reply.model_dump())
-        return
-    typer.echo(reply.adapter)
+    print_result(json, reply.model_dump(), reply.adapter)

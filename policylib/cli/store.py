@@ -25,7 +25,7 @@ from typing import Any
 import typer
 
 from adapters_store import DEFAULT_GRACE_SECONDS, Store, StoreError
-from policylib.cli.common import emit_json, print_table
+from policylib.cli.common import emit_json, print_result, print_table
 from policylib.cliopts import JSON_OPTION
 from policylib.exitcodes import EXIT_FAILURE, fail, user_errors
 
@@ -164,11 +164,7 @@ def show_cmd(
         )
         mark = _library_mark(str(inf.digest)) if inf.kind == "adapter" else None
         if json:
-            d = inf.to_json()
-            d["tasks"] = tasks
-            d["signatures"] = signatures
-            d["library_mark"] = mark
-            emit_json(d)
+            emit_json({**inf.to_json(), "tasks": tasks, "signatures": signatures, "library_mark": mark})
             return
         typer.echo(f"digest:  {inf.digest}")
         typer.echo(f"kind:    {inf.kind}")
@@ -221,10 +217,8 @@ def export_cmd(
         data = st.get(digest)  # verified size + sha256
         atomic_write_bytes(out, data, mode=0o644)
         inf = st.info(digest)
-        if json:
-            emit_json({"digest": str(digest), "kind": inf.kind, "size": len(data), "out": str(out)})
-            return
-        typer.echo(f"wrote {inf.kind} {digest} ({len(data)} bytes) to {out}")
+        facts = {"digest": str(digest), "kind": inf.kind, "size": len(data), "out": str(out)}
+        print_result(json, facts, f"wrote {inf.kind} {digest} ({len(data)} bytes) to {out}")
 
 
 def _export_digest(st: Store, target: str | None, base: bool) -> str:
@@ -289,10 +283,9 @@ def rollback_cmd(
         st = open_store(store)
         before = st.ref(task)
         d = st.rollback(task, to if to is None else _target(st, to))
-        if json:
-            emit_json({"task": task, "digest": d, "previous": before})
-            return
-        typer.echo(f"task {task} -> {d} (was {before or 'unset'})")
+        print_result(
+            json, {"task": task, "digest": d, "previous": before}, f"task {task} -> {d} (was {before or 'unset'})"
+        )
 
 
 @adapters_app.command("rm")
@@ -304,10 +297,7 @@ def rm_cmd(
     """Remove a task's ref (history is kept, so `rollback` can restore it)."""
     with user_errors(catch_all=True):
         prev = open_store(store).remove_ref(task)
-        if json:
-            emit_json({"task": task, "removed": prev})
-            return
-        typer.echo(f"removed task {task} (was {prev})")
+        print_result(json, {"task": task, "removed": prev}, f"removed task {task} (was {prev})")
 
 
 @adapters_app.command("verify")

@@ -22,9 +22,9 @@ from policylib.cliopts import (
     ROBOT_OPTION,
     VERBOSE_OPTION,
     ZENOH_CONFIG_OPTION,
+    ZENOH_MODE_HELP,
     check_zenoh_options,
     setup_logging,
-    zenoh_mode_option,
 )
 from policylib.exitcodes import EXIT_FAILURE, fail, run
 from policylib.spec import EVAL_EPISODES, METAWORLD_V3_TASKS, SUCCESS_THRESHOLD
@@ -294,7 +294,7 @@ def finetune_cmd(
     publish: bool = typer.Option(False, help="After training, push the actor-only adapter to a robot (adapters/add)."),
     robot: str = ROBOT_OPTION,
     connect: list[str] | None = CONNECT_OPTION,
-    zenoh_mode: str | None = zenoh_mode_option("--zenoh-mode"),
+    zenoh_mode: str | None = typer.Option(None, "--zenoh-mode", help=ZENOH_MODE_HELP),
     zenoh_config: Path | None = ZENOH_CONFIG_OPTION,
     publish_timeout: float = typer.Option(60.0, help="Seconds to wait for the robot's acknowledgement (--publish)."),
     sign_key: Path | None = _SIGN_KEY,

@@ -57,11 +57,6 @@ def _read_bytes(path: Path, what: str) -> bytes:
         raise AdapterError(f"cannot read {what}{path}: {e.strerror or e}") from None
 
 
-def _all(plan: _Plan) -> list[tuple[Path, dict]]:
-    """Every (run directory, record) a build was given, over all tasks."""
-    return [item for runs in plan.by_task.values() for item in runs]
-
-
 def _best_run(records: list[tuple[Path, dict]]) -> tuple[Path, dict]:
     """Reached the bar first, then highest final success, then fewest steps."""
 
@@ -172,11 +167,8 @@ def build_library(
     plan = _plan(base_run, adapter_runs)
     out = Path(out)
     previous = _previous(out)
-    recs = (
-        load_run_records(records)
-        if records is not None
-        else [dict(r, _path=str(p / "run.json")) for p, r in _all(plan)]
-    )
+    given = [dict(r, _path=str(p / "run.json")) for runs in plan.by_task.values() for p, r in runs]
+    recs = load_run_records(records) if records is not None else given
     store = Store(out / "store")
     base = store.add_base(plan.base_file)
     tasks: dict[str, Any] = {}

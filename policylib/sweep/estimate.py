@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from policylib.sweep.plan import Plan, SweepRun
+from policylib.sweep.plan import Plan, SweepRun, config_dir
 from policylib.sweep.progress import read_progress
 from policylib.train.rundir import FINISHED_STATUSES, RECORD_FILE, RunDir
 
@@ -96,17 +96,13 @@ def measured_rates(records: list[dict[str, Any]], modes: set[str]) -> dict[str, 
     return {m: _rate([r for r in records if r.get("mode") == m], m) or overall for m in sorted(modes)}
 
 
-def _config(rec: dict[str, Any]) -> str:
-    return f"lora{rec.get('rank')}" if rec.get("mode") == "lora" else str(rec.get("mode"))
-
-
 def budget_fractions(records: list[dict[str, Any]]) -> dict[tuple[str, str], float]:
     """Mean fraction of the budget the finished runs used, per ``(task, config)`` and per ``(task, "*")``."""
     groups: dict[tuple[str, str], list[float]] = defaultdict(list)
     for r in records:
         if r.get("budget"):
             frac = min(1.0, r["timesteps"] / r["budget"])
-            groups[(r["task"], _config(r))].append(frac)
+            groups[(r["task"], config_dir(r.get("mode"), r.get("rank")))].append(frac)
             groups[(r["task"], "*")].append(frac)
     return {k: statistics.fmean(v) for k, v in groups.items()}
 
