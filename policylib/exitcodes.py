@@ -40,7 +40,7 @@ from typing import Any, NoReturn, TypeVar
 import typer
 from typer.core import TyperGroup
 
-from policylib.errors import ErrorCode, NotReachable, PolicylibError
+from policylib.errors import BadReply, ErrorCode, NotReachable, PolicylibError, ServiceError, ServiceTimeout
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
@@ -129,12 +129,9 @@ def exit_code(exc: BaseException) -> int | None:
 
     if missing_extra(exc) is not None:
         return EXIT_USAGE
-    if isinstance(exc, NotReachable):
+    if isinstance(exc, NotReachable | ServiceTimeout):
         return EXIT_UNREACHABLE
-    protocol = sys.modules.get("policylib.serve.protocol")  # not loaded: exc cannot be one of its errors
-    if protocol is not None and isinstance(exc, protocol.ServiceTimeout):
-        return EXIT_UNREACHABLE
-    if protocol is not None and isinstance(exc, protocol.ServiceError | protocol.BadReply):
+    if isinstance(exc, ServiceError | BadReply):
         return EXIT_USAGE if getattr(exc, "code", None) == ErrorCode.UNKNOWN_TASK.value else EXIT_FAILURE
     zenoh = sys.modules.get("zenoh")
     if zenoh is not None and isinstance(exc, zenoh.ZError):

@@ -80,11 +80,8 @@ def publish_cmd(
     Robots started with ``serve --registry`` fetch it at their next select of the task.
     """
     from policylib.cli.serve import checked_adapter
-    from policylib.exitcodes import fail
     from policylib.serve.registry import publish_adapter
 
-    if sign_key is not None and signature is not None:
-        fail("give --sign-key or --signature, not both")
     conf = client_config(connect, mode, zenoh_config, mode_flag="--mode")
     adapter, document = checked_adapter(file, task, force, sign_key, signature)
     reply = run(publish_adapter, adapter, task, conf, signature=document, timeout=timeout)

@@ -231,8 +231,6 @@ def push_cmd(
     """
     from policylib.serve.client import push_adapter
 
-    if sign_key is not None and signature is not None:
-        fail("give --sign-key or --signature, not both")
     conf = client_config(connect, mode, zenoh_config, mode_flag="--mode")
     adapter, document = checked_adapter(file, task, force, sign_key, signature)
     ack = run(push_adapter, adapter, task, robot, conf, timeout=timeout, signature=document, reply=True)
@@ -259,11 +257,14 @@ def checked_adapter(
     ``task``, and its signature document (made with ``sign_key``, or read from ``signature``;
     ``None`` without either).
 
-    Exits with the error line on a task or adapter that does not fit (``--force`` lets it pass).
+    Exits with the error line on both ``sign_key`` and ``signature``, and on a task or adapter that
+    does not fit (``--force`` lets it pass).
     """
     from policylib.cli.trust import read_signature
     from policylib.files.checks import adapter_family, check_adapter_task, sign_adapter_file
 
+    if sign_key is not None and signature is not None:
+        fail("give --sign-key or --signature, not both")
     adapter = run(read_parsed, file)
     run(check_task, task, force=force, forceable=True, family=adapter_family(adapter))
     warn(run(check_adapter_task, adapter, task, force=force))
