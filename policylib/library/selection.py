@@ -103,18 +103,14 @@ def selection_of(
     finals = [float((r.get("final_eval") or {}).get("success_rate")) for r in finished if r.get("final_eval")]
     versions = sorted({str(r.get("policylib_version", "unknown")) for r in finished})
     n, k = len(finished), len(solved)
-    chosen_solved = chosen.get("timesteps_to_success") is not None
     if not n:
         statement = f"no finished {config} record of {task} under {records_root}: the counts are unknown"
     elif n == 1:
         statement = f"the only finished {config} run of {task}"
-    elif chosen_solved:
-        statement = (
-            f"best of {n}: {k} of the {n} finished {config} runs of {task} reached the {bar:.0%} bar in training"
-        )
     else:
+        reached = k if chosen.get("timesteps_to_success") is not None else "none"
         statement = (
-            f"best of {n}: none of the {n} finished {config} runs of {task} reached the {bar:.0%} bar in training"
+            f"best of {n}: {reached} of the {n} finished {config} runs of {task} reached the {bar:.0%} bar in training"
         )
     if candidates is not None and n and candidates != n:
         statement += f"; the build chose among {candidates} of them"

@@ -139,13 +139,13 @@ class SweepRun:
     seed: int
     out: Path
     base: Path | None
-    max_timesteps: int
-    eval_every: int | None
-    eval_episodes: int | None
-    hyperparams: Path | None
-    threads: int
-    cpus: float
-    retries: int
+    max_timesteps: int = DEFAULT_MAX_TIMESTEPS
+    eval_every: int | None = None
+    eval_episodes: int | None = None
+    hyperparams: Path | None = None
+    threads: int = 1
+    cpus: float = 1
+    retries: int = 3
     preset: str | None = None
 
     @property
@@ -328,6 +328,7 @@ def _resolve_run(
             raise ConfigError(f"{where}: hyperparameter file {hp_files[hp]} not found")
     preset = f.get("preset")
     _check_preset(preset, mode, where, f["task"])
+    given = {k: f[k] for k in ("max_timesteps", "eval_every", "eval_episodes", "threads", "cpus", "retries") if k in f}
     return SweepRun(
         task=f["task"],
         mode=mode,
@@ -335,14 +336,9 @@ def _resolve_run(
         seed=f["seed"],
         out=run_dir(root, mode, r, f["task"], f["seed"], preset),
         base=None if mode == "scratch" else base,
-        max_timesteps=f.get("max_timesteps", DEFAULT_MAX_TIMESTEPS),
-        eval_every=f.get("eval_every"),
-        eval_episodes=f.get("eval_episodes"),
         hyperparams=None if hp is None else hp_files[hp],
-        threads=f.get("threads", 1),
-        cpus=f.get("cpus", 1),
-        retries=f.get("retries", 3),
         preset=preset,
+        **given,
     )
 
 
