@@ -15,6 +15,8 @@ if TYPE_CHECKING:
     from policylib.files.artifacts import BaseArtifact
 
 from policylib.cli.common import FORCE_OPTION, check_task, read_input, warn
+from policylib.cli.store import existing_store
+from policylib.cli.trust import read_signature, signature_path
 from policylib.cliopts import JSON_OPTION
 from policylib.exitcodes import fail, run, user_errors
 
@@ -79,8 +81,6 @@ def export_cmd(
 
 def _signature_of(adapter: Path, digest: str) -> bytes | None:
     """The adapter's signature: the ``.sig`` beside its file, else one the default store holds."""
-    from policylib.cli.store import existing_store
-    from policylib.cli.trust import read_signature, signature_path
 
     sig = signature_path(adapter)
     if sig.is_file():
@@ -141,7 +141,6 @@ def import_peft_cmd(
     from adapters_store import formats
     from adapters_store.names import validate_task_name
     from policylib.cli.add import store_adapter
-    from policylib.cli.trust import read_signature
     from policylib.errors import UntrustedAdapterError
     from policylib.files.checks import check_signature_covers
     from policylib.files.peft import SIGNATURE, read_peft
@@ -168,7 +167,6 @@ def import_peft_cmd(
 
 def _base_for(base_bytes: bytes | None, store: Path | None) -> BaseArtifact | None:
     """The base to take log_std and statistics from when a PEFT directory has no extras: --base, else the store's only base."""
-    from policylib.cli.store import existing_store
     from policylib.files.artifacts import load_base
 
     if base_bytes is not None:

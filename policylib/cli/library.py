@@ -8,15 +8,20 @@ from typing import Any
 
 import typer
 
+from adapters_store import Store
 from policylib.cli.outputs import DOCS_OPTION, docs_output, out_option
 from policylib.cli.store import STORE_OPTION
 from policylib.cliopts import JSON_OPTION, setup_logging
 from policylib.exitcodes import fail, run, user_errors
-from policylib.report.heldout import HELDOUT_EPISODES, HELDOUT_SECOND_SEED, HELDOUT_SEED
+from policylib.library import LIBRARY_DIR, read_listing
+from policylib.library.marks import BELOW_BAR, HELDOUT_KEYS, mark_of
+from policylib.report.heldout import HELDOUT_EPISODES, HELDOUT_SECOND_SEED, HELDOUT_SEED, evaluate_library
 from policylib.spec import SUCCESS_THRESHOLD
 
 #: ``--library`` of every command.
-_LIBRARY: Any = typer.Option(None, help="Library directory (default: the package's policylib/library/data).")
+_LIBRARY: Any = typer.Option(
+    LIBRARY_DIR, help="Library directory (default: the package's policylib/library/data).", show_default=False
+)
 
 library_app = typer.Typer(no_args_is_help=True, help="The shipped policy library (policylib/library/).")
 
@@ -31,12 +36,11 @@ def library_build(
     ),
 ) -> None:
     """Build the shipped library: store with base + actor-only adapters, and library.json."""
-    from policylib.library import LIBRARY_DIR
     from policylib.library.build import build_library
 
     if records is not None and not records.is_dir():
         fail(f"--records {records}: no such directory")
-    listing = run(build_library, base_run, runs, out or LIBRARY_DIR, records)
+    listing = run(build_library, base_run, runs, out, records)
     typer.echo(json.dumps(listing, indent=1))
 
 
@@ -46,13 +50,12 @@ def library_recount(
     library: Path = _LIBRARY,
 ) -> None:
     """Restate each task's selection (runs considered, runs that reached the bar, rule) and mark from the records."""
-    from policylib.library import LIBRARY_DIR
     from policylib.library.selection import recount_listing
 
     if not records.is_dir():
         fail(f"--records {records}: no such directory")
     setup_logging()
-    listing = run(recount_listing, library or LIBRARY_DIR, records)
+    listing = run(recount_listing, library, records)
     for task, e in listing["tasks"].items():
         typer.echo(f"{task:32s} {(e.get('selection') or {}).get('statement', 'no run record')}")
 
@@ -63,13 +66,11 @@ def library_seed(
     library: Path = _LIBRARY,
 ) -> None:
     """Copy the library's base and adapters into a store that holds no base (what `serve` does on a fresh robot)."""
-    from adapters_store import Store
-    from policylib.library import LIBRARY_DIR
     from policylib.library.seed import seed_store
 
     with user_errors():
         st = Store(store)
-        n = seed_store(st, library or LIBRARY_DIR)
+        n = seed_store(st, library)
     if n == 0:
         typer.echo(f"{st.root} already holds a base: nothing copied")
         return
@@ -87,16 +88,14 @@ def library_sign(
     ),
 ) -> None:
     """Sign the library's adapters with your key in a store (seeded first if it holds no base): `serve --trust` then accepts them."""
-    from adapters_store import Store
-    from policylib.library import LIBRARY_DIR, read_listing
     from policylib.library.signing import check_trusted, sign_library
 
     with user_errors():
         if trust:
             check_trusted(key, trust)
         st = Store(store)
-        added = sign_library(library or LIBRARY_DIR, key, signer, store=st)
-        total = len(read_listing(library or LIBRARY_DIR)["tasks"])
+        added = sign_library(library, key, signer, store=st)
+        total = len(read_listing(library)["tasks"])
     name = signer if signer is not None else key.stem
     for task in added:
         typer.echo(f"signed {task} as {name}")
@@ -119,12 +118,11 @@ def library_frames_cmd(
 
     Rendered offscreen by MuJoCo (MUJOCO_GL, default egl; osmesa: apt-get install libosmesa6).
     """
-    from policylib.library import LIBRARY_DIR
     from policylib.report.frames import library_frames
 
     out = docs_output(out, docs, "img")
     out.mkdir(parents=True, exist_ok=True)
-    done = run(library_frames, out, library or LIBRARY_DIR, task or None, size, seed)
+    done = run(library_frames, out, library, task or None, size, seed)
     for t, d in done.items():
         typer.echo(f"{d['path']}  {t}: {'success' if d['success'] else 'no success'} at step {d['steps']}")
 
@@ -135,10 +133,8 @@ def library_list(
     library: Path = _LIBRARY,
 ) -> None:
     """Policies of the library: held-out success and its mark against the bar, early-stopping success, selection."""
-    from policylib.library import LIBRARY_DIR, read_listing
-    from policylib.library.marks import BELOW_BAR, mark_of
 
-    listing = run(read_listing, library or LIBRARY_DIR)
+    listing = run(read_listing, library)
     if json_out:
         typer.echo(json.dumps(listing, indent=1))
         return
@@ -197,11 +193,9 @@ def library_evaluate(
     json_out: bool = JSON_OPTION,
 ) -> None:
     """Held-out evaluation of every policy of the library on seeds no training used; writes library.json."""
-    from policylib.library import LIBRARY_DIR
-    from policylib.report.heldout import evaluate_library
 
     setup_logging()
-    results = run(evaluate_library, library or LIBRARY_DIR, episodes, task or None, first_seed, second)
+    results = run(evaluate_library, library, episodes, task or None, first_seed, second)
     if json_out:
         typer.echo(json.dumps(results, indent=1))
         return
@@ -215,7 +209,6 @@ def _pct(v: float | None) -> str:
 
 def _heldout(entry: dict) -> str:
     """``held-out 96.5% [93.0, 98.3] (193/200)`` per held-out set, or ``held-out -`` when not measured."""
-    from policylib.library.marks import HELDOUT_KEYS
 
     parts = []
     for key in HELDOUT_KEYS:

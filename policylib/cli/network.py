@@ -30,6 +30,7 @@ from policylib.cliopts import (
     ZENOH_MODE_OPTION,
     setup_logging,
 )
+from policylib.errors import NotReachable, ServiceError
 from policylib.exitcodes import user_errors
 
 #: Seconds after which ``events`` says that its session reaches nothing (it keeps waiting).
@@ -48,7 +49,6 @@ def short_digest(value: Any) -> Any:
 
 def _nothing_reached(session: Any, conf: Any) -> None:
     """Raise :class:`~policylib.errors.NotReachable` when the session has no router and no peer."""
-    from policylib.errors import NotReachable
     from policylib.serve import zconfig
 
     if not session.info.routers_zid() and not session.info.peers_zid():
@@ -79,7 +79,6 @@ def robot_rows(session: Any, timeout: float) -> list[dict[str, Any]]:
     :param timeout: seconds for the liveliness query and for each status query.
     :return: the rows, by robot id.
     """
-    from policylib.errors import ServiceError
     from policylib.serve.client import PolicyClient, serving_robots
 
     rows = []

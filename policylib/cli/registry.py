@@ -11,7 +11,7 @@ from pathlib import Path
 import typer
 
 from policylib.cli.common import FORCE_OPTION, client_config, print_result
-from policylib.cli.serve import INSECURE_HELP, LISTEN_HELP
+from policylib.cli.serve import INSECURE_HELP, LISTEN_HELP, checked_adapter
 from policylib.cliopts import (
     CONNECT_OPTION,
     JSON_OPTION,
@@ -79,7 +79,6 @@ def publish_cmd(
 
     Robots started with ``serve --registry`` fetch it at their next select of the task.
     """
-    from policylib.cli.serve import checked_adapter
     from policylib.serve.registry import publish_adapter
 
     conf = client_config(connect, mode, zenoh_config, mode_flag="--mode")

@@ -12,6 +12,7 @@ from policylib.cli.common import check_task, progress
 from policylib.cli.outputs import DOCS_OPTION, docs_output, out_option
 from policylib.cliopts import setup_logging
 from policylib.exitcodes import fail, run
+from policylib.report import tables
 
 report_app = typer.Typer(
     invoke_without_command=True,
@@ -58,7 +59,6 @@ def report_params(
     out: Path | None = out_option("report", "Directory for params.md/.json"), docs: bool = DOCS_OPTION
 ) -> None:
     """Trainable parameters per configuration (paper Table II)."""
-    from policylib.report import tables
 
     out = docs_output(out, docs, "report")
     rows = tables.params_table()
@@ -67,7 +67,6 @@ def report_params(
 
 def _write(out: Path, name: str, md: str, data: Any) -> None:
     """Write ``<name>.md`` and ``<name>.json`` into ``out``, say so on stderr, and print the table."""
-    from policylib.report import tables
 
     tables.write(out, name, md, data)
     typer.echo(f"wrote {out / name}.md and .json", err=True)
@@ -84,7 +83,6 @@ def report_storage(
     docs: bool = DOCS_OPTION,
 ) -> None:
     """Library storage for N = 2, 5, 10, 50 policies (paper Table III), from real files."""
-    from policylib.report import tables
 
     out = docs_output(out, docs, "report")
     sizes = run(tables.artifact_sizes, base, adapter, adapter_actor, full)
@@ -100,7 +98,6 @@ def report_flops(
     docs: bool = DOCS_OPTION,
 ) -> None:
     """FLOPs per PPO env step over one real update (paper Table IV), with FlopCounterMode."""
-    from policylib.report import tables
 
     out = docs_output(out, docs, "report")
     run(check_task, task)

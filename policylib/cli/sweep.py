@@ -27,7 +27,7 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from policylib.exitcodes import EXIT_UNREACHABLE, fail
+from policylib.exitcodes import EXIT_UNREACHABLE, fail, run
 
 logger = logging.getLogger(__name__)
 
@@ -210,7 +210,6 @@ def sweep_cmd(
     """Train every run of a sweep plan on Ray: finished runs are skipped, interrupted ones resume."""
     from rich.logging import RichHandler
 
-    from policylib.errors import PolicylibError
     from policylib.sweep.plan import load_plan
 
     _check_options(max_parallel, num_cpus, refresh, address)
@@ -220,10 +219,7 @@ def sweep_cmd(
         format="%(message)s",
         handlers=[RichHandler(console=console, show_path=False)],
     )
-    try:
-        checked = load_plan(plan, runs)
-    except PolicylibError as e:
-        fail(str(e))
+    checked = run(load_plan, plan, runs)
     if dry_run:
         _print_dry_run(checked, runs, num_cpus or os.cpu_count() or 1)
         return

@@ -17,6 +17,7 @@ from typing import Any
 
 import typer
 
+from adapters_store.readers import read_input_file
 from policylib.exitcodes import fail, run, user_errors
 
 keys_app = typer.Typer(
@@ -51,7 +52,6 @@ def read_signature(path: Path) -> bytes:
     :raises UntrustedAdapterError: not a well-formed signature document.
     :return: its bytes.
     """
-    from adapters_store.readers import read_input_file
     from policylib.trust import parse_signature
     from policylib.trust.statement import MAX_SIGNATURE_BYTES
 
@@ -109,7 +109,6 @@ def sign_cmd(
 ) -> None:
     """Write a detached signature over an adapter's digest, task, base digest, signer and time."""
     from adapters_store import formats
-    from adapters_store.readers import read_input_file
     from policylib.files.checks import sign_adapter_file
 
     with user_errors():

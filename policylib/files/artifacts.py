@@ -27,7 +27,7 @@ from safetensors.torch import save
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 
 from adapters_store import formats
-from adapters_store.errors import StoreError
+from adapters_store.errors import BadInputFile, StoreError
 from adapters_store.fsio import atomic_write_bytes
 from adapters_store.names import digest_of
 from policylib.errors import AdapterError, IncompatibleAdapterError
@@ -289,7 +289,6 @@ def save_adapter(
 def _read_bytes(source: Path | bytes, what: str) -> tuple[bytes, str]:
     if isinstance(source, (bytes, bytearray, memoryview)):
         return bytes(source), f"<{what} bytes>"
-    from adapters_store.errors import BadInputFile
     from adapters_store.readers import read_input_file
 
     path = Path(source)

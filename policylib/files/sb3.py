@@ -17,6 +17,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from stable_baselines3 import PPO
 
 from adapters_store.bounds import MAX_OBS_CLIP
 from policylib.errors import AdapterError
@@ -63,7 +64,6 @@ def import_sb3(
     :raises AdapterError: unreadable file, non-Box spaces or a policy that is not an MLP
         ``ActorCriticPolicy``.
     """
-    from stable_baselines3 import PPO
     from stable_baselines3.common.policies import ActorCriticPolicy
 
     model_zip = Path(model_zip)
@@ -125,7 +125,6 @@ def export_sb3(
     :raises AdapterError: if ``base`` is actor-only.
     :return: (zip path, vecnormalize path).
     """
-    from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     if base.actor_only:

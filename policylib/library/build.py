@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from adapters_store import formats
+from adapters_store import Store, formats
 from adapters_store.names import digest_of
 from policylib.errors import AdapterError
 from policylib.library import LIBRARY_DIR, listing_path, read_listing
@@ -161,7 +161,6 @@ def build_library(
     :raises AdapterError: a missing or unreadable record or file, or an adapter of another base.
     :return: the listing written to ``out/library.json``.
     """
-    from adapters_store import Store
 
     base_run = Path(base_run)
     plan = _plan(base_run, adapter_runs)

@@ -21,9 +21,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from policylib.errors import AdapterError
+from policylib.errors import AdapterError, ConfigError
 from policylib.library import LIBRARY_DIR, read_listing
 from policylib.library.seed import library_signatures, seed_store
+from policylib.trust import TrustSet, key_id, load_private_key, parse_signature, sign_adapter
 
 if TYPE_CHECKING:
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -51,7 +52,6 @@ class _PublicDemoKey(logging.Filter):
 
 def _load_key(key: Path) -> Ed25519PrivateKey:
     """Load a private key; the DEMO key without the warning that others can read it."""
-    from policylib.trust import load_private_key
 
     keys_logger = logging.getLogger("policylib.trust.keys")
     quiet = _PublicDemoKey()
@@ -83,7 +83,6 @@ def sign_library(
     :return: ``{task: signature object digest}`` of the signatures added.
     """
     from adapters_store import Store
-    from policylib.trust import key_id, parse_signature, sign_adapter
 
     listing = read_listing(library)
     private_key = _load_key(key)
@@ -112,8 +111,6 @@ def check_trusted(key: Path, trust: Sequence[Path]) -> None:
     :param trust: the public keys (files or directories of ``*.pub``) of the server's ``--trust``.
     :raises ConfigError: the key cannot be loaded, or its public half is not among ``trust``.
     """
-    from policylib.errors import ConfigError
-    from policylib.trust import TrustSet, key_id
 
     kid, trusted = key_id(_load_key(key)), TrustSet.from_paths(trust)
     if kid not in trusted:

@@ -13,7 +13,7 @@ import logging
 from pathlib import Path
 
 from policylib.errors import ConfigError, UnknownTaskError
-from policylib.library import LIBRARY_DIR, read_listing
+from policylib.library import LIBRARY_DIR, open_library, read_listing
 
 logger = logging.getLogger(__name__)
 
@@ -51,7 +51,6 @@ def library_frames(
     specs = {t: VideoSpec(Path(out) / f"{t}.png", episodes=1, every=10**9, size=size) for t in tasks or listed}
     for spec in specs.values():
         check_video(spec)  # before MuJoCo loads: it settles MUJOCO_GL
-    from policylib.library import open_library
     from policylib.serve.runtime import Runtime
     from policylib.train.evaluate import evaluate
 

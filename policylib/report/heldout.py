@@ -45,8 +45,8 @@ import numpy as np
 
 from policylib import __version__
 from policylib.errors import ConfigError, UnknownTaskError
-from policylib.library import LIBRARY_DIR, listing_path, read_listing
-from policylib.library.marks import HELDOUT_KEYS
+from policylib.library import LIBRARY_DIR, listing_path, open_library, read_listing
+from policylib.library.marks import HELDOUT_KEYS, apply_mark
 from policylib.spec import EVAL_EPISODES, SUCCESS_THRESHOLD
 from policylib.stats import wilson_interval
 
@@ -231,8 +231,6 @@ def evaluate_library(
     :return: the new records, ``{"base" or task: heldout record}``.
     """
     from adapters_store.fsio import atomic_write_text
-    from policylib.library import open_library
-    from policylib.library.marks import apply_mark
     from policylib.serve.runtime import Runtime
 
     key = HELDOUT_KEYS[1] if second else HELDOUT_KEYS[0]

@@ -16,9 +16,10 @@ from typing import Any
 import numpy as np
 
 from policylib.errors import AdapterError
-from policylib.library import LIBRARY_DIR
+from policylib.library import LIBRARY_DIR, read_listing
 from policylib.library.selection import load_run_records
 from policylib.report import figures
+from policylib.report import tables as rpt
 from policylib.report.findings import paper_findings, previous_verdicts, render_findings
 from policylib.report.flops import flops_discussion
 from policylib.report.library_section import heldout_lines
@@ -42,7 +43,6 @@ def _load_tables(rep: Path) -> dict[str, Any]:
 
 def _base_heldout(record: dict[str, Any], library: Path) -> str:
     """`` Held-out: ...`` for the base run whose file the library ships (empty otherwise)."""
-    from policylib.library import read_listing
     from policylib.library.marks import HELDOUT_KEYS, mark_of
 
     try:
@@ -124,7 +124,6 @@ def _evaluation_note() -> str:
 
 def _table_lines(tables: dict[str, Any]) -> list[str]:
     """The sections of the params, storage and FLOPs tables that exist."""
-    from policylib.report import tables as rpt
 
     lines: list[str] = []
     if tables["params"]:
