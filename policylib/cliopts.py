@@ -21,25 +21,6 @@ import typer
 from policylib.exitcodes import fail
 from policylib.spec import DEFAULT_ROBOT
 
-__all__ = [
-    "DEFAULT_ROBOT",
-    "ZENOH_MODES",
-    "ROBOT_HELP",
-    "ROBOT_OPTION",
-    "CONNECT_OPTION",
-    "ZENOH_MODE_OPTION",
-    "ZENOH_CONFIG_OPTION",
-    "VERBOSE_OPTION",
-    "JSON_OPTION",
-    "LOWLATENCY_OPTION",
-    "LOG_FORMAT_OPTION",
-    "LOG_FORMAT_ENV",
-    "JsonFormatter",
-    "log_format",
-    "check_zenoh_options",
-    "setup_logging",
-]
-
 ZENOH_MODES = ("peer", "client")
 
 ROBOT_HELP = "Robot id: the <robot> chunk of the key expressions policylib/<robot>/..."

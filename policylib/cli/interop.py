@@ -15,7 +15,7 @@ if TYPE_CHECKING:
     from policylib.files.artifacts import BaseArtifact
 
 from policylib.cli.common import FORCE_OPTION, check_task, read_input, warn
-from policylib.cli.store import existing_store
+from policylib.cli.store import STORE_OPTION, existing_store
 from policylib.cli.trust import read_signature, signature_path
 from policylib.cliopts import JSON_OPTION
 from policylib.exitcodes import fail, run, user_errors
@@ -122,9 +122,7 @@ def import_peft_cmd(
     task: str | None = typer.Option(
         None, "--task", "-t", help="Task to point at the adapter (default: the exported adapter's task)."
     ),
-    store: Path | None = typer.Option(
-        None, "--store", help="Store directory (default: the user's store).", file_okay=False
-    ),
+    store: Path | None = STORE_OPTION,
     base: Path | None = typer.Option(
         None, "--base", help="Base file, if the adapter's base is not yet in the store (validated and stored too)."
     ),

@@ -65,10 +65,8 @@ def progress_table(views: list, title: str) -> Table:
     from policylib.sweep.driver import SweepResult
 
     table = Table(title=title, caption=SweepResult(views).summary(), expand=False)
-    for col, just in (("run", "left"), ("state", "left"), ("steps", "right"), ("fps", "right")):
-        table.add_column(col, justify=just)
-    for col in ("success", "sessions", "note"):
-        table.add_column(col, justify="left" if col == "note" else "right")
+    for col in ("run", "state", "steps", "fps", "success", "sessions", "note"):
+        table.add_column(col, justify="left" if col in ("run", "state", "note") else "right")
     for v in _rows(views):
         p = v.progress
         note = v.detail or (p.status or "" if v.state in ("finished", "skipped") else "")

@@ -145,13 +145,5 @@ def adapter_mark_json(digest: str) -> dict[str, Any] | None:
     if found is None:
         return None
     task, m = found
-    lo, hi = m.interval
-    return {
-        "task": task,
-        "verdict": m.verdict,
-        "successes": m.successes,
-        "episodes": m.episodes,
-        "wilson95": [lo, hi],
-        "bar": m.bar,
-        "text": f"{task}: {m.text()}",
-    }
+    facts = {k: getattr(m, k) for k in ("verdict", "successes", "episodes", "bar")}
+    return {"task": task, **facts, "wilson95": list(m.interval), "text": f"{task}: {m.text()}"}

@@ -13,20 +13,12 @@ from pathlib import Path
 
 
 @functools.lru_cache(maxsize=64)
-def _root_of(directory: Path) -> Path | None:
+def _repo_of(directory: Path) -> Path | None:
+    """The root of the git work tree that holds ``directory`` (a directory with ``.git``), or ``None``."""
     for d in (directory, *directory.parents):
         if (d / ".git").exists():
             return d
     return None
-
-
-def repo_root(path: Path) -> Path | None:
-    """The root of the git work tree that holds ``path`` (a directory with ``.git``), or ``None``.
-
-    :param path: a file or directory (need not exist).
-    """
-    p = Path(path).expanduser().absolute()
-    return _root_of(p if p.is_dir() else p.parent)
 
 
 def portable_path(path: Path | str | None, fallback: str | None = None) -> str | None:
@@ -45,7 +37,7 @@ def portable_path(path: Path | str | None, fallback: str | None = None) -> str |
     p = Path(path).expanduser()
     if not p.is_absolute():
         return p.as_posix()
-    root = repo_root(p)
+    root = _repo_of(p if p.is_dir() else p.parent)
     if root is not None:
-        return p.absolute().relative_to(root).as_posix()
+        return p.relative_to(root).as_posix()
     return fallback if fallback is not None else p.name
