@@ -154,7 +154,8 @@ class HostileRegistry:
     :param mode: ``corrupt`` (one byte flipped), ``truncate`` (chunks announce a shorter object),
         ``oversize`` (a ref above the bound), ``long`` (more bytes than asked), ``short`` (an
         empty chunk), ``stall`` (object queries never answered), ``vanish`` (the session closes
-        at the second chunk), ``honest``.
+        at the second chunk), ``slow-empty`` (the second chunk's first query ends after 1.5 s with no
+        answer, as a route being set up again can), ``honest``.
     """
 
     def __init__(
@@ -187,6 +188,10 @@ class HostileRegistry:
         self.object_queries += 1
         if self.mode == "stall":
             self.held.append(query)
+            return
+        if self.mode == "slow-empty" and self.object_queries == 2:
+            with query:  # finalized with no reply: the querier sees an empty answer
+                time.sleep(1.5)
             return
         if self.mode == "vanish" and self.object_queries > 1:
             threading.Thread(target=self.session.close, daemon=True).start()

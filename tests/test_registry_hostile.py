@@ -67,6 +67,20 @@ def test_a_hostile_registry_is_refused_and_the_previous_task_serves(world, mode)
     assert store.ref(EXTRA_TASK) is None and not store.has(protocol.bundle_digest(bundle))
 
 
+def test_a_chunk_query_that_ends_empty_after_a_while_is_asked_again(world):
+    bundle = _variant(world.lib.extra_bundle, EXTRA_TASK, 4.0)
+    registry = HostileRegistry(world.endpoint, bundle, "slow-empty")
+    try:
+        with _client(world) as c:
+            ack = c.select(EXTRA_TASK)
+            assert (ack.adapter, ack.fetched) == (protocol.bundle_digest(bundle), True)
+            assert registry.object_queries == -(-len(bundle) // registry.chunk) + 1  # the empty one asked again
+            c.select(TASKS[0])
+    finally:
+        registry.close()
+    Store(world.root / f"{ROBOT}-store").remove_ref(EXTRA_TASK)
+
+
 def test_the_same_robot_fetches_from_an_honest_registry_afterwards(world):
     bundle = _variant(world.lib.extra_bundle, EXTRA_TASK, 5.0)  # not the hostile tests' adapter
     honest = HostileRegistry(world.endpoint, bundle, "honest")

@@ -39,8 +39,9 @@ __all__ = ["DEFAULT_FETCH_DEADLINE", "BadTransfer", "RegistryClient"]
 DEFAULT_FETCH_DEADLINE = 30.0
 #: Seconds a ref or signatures query waits for a registry (a query nothing serves ends sooner).
 LOOKUP_TIMEOUT = 5.0
-#: Seconds during which a query answered by nobody is asked again: a route that is still being
-#: set up (a session just opened, a queryable just reconnected) can answer empty at once.
+#: Seconds after a query's first empty answer during which it is asked again: a route that is
+#: still being set up (a session just opened, a queryable just reconnected) can answer empty,
+#: at once or after a while.
 EMPTY_ANSWER_GRACE = 1.0
 #: zenoh's own error payload for a query that a reached queryable did not answer in time.
 _ZENOH_TIMEOUT = b"Timeout"
@@ -80,14 +81,17 @@ class RegistryClient:
         """
         key = rp.registry_key(endpoint)
         t0 = time.monotonic()
+        first_empty = None
         while True:
             data = self._query_once(key, payload, max(0.01, timeout - (time.monotonic() - t0)))
             if data is not None:
                 return data
-            waited = time.monotonic() - t0
-            if waited >= min(timeout, EMPTY_ANSWER_GRACE):
+            now = time.monotonic()
+            first_empty = first_empty or now
+            waited = now - t0
+            if waited >= timeout or now - first_empty >= EMPTY_ANSWER_GRACE:
                 break
-            time.sleep(0.05)  # an empty answer right after a route change (zenoh#2767): ask again
+            time.sleep(0.05)  # an empty answer after a route change (zenoh#2767): ask again
         why = "no registry is reachable" if waited < 0.9 * timeout else "the registry stalled"
         raise RegistryUnreachable(f"no answer on {key} within {waited:.2f} s ({why})")
 
