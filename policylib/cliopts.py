@@ -109,6 +109,12 @@ def log_format(value: str | None = None) -> str:
 JSON_OPTION: Any = typer.Option(False, "--json", help=JSON_HELP)
 #: ``--lowlatency``.
 LOWLATENCY_OPTION: Any = typer.Option(False, "--lowlatency", help=LOWLATENCY_HELP)
+LOG_DENIALS_OPTION: Any = typer.Option(
+    False,
+    "--log-denials",
+    help="Log each message the session's access control denies (who, what, which key), once per 10 s "
+    "with a count of the repeats. Zenoh then traces every ACL decision: off unless asked.",
+)
 
 
 def zenoh_mode_option(*names: str, help: str = ZENOH_MODE_HELP) -> Any:

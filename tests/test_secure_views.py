@@ -8,6 +8,7 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from service_helpers import REPO, stop_server, subprocess_env
@@ -27,14 +28,15 @@ def _cli(*args: str, module: str = "policylib", timeout: float = 60) -> subproce
 
 @pytest.fixture(scope="module")
 def secure_server(tmp_path_factory):
-    """``policylib serve`` on the shipped library with the server's config of ``secure init``."""
+    """``policylib serve`` on the shipped library with the server's config of ``secure init`` (and
+    ``--log-denials``: the server enforces its ACL)."""
     from policylib.library import open_library
 
     d = tmp_path_factory.mktemp("views")
     pki = init_secure(d / "pki", ROBOT, port=free_port())
     open_library(d / "store")
     cmd = [sys.executable, "-m", "policylib", "serve", "--store", str(d / "store"), "--robot", ROBOT]
-    cmd += ["--task", TASK, "--zenoh-config", str(pki.configs[SERVER])]
+    cmd += ["--task", TASK, "--zenoh-config", str(pki.configs[SERVER]), "--log-denials"]
     log = open(d / "serve.log", "wb")
     proc = subprocess.Popen(cmd, cwd=REPO, env=subprocess_env(), stdout=log, stderr=subprocess.STDOUT)
     try:
@@ -99,3 +101,27 @@ def test_a_role_without_the_views_is_told_it_may_not_be_allowed(secure_server):
     p = _cli("robots", "--zenoh-config", str(secure_server.configs["trainer"]), "--timeout", "2")
     assert p.returncode == 0 and p.stdout == ""
     assert "no robot is serving" in p.stderr and "the role may not make gets no reply" in p.stderr
+
+
+def test_the_server_logs_a_query_its_acl_denies(secure_server):
+    import zenoh
+    from fleet_helpers import wait_for_log
+
+    from policylib.serve.zconfig import client_config
+
+    log = Path(secure_server.configs[SERVER]).parent.parent / "serve.log"
+    session = zenoh.open(client_config(config_file=str(secure_server.configs["trainer"])))
+    try:
+        assert list(session.get(f"policylib/{ROBOT}/act", payload=b"{}", timeout=0.5)) == []
+    finally:
+        session.close()
+    wait_for_log(log, f"access control denied {ROBOT}-trainer: Query (ingress) on policylib/{ROBOT}/act", _Alive())
+    assert "is authorized to" not in log.read_text()
+
+
+class _Alive:
+    """A stand-in for the fixture's process in :func:`wait_for_log` (the fixture watches it)."""
+
+    @staticmethod
+    def poll() -> None:
+        return None

@@ -119,6 +119,18 @@ def client_config(
     return run(zconfig.client_config, connect or None, mode=mode, config_file=config_file, lowlatency=lowlatency)
 
 
+@contextlib.contextmanager
+def denial_log(enabled: bool) -> Iterator[None]:
+    """Log zenoh's access-control denials while the block runs (``--log-denials``; nothing otherwise)."""
+    if not enabled:
+        yield
+        return
+    from policylib.serve.acllog import DenialLog
+
+    with DenialLog():
+        yield
+
+
 def warn(message: str | None) -> None:
     """Print ``warning: <message>`` on stderr (what ``--force`` says when it overrides a check; nothing for ``None``)."""
     if message is None:

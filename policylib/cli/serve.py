@@ -27,6 +27,7 @@ from policylib.cli.common import (
     check_task,
     check_zenoh_options,
     client_config,
+    denial_log,
     emit_json,
     fail,
     read_parsed,
@@ -34,7 +35,7 @@ from policylib.cli.common import (
     setup_logging,
     warn,
 )
-from policylib.cliopts import LOG_FORMAT_OPTION, LOWLATENCY_OPTION
+from policylib.cliopts import LOG_DENIALS_OPTION, LOG_FORMAT_OPTION, LOWLATENCY_OPTION
 from policylib.serve.hostqos import MAX_POLL_US, SERVE_POLL_US
 
 LISTEN_HELP = "Zenoh endpoint to listen on (repeatable). Default for a peer: tcp/127.0.0.1:7447."
@@ -133,6 +134,7 @@ def serve_cmd(
     fetch_deadline: float = typer.Option(
         30.0, "--fetch-deadline", min=0.1, help="Seconds one registry fetch may take."
     ),
+    log_denials: bool = LOG_DENIALS_OPTION,
     verbose: bool = VERBOSE_OPTION,
 ) -> None:
     """Serve the policy library over Zenoh to one robot or several (one process) until SIGTERM/SIGINT."""
@@ -150,29 +152,30 @@ def serve_cmd(
 
         run(parse_cpu_list, cpus)
     st = run(serving_store, store)
-    code = run(
-        serve,
-        st,
-        robots=robots,
-        task=task,
-        base=run(_base_digest, st, base),
-        listen=listen or None,
-        connect=connect or None,
-        mode=mode,
-        zenoh_config=zenoh_config,
-        cache_bytes=int(cache_mb * 2**20),
-        merge=merge,
-        cpu_latency_us=cpu_latency_us,
-        cpus=cpus,
-        poll_us=poll_us,
-        trust=trust or (),
-        insecure=insecure,
-        lowlatency=lowlatency,
-        metrics_port=metrics_port,
-        batch=batch,
-        fetch_deadline=fetch_deadline if registry else None,
-        warm_ahead_us=warm_ahead_us,
-    )
+    with denial_log(log_denials):
+        code = run(
+            serve,
+            st,
+            robots=robots,
+            task=task,
+            base=run(_base_digest, st, base),
+            listen=listen or None,
+            connect=connect or None,
+            mode=mode,
+            zenoh_config=zenoh_config,
+            cache_bytes=int(cache_mb * 2**20),
+            merge=merge,
+            cpu_latency_us=cpu_latency_us,
+            cpus=cpus,
+            poll_us=poll_us,
+            trust=trust or (),
+            insecure=insecure,
+            lowlatency=lowlatency,
+            metrics_port=metrics_port,
+            batch=batch,
+            fetch_deadline=fetch_deadline if registry else None,
+            warm_ahead_us=warm_ahead_us,
+        )
     raise typer.Exit(code)
 
 

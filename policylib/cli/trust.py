@@ -18,6 +18,7 @@ from typing import Any
 import typer
 
 from policylib.cli.common import fail, run, user_errors
+from policylib.cliopts import LOG_DENIALS_OPTION
 
 __all__ = [
     "keys_app",
@@ -217,11 +218,14 @@ def secure_router_cmd(
     directory: Path = typer.Argument(
         ..., metavar="DIR", help="A fleet directory (its router.json5), or a config file."
     ),
+    log_denials: bool = LOG_DENIALS_OPTION,
 ) -> None:
     """Run the fleet's Zenoh router (mTLS and the per-robot ACL) until SIGTERM/SIGINT."""
-    from policylib.cli.common import setup_logging
+    from policylib.cli.common import denial_log, setup_logging
     from policylib.serve.secure_fleet import run_router
 
     setup_logging(False)
     config = directory / "router.json5" if directory.is_dir() else directory
-    raise typer.Exit(run(run_router, config))
+    with denial_log(log_denials):
+        code = run(run_router, config)
+    raise typer.Exit(code)

@@ -54,7 +54,8 @@ EMPTY_RETRY_MAX_S = 0.5
 #: What a query or a view that got nothing says under TLS or access control (a denial looks like silence).
 ACCESS_HINT = (
     "under access control a query the role may not make gets no reply either: check that this "
-    "program has the config of a role allowed to use it (docs/security.md)"
+    "program has the config of a role allowed to use it (docs/security.md); the router or server "
+    "run with --log-denials logs each denial"
 )
 
 
