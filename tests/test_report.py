@@ -1,3 +1,4 @@
+import json
 from pathlib import Path
 
 import pytest
@@ -35,7 +36,12 @@ def test_reproduction_report_from_real_run_records(tiny_base, tiny_adapter, tmp_
     runs = tmp_path / "runs"
     shutil.copytree(tiny_base, runs / "base", ignore=shutil.ignore_patterns("checkpoints"))
     shutil.copytree(tiny_adapter, runs / "lora", ignore=shutil.ignore_patterns("checkpoints"))
+    preset = runs / "lora-preset"  # the same run, recorded as a preset's: its own configuration
+    shutil.copytree(tiny_adapter, preset, ignore=shutil.ignore_patterns("checkpoints"))
+    record = json.loads((preset / "run.json").read_text())
+    (preset / "run.json").write_text(json.dumps({**record, "preset": "lora-hi-lr"}))
     md = build(runs, tmp_path / "docs").read_text()
+    assert "| drawer-open-v3 | lora-4+lora-hi-lr | 1 |" in md
     assert "## Base policy" in md and "`pick-place-v3` seed 3" in md
     assert "| drawer-open-v3 | lora-4 | 1 |" in md and "[" in md.split("| drawer-open-v3 | lora-4 | 1 |")[1][:30]
     assert "## Shipped library: held-out evaluation" in md and "| base | pick-place-v3 |" in md

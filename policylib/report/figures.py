@@ -12,11 +12,13 @@ from policylib.report.records import BUDGET, PAPER_TASKS, Summary, config_name, 
 from policylib.spec import EVAL_EPISODES, SUCCESS_THRESHOLD
 
 
-def _config_order(config: str) -> tuple[int, int]:
-    """The paper's order: LoRA by rank, then the full fine-tune, then PPO from scratch."""
-    if config.startswith("lora-"):
-        return (0, int(config.split("-")[1]))
-    return (1 if config == "full" else 2, 0)
+def _config_order(config: str) -> tuple[int, int, str]:
+    """The paper's order: LoRA by rank (a preset after its rank's paper run), then the full
+    fine-tune, then PPO from scratch."""
+    name, _, preset = config.partition("+")
+    if name.startswith("lora-"):
+        return (0, int(name.split("-")[1]), preset)
+    return (1 if name == "full" else 2, 0, preset)
 
 
 def timesteps_boxplot(summary: Summary, path: Path) -> None:
