@@ -15,11 +15,12 @@ from typing import Any
 
 import typer
 
-from policylib.cli.common import FORCE_OPTION, check_task, client_config, emit_json, read_parsed, warn
+from policylib.cli.common import FORCE_OPTION, check_task, client_config, denial_log, emit_json, read_parsed, warn
 from policylib.cliopts import (
     CONNECT_OPTION,
     DEFAULT_ROBOT,
     JSON_OPTION,
+    LOG_DENIALS_OPTION,
     LOG_FORMAT_OPTION,
     LOWLATENCY_OPTION,
     ROBOT_OPTION,
@@ -128,6 +129,7 @@ def serve_cmd(
     fetch_deadline: float = typer.Option(
         30.0, "--fetch-deadline", min=0.1, help="Seconds one registry fetch may take."
     ),
+    log_denials: bool = LOG_DENIALS_OPTION,
     verbose: bool = VERBOSE_OPTION,
 ) -> None:
     """Serve the policy library over Zenoh to one robot or several (one process) until SIGTERM/SIGINT."""
@@ -145,29 +147,30 @@ def serve_cmd(
 
         run(parse_cpu_list, cpus)
     st = run(serving_store, store)
-    code = run(
-        serve,
-        st,
-        robots=robots,
-        task=task,
-        base=run(_base_digest, st, base),
-        listen=listen or None,
-        connect=connect or None,
-        mode=mode,
-        zenoh_config=zenoh_config,
-        cache_bytes=int(cache_mb * 2**20),
-        merge=merge,
-        cpu_latency_us=cpu_latency_us,
-        cpus=cpus,
-        poll_us=poll_us,
-        trust=trust or (),
-        insecure=insecure,
-        lowlatency=lowlatency,
-        metrics_port=metrics_port,
-        batch=batch,
-        fetch_deadline=fetch_deadline if registry else None,
-        warm_ahead_us=warm_ahead_us,
-    )
+    with denial_log(log_denials):
+        code = run(
+            serve,
+            st,
+            robots=robots,
+            task=task,
+            base=run(_base_digest, st, base),
+            listen=listen or None,
+            connect=connect or None,
+            mode=mode,
+            zenoh_config=zenoh_config,
+            cache_bytes=int(cache_mb * 2**20),
+            merge=merge,
+            cpu_latency_us=cpu_latency_us,
+            cpus=cpus,
+            poll_us=poll_us,
+            trust=trust or (),
+            insecure=insecure,
+            lowlatency=lowlatency,
+            metrics_port=metrics_port,
+            batch=batch,
+            fetch_deadline=fetch_deadline if registry else None,
+            warm_ahead_us=warm_ahead_us,
+        )
     raise typer.Exit(code)
 
 

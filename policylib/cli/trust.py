@@ -18,6 +18,7 @@ from typing import Any
 import typer
 
 from adapters_store.readers import read_input_file
+from policylib.cliopts import LOG_DENIALS_OPTION
 from policylib.exitcodes import fail, run, user_errors
 
 keys_app = typer.Typer(
@@ -206,11 +207,15 @@ def secure_router_cmd(
     directory: Path = typer.Argument(
         ..., metavar="DIR", help="A fleet directory (its router.json5), or a config file."
     ),
+    log_denials: bool = LOG_DENIALS_OPTION,
 ) -> None:
     """Run the fleet's Zenoh router (mTLS and the per-robot ACL) until SIGTERM/SIGINT."""
+    from policylib.cli.common import denial_log
     from policylib.cliopts import setup_logging
     from policylib.serve.secure_fleet import run_router
 
     setup_logging(False)
     config = directory / "router.json5" if directory.is_dir() else directory
-    raise typer.Exit(run(run_router, config))
+    with denial_log(log_denials):
+        code = run(run_router, config)
+    raise typer.Exit(code)
