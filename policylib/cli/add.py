@@ -9,17 +9,17 @@ are those of :mod:`policylib.cli.store`.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import typer
 
+from adapters_store import formats
+from adapters_store.names import validate_task_name
 from policylib.cli.common import FORCE_OPTION, check_task, emit_json, print_result, read_input, read_parsed, warn
 from policylib.cli.store import STORE_OPTION, existing_store, open_store
+from policylib.cli.trust import read_signature
 from policylib.cliopts import JSON_OPTION
 from policylib.exitcodes import user_errors
-
-if TYPE_CHECKING:
-    from adapters_store.formats import ParsedObject
+from policylib.family import METAWORLD_V3
 
 
 def add_adapter_cmd(
@@ -53,8 +53,6 @@ def add_adapter_cmd(
     Meta-World's sizes, the task list of a ``--base`` that declares one) and an adapter whose
     metadata names another task (``--force`` accepts both, with a warning).
     """
-    from adapters_store.names import validate_task_name
-    from policylib.cli.trust import read_signature
 
     with user_errors(catch_all=True):
         adapter = _check_adapter_family(validate_task_name(task), file, base, force, store) or read_parsed(file)
@@ -75,9 +73,8 @@ def add_base_cmd(
         print_result(json, res.to_json(), f"stored base {res.digest}{' (already stored)' if res.existed else ''}")
 
 
-def _stored_base_meta(adapter: ParsedObject, store: Path | None) -> dict | None:
+def _stored_base_meta(adapter: formats.ParsedObject, store: Path | None) -> dict | None:
     """The metadata of the adapter's base if ``store`` holds it (``None`` otherwise)."""
-    from adapters_store import formats
 
     digest = adapter.meta.get("base_digest")
     st = existing_store(store) if isinstance(digest, str) else None
@@ -89,7 +86,6 @@ def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool,
 
     :return: the parsed adapter file when it was read for its family (``None`` otherwise).
     """
-    from policylib.family import METAWORLD_V3
     from policylib.files.checks import adapter_family
 
     family, parsed = METAWORLD_V3, None
@@ -105,7 +101,7 @@ def _check_adapter_family(task: str, file: Path, base: Path | None, force: bool,
 
 
 def store_adapter(
-    adapter: ParsedObject,
+    adapter: formats.ParsedObject,
     task: str,
     store: Path | None,
     base_bytes: bytes | None,

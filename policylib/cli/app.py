@@ -17,7 +17,7 @@ import importlib.util
 import typer
 
 from policylib.cli import add, demo, interop, library, network, registry, report, serve, store, train, trust
-from policylib.exitcodes import OneLineErrors
+from policylib.exitcodes import OneLineErrors, fail, run_app
 
 #: What ``policylib bench`` says where the benchmarks are not installed.
 BENCH_MISSING = (
@@ -65,7 +65,6 @@ def _add_bench() -> None:
 
         @app.command("bench", context_settings=settings, help="Benchmarks (not installed here).")
         def _missing() -> None:
-            from policylib.exitcodes import fail
 
             fail(BENCH_MISSING)
 
@@ -109,7 +108,6 @@ _register()
 def main() -> None:
     """Console-script entry point (``policylib``): a closed output pipe ends it quietly, a
     missing optional dependency with the extra to install (:func:`policylib.exitcodes.run_app`)."""
-    from policylib.exitcodes import run_app
 
     run_app(app)
 

@@ -15,17 +15,16 @@ import json
 import logging
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import typer
 
+from adapters_store import formats
+from adapters_store.readers import read_input_file
 from policylib.cliopts import check_zenoh_options
 from policylib.errors import AdapterError, UnknownTaskError
 from policylib.exitcodes import run
 from policylib.family import METAWORLD_V3, TaskFamily
-
-if TYPE_CHECKING:
-    from adapters_store.formats import ParsedObject
 
 log = logging.getLogger("policylib.cli")
 
@@ -158,7 +157,6 @@ def read_input(path: Path) -> bytes:
     :raises adapters_store.BadInputFile: not a regular file, too large, or unreadable.
     :return: its bytes.
     """
-    from adapters_store.readers import read_input_file
 
     p = Path(path)
     if not p.exists() and not p.is_symlink():
@@ -168,13 +166,12 @@ def read_input(path: Path) -> bytes:
     return read_input_file(p)
 
 
-def read_parsed(path: Path) -> ParsedObject:
+def read_parsed(path: Path) -> formats.ParsedObject:
     """Read a base or adapter file given on the command line (:func:`read_input`) and parse it, once:
     what the checks of :mod:`policylib.files.checks`, the store and a push take.
 
     :raises AdapterError, adapters_store.BadInputFile: see :func:`read_input`.
     :raises adapters_store.InvalidObject: not a safetensors object of policylib.
     """
-    from adapters_store import formats
 
     return formats.parse_object(read_input(path), source=str(path))

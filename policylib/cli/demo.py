@@ -21,6 +21,8 @@ from policylib.cli.common import check_task
 from policylib.cliopts import LOG_FORMAT_OPTION, ROBOT_OPTION, VERBOSE_OPTION, setup_logging
 from policylib.errors import AdapterError
 from policylib.exitcodes import EXIT_FAILURE, report_interrupt, require_extra, user_errors
+from policylib.library import LIBRARY_DIR, listing_path, open_library, read_listing
+from policylib.serve.hostqos import CONTROLLER_SPIN_US
 from policylib.spec import EPISODE_STEPS
 from policylib.stats import percentiles
 
@@ -74,7 +76,6 @@ def demo_cmd(
             f"library {lib_dir}{' [yellow](placeholder)[/]' if is_placeholder else ''}: "
             f"tasks {', '.join(chosen)}; serving robot {robot} on {endpoint}"
         )
-        from policylib.library import open_library
 
         store = open_library(Path(tmp) / "store", lib_dir)  # a scratch copy: the demo never writes into the library
         results, latency, status = _run(
@@ -99,7 +100,6 @@ def read_demo_listing(directory: Path) -> tuple[list[str], dict[str, tuple[float
     :raises AdapterError: no listing or store there (the message says what to do).
     :return: ``(sorted tasks, {task: (eval_success, heldout.success), None where absent}, placeholder)``.
     """
-    from policylib.library import listing_path, read_listing
 
     directory = Path(directory)
     if not listing_path(directory).is_file() or not (directory / "store" / "store.json").is_file():
@@ -122,8 +122,6 @@ def read_demo_listing(directory: Path) -> tuple[list[str], dict[str, tuple[float
 
 def _library_dir(console: Any, tmp: Path, placeholder: bool, library: Path | None) -> Path:
     if not placeholder:
-        from policylib.library import LIBRARY_DIR
-
         return library or LIBRARY_DIR
     from policylib.library.placeholder import build_placeholder_library
 
@@ -207,7 +205,6 @@ def _run(
     from policylib.serve import zconfig
     from policylib.serve.client import PolicyClient
     from policylib.serve.controller import Controller
-    from policylib.serve.hostqos import CONTROLLER_SPIN_US
     from policylib.serve.server import PolicyServer
     from policylib.train.envs import make_env
     from supervisor.api import Plan, PlanStep, Supervisor

@@ -14,11 +14,17 @@ import typer
 if TYPE_CHECKING:
     from policylib.files.artifacts import BaseArtifact
 
+from adapters_store import formats
+from adapters_store.names import validate_task_name
+from policylib.cli.add import store_adapter
 from policylib.cli.common import FORCE_OPTION, check_task, read_input, warn
 from policylib.cli.store import STORE_OPTION, existing_store
 from policylib.cli.trust import read_signature, signature_path
 from policylib.cliopts import JSON_OPTION
+from policylib.errors import UntrustedAdapterError
 from policylib.exitcodes import fail, run, user_errors
+from policylib.family import read_family
+from policylib.library import read_listing
 
 
 def import_base_cmd(
@@ -37,7 +43,6 @@ def import_base_cmd(
     The base records the policy's observation and action spaces, its network, the
     ``--vecnormalize`` statistics and its task family.
     """
-    from policylib.family import read_family
     from policylib.files.sb3 import import_sb3
 
     extra: dict[str, Any] = {"task": task} if task else {}
@@ -92,7 +97,6 @@ def _signature_of(adapter: Path, digest: str) -> bytes | None:
 
 def _heldout(digest: str) -> dict | None:
     """The held-out evaluation the shipped library records for this adapter, if it is one of its adapters."""
-    from policylib.library import read_listing
 
     for entry in read_listing().get("tasks", {}).values():
         if entry.get("adapter") == digest:
@@ -136,10 +140,6 @@ def import_peft_cmd(
     force: bool = FORCE_OPTION,
 ) -> None:
     """Store a PEFT LoRA adapter: rebuilt as a policylib adapter, then checked and stored as `add-adapter` does."""
-    from adapters_store import formats
-    from adapters_store.names import validate_task_name
-    from policylib.cli.add import store_adapter
-    from policylib.errors import UntrustedAdapterError
     from policylib.files.checks import check_signature_covers
     from policylib.files.peft import SIGNATURE, read_peft
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import typer
 
+from adapters_store import Store
 from policylib.cli.common import FORCE_OPTION, client_config, print_result
 from policylib.cli.serve import INSECURE_HELP, LISTEN_HELP, checked_adapter
 from policylib.cliopts import (
@@ -45,7 +46,6 @@ def registry_serve_cmd(
 
     Two registries serving the same store are replicas: robots take whichever answers.
     """
-    from adapters_store import Store
     from policylib.serve import zconfig
     from policylib.serve.process import run_until_signal
     from policylib.serve.protection import check_protected

@@ -10,6 +10,7 @@ import typer
 
 from policylib.cli.common import check_task, progress
 from policylib.cli.outputs import DOCS_OPTION, docs_output, out_option
+from policylib.cli.sweep import estimate_lines
 from policylib.cliopts import setup_logging
 from policylib.exitcodes import fail, run
 from policylib.report import tables
@@ -48,7 +49,6 @@ def _study_estimate(runs: Path) -> list[str] | None:
     """The ``--dry-run`` estimate of the paper's whole study, or ``None`` if the plan is not in this checkout."""
     if not PAPER_STUDY_PLAN.is_file():
         return None
-    from policylib.cli.sweep import estimate_lines
     from policylib.sweep.plan import load_plan
 
     return estimate_lines(load_plan(PAPER_STUDY_PLAN, runs), runs, cpus=os.cpu_count() or 1)

@@ -15,7 +15,9 @@ from typing import Any
 
 import typer
 
+from adapters_store import Store
 from policylib.cli.common import FORCE_OPTION, check_task, client_config, denial_log, emit_json, read_parsed, warn
+from policylib.cli.trust import read_signature
 from policylib.cliopts import (
     CONNECT_OPTION,
     DEFAULT_ROBOT,
@@ -31,7 +33,8 @@ from policylib.cliopts import (
     setup_logging,
 )
 from policylib.exitcodes import fail, run
-from policylib.serve.hostqos import MAX_POLL_US, SERVE_POLL_US
+from policylib.library import LIBRARY_DIR, listing_path
+from policylib.serve.hostqos import MAX_POLL_US, SERVE_POLL_US, parse_cpu_list
 
 LISTEN_HELP = "Zenoh endpoint to listen on (repeatable). Default for a peer: tcp/127.0.0.1:7447."
 STORE_HELP = (
@@ -143,8 +146,6 @@ def serve_cmd(
     if mode == "client" and not connect and zenoh_config is None:
         fail("--mode client needs --connect ENDPOINT (a zenoh router) or --zenoh-config")
     if cpus is not None:  # validate before the store is opened or seeded
-        from policylib.serve.hostqos import parse_cpu_list
-
         run(parse_cpu_list, cpus)
     st = run(serving_store, store)
     with denial_log(log_denials):
@@ -182,8 +183,6 @@ def serving_store(store: Path | None) -> Any:
     :raises AdapterError: the shipped library is unreadable.
     :return: the :class:`adapters_store.Store`.
     """
-    from adapters_store import Store
-    from policylib.library import LIBRARY_DIR, listing_path
     from policylib.library.seed import seed_store
 
     st = Store(store)
@@ -263,7 +262,6 @@ def checked_adapter(
     Exits with the error line on both ``sign_key`` and ``signature``, and on a task or adapter that
     does not fit (``--force`` lets it pass).
     """
-    from policylib.cli.trust import read_signature
     from policylib.files.checks import adapter_family, check_adapter_task, sign_adapter_file
 
     if sign_key is not None and signature is not None:

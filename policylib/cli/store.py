@@ -25,9 +25,14 @@ from typing import Any
 import typer
 
 from adapters_store import DEFAULT_GRACE_SECONDS, Store, StoreError
+from adapters_store.fsio import atomic_write_bytes
+from adapters_store.layout import default_root
+from adapters_store.names import DIGEST_PREFIX, digest_prefix
 from policylib.cli.common import emit_json, print_result, print_table
+from policylib.cli.trust import signer_line
 from policylib.cliopts import JSON_OPTION
 from policylib.exitcodes import EXIT_FAILURE, fail, user_errors
+from policylib.library.marks import BELOW_BAR, adapter_mark_json
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +52,6 @@ _TARGET_HELP = (
 
 
 def _root(store: Path | None) -> Path:
-    from adapters_store.layout import default_root
 
     return Path(store).expanduser() if store is not None else default_root()
 
@@ -78,7 +82,6 @@ def existing_store(store: Path | None) -> Store | None:
 
 def _target(st: Store, target: str) -> str:
     """A task name as given, bare hex digits (not a task of ``st``) as a ``sha256:`` digest or prefix."""
-    from adapters_store.names import DIGEST_PREFIX, digest_prefix
 
     t = target.strip()
     h = digest_prefix(t)
@@ -148,7 +151,6 @@ def show_cmd(
     A signature's signer is what its statement declares unless ``--trust`` verifies it:
     then a verified one is named by its trusted key (the key file's name).
     """
-    from policylib.cli.trust import signer_line
     from policylib.trust import TrustSet
     from policylib.trust.trustset import stored_signatures
 
@@ -186,7 +188,6 @@ def show_cmd(
 
 def _library_mark(digest: str) -> dict[str, Any] | None:
     """The shipped library's mark of an adapter; a warning on stderr names the figure of one below the bar."""
-    from policylib.library.marks import BELOW_BAR, adapter_mark_json
 
     mark = adapter_mark_json(digest)
     if mark is not None and mark["verdict"] == BELOW_BAR:
@@ -207,7 +208,6 @@ def export_cmd(
     The bytes are those ``add-adapter``/``add-base`` stored, checked against their digest on
     the way out: ``add-adapter``, ``push`` and ``eval`` take the file as it is.
     """
-    from adapters_store.fsio import atomic_write_bytes
 
     with user_errors(catch_all=True):
         st = open_store(store, read_only=True)

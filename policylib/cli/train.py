@@ -15,7 +15,11 @@ from typing import Any
 
 import typer
 
+from adapters_store import formats
+from adapters_store.names import validate_task_name
 from policylib.cli.common import check_task, client_config, read_parsed, warn
+from policylib.cli.serve import replaced
+from policylib.cli.trust import signature_path, write_signature
 from policylib.cliopts import (
     CONNECT_OPTION,
     JSON_OPTION,
@@ -27,7 +31,8 @@ from policylib.cliopts import (
     setup_logging,
 )
 from policylib.exitcodes import EXIT_FAILURE, fail, run
-from policylib.spec import EVAL_EPISODES, METAWORLD_V3_TASKS, SUCCESS_THRESHOLD
+from policylib.family import family_of
+from policylib.spec import EVAL_EPISODES, HEAD_TARGETS, METAWORLD_V3_TASKS, SUCCESS_THRESHOLD
 
 TASK_HELP = "Meta-World task name, e.g. pick-place-v3 (see `policylib tasks`)."
 _RECORD_KEYS = ("status", "task", "mode", "timesteps", "timesteps_to_success", "env_steps_per_second", "wall_seconds")
@@ -115,8 +120,6 @@ def env_spec(
 def check_env_task(task: str, base: Path | None, gym_env: Any) -> None:
     """Check ``task``: a Meta-World task, or with ``--env`` (``gym_env``) a task of the family of
     ``base`` (any valid name without a base)."""
-    from adapters_store.names import validate_task_name
-    from policylib.family import family_of
 
     if gym_env is None:
         run(check_task, task)
@@ -224,7 +227,6 @@ def _check_sign_key(sign_key: Path | None, mode: str) -> None:
 
 def _sign(adapter: Any, sign_key: Path, task: str) -> bytes:
     """Sign the parsed ``adapter`` file for ``task``, write the signature beside it; return the signature document."""
-    from policylib.cli.trust import signature_path, write_signature
     from policylib.files.checks import sign_adapter_file
 
     path = Path(adapter.source)
@@ -253,8 +255,6 @@ def _lora_config(r: int | None, lora_alpha: float | None, target: list[str] | No
 
 def _hidden_layers(base: Path) -> list[str]:
     """The hidden Linear layers of a base file's actor and critic (every Linear layer but the heads)."""
-    from adapters_store import formats
-    from policylib.spec import HEAD_TARGETS
 
     return [n for n in formats.linear_layer_shapes(read_parsed(base).meta) if n not in HEAD_TARGETS]
 
@@ -368,7 +368,6 @@ def _publish(
     adapter: Any, task: str, robot: str, conf: Any, timeout: float, document: bytes | None, force: bool
 ) -> None:
     """Push the fine-tune's actor-only adapter (the parsed file) to ``robot`` (``finetune --publish``)."""
-    from policylib.cli.serve import replaced
     from policylib.files.checks import check_adapter_task
     from policylib.serve.client import push_adapter
 

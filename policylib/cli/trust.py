@@ -17,8 +17,11 @@ from typing import Any
 
 import typer
 
+from adapters_store import formats
+from adapters_store.fsio import atomic_write_bytes
 from adapters_store.readers import read_input_file
-from policylib.cliopts import LOG_DENIALS_OPTION
+from policylib.cli.common import denial_log
+from policylib.cliopts import LOG_DENIALS_OPTION, setup_logging
 from policylib.exitcodes import fail, run, user_errors
 
 keys_app = typer.Typer(
@@ -75,7 +78,6 @@ def signer_line(sig: dict[str, Any]) -> str:
 
 def write_signature(path: Path, document: bytes) -> None:
     """Write a signature document atomically (replacing an older one)."""
-    from adapters_store.fsio import atomic_write_bytes
 
     atomic_write_bytes(path, document)
 
@@ -109,7 +111,6 @@ def sign_cmd(
     out: Path | None = typer.Option(None, "--out", help="Signature file (default: ADAPTER with suffix .sig)."),
 ) -> None:
     """Write a detached signature over an adapter's digest, task, base digest, signer and time."""
-    from adapters_store import formats
     from policylib.files.checks import sign_adapter_file
 
     with user_errors():
@@ -210,8 +211,6 @@ def secure_router_cmd(
     log_denials: bool = LOG_DENIALS_OPTION,
 ) -> None:
     """Run the fleet's Zenoh router (mTLS and the per-robot ACL) until SIGTERM/SIGINT."""
-    from policylib.cli.common import denial_log
-    from policylib.cliopts import setup_logging
     from policylib.serve.secure_fleet import run_router
 
     setup_logging(False)

@@ -30,6 +30,7 @@ from adapters_store import formats
 from adapters_store.errors import BadInputFile, StoreError
 from adapters_store.fsio import atomic_write_bytes
 from adapters_store.names import digest_of
+from adapters_store.readers import read_input_file
 from policylib.errors import AdapterError, IncompatibleAdapterError
 from policylib.family import space_meta
 from policylib.lora.config import LoraConfig
@@ -289,7 +290,6 @@ def save_adapter(
 def _read_bytes(source: Path | bytes, what: str) -> tuple[bytes, str]:
     if isinstance(source, (bytes, bytearray, memoryview)):
         return bytes(source), f"<{what} bytes>"
-    from adapters_store.readers import read_input_file
 
     path = Path(source)
     try:

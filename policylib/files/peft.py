@@ -45,6 +45,7 @@ from policylib.files.artifacts import (
 )
 from policylib.lora.config import LoraConfig
 from policylib.spec import is_critic
+from policylib.stats import wilson_interval
 
 logger = logging.getLogger(__name__)
 
@@ -259,7 +260,6 @@ def _pct(x: float) -> str:
 
 
 def _success_line(k: int, n: int, note: str = "") -> str:
-    from policylib.stats import wilson_interval
 
     lo, hi = wilson_interval(k, n)
     return f"{_pct(k / n)} ({k}/{n} episodes; 95% Wilson interval {_pct(lo)}-{_pct(hi)}){note}"

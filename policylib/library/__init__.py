@@ -24,12 +24,10 @@ import shutil
 import tempfile
 import weakref
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from adapters_store import Store
 from policylib.errors import AdapterError
-
-if TYPE_CHECKING:
-    from adapters_store import Store
 
 __all__ = ["LIBRARY_DIR", "LISTING_FILE", "listing_path", "read_listing", "open_library"]
 
@@ -85,7 +83,6 @@ def open_library(root: Path | None = None, library: Path = LIBRARY_DIR) -> Store
     :raises AdapterError: no library there, or an object of it fails verification.
     :return: the store at ``root`` (or at the temporary directory).
     """
-    from adapters_store import Store
     from policylib.library.seed import seed_store
 
     if root is None:

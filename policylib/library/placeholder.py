@@ -12,6 +12,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from adapters_store import Store
 from policylib.library import listing_path
 from policylib.library.signing import sign_library
 from policylib.spec import ACT_DIM, NET_ARCH, OBS_DIM, SUCCESS_THRESHOLD
@@ -88,7 +89,6 @@ def build_placeholder_library(
     """
     import torch
 
-    from adapters_store import Store
     from policylib.files.artifacts import save_adapter, save_base
     from policylib.lora.layer import lora_layers
 

@@ -18,6 +18,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from adapters_store.fsio import atomic_write_text
 from policylib.library import LIBRARY_DIR, listing_path, read_listing
 from policylib.library.marks import apply_mark
 from policylib.library.paths import portable_path
@@ -151,7 +152,6 @@ def recount_listing(library: Path = LIBRARY_DIR, records_root: Path = Path("runs
     :raises AdapterError: no library listing there.
     :return: the listing written.
     """
-    from adapters_store.fsio import atomic_write_text
 
     listing = read_listing(library)
     bar = float(listing.get("success_bar", SUCCESS_THRESHOLD))

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from adapters_store import Store
 from policylib.errors import AdapterError, ConfigError
 from policylib.library import LIBRARY_DIR, read_listing
 from policylib.library.seed import library_signatures, seed_store
@@ -29,7 +30,6 @@ from policylib.trust import TrustSet, key_id, load_private_key, parse_signature,
 if TYPE_CHECKING:
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-    from adapters_store import Store
 
 logger = logging.getLogger(__name__)
 
@@ -82,7 +82,6 @@ def sign_library(
     :raises ConfigError: the key cannot be loaded.
     :return: ``{task: signature object digest}`` of the signatures added.
     """
-    from adapters_store import Store
 
     listing = read_listing(library)
     private_key = _load_key(key)

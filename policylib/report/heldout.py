@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from adapters_store.fsio import atomic_write_text
 from policylib import __version__
 from policylib.errors import ConfigError, UnknownTaskError
 from policylib.library import LIBRARY_DIR, listing_path, open_library, read_listing
@@ -230,7 +231,6 @@ def evaluate_library(
     :raises AdapterError: no library there, or an object of it fails verification.
     :return: the new records, ``{"base" or task: heldout record}``.
     """
-    from adapters_store.fsio import atomic_write_text
     from policylib.serve.runtime import Runtime
 
     key = HELDOUT_KEYS[1] if second else HELDOUT_KEYS[0]

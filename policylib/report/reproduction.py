@@ -17,6 +17,7 @@ import numpy as np
 
 from policylib.errors import AdapterError
 from policylib.library import LIBRARY_DIR, read_listing
+from policylib.library.marks import HELDOUT_KEYS, mark_of
 from policylib.library.selection import load_run_records
 from policylib.report import figures
 from policylib.report import tables as rpt
@@ -43,7 +44,6 @@ def _load_tables(rep: Path) -> dict[str, Any]:
 
 def _base_heldout(record: dict[str, Any], library: Path) -> str:
     """`` Held-out: ...`` for the base run whose file the library ships (empty otherwise)."""
-    from policylib.library.marks import HELDOUT_KEYS, mark_of
 
     try:
         base = read_listing(library)["base"]
