@@ -44,20 +44,7 @@ _EXPORTS: dict[str, str] = {
     "PolicylibError": "policylib.errors",
 }
 #: Submodules reachable as attributes (``policylib.spec``, ``policylib.errors``, ...).
-_SUBMODULES = (
-    "spec",
-    "stats",
-    "errors",
-    "lora",
-    "train",
-    "files",
-    "trust",
-    "serve",
-    "library",
-    "sweep",
-    "cli",
-    "report",
-)
+_SUBMODULES = tuple("spec stats errors lora train files trust serve library sweep cli report".split())
 
 __all__ = ["__version__", *_EXPORTS, *_SUBMODULES]
 

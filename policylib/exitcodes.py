@@ -51,19 +51,10 @@ EXIT_INTERRUPTED = 130
 
 #: The optional dependency groups of ``pip install policylib[...]``: top-level module -> extra.
 EXTRAS: dict[str, str] = {
-    "torch": "train",
-    "stable_baselines3": "train",
-    "gymnasium": "train",
-    "metaworld": "train",
-    "mujoco": "train",
-    "matplotlib": "train",
-    "tqdm": "train",
-    "imageio": "train",
-    "imageio_ffmpeg": "train",
+    **dict.fromkeys(("torch", "stable_baselines3", "gymnasium", "metaworld", "mujoco", "matplotlib"), "train"),
+    **dict.fromkeys(("tqdm", "imageio", "imageio_ffmpeg"), "train"),
+    **dict.fromkeys(("psutil", "websockets", "grpc"), "bench"),
     "ray": "sweep",
-    "psutil": "bench",
-    "websockets": "bench",
-    "grpc": "bench",
     "tensorboard": "tensorboard",
 }
 _EXTRA_NAMES = {"train": "training", "sweep": "sweep", "bench": "benchmark", "tensorboard": "TensorBoard"}

@@ -44,13 +44,8 @@ ACTIVATION = "tanh"
 ACTIVATIONS: tuple[str, ...] = ("tanh", "relu")
 
 #: The paper's LoRA targets: the six hidden Linear layers of the actor and critic MLPs.
-PAPER_LORA_TARGETS: tuple[str, ...] = (
-    "mlp_extractor.policy_net.0",
-    "mlp_extractor.policy_net.2",
-    "mlp_extractor.policy_net.4",
-    "mlp_extractor.value_net.0",
-    "mlp_extractor.value_net.2",
-    "mlp_extractor.value_net.4",
+PAPER_LORA_TARGETS: tuple[str, ...] = tuple(
+    f"mlp_extractor.{net}.{i}" for net in ("policy_net", "value_net") for i in (0, 2, 4)
 )
 #: The heads; add them to the targets to adapt them too.
 HEAD_TARGETS: tuple[str, ...] = ("action_net", "value_net")

@@ -37,10 +37,7 @@ from policylib.library.marks import BELOW_BAR, adapter_mark_json
 log = logging.getLogger(__name__)
 
 adapters_app = typer.Typer(
-    name="adapters",
-    help="Inspect and manage the adapter store (tasks, history, rollback, verify, gc).",
-    no_args_is_help=True,
-    add_completion=False,
+    no_args_is_help=True, help="Inspect and manage the adapter store (tasks, history, rollback, verify, gc)."
 )
 
 STORE_HELP = "Store directory (default: $POLICYLIB_STORE, else the user data dir's policylib/store)."

@@ -24,17 +24,9 @@ from policylib.cli.common import denial_log
 from policylib.cliopts import LOG_DENIALS_OPTION, setup_logging
 from policylib.exitcodes import fail, run, user_errors
 
-keys_app = typer.Typer(
-    name="keys",
-    help="Ed25519 signing keys for adapter signatures.",
-    no_args_is_help=True,
-    add_completion=False,
-)
+keys_app = typer.Typer(no_args_is_help=True, help="Ed25519 signing keys for adapter signatures.")
 secure_app = typer.Typer(
-    name="secure",
-    help="Mutual TLS and access control for a deployment (certificates and Zenoh configs).",
-    no_args_is_help=True,
-    add_completion=False,
+    no_args_is_help=True, help="Mutual TLS and access control for a deployment (certificates and Zenoh configs)."
 )
 
 #: Suffix of a detached signature file (``adapter.actor.safetensors`` -> ``adapter.actor.sig``).

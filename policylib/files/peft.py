@@ -255,14 +255,10 @@ def read_peft(directory: Path, base: BaseArtifact | None = None, task: str | Non
 
 
 # ---------------------------------------------------------------------------------------- model card
-def _pct(x: float) -> str:
-    return f"{100 * x:.1f}%"
-
-
 def _success_line(k: int, n: int, note: str = "") -> str:
 
     lo, hi = wilson_interval(k, n)
-    return f"{_pct(k / n)} ({k}/{n} episodes; 95% Wilson interval {_pct(lo)}-{_pct(hi)}){note}"
+    return f"{k / n:.1%} ({k}/{n} episodes; 95% Wilson interval {lo:.1%}-{hi:.1%}){note}"
 
 
 def model_card(

@@ -111,9 +111,7 @@ def heldout_record(
     from policylib.train.evaluate import evaluate
 
     passes = heldout_passes(episodes, first_seed)
-    successes = 0
-    for seed, n in passes:
-        successes += sum(evaluate(act, task, episodes=n, seed=seed).successes)
+    successes = sum(sum(evaluate(act, task, episodes=n, seed=seed).successes) for seed, n in passes)
     lo, hi = wilson_interval(successes, episodes)
     return {
         "episodes": episodes,

@@ -99,12 +99,9 @@ class SweepResult:
     def summary(self) -> str:
         """One line: how many runs ended in each state (and how finished runs ended)."""
         solved = sum(v.state == "finished" and v.progress.status == "solved" for v in self.views)
-        parts = [f"{len(self.views)} runs:"]
-        for s in STATES:
-            n = self.count(s)
-            if n:
-                parts.append(f"{n} {s}" + (f" ({solved} solved)" if s == "finished" else "") + ",")
-        return " ".join(parts).rstrip(",")
+        counts = {s: self.count(s) for s in STATES}
+        shown = [f"{n} {s}" + (f" ({solved} solved)" if s == "finished" else "") for s, n in counts.items() if n]
+        return f"{len(self.views)} runs: {', '.join(shown)}".rstrip()
 
 
 def scan(plan: Plan) -> list[RunView]:
