@@ -170,8 +170,7 @@ def _print_dry_run(plan, runs: Path, cpus: int) -> None:
         r, p = v.run, v.progress
         state = v.state if v.state != "queued" else (f"resume at {p.steps:,}" if p.steps else "new")
         typer.echo(f"{r.name:48s} {state:18s} budget {r.max_timesteps:>10,}  cpus {r.cpus:g}")
-    lines = estimate_lines(plan, runs, cpus)
-    typer.echo("\n" + "\n".join(lines))
+    typer.echo("\n" + "\n".join(estimate_lines(plan, runs, cpus)))
 
 
 def _check_options(max_parallel: int | None, num_cpus: int | None, refresh: float, address: str | None) -> None:

@@ -35,11 +35,8 @@ logger = logging.getLogger(__name__)
 
 def _load_tables(rep: Path) -> dict[str, Any]:
     """The tables of ``policylib report params|storage|flops`` in ``rep`` (``None`` where missing)."""
-    tables = {}
-    for name in ("params", "storage", "flops"):
-        p = rep / f"{name}.json"
-        tables[name] = json.loads(p.read_text()) if p.exists() else None
-    return tables
+    paths = {name: rep / f"{name}.json" for name in ("params", "storage", "flops")}
+    return {name: json.loads(p.read_text()) if p.exists() else None for name, p in paths.items()}
 
 
 def _base_heldout(record: dict[str, Any], library: Path) -> str:
