@@ -4,7 +4,7 @@ import torch
 import torch.nn as nn
 
 from policylib.errors import AdapterError, ConfigError
-from policylib.lora.config import LoraConfig
+from policylib.lora.config import LoraConfig, record_r
 from policylib.lora.layer import LoRALinear, inject_lora, lora_layers
 from policylib.spec import HEAD_TARGETS, PAPER_LORA_TARGETS
 
@@ -156,6 +156,15 @@ def test_lora_config_rejects(settings, match):
         LoraConfig(**settings)
     with pytest.raises(ConfigError, match=match):
         LoraConfig.model_validate(settings)
+
+
+def test_record_r_reads_records_of_every_age():
+    new = {"mode": "lora", "r": 4, "lora_config": {"r": 4, "lora_alpha": 4.0}}
+    nested = {"mode": "lora", "config": {"lora_config": {"r": 2}}}
+    flat, flat_in_config = {"mode": "lora", "rank": 8}, {"mode": "lora", "config": {"rank": 1}}
+    assert [record_r(r) for r in (new, {"r": 4}, nested, flat, flat_in_config)] == [4, 4, 2, 8, 1]
+    assert record_r({"mode": "full", "r": None, "lora_config": None}) is None
+    assert record_r({"mode": "full", "config": {"rank": None}}) is None
 
 
 def test_lora_config_from_bad_meta():

@@ -23,7 +23,7 @@ def test_train_base_record_and_artifact(tiny_base):
 
 def test_finetune_lora_outputs(tiny_adapter, tiny_base):
     rec = load_record(tiny_adapter)
-    assert rec["mode"] == "lora" and rec["rank"] == 4
+    assert rec["mode"] == "lora" and rec["r"] == 4 and "rank" not in rec
     assert rec["lora_config"]["r"] == 4 and rec["config"]["lora_config"] == rec["lora_config"]
     assert rec["base_digest"] == load_record(tiny_base)["artifacts"]["base.safetensors"]
     assert set(rec["artifacts"]) == {"adapter.safetensors", "adapter.actor.safetensors"}
@@ -411,7 +411,7 @@ def test_no_early_stop_still_evaluates(tiny_hp, tmp_path):
     )
     rec = load_record(out)
     assert [p["timesteps"] for p in rec["eval_curve"]] == [0, rec["timesteps"]]  # the curve is recorded
-    assert rec["config"]["early_stop"] is False and rec["lora_config"] is None and rec["rank"] is None
+    assert rec["config"]["early_stop"] is False and rec["lora_config"] is None and rec["r"] is None
 
 
 def test_log_formats_write_the_evaluation_into_sb3s_csv(tiny_hp, tmp_path):

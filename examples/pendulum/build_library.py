@@ -54,7 +54,7 @@ def main() -> None:
         env = rec["config"]["env"]
         tasks[rec["task"]] = {
             "adapter": str(res.digest),
-            "r": rec["rank"],
+            "r": rec["lora_config"]["r"],
             "env": {"id": env["id"], "kwargs": env["kwargs"]},
             "eval_success": fe.get("success_rate"),
             "eval_episodes": fe.get("episodes"),

@@ -25,6 +25,7 @@ from policylib.library import LIBRARY_DIR, listing_path, read_listing
 from policylib.library.marks import HELDOUT_KEYS, apply_mark
 from policylib.library.paths import portable_path
 from policylib.library.selection import load_run_records, selection_of
+from policylib.lora.config import record_r
 from policylib.spec import SUCCESS_THRESHOLD
 
 __all__ = ["SUCCESS_BAR", "build_library"]
@@ -116,7 +117,7 @@ def _task_entry(run: Path, rec: dict[str, Any], data: bytes, selection: dict[str
     fe = rec.get("final_eval") or {}
     return {
         "adapter": str(digest_of(data)),
-        "r": rec["rank"],
+        "r": record_r(rec),
         "size_bytes": len(data),
         "eval_success": fe.get("success_rate"),
         "eval_episodes": fe.get("episodes"),

@@ -21,6 +21,7 @@ from typing import Any
 from policylib.library import LIBRARY_DIR, listing_path, read_listing
 from policylib.library.marks import apply_mark
 from policylib.library.paths import portable_path
+from policylib.lora.config import record_r
 from policylib.spec import SUCCESS_THRESHOLD
 
 __all__ = ["RULE", "config_name", "load_run_records", "recount_listing", "selection_of"]
@@ -50,7 +51,7 @@ def config_name(record: dict[str, Any]) -> str:
                 r = int(lc["r"])
                 break
         if r is None:
-            r = record.get("rank", config.get("rank"))
+            r = record_r(record)
         name = f"lora-{r}"
     preset = record.get("preset") or config.get("preset")
     return f"{name}+{preset}" if preset else name
@@ -141,7 +142,7 @@ def _chosen_record(entry: dict[str, Any], task: str, records: list[dict[str, Any
         if run and _run_of(r) == run:
             return r
     for r in records:
-        if (r["task"], r["mode"], r.get("rank"), r.get("seed")) == (task, "lora", entry.get("r"), entry.get("seed")):
+        if (r["task"], r["mode"], record_r(r), r.get("seed")) == (task, "lora", entry.get("r"), entry.get("seed")):
             return r
     return None
 

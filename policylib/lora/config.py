@@ -166,3 +166,21 @@ class LoraConfig(BaseModel):
             return cls(**settings)
         except (StoreError, ConfigError) as e:
             raise AdapterError(f"adapter metadata: {e}") from None
+
+
+def record_r(record: Mapping[str, Any]) -> int | None:
+    """The LoRA ``r`` of a run record (``run.json``) of any age.
+
+    A record says ``r``; older ones say it only in ``lora_config`` (top level or in
+    ``config``) or as the flat ``rank`` (top level or in ``config``), and are read as well.
+
+    :param record: the decoded run record.
+    :return: ``r``, or ``None`` for a run without LoRA.
+    """
+    config = record.get("config") or {}
+    for holder in (record, config):
+        lc = holder.get("lora_config")
+        if isinstance(lc, Mapping) and lc.get("r") is not None:
+            return int(lc["r"])
+    r = record.get("r", record.get("rank", config.get("rank")))
+    return None if r is None else int(r)

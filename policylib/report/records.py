@@ -15,6 +15,7 @@ import numpy as np
 
 from policylib.library.selection import config_name as selection_config_name
 from policylib.library.selection import load_run_records
+from policylib.lora.config import record_r
 from policylib.stats import wilson_interval
 
 logger = logging.getLogger(__name__)
@@ -58,7 +59,7 @@ def lora_r(record: dict[str, Any]) -> int | None:
         lc = holder.get("lora_config")
         if isinstance(lc, dict) and lc.get("r") is not None:
             return int(lc["r"])
-    r = record.get("rank", config.get("rank"))
+    r = record_r(record)
     return None if r is None else int(r)
 
 

@@ -15,6 +15,7 @@ import json
 from collections import defaultdict
 from typing import Any
 
+from policylib.lora.config import record_r
 from policylib.report.findings import AGREES, Counts, greater
 from policylib.report.records import config_name
 from policylib.spec import PAPER_LORA_TARGETS
@@ -41,7 +42,7 @@ def learning_settings(record: dict[str, Any]) -> dict[str, str]:
         if isinstance(lc, dict):
             scaling, targets = lc["lora_alpha"] / lc["r"], lc["target_modules"]
         else:
-            r = record.get("rank", cfg.get("rank"))
+            r = record_r(record)
             scaling = 1.0 if cfg.get("lora_alpha") is None else cfg["lora_alpha"] / r
             targets = cfg.get("lora_targets") or list(PAPER_LORA_TARGETS)
         out["LoRA scaling"] = f"{scaling:g}"

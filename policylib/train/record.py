@@ -63,8 +63,8 @@ def run_status(session: TrainingSession, interrupted_by: int | None) -> str:
 def run_record(session: TrainingSession, status: str, artifacts: dict[str, str]) -> dict[str, Any]:
     """The run record (``run.json``): configuration, outcome, evaluation curve, timings, artifacts.
 
-    ``rank`` is the LoRA ``r`` (``None`` for other modes), kept for the readers of older
-    records; ``lora_config`` holds the full LoRA settings.
+    ``r`` is the LoRA ``r`` (``None`` for other modes; older records call it ``rank``, and
+    :func:`policylib.lora.config.record_r` reads either); ``lora_config`` holds the full LoRA settings.
     """
     cfg, model, state, hp = session.cfg, session.model, session.state, session.hp
     final = state.curve[-1] if state.curve else None
@@ -74,7 +74,7 @@ def run_record(session: TrainingSession, status: str, artifacts: dict[str, str])
         "status": status,
         "task": cfg.task,
         "mode": cfg.mode,
-        "rank": None if lora is None else lora.r,
+        "r": None if lora is None else lora.r,
         "lora_config": None if lora is None else lora.to_meta(),
         "seed": cfg.seed,
         "preset": cfg.preset,
