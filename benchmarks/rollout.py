@@ -9,8 +9,8 @@ sets: clean, 50 ms one way, 50 ms one way with a 200 ms stall per second on aver
 
 One trial publishes a new adapter with the trainer's certificate, then selects it on every robot
 at once with the supervisor's (:class:`supervisor.rollout.FleetSupervisor`); it measures the
-publish, each robot's select (a fetch from the registry, the checks, the store write and the
-swap), and the time from the publish to the last robot's ack.
+publish, each robot's select round trip as the supervisor sees it (``round_trip_ms``: a fetch
+from the registry, the checks, the store write and the swap, and the way there and back), and the time from the publish to the last robot's ack.
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ HEADER = (
     "link",
     "trials",
     "publish ms (median)",
-    "select ms p50",
-    "select ms max",
+    "select round trip ms p50",
+    "select round trip ms max",
     "all acked ms (median)",
     "all acked ms max",
 )
@@ -166,7 +166,7 @@ def _trial(fleet: _LabFleet, robots: list[str], k: int) -> dict[str, Any]:
         raise RuntimeError(f"trial {k}: {[(a.robot, a.error) for a in failed]}")
     return {
         "publish_ms": (t1 - t0) * 1e3,
-        "select_ms": [done[r][0] * 1e3 for r in robots],
+        "round_trip_ms": [done[r][0] * 1e3 for r in robots],  # each select as the supervisor saw it
         "all_ms": (max(v[1] for v in done.values()) - t0) * 1e3,
     }
 
@@ -211,7 +211,7 @@ def _rows(results: list[dict[str, Any]]) -> list[list[Any]]:
     rows = []
     for res in results:
         t = res["trials"]
-        sel = [x for tr in t for x in tr["select_ms"]]
+        sel = [x for tr in t for x in tr["round_trip_ms"]]
         alls = [tr["all_ms"] for tr in t]
         pub, p_sel, p_all = (percentiles(v)["p50"] for v in ([tr["publish_ms"] for tr in t], sel, alls))
         rows.append([res["robots"], res["link"], len(t), f"{pub:.0f}", f"{p_sel:.0f}", f"{max(sel):.0f}",

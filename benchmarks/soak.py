@@ -185,7 +185,7 @@ def malformed_requests() -> list[tuple[str, bytes]]:
         (P.SELECT, P.pack({"task": "no-such-task-v3"})),
         (P.SELECT, P.pack({"task": 7})),
         (P.STATUS, b"\x93\x01\x02\x03"),
-        (P.ADD, P.pack({"task": "soak-bad-v3", "bundle": b"not a safetensors file"})),
+        (P.ADD, P.pack({"task": "soak-bad-v3", "adapter": b"not a safetensors file"})),
     ]
 
 

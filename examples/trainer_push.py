@@ -1,6 +1,6 @@
 """Push a freshly trained adapter to a running robot (what ``policylib push`` does).
 
-The adapter bundle (a safetensors file written by ``policylib finetune``) is sent to
+The adapter (a safetensors file written by ``policylib finetune``) is sent to
 ``policylib/<robot>/adapters/add`` with its sha256; the robot verifies it against the base
 it serves, stores it under the task and caches it, then acknowledges the digest. The
 task is selectable from then on (``policylib-supervisor select TASK``).

@@ -18,7 +18,8 @@ from pathlib import Path
 import zenoh
 from service_helpers import REPO, stop_server, subprocess_env
 
-from policylib.serve import protocol, zconfig
+from adapters_store.names import digest_of
+from policylib.serve import zconfig
 from policylib.serve.protocol import registry as rp
 
 #: Seconds a robot's fetch may take in these tests (a stalled transfer is abandoned after it).
@@ -161,7 +162,7 @@ class HostileRegistry:
         self, endpoint: str | None, bundle: bytes, mode: str, chunk: int = 16 * 1024, config: zenoh.Config | None = None
     ) -> None:
         self.bundle, self.mode, self.chunk = bundle, mode, chunk
-        self.digest = protocol.bundle_digest(bundle)
+        self.digest = digest_of(bundle)
         self.held: list[zenoh.Query] = []  # stalled queries, kept so zenoh does not finish them
         self.object_queries = 0
         self.session = zenoh.open(config or zconfig.client_config([endpoint], mode="client"))

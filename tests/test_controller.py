@@ -25,6 +25,7 @@ import pytest
 import zenoh
 from service_helpers import TASKS, _variant, build_library, client_for, offline_actions, start_server, stop_server
 
+from adapters_store.names import digest_of
 from policylib.errors import BadPolicyError, ConfigError, ServiceTimeout
 from policylib.serve import protocol as P
 from policylib.serve import zconfig
@@ -222,7 +223,7 @@ def test_new_adapter_of_the_same_task_mid_episode_is_refused(lib, store_copy, tm
             def push_and_select_at_10(steps: int) -> None:
                 if steps == 10:
                     trainer.add_adapter(TASKS[0], variant)
-                    assert trainer.select(TASKS[0]).adapter == P.bundle_digest(variant)
+                    assert trainer.select(TASKS[0]).adapter == digest_of(variant)
 
             env = FakeArm(push_and_select_at_10)
             loop = ControlLoop(client, FailSafe(hz=HZ, miss_limit=K))

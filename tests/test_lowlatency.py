@@ -186,15 +186,15 @@ def test_a_lowlatency_client_refuses_a_bundle_above_the_limit(library, ll_server
 def test_a_default_client_pushes_the_bundle_to_a_lowlatency_server(library, ll_server):
     from service_helpers import EXTRA_TASK
 
+    from adapters_store.names import digest_of
     from policylib.serve.client import PolicyClient
-    from policylib.serve.protocol import bundle_digest
 
     server, endpoint = ll_server
     with PolicyClient("ll", zconfig.client_config([endpoint]), timeout=10) as client:
         assert not client.lowlatency
         client.wait_ready(timeout=60)
         reply = client.add_adapter(EXTRA_TASK, library.extra_bundle, timeout=60)
-        assert reply.adapter == bundle_digest(library.extra_bundle)
+        assert reply.adapter == digest_of(library.extra_bundle)
         assert client.select(EXTRA_TASK).adapter == reply.adapter
     assert server.store.refs()[EXTRA_TASK] == reply.adapter
 

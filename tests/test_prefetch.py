@@ -17,6 +17,7 @@ from fleet_helpers import Fleet, HostileRegistry, robot_store, supervisor_run
 from service_helpers import EXTRA_TASK, TASKS, _variant, build_library, client_for, start_server, stop_server
 
 from adapters_store import Store
+from adapters_store.names import digest_of
 from policylib.serve import protocol, zconfig
 from policylib.serve.client import PolicyClient
 from supervisor.api import Plan, PlanStep, Supervisor
@@ -251,7 +252,7 @@ def test_prefetch_of_a_corrupt_registry_object_is_refused_and_keeps_the_active_t
     finally:
         hostile.close()
     store = Store(bare.root / "ph1-store")
-    assert store.ref(EXTRA_TASK) is None and not store.has(protocol.bundle_digest(bundle))
+    assert store.ref(EXTRA_TASK) is None and not store.has(digest_of(bundle))
 
 
 def test_a_plan_whose_next_task_cannot_be_prefetched_says_so_and_its_select_fails(lib, served, tmp_path):

@@ -13,6 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from adapters_store.names import digest_of
 from policylib.serve import protocol as P
 
 REPO = Path(__file__).resolve().parents[1]
@@ -154,9 +155,15 @@ def test_control_messages_round_trip(task, select_ms, cached, bundle):
     assert P.decode_request(P.SELECT, P.encode(sel)) == sel
     rep = P.SelectReply(task=task, adapter=DIGEST, select_ms=select_ms, cached=cached)
     assert P.decode_reply(P.SELECT, P.encode(rep)) == rep and rep.swap_ms == select_ms  # the older name, beside it
-    add = P.AddRequest(task=task, bundle=bundle, digest=P.bundle_digest(bundle))
-    assert P.decode_request(P.ADD, P.encode(add)) == add
-    assert P.decode_request(P.ADD, P.encode(P.AddRequest(task=task, bundle=bundle))).digest is None
+    add = P.AddRequest(task=task, adapter=bundle, digest=digest_of(bundle))
+    assert P.decode_request(P.ADD, P.encode(add)) == add and P.unpack(P.encode(add), P.ADD).keys() == {
+        "task",
+        "adapter",
+        "digest",
+    }
+    assert P.decode_request(P.ADD, P.encode(P.AddRequest(task=task, adapter=bundle))).digest is None
+    older = P.pack({"task": task, "bundle": bundle})  # the older name of the field, read for one release
+    assert P.decode_request(P.ADD, older).adapter == bundle
     added = P.AddReply(task=task, adapter=DIGEST, existed=cached)
     assert P.decode_reply(P.ADD, P.encode(added)) == added
     st_ = P.StatusReply(
@@ -318,15 +325,28 @@ def test_obs_of_other_length_or_dtype_decodes_for_the_runtime_to_reject():
     assert P.decode_act(msgpack.packb({"obs": [2**64 - 1] * 39}))[0].dtype == np.float32
 
 
+def test_publish_request_names_the_adapter_and_reads_the_older_name():
+    from policylib.serve.protocol import registry as rp
+
+    data = b"adapter bytes"
+    req = rp.PublishRequest(task="t", adapter=data, digest=digest_of(data))
+    assert P.unpack(rp.encode_message(req), P.ADD).keys() == {"task", "adapter", "digest"}
+    older = P.pack({"task": "t", "bundle": data, "digest": digest_of(data)})
+    assert rp.decode_registry_request(rp.PUBLISH, older) == req
+    with pytest.raises(P.BadRequest, match="registry publish request: adapter: Field required"):
+        rp.decode_registry_request(rp.PUBLISH, P.pack({"task": "t", "digest": digest_of(data)}))
+
+
 @pytest.mark.parametrize(
     ("endpoint", "obj", "match"),
     [
         (P.SELECT, {}, "task: Field required"),
         (P.SELECT, {"task": ""}, "task: String should have at least 1 character"),
         (P.SELECT, {"task": 5}, "task: Input should be a valid string"),
-        (P.ADD, {"task": "t"}, "bundle: Field required"),
+        (P.ADD, {"task": "t"}, "adapter: Field required"),
+        (P.ADD, {"task": "t", "adapter": "not-bytes"}, "adapter: Input should be a valid bytes"),
         (P.ADD, {"task": "t", "bundle": "not-bytes"}, "bundle: Input should be a valid bytes"),
-        (P.ADD, {"task": "t", "bundle": b"x", "digest": "md5:00"}, "digest: String should match pattern"),
+        (P.ADD, {"task": "t", "adapter": b"x", "digest": "md5:00"}, "digest: String should match pattern"),
     ],
 )
 def test_control_decode_errors(endpoint, obj, match):

@@ -13,6 +13,7 @@ from fleet_helpers import Fleet, policylib_run
 from service_helpers import EXTRA_TASK, TASKS, _variant, build_library
 
 from adapters_store import Store
+from adapters_store.names import digest_of
 from policylib.errors import RemoteRegistryUnreachable, RemoteUnknownTask
 from policylib.serve import protocol, zconfig
 from policylib.serve.client import PolicyClient
@@ -42,7 +43,7 @@ def client(fleet, robot: str) -> PolicyClient:
 
 
 def publish(fleet, bundle: bytes, task: str) -> str:
-    f = fleet.root / f"{task}-{protocol.bundle_digest(bundle)[7:15]}.safetensors"
+    f = fleet.root / f"{task}-{digest_of(bundle)[7:15]}.safetensors"
     f.write_bytes(bundle)
     proc = policylib_run("publish", str(f), "--task", task, "--connect", fleet.endpoint, "--mode", "client")
     assert proc.returncode == 0, proc.stderr
@@ -51,7 +52,7 @@ def publish(fleet, bundle: bytes, task: str) -> str:
 
 def test_publish_once_then_three_robots_fetch_the_same_digest(fleet, lib):
     digest = publish(fleet, lib.extra_bundle, EXTRA_TASK)
-    assert digest == protocol.bundle_digest(lib.extra_bundle)
+    assert digest == digest_of(lib.extra_bundle)
     acks = {}
     for r in ROBOTS:
         with client(fleet, r) as c:

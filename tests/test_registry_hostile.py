@@ -14,8 +14,9 @@ from fleet_helpers import Fleet, HostileRegistry
 from service_helpers import EXTRA_TASK, TASKS, _variant, build_library
 
 from adapters_store import Store
+from adapters_store.names import digest_of
 from policylib.errors import RemoteCorruptAdapter, RemoteRegistryUnreachable
-from policylib.serve import protocol, zconfig
+from policylib.serve import zconfig
 from policylib.serve.client import PolicyClient
 
 ROBOT = "rh"
@@ -64,7 +65,7 @@ def test_a_hostile_registry_is_refused_and_the_previous_task_serves(world, mode)
     finally:
         hostile.close()
     store = Store(world.root / f"{ROBOT}-store")
-    assert store.ref(EXTRA_TASK) is None and not store.has(protocol.bundle_digest(bundle))
+    assert store.ref(EXTRA_TASK) is None and not store.has(digest_of(bundle))
 
 
 def test_the_same_robot_fetches_from_an_honest_registry_afterwards(world):
@@ -73,7 +74,7 @@ def test_the_same_robot_fetches_from_an_honest_registry_afterwards(world):
     try:
         with _client(world) as c:
             ack = c.select(EXTRA_TASK)
-            assert (ack.adapter, ack.fetched) == (protocol.bundle_digest(bundle), True)
+            assert (ack.adapter, ack.fetched) == (digest_of(bundle), True)
             assert honest.object_queries == -(-len(bundle) // honest.chunk)  # chunk by chunk
             c.select(TASKS[0])
     finally:

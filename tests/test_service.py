@@ -32,6 +32,7 @@ from service_helpers import (
     subprocess_env,
 )
 
+from adapters_store.names import digest_of
 from policylib.errors import ConfigError
 from policylib.serve import protocol as P
 from policylib.serve import zconfig
@@ -102,7 +103,7 @@ def test_tasks_give_different_actions(lib):
 
 def test_add_adapter_then_select_it(lib, client):
     reply = client.add_adapter(EXTRA_TASK, lib.extra_bundle)
-    assert reply.task == EXTRA_TASK and reply.adapter == P.bundle_digest(lib.extra_bundle) and not reply.existed
+    assert reply.task == EXTRA_TASK and reply.adapter == digest_of(lib.extra_bundle) and not reply.existed
     assert EXTRA_TASK in client.status().tasks and EXTRA_TASK in client.status().cached_tasks
     ack = client.select(EXTRA_TASK)
     assert ack.adapter == reply.adapter and ack.cached
@@ -252,8 +253,8 @@ def test_select_without_task(client):
     _raw_error(client, P.SELECT, None, "bad_request", "select needs a payload")
 
 
-def _add_payload(task: str, bundle: bytes, digest: str | None = None) -> bytes:
-    m = {"task": task, "bundle": bundle}
+def _add_payload(task: str, adapter: bytes, digest: str | None = None, field: str = "adapter") -> bytes:
+    m = {"task": task, field: adapter}
     if digest is not None:
         m["digest"] = digest
     return msgpack.packb(m, use_bin_type=True)
@@ -272,7 +273,7 @@ def test_add_corrupted_bundles(lib, client):
     _raw_error(
         client,
         P.ADD,
-        _add_payload("corrupt-v3", bytes(flipped), P.bundle_digest(good)),
+        _add_payload("corrupt-v3", bytes(flipped), digest_of(good)),
         "corrupt_adapter",
         "not the announced",
     )
@@ -290,6 +291,16 @@ def test_add_corrupted_bundles(lib, client):
         "digest: String should match pattern",
     )
     assert "corrupt-v3" not in client.status().tasks
+
+
+def test_add_reads_the_older_field_name_bundle(lib, client):
+    """A controller that still names the adapter's bytes ``bundle`` (the older name) is served."""
+    good = lib.bundles[TASKS[1]]
+    reply = P.decode_reply(
+        P.ADD, client.request(P.ADD, _add_payload("older-name-v3", good, field="bundle"), timeout=30)
+    )
+    assert (reply.task, reply.adapter) == ("older-name-v3", digest_of(good))
+    assert "older-name-v3" in client.status().tasks
 
 
 def test_client_refuses_oversize_bundle_locally(client):

@@ -34,6 +34,7 @@ import numpy as np
 import zenoh
 
 from adapters_store.formats import ParsedObject
+from adapters_store.names import digest_of
 from adapters_store.readers import read_input_file
 from policylib.errors import BadReply, ProtocolError, ServiceTimeout, TooLarge
 from policylib.serve import protocol, zconfig
@@ -69,7 +70,7 @@ DISCOVERY_TIMEOUT = 2.0
 ALIVE_ANY = f"{protocol.KEY_PREFIX}/*/{protocol.ALIVE}"
 
 
-def bundle_of(adapter: bytes | Path | str | ParsedObject) -> tuple[bytes, str]:
+def adapter_payload(adapter: bytes | Path | str | ParsedObject) -> tuple[bytes, str]:
     """An adapter to send and its digest, hashed once: the bytes given, those of a parsed file (whose
     digest is known), or those of a file, read with the store's one bounded reader (a regular file
     of at most :data:`adapters_store.MAX_OBJECT_BYTES`, as ``add-adapter`` reads; a FIFO or a
@@ -80,7 +81,7 @@ def bundle_of(adapter: bytes | Path | str | ParsedObject) -> tuple[bytes, str]:
     if isinstance(adapter, ParsedObject):
         return adapter.data, str(adapter.digest)
     data = read_input_file(adapter, what="the adapter file") if isinstance(adapter, (str, Path)) else bytes(adapter)
-    return data, protocol.bundle_digest(data)
+    return data, str(digest_of(data))
 
 
 def waited_phrase(t0: float, timeout: float) -> str:
@@ -281,13 +282,13 @@ class PolicyClient:
     def add_adapter(
         self,
         task: str,
-        bundle: bytes | Path | str | ParsedObject,
+        adapter: bytes | Path | str | ParsedObject,
         timeout: float | None = None,
         signature: bytes | None = None,
     ) -> protocol.AddReply:
-        """Push an adapter bundle (bytes, a file path or a parsed file) for ``task``; returns the stored digest.
+        """Push an adapter (bytes, a file path or a parsed file) for ``task``; returns the stored digest.
 
-        The bundle's sha256 is sent along so the server detects corruption in transit.
+        The adapter's sha256 is sent along so the server detects corruption in transit.
 
         :param signature: the adapter's detached signature document (``policylib sign``); a
             robot with a trust policy refuses an adapter without a valid one.
@@ -295,10 +296,10 @@ class PolicyClient:
             :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD` (a rank-8 adapter already is).
         :raises RemoteIncompatibleAdapter, RemoteCorruptAdapter, RemoteUntrustedAdapter, ServiceTimeout:
         """
-        return self._add(task, *bundle_of(bundle), timeout, signature)
+        return self._add(task, *adapter_payload(adapter), timeout, signature)
 
     def _add(self, task: str, data: bytes, digest: str, timeout: float | None, signature: bytes | None):
-        req = protocol.encode(protocol.AddRequest(task=task, bundle=data, digest=digest, signature=signature or None))
+        req = protocol.encode(protocol.AddRequest(task=task, adapter=data, digest=digest, signature=signature or None))
         protocol.check_size(ADD, len(req))
         reply = self.request(ADD, req, ADD_TIMEOUT if timeout is None else timeout)
         return protocol.decode_reply(ADD, reply)  # type: ignore[return-value]
@@ -438,7 +439,7 @@ def push_adapter(
     :raises ServiceError: the robot refused the adapter (code says why) or did not answer.
     :raises adapters_store.BadInputFile: the file is missing, not a regular file, too large or unreadable.
     """
-    data, digest = bundle_of(path)
+    data, digest = adapter_payload(path)
     with PolicyClient(robot, config, timeout=timeout) as client:
         client.wait_ready(timeout=min(timeout, 10.0))
         ack = client._add(task, data, digest, timeout, signature)

@@ -26,7 +26,7 @@ from typing import Any
 
 import zenoh
 
-from adapters_store import formats
+from adapters_store import digest_of, formats
 from policylib.errors import BadRequest, RegistryUnreachable
 from policylib.serve import protocol, zconfig
 from policylib.serve.protocol import registry as rp
@@ -90,17 +90,17 @@ class RegistryServer:
         """Store an adapter (validated against the store's base) under its task, and its signature."""
         from policylib.trust import parse_signature
 
-        got = protocol.bundle_digest(req.bundle)
+        got = str(digest_of(req.adapter))
         if got != req.digest:
-            raise protocol.DigestMismatch(f"bundle hashes to {got}, not the announced {req.digest}")
+            raise protocol.DigestMismatch(f"adapter hashes to {got}, not the announced {req.digest}")
         if req.signature is not None and parse_signature(req.signature).statement.adapter != got:
             raise protocol.BadRequest(f"the signature sent does not cover adapter {got}")
         source = f"published {got[:19]}"
         with self._lock:
-            res = self.store.add_adapter(formats.parse_object(req.bundle, source=source, digest=got), req.task)
+            res = self.store.add_adapter(formats.parse_object(req.adapter, source=source, digest=got), req.task)
             if req.signature is not None:
                 self.store.add_signature(res.adapter, req.signature)
-        logger.info("published %s for task %s (%d bytes)", got, req.task, len(req.bundle))
+        logger.info("published %s for task %s (%d bytes)", got, req.task, len(req.adapter))
         return rp.PublishReply(task=req.task, adapter=got, existed=bool(res.existed), previous=res.previous)
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -172,7 +172,7 @@ REF, OBJECT, SIGNATURES, PUBLISH = rp.REF, rp.OBJECT, rp.SIGNATURES, rp.PUBLISH
 
 
 def publish_adapter(
-    bundle: bytes | formats.ParsedObject,
+    adapter: bytes | formats.ParsedObject,
     task: str,
     config: zenoh.Config | None = None,
     *,
@@ -181,7 +181,7 @@ def publish_adapter(
 ) -> rp.PublishReply:
     """Publish an adapter to the registry (``policylib publish``).
 
-    :param bundle: the adapter file's bytes, or the file parsed (whose digest is known).
+    :param adapter: the adapter file's bytes, or the file parsed (whose digest is known).
     :param task: the task to publish it under.
     :param config: the zenoh config (default :func:`policylib.serve.zconfig.client_config`).
     :param signature: its detached signature document.
@@ -191,13 +191,13 @@ def publish_adapter(
     :raises RegistryUnreachable: no registry answered within ``timeout`` (a query that nothing
         serves is retried until then: a registry may be starting), or the registry stalled.
     """
-    from policylib.serve.client import bundle_of
+    from policylib.serve.client import adapter_payload
     from policylib.serve.fetch import EMPTY_ANSWER_GRACE, RegistryClient
 
-    data, digest = bundle_of(bundle)
+    data, digest = adapter_payload(adapter)
     if len(data) > rp.MAX_OBJECT:
         raise protocol.TooLarge(f"the adapter is {len(data)} bytes, above the registry's {rp.MAX_OBJECT}")
-    req = rp.PublishRequest(task=task, bundle=data, digest=digest, signature=signature)
+    req = rp.PublishRequest(task=task, adapter=data, digest=digest, signature=signature)
     payload = rp.encode_message(req)
     end = time.monotonic() + timeout
     with RegistryClient(config if config is not None else zconfig.client_config()) as client:

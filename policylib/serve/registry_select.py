@@ -6,7 +6,7 @@
 2. when the robot holds no adapter for the task, or holds one that the ref's history lists
    as an earlier version, fetch the ref's object (bounded chunks, one deadline:
    :meth:`~policylib.serve.fetch.RegistryClient.fetch`);
-3. check it as ``adapters/add`` does (:func:`~policylib.serve.intake.check_bundle`: digest,
+3. check it as ``adapters/add`` does (:func:`~policylib.serve.intake.check_adapter`: digest,
    safetensors adapter, the robot's base, tensors and metadata) and against the trust
    policy with the registry's signatures (:meth:`~policylib.serve.trustcheck.AdapterTrust.accept_push`);
 4. store it (``Store.add_adapter``: whole or not at all) with the signature that passed;
@@ -31,7 +31,7 @@ from adapters_store.errors import UnknownTask
 from policylib.errors import RegistryUnreachable, ServiceError, UntrustedAdapterError
 from policylib.serve import protocol
 from policylib.serve.fetch import DEFAULT_FETCH_DEADLINE, RegistryClient
-from policylib.serve.intake import check_bundle
+from policylib.serve.intake import check_adapter
 
 logger = logging.getLogger(__name__)
 
@@ -111,8 +111,8 @@ class RegistrySelect:
     def _fetch_and_store(self, service, task: str, ref) -> None:
         """Fetch, check and store the ref's adapter (nothing is stored unless every check passes)."""
         runtime, trust = service.runtime, service.options.trust
-        bundle = self.client.fetch(ref.digest, ref.size, self.deadline_s)
-        adapter = check_bundle(bundle, ref.digest, runtime.fleet.base_digest, runtime.fleet.base_meta)
+        data = self.client.fetch(ref.digest, ref.size, self.deadline_s)
+        adapter = check_adapter(data, ref.digest, runtime.fleet.base_digest, runtime.fleet.base_meta)
         digest = str(adapter.digest)
         try:
             documents = self.client.signatures(digest)
@@ -123,8 +123,8 @@ class RegistrySelect:
         res = runtime.fleet.store.add_adapter(adapter, task, source=f"fetched {digest[:19]}")
         for document in keep:
             runtime.fleet.store.add_signature(adapter, document)
-        logger.info("robot %s stored %s for %s from the registry (%d bytes)", service.robot, digest, task, len(bundle))
-        service.publish("adapter_added", task=task, adapter=digest, previous=res.previous, size=len(bundle))
+        logger.info("robot %s stored %s for %s from the registry (%d bytes)", service.robot, digest, task, len(data))
+        service.publish("adapter_added", task=task, adapter=digest, previous=res.previous, size=len(data))
 
     @staticmethod
     def _trusted(trust, task: str, adapter, documents: list[bytes]) -> list[bytes]:

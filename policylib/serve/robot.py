@@ -38,7 +38,7 @@ from policylib.errors import BadRequest
 from policylib.serve import protocol, zconfig
 from policylib.serve.actwait import QueryPoller, WarmPoller, warm_up
 from policylib.serve.inbox import Inbox
-from policylib.serve.intake import check_bundle
+from policylib.serve.intake import check_adapter
 from policylib.serve.options import ServiceOptions
 from policylib.serve.prefetch import prefetch
 from policylib.serve.protocol import ACT, ADD, PREFETCH, SELECT, STATUS, Keys
@@ -431,25 +431,25 @@ class RobotService:
 
     # -- adapters/add ------------------------------------------------------------------
     def add_adapter(
-        self, task: str, bundle: bytes, digest: str | None = None, signature: bytes | None = None
+        self, task: str, data: bytes, digest: str | None = None, signature: bytes | None = None
     ) -> protocol.AddReply:
-        """Verify an adapter bundle against the server's base, store it under ``task``, cache it.
+        """Verify an adapter against the server's base, store it under ``task``, cache it.
 
         The store and the cache are the server's: every robot it serves can select the task next.
 
         :param task: the task name to store it under.
-        :param bundle: the adapter file's bytes.
+        :param data: the adapter file's bytes.
         :param digest: the sha256 digest announced with it (checked when given).
         :param signature: its detached signature document, stored with it.
         :raises DigestMismatch, AdapterError, IncompatibleAdapterError: see
-            :func:`policylib.serve.intake.check_bundle`.
+            :func:`policylib.serve.intake.check_adapter`.
         :raises UntrustedAdapterError: refused by the trust policy
             (:meth:`policylib.serve.trustcheck.AdapterTrust.accept_push`).
         :raises adapters_store.StoreError: invalid task name or tensors, or the store write failed.
         :return: the reply (stored digest, whether it was stored already).
         """
         store, trust = self.options.store, self.options.trust
-        adapter = check_bundle(bundle, digest, self.runtime.fleet.base_digest, self.runtime.fleet.base_meta)
+        adapter = check_adapter(data, digest, self.runtime.fleet.base_digest, self.runtime.fleet.base_meta)
         new_signature = trust.accept_push(task, adapter, signature)
         res = store.add_adapter(adapter, task)
         if new_signature is not None:
@@ -459,18 +459,18 @@ class RobotService:
             "added adapter %s for task %s (%d bytes%s)",
             res.digest,
             task,
-            len(bundle),
+            len(data),
             ", already stored" if res.existed else "",
         )
-        self.publish("adapter_added", task=task, adapter=str(res.digest), previous=res.previous, size=len(bundle))
+        self.publish("adapter_added", task=task, adapter=str(res.digest), previous=res.previous, size=len(data))
         previous = str(res.previous) if res.previous else None
         return protocol.AddReply(task=task, adapter=str(res.digest), existed=bool(res.existed), previous=previous)
 
     def _handle_add(self, data: bytes | None) -> bytes:
         if data is None:
-            raise BadRequest('adapters/add needs a payload: {"task": <name>, "bundle": <bytes>}')
+            raise BadRequest('adapters/add needs a payload: {"task": <name>, "adapter": <bytes>}')
         req = protocol.decode_request(ADD, data)
-        return protocol.encode(self.add_adapter(req.task, req.bundle, req.digest, req.signature))
+        return protocol.encode(self.add_adapter(req.task, req.adapter, req.digest, req.signature))
 
     def _handle_prefetch(self, data: bytes | None) -> bytes:
         if data is None:

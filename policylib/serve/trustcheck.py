@@ -131,7 +131,7 @@ class AdapterTrust:
 
         :param task: the task the adapter is pushed for.
         :param adapter: the pushed adapter, validated against the base the robot serves
-            (:func:`policylib.serve.intake.check_bundle`): its digest and base digest are checked.
+            (:func:`policylib.serve.intake.check_adapter`): its digest and base digest are checked.
         :param signature: the signature document sent along, if any.
         :raises UntrustedAdapterError: a trust policy is on and neither the signature sent nor
             a stored one is valid; or, without one, a signature that is malformed or about

@@ -407,14 +407,3 @@ def decode_event(data: bytes | bytearray | memoryview) -> Event:
         return Event.model_validate(obj)
     except ValidationError as e:
         raise BadRequest(f"events: {error_message(e)}") from None
-
-
-def bundle_digest(bundle: bytes) -> str:
-    """``sha256:<hex>`` of an adapter file's bytes (what the store names it).
-
-    :param bundle: the adapter bytes.
-    :return: the digest.
-    """
-    from adapters_store.names import digest_of
-
-    return str(digest_of(bundle))

@@ -5,7 +5,7 @@ Key expressions (``<robot>`` is a robot id, see :func:`validate_robot`)::
     policylib/<robot>/act            queryable     act request -> act reply
     policylib/<robot>/select         queryable     {"task"} -> {"task", "adapter", "select_ms", "cached"}
     policylib/<robot>/status         queryable     {} -> status reply
-    policylib/<robot>/adapters/add   queryable     {"task", "bundle", "digest"?} -> {"task", "adapter", "existed"}
+    policylib/<robot>/adapters/add   queryable     {"task", "adapter", "digest"?} -> {"task", "adapter", "existed"}
     policylib/<robot>/prefetch       queryable     {"tasks": [...]} -> {"results": [...], "active_task", "adapter"}
     policylib/<robot>/events         publication   the server's event maps ({"event": ..., ...})
     policylib/<robot>/events/controller  publication   the controller's event maps (episode reports)

@@ -15,7 +15,7 @@ import time
 from typing import Annotated, Any, Literal, NamedTuple
 
 import numpy as np
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+from pydantic import AliasChoices, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 from policylib import __version__
 from policylib.errors import BadObservation
@@ -111,6 +111,10 @@ def _action(value: Any) -> Any:
 
 
 # --------------------------------------------------------------------------- messages
+
+#: The adapter bytes of a push (``adapters/add``, the registry's ``publish``): ``adapter``, or
+#: ``bundle``, its older name, read for one release.
+ADAPTER_FIELD = AliasChoices("adapter", "bundle")
 
 _TaskName = Annotated[str, Field(min_length=1, max_length=MAX_TASK_LEN)]
 _Digest = Annotated[str, Field(pattern=DIGEST_RE.pattern)]
@@ -246,12 +250,13 @@ class StatusReply(Message):
 
 
 class AddRequest(Message):
-    """``adapters/add`` request: an adapter (safetensors bytes, the ``bundle`` field) for ``task``,
+    """``adapters/add`` request: an adapter (the safetensors file's bytes) for ``task``,
     optionally with its detached ``signature`` document (:mod:`policylib.trust.statement`),
-    which the robot checks against its trust policy and stores beside the adapter."""
+    which the robot checks against its trust policy and stores beside the adapter.
+    ``bundle``, the older name of the ``adapter`` field, is read for one release."""
 
     task: _TaskName
-    bundle: bytes = Field(min_length=1)
+    adapter: bytes = Field(min_length=1, validation_alias=ADAPTER_FIELD)
     digest: _Digest | None = None
     signature: bytes | None = Field(None, min_length=1)
 

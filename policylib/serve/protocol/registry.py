@@ -5,7 +5,7 @@ Key expressions (one registry or several replicas of one store declare the same 
     policylib/registry/ref         queryable  {"task"} -> {"task", "digest", "size", "history"}
     policylib/registry/object      queryable  {"digest", "offset", "length"} -> {"digest", "size", "offset", "data"}
     policylib/registry/signatures  queryable  {"digest"} -> {"digest", "signatures": [<bin>, ...]}
-    policylib/registry/publish     queryable  {"task", "bundle", "digest", "signature"?} -> {"task", "adapter", "existed", "previous"}
+    policylib/registry/publish     queryable  {"task", "adapter", "digest", "signature"?} -> {"task", "adapter", "existed", "previous"}
 
 ``publish`` is the registry's only write. An object travels in chunks of at most
 :data:`MAX_CHUNK` bytes, asked for one by one, and never more than :data:`MAX_OBJECT`
@@ -22,7 +22,7 @@ from pydantic import Field, ValidationError
 from policylib.errors import BadReply, BadRequest, TooLarge
 from policylib.serve.protocol.codec import _unpack_limits, pack
 from policylib.serve.protocol.keys import KEY_PREFIX, MAX_TASK_LEN, KiB, MiB
-from policylib.serve.protocol.messages import DIGEST_RE, Message
+from policylib.serve.protocol.messages import ADAPTER_FIELD, DIGEST_RE, Message
 
 #: The robot id chunk the registry's keys use (no robot may be called this).
 REGISTRY = "registry"
@@ -129,10 +129,11 @@ class SignaturesReply(Message):
 
 
 class PublishRequest(Message):
-    """``publish`` request: an adapter file for ``task`` and, optionally, its signature document."""
+    """``publish`` request: an adapter file for ``task`` and, optionally, its signature document
+    (``bundle``, the older name of ``adapter``, is read for one release)."""
 
     task: _Task
-    bundle: bytes = Field(min_length=1)
+    adapter: bytes = Field(min_length=1, validation_alias=ADAPTER_FIELD)
     digest: _Digest
     signature: bytes | None = Field(None, min_length=1)
 
