@@ -74,7 +74,7 @@ def test_a_chunk_query_that_ends_empty_after_a_while_is_asked_again(world):
     try:
         with _client(world) as c:
             ack = c.select(EXTRA_TASK)
-            assert (ack.adapter, ack.fetched) == (protocol.bundle_digest(bundle), True)
+            assert (ack.adapter, ack.fetched) == (digest_of(bundle), True)
             assert registry.object_queries == -(-len(bundle) // registry.chunk) + 1  # the empty one asked again
             c.select(TASKS[0])
     finally:

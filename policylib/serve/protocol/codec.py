@@ -129,17 +129,25 @@ def unpack(data: bytes | bytearray | memoryview, endpoint: str, *, reply: bool =
     """
     if not reply:
         check_size(endpoint, len(data))
+    return unpack_map(data, (REPLY_LIMITS if reply else UNPACK_LIMITS)[endpoint], f"{endpoint} payload")
+
+
+def unpack_map(data: bytes | bytearray | memoryview, limits: dict[str, Any], what: str) -> dict[str, Any]:
+    """Unpack one msgpack map with ``limits`` (:func:`_unpack_limits`); ``what`` names it in the errors.
+
+    :raises BadRequest: anything that is not exactly one well-formed msgpack map.
+    """
     try:
-        obj = msgpack.unpackb(data, **(REPLY_LIMITS if reply else UNPACK_LIMITS)[endpoint])
+        obj = msgpack.unpackb(data, **limits)
     except ProtocolError:
         raise
     except Exception as e:  # msgpack raises ValueError, TypeError, UnicodeDecodeError, StackError, ...
         if "max_ext_len" in str(e):
-            raise BadRequest(f"msgpack ext types are not allowed in {endpoint} payloads") from None
+            raise BadRequest(f"msgpack ext types are not allowed in {what}s") from None
         detail = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
-        raise BadRequest(f"malformed msgpack in {endpoint} payload ({detail})") from None
+        raise BadRequest(f"malformed msgpack in {what} ({detail})") from None
     if not isinstance(obj, dict):
-        raise BadRequest(f"{endpoint} payload must be a msgpack map, got {type(obj).__name__}")
+        raise BadRequest(f"{what} must be a msgpack map, got {type(obj).__name__}")
     return obj
 
 
@@ -307,6 +315,7 @@ def encode(message: Message) -> bytes:
 
 
 def _validate(model: type[Message], obj: dict[str, Any], endpoint: str) -> Message:
+    """``obj`` as a ``model`` (:class:`BadObservation` or :class:`BadRequest` naming ``endpoint``)."""
     try:
         return model.model_validate(obj)
     except ValidationError as e:

@@ -3,7 +3,8 @@
 The server turns any exception raised while serving a request into an error reply with
 :func:`code_of` and :func:`error_message`; a client turns an error reply back into the
 ``Remote*`` exception of its code with :func:`service_error`. The exception classes
-themselves are defined in :mod:`policylib.errors`; the ``Remote*`` ones are re-exported here.
+themselves are defined in :mod:`policylib.errors` (the ``Remote*`` ones are re-exported by
+:mod:`policylib.serve.protocol`).
 
 A policylib exception carries its own code (the ``code`` class attribute). The store's
 exceptions (:mod:`adapters_store.errors`) and pydantic's ``ValidationError`` know nothing
@@ -17,71 +18,16 @@ from types import MappingProxyType
 
 from pydantic import ValidationError
 
-from policylib.errors import (
-    ErrorCode,
-    PolicylibError,
-    RemoteBadObs,
-    RemoteBadPolicy,
-    RemoteBadRequest,
-    RemoteCorruptAdapter,
-    RemoteIncompatibleAdapter,
-    RemoteInternal,
-    RemoteNoActiveTask,
-    RemoteRegistryUnreachable,
-    RemoteStorageError,
-    RemoteTaskMismatch,
-    RemoteTooLarge,
-    RemoteUnknownTask,
-    RemoteUntrustedAdapter,
-    ServiceError,
-)
+from policylib.errors import ErrorCode, PolicylibError, ServiceError
 from policylib.serve.protocol.keys import MAX_STR
-
-__all__ = [
-    "ERROR_CODES",
-    "REMOTE_ERRORS",
-    "RemoteBadObs",
-    "RemoteBadPolicy",
-    "RemoteBadRequest",
-    "RemoteCorruptAdapter",
-    "RemoteIncompatibleAdapter",
-    "RemoteInternal",
-    "RemoteNoActiveTask",
-    "RemoteRegistryUnreachable",
-    "RemoteStorageError",
-    "RemoteTaskMismatch",
-    "RemoteTooLarge",
-    "RemoteUnknownTask",
-    "RemoteUntrustedAdapter",
-    "code_of",
-    "error_message",
-    "foreign_codes",
-    "service_error",
-]
 
 #: Every wire error code, in :class:`ErrorCode` order.
 ERROR_CODES: tuple[str, ...] = tuple(c.value for c in ErrorCode)
 
-#: The client-side exception class of each wire error code (a read-only constant).
+#: The client-side exception class of each wire error code (a read-only constant): the
+#: ``Remote<Code>`` classes of :mod:`policylib.errors`.
 REMOTE_ERRORS: MappingProxyType[str, type[ServiceError]] = MappingProxyType(
-    {
-        c.code: c
-        for c in (
-            RemoteBadRequest,
-            RemoteBadObs,
-            RemoteUnknownTask,
-            RemoteTaskMismatch,
-            RemoteNoActiveTask,
-            RemoteIncompatibleAdapter,
-            RemoteCorruptAdapter,
-            RemoteUntrustedAdapter,
-            RemoteBadPolicy,
-            RemoteStorageError,
-            RemoteTooLarge,
-            RemoteRegistryUnreachable,
-            RemoteInternal,
-        )
-    }
+    {c.code: c for c in ServiceError.__subclasses__() if c.code in ERROR_CODES}
 )
 
 

@@ -15,14 +15,12 @@ Errors are the robot keys' error replies (:func:`~policylib.serve.protocol.codec
 
 from __future__ import annotations
 
-from typing import Annotated, Any
-
 from pydantic import Field, ValidationError
 
 from policylib.errors import BadReply, BadRequest, TooLarge
-from policylib.serve.protocol.codec import _unpack_limits, pack
-from policylib.serve.protocol.keys import KEY_PREFIX, MAX_TASK_LEN, KiB, MiB
-from policylib.serve.protocol.messages import ADAPTER_FIELD, DIGEST_RE, Message
+from policylib.serve.protocol.codec import _unpack_limits, _validate, pack, unpack_map
+from policylib.serve.protocol.keys import KEY_PREFIX, KiB, MiB
+from policylib.serve.protocol.messages import ADAPTER_FIELD, AddReply, Message, _Digest, _TaskName
 
 #: The robot id chunk the registry's keys use (no robot may be called this).
 REGISTRY = "registry"
@@ -71,14 +69,10 @@ def registry_key(endpoint: str) -> str:
     return f"{KEY_PREFIX}/{REGISTRY}/{endpoint}"
 
 
-_Task = Annotated[str, Field(min_length=1, max_length=MAX_TASK_LEN)]
-_Digest = Annotated[str, Field(pattern=DIGEST_RE.pattern)]
-
-
 class RefRequest(Message):
     """``ref`` request: the task whose ref to read."""
 
-    task: _Task
+    task: _TaskName
 
 
 class HistoryEntry(Message):
@@ -132,19 +126,14 @@ class PublishRequest(Message):
     """``publish`` request: an adapter file for ``task`` and, optionally, its signature document
     (``bundle``, the older name of ``adapter``, is read for one release)."""
 
-    task: _Task
+    task: _TaskName
     adapter: bytes = Field(min_length=1, validation_alias=ADAPTER_FIELD)
     digest: _Digest
     signature: bytes | None = Field(None, min_length=1)
 
 
-class PublishReply(Message):
+class PublishReply(AddReply):
     """``publish`` reply: the stored adapter, whether it was stored already, the ref's previous digest."""
-
-    task: str
-    adapter: _Digest
-    existed: bool = False
-    previous: str | None = None
 
 
 _REQUESTS: dict[str, type[Message]] = {
@@ -161,18 +150,6 @@ _REPLIES: dict[str, type[Message]] = {
 }
 
 
-def _unpack(data: bytes, limits: dict[str, Any], what: str) -> dict[str, Any]:
-    import msgpack
-
-    try:
-        obj = msgpack.unpackb(data, **limits)
-    except Exception as e:  # msgpack raises ValueError, TypeError, UnicodeDecodeError, ...
-        raise BadRequest(f"malformed msgpack in {what} ({type(e).__name__}: {e})") from None
-    if not isinstance(obj, dict):
-        raise BadRequest(f"{what} must be a msgpack map, got {type(obj).__name__}")
-    return obj
-
-
 def decode_registry_request(endpoint: str, data: bytes | None) -> Message:
     """Size-check, unpack (bounded) and validate a registry request.
 
@@ -183,12 +160,8 @@ def decode_registry_request(endpoint: str, data: bytes | None) -> Message:
         raise BadRequest(f"registry {endpoint} needs a payload")
     if len(data) > REGISTRY_MAX_PAYLOAD[endpoint]:
         raise TooLarge(f"registry {endpoint} payload is {len(data)} bytes, above {REGISTRY_MAX_PAYLOAD[endpoint]}")
-    obj = _unpack(data, _REQUEST_LIMITS[endpoint], f"registry {endpoint} request")
-    try:
-        return _REQUESTS[endpoint].model_validate(obj)
-    except ValidationError as e:
-        first = e.errors(include_url=False, include_input=False)[0]
-        raise BadRequest(f"registry {endpoint} request: {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+    what = f"registry {endpoint} request"
+    return _validate(_REQUESTS[endpoint], unpack_map(data, _REQUEST_LIMITS[endpoint], what), what)
 
 
 def decode_registry_reply(endpoint: str, data: bytes) -> Message:
@@ -197,7 +170,7 @@ def decode_registry_reply(endpoint: str, data: bytes) -> Message:
     :raises BadReply: anything else than a well-formed reply of the endpoint.
     """
     try:
-        obj = _unpack(data, _REPLY_LIMITS[endpoint], f"registry {endpoint} reply")
+        obj = unpack_map(data, _REPLY_LIMITS[endpoint], f"registry {endpoint} reply")
         return _REPLIES[endpoint].model_validate(obj)
     except (BadRequest, ValidationError) as e:
         raise BadReply(f"malformed registry {endpoint} reply: {e}") from None
