@@ -87,6 +87,11 @@ def _query(keys: Sequence[str]) -> list[Grant]:
     return [Grant(("query",), "ingress", tuple(keys)), Grant(("reply", "declare_queryable"), "egress", tuple(keys))]
 
 
+def _everything(keys: Sequence[str]) -> list[Grant]:
+    """The grants to do anything on ``keys``, both ways."""
+    return [Grant(ALL_MESSAGES, "ingress", tuple(keys)), Grant(ALL_MESSAGES, "egress", tuple(keys))]
+
+
 def view_grants(prefix: str = f"{KEY_PREFIX}/*") -> list[Grant]:
     """The grants of the network views (``policylib robots``, ``events``, ``status --watch --robot '*'``):
     the liveliness tokens and the events of every robot under ``prefix``, asked for with a wildcard.
@@ -128,8 +133,7 @@ def role_rules(robot: str, role: str) -> list[Grant]:
     """
     k = Keys(robot)
     if role in ("operator", SERVER):
-        everything = (f"{KEY_PREFIX}/{robot}/**",)
-        grants = [Grant(ALL_MESSAGES, "ingress", everything), Grant(ALL_MESSAGES, "egress", everything)]
+        grants = _everything([f"{KEY_PREFIX}/{robot}/**"])
         return grants + view_grants() if role == "operator" else grants
     grants = _query([k.status])
     if role == "controller":
@@ -215,6 +219,46 @@ def _san(hosts: Sequence[str]) -> x509.SubjectAlternativeName:
     return x509.SubjectAlternativeName(names)
 
 
+#: The key usages a certificate of policylib never has.
+_UNUSED_KEY_USAGES = dict.fromkeys(
+    ("content_commitment", "key_encipherment", "data_encipherment", "key_agreement", "encipher_only", "decipher_only"),
+    False,
+)
+
+
+def _certificate(
+    cn: str, days: int, issuer: tuple[x509.Certificate, ec.EllipticCurvePrivateKey] | None, hosts: Sequence[str] = ()
+) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    """A new key and its X.509 v3 certificate for ``cn``: a CA's (self-signed, ``issuer`` ``None``) or a
+    leaf's signed by ``issuer`` (the CA's certificate and key, never valid beyond it)."""
+    key = ec.generate_private_key(ec.SECP256R1())
+    ca = issuer is None
+    now = dt.datetime.now(dt.timezone.utc)
+    end = now + dt.timedelta(days=days)
+    builder = (
+        x509.CertificateBuilder()
+        .subject_name(_name(cn))
+        .issuer_name(_name(cn) if issuer is None else issuer[0].subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(hours=1))
+        .not_valid_after(end if issuer is None else min(end, issuer[0].not_valid_after_utc))
+        .add_extension(x509.BasicConstraints(ca=ca, path_length=0 if ca else None), critical=True)
+        .add_extension(
+            x509.KeyUsage(digital_signature=not ca, key_cert_sign=ca, crl_sign=ca, **_UNUSED_KEY_USAGES), critical=True
+        )
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+    )
+    if issuer is not None:
+        usages = [ExtendedKeyUsageOID.CLIENT_AUTH] + ([ExtendedKeyUsageOID.SERVER_AUTH] if hosts else [])
+        builder = builder.add_extension(x509.ExtendedKeyUsage(usages), critical=False).add_extension(
+            x509.AuthorityKeyIdentifier.from_issuer_public_key(issuer[1].public_key()), critical=False
+        )
+    if hosts:
+        builder = builder.add_extension(_san(hosts), critical=False)
+    return builder.sign(key if issuer is None else issuer[1], hashes.SHA256()), key
+
+
 def create_ca(cn: str, days: int = CA_DAYS) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
     """A self-signed CA certificate (``CA:TRUE``, path length 0) and its key.
 
@@ -222,36 +266,7 @@ def create_ca(cn: str, days: int = CA_DAYS) -> tuple[x509.Certificate, ec.Ellipt
     :param days: validity in days.
     :return: ``(certificate, private_key)``.
     """
-    key = ec.generate_private_key(ec.SECP256R1())
-    now = dt.datetime.now(dt.timezone.utc)
-    cert = (
-        x509.CertificateBuilder()
-        .subject_name(_name(cn))
-        .issuer_name(_name(cn))
-        .public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - dt.timedelta(hours=1))
-        .not_valid_after(now + dt.timedelta(days=days))
-        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-        .add_extension(_key_usage(cert_sign=True), critical=True)
-        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
-        .sign(key, hashes.SHA256())
-    )
-    return cert, key
-
-
-def _key_usage(cert_sign: bool) -> x509.KeyUsage:
-    return x509.KeyUsage(
-        digital_signature=not cert_sign,
-        content_commitment=False,
-        key_encipherment=False,
-        data_encipherment=False,
-        key_agreement=False,
-        key_cert_sign=cert_sign,
-        crl_sign=cert_sign,
-        encipher_only=False,
-        decipher_only=False,
-    )
+    return _certificate(cn, days, None)
 
 
 def issue_certificate(
@@ -268,32 +283,10 @@ def issue_certificate(
     :param cn: the common name (the ACL subject).
     :param hosts: host names and IP addresses the leaf serves (subject alternative names and
         the server-auth usage); empty for a client-only certificate.
-    :param days: validity in days.
+    :param days: validity in days (never beyond the CA's).
     :return: ``(certificate, private_key)``.
     """
-    key = ec.generate_private_key(ec.SECP256R1())
-    now = dt.datetime.now(dt.timezone.utc)
-    usages = [ExtendedKeyUsageOID.CLIENT_AUTH] + ([ExtendedKeyUsageOID.SERVER_AUTH] if hosts else [])
-    builder = (
-        x509.CertificateBuilder()
-        .subject_name(_name(cn))
-        .issuer_name(ca_cert.subject)
-        .public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - dt.timedelta(hours=1))
-        .not_valid_after(min(now + dt.timedelta(days=days), ca_cert.not_valid_after_utc))
-        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-        .add_extension(_key_usage(cert_sign=False), critical=True)
-        .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
-        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
-        .add_extension(
-            x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),
-            critical=False,
-        )
-    )
-    if hosts:
-        builder = builder.add_extension(_san(hosts), critical=False)
-    return builder.sign(ca_key, hashes.SHA256()), key
+    return _certificate(cn, days, (ca_cert, ca_key), hosts)
 
 
 def _write_file(path: Path, data: bytes, mode: int) -> None:
@@ -305,14 +298,19 @@ def _write_file(path: Path, data: bytes, mode: int) -> None:
         os.close(fd)
 
 
-def _cert_pem(cert: x509.Certificate) -> bytes:
-    return cert.public_bytes(serialization.Encoding.PEM)
-
-
-def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
-    return key.private_bytes(
-        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+def _write_pem(out: Path, name: str, cert: x509.Certificate, key: ec.EllipticCurvePrivateKey) -> None:
+    """``<name>.pem`` (the certificate) and ``<name>.key`` (its private key, mode 0600) in ``out``."""
+    _write_file(out / f"{name}.pem", cert.public_bytes(serialization.Encoding.PEM), 0o644)
+    pkcs8 = serialization.PrivateFormat.PKCS8
+    _write_file(
+        out / f"{name}.key", key.private_bytes(serialization.Encoding.PEM, pkcs8, serialization.NoEncryption()), 0o600
     )
+
+
+def _write_config(path: Path, header: str, conf: dict[str, Any]) -> Path:
+    """A Zenoh config file: a ``//`` comment line, then the config as JSON."""
+    _write_file(path, f"// {header}\n{json.dumps(conf, indent=2)}\n".encode(), 0o644)
+    return path
 
 
 # --------------------------------------------------------------------------- zenoh configs
@@ -327,7 +325,9 @@ def _endpoint(host: str, port: int) -> str:
     return f"tls/{host}:{port}"
 
 
-def _tls(ca: str, cert: str, key: str, listen: bool) -> dict[str, Any]:
+def tls_config(mode: str, endpoints: Sequence[str], ca: str, cert: str, key: str) -> dict[str, Any]:
+    """A Zenoh config over mutual TLS only, no scouting: a ``client`` connecting to ``endpoints``,
+    or a ``peer`` or ``router`` listening on them, with its certificate and the CA as root."""
     tls: dict[str, Any] = {
         "root_ca_certificate": ca,
         "connect_certificate": cert,
@@ -336,9 +336,14 @@ def _tls(ca: str, cert: str, key: str, listen: bool) -> dict[str, Any]:
         "verify_name_on_connect": True,
         "close_link_on_expiration": True,
     }
-    if listen:
+    if mode != "client":
         tls.update({"listen_certificate": cert, "listen_private_key": key})
-    return tls
+    return {
+        "mode": mode,
+        ("connect" if mode == "client" else "listen"): {"endpoints": list(endpoints)},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"protocols": ["tls"], "tls": tls}},
+    }
 
 
 def server_zenoh_config(
@@ -354,13 +359,7 @@ def server_zenoh_config(
     :param key: path of the server's private key.
     :return: the config, ready for JSON.
     """
-    return {
-        "mode": "peer",
-        "listen": {"endpoints": list(listen)},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"protocols": ["tls"], "tls": _tls(ca, cert, key, listen=True)}},
-        "access_control": access_control(robot, roles),
-    }
+    return {**tls_config("peer", listen, ca, cert, key), "access_control": access_control(robot, roles)}
 
 
 def client_zenoh_config(connect: Sequence[str], ca: str, cert: str, key: str) -> dict[str, Any]:
@@ -372,12 +371,7 @@ def client_zenoh_config(connect: Sequence[str], ca: str, cert: str, key: str) ->
     :param key: path of the role's private key.
     :return: the config, ready for JSON.
     """
-    return {
-        "mode": "client",
-        "connect": {"endpoints": list(connect)},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"protocols": ["tls"], "tls": _tls(ca, cert, key, listen=False)}},
-    }
+    return tls_config("client", connect, ca, cert, key)
 
 
 @dataclass(frozen=True)
@@ -421,10 +415,6 @@ def _check_args(robot: str, roles: Sequence[str], hosts: Sequence[str], port: in
     return roles
 
 
-def _header(what: str, robot: str) -> bytes:
-    return f"// Zenoh config of the {what} of robot {robot!r}, written by `policylib secure init`.\n".encode()
-
-
 def init_secure(
     dir: str | Path,
     robot: str,
@@ -464,23 +454,20 @@ def init_secure(
     listen = tuple(listen or (_endpoint(hosts[0], port),))
     connect = tuple(connect or (_endpoint(hosts[0], port),))
     ca_cert, ca_key = create_ca(f"policylib {robot} CA")
-    _write_file(out / "ca.pem", _cert_pem(ca_cert), 0o644)
-    _write_file(out / "ca.key", _key_pem(ca_key), 0o600)
+    _write_pem(out, "ca", ca_cert, ca_key)
     layout = SecureLayout(out, robot, out / "ca.pem", out / "ca.key", listen=listen, connect=connect)
     for name in names:
         cn = common_name(robot, name)
         cert, key = issue_certificate(ca_cert, ca_key, cn, hosts=hosts if name == SERVER else ())
-        _write_file(out / f"{name}.pem", _cert_pem(cert), 0o644)
-        _write_file(out / f"{name}.key", _key_pem(key), 0o600)
+        _write_pem(out, name, cert, key)
         paths = (str(ref / "ca.pem"), str(ref / f"{name}.pem"), str(ref / f"{name}.key"))
         if name == SERVER:
             conf = server_zenoh_config(robot, roles, listen, *paths)
         else:
             conf = client_zenoh_config(connect, *paths)
-        text = _header(name, robot) + json.dumps(conf, indent=2).encode() + b"\n"
-        _write_file(out / f"{name}.json5", text, 0o644)
+        header = f"Zenoh config of the {name} of robot {robot!r}, written by `policylib secure init`."
+        layout.configs[name] = _write_config(out / f"{name}.json5", header, conf)
         layout.certs[name] = (out / f"{name}.pem", out / f"{name}.key")
-        layout.configs[name] = out / f"{name}.json5"
         layout.common_names[name] = cn
     logger.info("wrote a CA and %d certificates and Zenoh configs for robot %s to %s", len(names), robot, out)
     return layout

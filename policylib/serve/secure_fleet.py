@@ -42,20 +42,20 @@ from policylib.errors import ConfigError, PolicylibError
 from policylib.serve.protocol import KEY_PREFIX, Keys, validate_robot
 from policylib.serve.protocol import registry as rp
 from policylib.serve.secure import (
-    ALL_MESSAGES,
     DEFAULT_HOSTS,
     DEFAULT_PORT,
     Grant,
-    _cert_pem,
     _endpoint,
-    _key_pem,
+    _everything,
     _query,
-    _tls,
-    _write_file,
+    _write_config,
+    _write_pem,
     acl_section,
     client_zenoh_config,
     create_ca,
     issue_certificate,
+    tls_config,
+    view_grants,
 )
 from policylib.trust.keys import make_private_dir, read_bounded
 
@@ -72,10 +72,6 @@ MANIFEST = "fleet.json"
 MAX_PKI_FILE = 1 << 20
 
 
-def _all(keys: Sequence[str]) -> list[Grant]:
-    return [Grant(ALL_MESSAGES, "ingress", tuple(keys)), Grant(ALL_MESSAGES, "egress", tuple(keys))]
-
-
 def fleet_rules(name: str) -> list[Grant]:
     """What the holder of certificate ``name`` (``supervisor``, ``r1-server``, ...) may do, at the router.
 
@@ -83,7 +79,7 @@ def fleet_rules(name: str) -> list[Grant]:
     """
     reads = [rp.registry_key(e) for e in rp.REGISTRY_READS]
     if name == "operator":
-        return _all([f"{KEY_PREFIX}/**"])
+        return _everything([f"{KEY_PREFIX}/**"])
     if name == "registry":  # answers the registry's keys, never queries them (nor publishes through them)
         keys = tuple(rp.registry_key(e) for e in rp.REGISTRY_ENDPOINTS)
         return [Grant(("declare_queryable", "reply"), "ingress", keys), Grant(("query",), "egress", keys)]
@@ -91,20 +87,14 @@ def fleet_rules(name: str) -> list[Grant]:
         return _query([rp.registry_key(rp.PUBLISH)])
     if name == "supervisor":
         star = f"{KEY_PREFIX}/*"  # robot ids are one chunk: * matches each
-        grants = _query([f"{star}/select", f"{star}/prefetch", f"{star}/status"])
-        grants += [Grant(("declare_subscriber",), "ingress", (f"{star}/events/**",))]  # the server's and controller's
-        grants += [Grant(("put",), "egress", (f"{star}/events/**",))]
-        grants += [
-            Grant(("liveliness_query", "declare_liveliness_subscriber"), "ingress", (f"{star}/alive",)),
-            Grant(("liveliness_token", "reply"), "egress", (f"{star}/alive",)),
-        ]
-        return grants
+        # the views: every robot's events (the server's and the controller's) and liveliness tokens
+        return _query([f"{star}/select", f"{star}/prefetch", f"{star}/status"]) + view_grants(star)
     robot, _, role = name.rpartition("-")
     if role not in ROBOT_ROLES or not robot:
         raise ConfigError(f"unknown fleet certificate {name!r}")
     k = Keys(robot)
     if role == "server":
-        return _all([f"{KEY_PREFIX}/{robot}/**"]) + _query(reads)
+        return _everything([f"{KEY_PREFIX}/{robot}/**"]) + _query(reads)
     grants = _query([k.act, k.status])  # the controller publishes on events/controller only, never the server's events
     return grants + [
         Grant(("put",), "ingress", (k.controller_events,)),
@@ -149,23 +139,18 @@ def _issue(out: Path, ref: Path, ca: tuple[x509.Certificate, Any], name: str, co
     for ext in (".pem", ".key", ".json5"):
         if (out / f"{name}{ext}").exists():
             raise ConfigError(f"refusing to overwrite {out / (name + ext)}")
-    cert, key = issue_certificate(ca[0], ca[1], name)
-    _write_file(out / f"{name}.pem", _cert_pem(cert), 0o644)
-    _write_file(out / f"{name}.key", _key_pem(key), 0o600)
+    _write_pem(out, name, *issue_certificate(ca[0], ca[1], name))
     conf = client_zenoh_config(connect, str(ref / "ca.pem"), str(ref / f"{name}.pem"), str(ref / f"{name}.key"))
-    head = f"// Zenoh config of {name!r} in a policylib fleet, written by `policylib secure init`.\n"
-    _write_file(out / f"{name}.json5", head.encode() + json.dumps(conf, indent=2).encode() + b"\n", 0o644)
-    return out / f"{name}.json5"
+    header = f"Zenoh config of {name!r} in a policylib fleet, written by `policylib secure init`."
+    return _write_config(out / f"{name}.json5", header, conf)
 
 
 def _write_router(out: Path, manifest: dict[str, Any]) -> Path:
     ref = Path(manifest["config_dir"])
-    tls = _tls(str(ref / "ca.pem"), str(ref / "router.pem"), str(ref / "router.key"), listen=True)
     conf = {
-        "mode": "router",
-        "listen": {"endpoints": manifest["listen"]},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"protocols": ["tls"], "tls": tls}},
+        **tls_config(
+            "router", manifest["listen"], str(ref / "ca.pem"), str(ref / "router.pem"), str(ref / "router.key")
+        ),
         "access_control": fleet_access_control(manifest["robots"]),
     }
     text = "// The fleet's Zenoh router (mTLS + per-robot ACL), written by `policylib secure`.\n" + json.dumps(
@@ -205,11 +190,8 @@ def init_fleet(
     ref = Path(config_dir) if config_dir is not None else out.resolve()
     endpoint = _endpoint(hosts[0], port)
     ca = create_ca("policylib fleet CA")
-    _write_file(out / "ca.pem", _cert_pem(ca[0]), 0o644)
-    _write_file(out / "ca.key", _key_pem(ca[1]), 0o600)
-    router, router_key = issue_certificate(ca[0], ca[1], ROUTER, hosts=hosts)
-    _write_file(out / "router.pem", _cert_pem(router), 0o644)
-    _write_file(out / "router.key", _key_pem(router_key), 0o600)
+    _write_pem(out, "ca", *ca)
+    _write_pem(out, ROUTER, *issue_certificate(ca[0], ca[1], ROUTER, hosts=hosts))
     layout = FleetLayout(out, ids, (endpoint,))
     for name in _names(ids):
         layout.configs[name] = _issue(out, ref, ca, name, [endpoint])
