@@ -15,20 +15,12 @@ policylib and the store's one bounded file reader (:mod:`adapters_store.readers`
 library only: :func:`policylib.trust.keys.read_bounded`), so every layer above may use it.
 """
 
-from __future__ import annotations
+# ruff: noqa: F401  (every name imported here is re-exported: __all__ is computed from them below)
+import types
 
 from policylib.trust.keys import generate_key, key_id, load_private_key, load_public_key
 from policylib.trust.statement import SignedStatement, Statement, parse_signature, sign_adapter
 from policylib.trust.trustset import TrustSet
 
-__all__ = [
-    "SignedStatement",
-    "Statement",
-    "TrustSet",
-    "generate_key",
-    "key_id",
-    "load_private_key",
-    "load_public_key",
-    "parse_signature",
-    "sign_adapter",
-]
+#: Every public name imported above (the submodules are reached as attributes, not re-exported).
+__all__ = sorted(n for n, v in globals().items() if not n.startswith("_") and not isinstance(v, types.ModuleType))

@@ -35,6 +35,9 @@ pure Python: the caller passes the environments (any object with the Gymnasium
         episode = ctl.episode()
 """
 
+# ruff: noqa: F401  (every name imported here is re-exported: __all__ is computed from them below)
+import types
+
 from policylib.serve.controller.config import (
     FREE_RUN_DEADLINE_S,
     HOLD,
@@ -50,18 +53,5 @@ from policylib.serve.controller.config import (
 from policylib.serve.controller.loop import ControlLoop, run_episode
 from policylib.serve.controller.runner import Controller
 
-__all__ = [
-    "FREE_RUN_DEADLINE_S",
-    "HOLD",
-    "MISS_LIMIT",
-    "RESETS",
-    "RESUME_AFTER",
-    "ControlLoop",
-    "Controller",
-    "Env",
-    "Episode",
-    "FailSafe",
-    "State",
-    "Verdict",
-    "run_episode",
-]
+#: Every public name imported above (the submodules are reached as attributes, not re-exported).
+__all__ = sorted(n for n, v in globals().items() if not n.startswith("_") and not isinstance(v, types.ModuleType))

@@ -43,6 +43,8 @@ MISS_LIMIT = 5
 #: Consecutive good replies that leave SAFE_STOP with ``reset="auto"`` (M), by default.
 RESUME_AFTER = 10
 RESETS = ("auto", "operator")
+#: The fail-safe counters of an :class:`Episode` that its ``episode`` event carries, in order.
+_EPISODE_COUNTERS = "acts misses late stale nonfinite timeouts errors fallbacks safe_stops safe_stop_s overruns".split()
 
 
 class State(str, Enum):
@@ -205,18 +207,5 @@ class Episode:
     def counters(self) -> dict[str, Any]:
         """The fail-safe counters and act p50/p99 (ms), as the ``episode`` event carries them."""
         p = self.latency_ms
-        return {
-            "acts": self.acts,
-            "misses": self.misses,
-            "late": self.late,
-            "stale": self.stale,
-            "nonfinite": self.nonfinite,
-            "timeouts": self.timeouts,
-            "errors": self.errors,
-            "fallbacks": self.fallbacks,
-            "safe_stops": self.safe_stops,
-            "safe_stop_s": round(self.safe_stop_s, 4),
-            "overruns": self.overruns,
-            "act_p50_ms": p["p50"],
-            "act_p99_ms": p["p99"],
-        }
+        counts = {name: getattr(self, name) for name in _EPISODE_COUNTERS}
+        return {**counts, "safe_stop_s": round(self.safe_stop_s, 4), "act_p50_ms": p["p50"], "act_p99_ms": p["p99"]}
