@@ -17,9 +17,10 @@ import signal
 import threading
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from policylib.errors import ConfigError
-from policylib.serve import protocol, zconfig
+from policylib.serve import zconfig
 from policylib.serve.hostqos import auto_poll_us, check_poll_us, cpu_latency_request, parse_cpu_list, pin_cpus
 from policylib.serve.protection import check_protected
 from policylib.serve.server import PolicyServer, check_robots
@@ -47,35 +48,29 @@ def _default_store():
 def serve(
     store: Path | str | None = None,
     *,
-    robot: str = protocol.DEFAULT_ROBOT,
-    robots: Sequence[str] | None = None,
-    task: str | None = None,
-    base: str | None = None,
     listen: Sequence[str] | None = None,
     connect: Sequence[str] | None = None,
     mode: str | None = None,
     zenoh_config: Path | str | None = None,
-    cache_bytes: int | None = None,
-    merge: bool = True,
     multicast: bool = False,
     cpu_latency_us: int | None = None,
     cpus: str | None = None,
     poll_us: float | None = None,
-    spin_backoff: bool = True,
     trust: Sequence[Path | str] = (),
     insecure: bool = False,
     lowlatency: bool = False,
     metrics_port: int | None = None,
-    batch: bool | None = None,
     fetch_deadline: float | None = None,
-    warm_ahead_us: float = 0.0,
+    **server_options: Any,
 ) -> int:
     """Serve until SIGTERM/SIGINT; return the exit code (0 after a clean shutdown).
 
     With no ``listen``/``connect``/``zenoh_config`` this is the embedded default: a peer listening on
     ``tcp/127.0.0.1:7447``, multicast scouting off. With no ``store``, the default store is used,
-    seeded from the shipped library on a fresh robot. The other parameters are those of
-    :class:`PolicyServer` and :func:`policylib.serve.zconfig.server_config`, and:
+    seeded from the shipped library on a fresh robot. ``server_options`` (``robot``, ``robots``,
+    ``task``, ``base``, ``cache_bytes``, ``merge``, ``spin_backoff``, ``batch``, ``warm_ahead_us``)
+    go to :class:`PolicyServer`; ``listen``, ``connect``, ``mode``, ``multicast`` and ``lowlatency``
+    are those of :func:`policylib.serve.zconfig.server_config`; and:
 
     :param cpu_latency_us: hold a Linux CPU latency request of this many µs while serving
         (``0``: idle CPUs poll instead of sleeping; see :mod:`policylib.serve.hostqos`).
@@ -107,23 +102,15 @@ def serve(
             logger.info("act thread poll window %g µs (%s; --poll-us sets it)", poll_us, why)
         server = PolicyServer(
             _default_store() if store is None else store,
-            robot=robot,
-            robots=robots,
             config=conf,
-            task=task,
-            base=base,
-            cache_bytes=cache_bytes,
-            merge=merge,
             poll_us=poll_us,
-            spin_backoff=spin_backoff,
             trust=trust_set,
-            batch=batch,
             registry=fetch_deadline is not None,
             fetch_deadline=fetch_deadline,
-            warm_ahead_us=warm_ahead_us,
+            **server_options,
         )
         _start_metrics(server, metrics_port, stack)
-        return _run_until_signal(server)
+        return run_until_signal(server)
 
 
 def _start_metrics(server: PolicyServer, port: int | None, stack: contextlib.ExitStack) -> None:
@@ -201,9 +188,10 @@ def _trust_set(paths: Sequence[Path | str]) -> TrustSet:
     return trust
 
 
-def _run_until_signal(server: PolicyServer) -> int:
-    """Run ``server`` until SIGTERM or SIGINT (handlers installed from the main thread only); tell
-    systemd when it serves and when it stops (:func:`policylib.serve.sdnotify.notify`)."""
+def run_until_signal(server: PolicyServer) -> int:
+    """Run ``server`` (a :class:`PolicyServer`, a registry: anything served) until SIGTERM or SIGINT
+    (handlers installed from the main thread only); tell systemd when it serves and when it stops
+    (:func:`policylib.serve.sdnotify.notify`)."""
     from policylib.serve.sdnotify import notify
 
     stop = threading.Event()
@@ -228,7 +216,3 @@ def _run_until_signal(server: PolicyServer) -> int:
         for sig, h in old.items():
             signal.signal(sig, h)
     return 0
-
-
-#: Run anything served (a :class:`PolicyServer`, a registry) until SIGTERM or SIGINT.
-run_until_signal = _run_until_signal

@@ -115,10 +115,6 @@ class RobotService:
         #: a :class:`~policylib.serve.actwait.WarmPoller`: its ``warms`` counts the warm-ups), once declared
         self.act_poller: Any = None
 
-    @property
-    def state_file(self) -> Path | None:
-        return self.runtime.state_file
-
     # -- lifecycle ---------------------------------------------------------------------
     def initial_select(self, task: str | None) -> None:
         """Restore the robot's persisted task; else select ``task`` (an error if it cannot serve)."""
@@ -127,7 +123,7 @@ class RobotService:
             restored = self.runtime.restore()
         except Exception as e:
             logger.warning(
-                "could not restore the last active task of robot %s from %s: %s", self.robot, self.state_file, e
+                "could not restore the last active task of robot %s from %s: %s", self.robot, self.runtime.state_file, e
             )
         if restored is not None:
             logger.info("restored active task %s (%s) of robot %s", restored.task, restored.digest, self.robot)

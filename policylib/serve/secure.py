@@ -26,7 +26,6 @@ import datetime as dt
 import ipaddress
 import json
 import logging
-import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,9 +36,9 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from policylib.errors import ConfigError, PolicylibError
+from policylib.errors import ConfigError
 from policylib.serve.protocol import KEY_PREFIX, Keys, validate_robot
-from policylib.trust.keys import make_private_dir
+from policylib.trust.keys import make_private_dir, private_pem, write_new
 
 logger = logging.getLogger(__name__)
 
@@ -289,27 +288,15 @@ def issue_certificate(
     return _certificate(cn, days, (ca_cert, ca_key), hosts)
 
 
-def _write_file(path: Path, data: bytes, mode: int) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
-    try:
-        os.fchmod(fd, mode)
-        os.write(fd, data)
-    finally:
-        os.close(fd)
-
-
 def _write_pem(out: Path, name: str, cert: x509.Certificate, key: ec.EllipticCurvePrivateKey) -> None:
     """``<name>.pem`` (the certificate) and ``<name>.key`` (its private key, mode 0600) in ``out``."""
-    _write_file(out / f"{name}.pem", cert.public_bytes(serialization.Encoding.PEM), 0o644)
-    pkcs8 = serialization.PrivateFormat.PKCS8
-    _write_file(
-        out / f"{name}.key", key.private_bytes(serialization.Encoding.PEM, pkcs8, serialization.NoEncryption()), 0o600
-    )
+    write_new(out / f"{name}.pem", cert.public_bytes(serialization.Encoding.PEM), 0o644)
+    write_new(out / f"{name}.key", private_pem(key), 0o600)
 
 
 def _write_config(path: Path, header: str, conf: dict[str, Any]) -> Path:
     """A Zenoh config file: a ``//`` comment line, then the config as JSON."""
-    _write_file(path, f"// {header}\n{json.dumps(conf, indent=2)}\n".encode(), 0o644)
+    write_new(path, f"// {header}\n{json.dumps(conf, indent=2)}\n".encode(), 0o644)
     return path
 
 
@@ -400,10 +387,7 @@ class SecureLayout:
 
 
 def _check_args(robot: str, roles: Sequence[str], hosts: Sequence[str], port: int) -> tuple[str, ...]:
-    try:
-        validate_robot(robot)
-    except PolicylibError as exc:
-        raise ConfigError(str(exc)) from exc
+    validate_robot(robot, ConfigError)
     roles = tuple(dict.fromkeys(roles))
     unknown = [r for r in roles if r not in ROLES]
     if not roles or unknown:

@@ -38,7 +38,7 @@ from typing import Any
 from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 
-from policylib.errors import ConfigError, PolicylibError
+from policylib.errors import ConfigError
 from policylib.serve.protocol import KEY_PREFIX, Keys, validate_robot
 from policylib.serve.protocol import registry as rp
 from policylib.serve.secure import (
@@ -126,10 +126,7 @@ def _check_robots(robots: Sequence[str]) -> list[str]:
     if not ids or len(ids) != len(robots):
         raise ConfigError(f"a fleet needs robot ids, each once; got {list(robots)}")
     for r in ids:
-        try:
-            validate_robot(r)
-        except PolicylibError as exc:
-            raise ConfigError(str(exc)) from exc
+        validate_robot(r, ConfigError)
         if r == rp.REGISTRY:
             raise ConfigError(f"robot id {r!r} is reserved: policylib/{r}/... are the registry's keys")
     return ids

@@ -46,7 +46,7 @@ from typing import Any
 import zenoh
 
 from policylib import __version__
-from policylib.errors import BadRequest, ConfigError
+from policylib.errors import ConfigError
 from policylib.library.marks import below_bar_adapters
 from policylib.serve import protocol, zconfig
 from policylib.serve.actwait import check_warm_ahead_us
@@ -74,10 +74,7 @@ def check_robots(robots: Sequence[str]) -> list[str]:
     if not ids:
         raise ConfigError("a server needs at least one robot id")
     for r in ids:
-        try:
-            protocol.validate_robot(r)
-        except BadRequest as e:
-            raise ConfigError(str(e)) from None
+        protocol.validate_robot(r, ConfigError)
     repeated = sorted({r for r in ids if ids.count(r) > 1})
     if repeated:
         raise ConfigError(f"robot id(s) given more than once: {', '.join(repeated)}")
@@ -326,10 +323,6 @@ class PolicyServer:
     def wait(self, timeout: float | None = None) -> bool:
         """Block until :meth:`stop` (or ``timeout`` seconds); True once stopped."""
         return self._stopped.wait(timeout)
-
-    @property
-    def stopped(self) -> bool:
-        return self._stopped.is_set()
 
     def __enter__(self) -> PolicyServer:
         return self.start()

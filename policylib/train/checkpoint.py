@@ -39,6 +39,10 @@ from policylib.train.rundir import CHECKPOINT_POINTER, LIGHT_DIR, LIGHT_STATE
 logger = logging.getLogger(__name__)
 
 
+#: The training counters a checkpoint keeps: name in the checkpoint -> attribute of the SB3 model.
+_COUNTERS = {"num_timesteps": "num_timesteps", "n_updates": "_n_updates", "episode_num": "_episode_num"}
+
+
 def training_counters(model: PPO, restore: Mapping[str, Any] | None = None) -> dict[str, int]:
     """The progress counters of an SB3 model (after setting them from ``restore``, if given).
 
@@ -51,14 +55,9 @@ def training_counters(model: PPO, restore: Mapping[str, Any] | None = None) -> d
     :return: the counters, as stored in a checkpoint's ``state.json``.
     """
     if restore is not None:
-        model.num_timesteps = int(restore["num_timesteps"])
-        model._n_updates = int(restore["n_updates"])
-        model._episode_num = int(restore["episode_num"])
-    return {
-        "num_timesteps": int(model.num_timesteps),
-        "n_updates": int(model._n_updates),
-        "episode_num": int(model._episode_num),
-    }
+        for key, attr in _COUNTERS.items():
+            setattr(model, attr, int(restore[key]))
+    return {key: int(getattr(model, attr)) for key, attr in _COUNTERS.items()}
 
 
 def _optimizer_to_flat(opt_state: dict) -> tuple[dict[str, torch.Tensor], dict]:
@@ -81,12 +80,7 @@ def _optimizer_from_flat(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
         state.setdefault(int(idx), {})[k] = v
     for idx, entry in meta.get("scalars", {}).items():
         state.setdefault(int(idx), {}).update(entry)
-    groups = []
-    for g in meta["param_groups"]:
-        g = dict(g)
-        if "betas" in g:
-            g["betas"] = tuple(g["betas"])
-        groups.append(g)
+    groups = [{**g, "betas": tuple(g["betas"])} if "betas" in g else dict(g) for g in meta["param_groups"]]
     return {"state": state, "param_groups": groups}
 
 
@@ -131,6 +125,14 @@ def restore_vecnormalize(venv: VecNormalize, arrays: Mapping[str, np.ndarray], s
     venv.returns = arrays["returns"].copy()
 
 
+def _write_state(d: Path, name: str, model: PPO, venv: VecNormalize, state: Mapping[str, Any]) -> None:
+    """A checkpoint's ``vecnormalize.safetensors`` and its state file ``name``: ``state``, the training
+    counters and the normalization's scalars."""
+    arrays, scalars = vecnormalize_state(venv)
+    np_save_file(arrays, d / "vecnormalize.safetensors")
+    (d / name).write_text(json.dumps(dict(state, **training_counters(model), vecnormalize=scalars), indent=1))
+
+
 @dataclass
 class Checkpoint:
     """A loaded checkpoint."""
@@ -166,10 +168,7 @@ def save_checkpoint(root: Path, model: PPO, venv: VecNormalize, state: Mapping[s
     opt_tensors, opt_meta = _optimizer_to_flat(model.policy.optimizer.state_dict())
     save_file(opt_tensors, tmp / "optimizer.safetensors")
     (tmp / "optimizer.json").write_text(json.dumps(opt_meta))
-    arrays, scalars = vecnormalize_state(venv)
-    np_save_file(arrays, tmp / "vecnormalize.safetensors")
-    full_state = dict(state, **training_counters(model), vecnormalize=scalars)
-    (tmp / "state.json").write_text(json.dumps(full_state, indent=1))
+    _write_state(tmp, "state.json", model, venv, state)
     for f in tmp.iterdir():
         with open(f, "rb") as fh:
             os.fsync(fh.fileno())
@@ -232,10 +231,7 @@ def save_light(run_dir: Path, model: PPO, venv: VecNormalize, state: Mapping[str
     tmp.mkdir(parents=True)
     trainable = {n: p.detach().contiguous() for n, p in model.policy.named_parameters() if p.requires_grad}
     save_file(trainable, tmp / "trainable.safetensors")
-    arrays, scalars = vecnormalize_state(venv)
-    np_save_file(arrays, tmp / "vecnormalize.safetensors")
-    full_state = dict(state, **training_counters(model), vecnormalize=scalars)
-    (tmp / LIGHT_STATE).write_text(json.dumps(full_state, indent=1))
+    _write_state(tmp, LIGHT_STATE, model, venv, state)
     old = Path(run_dir) / f".{LIGHT_DIR}.old-{os.getpid()}"
     if d.exists():
         os.replace(d, old)

@@ -154,12 +154,10 @@ class TrainConfig:
         bad = [f for f in self.log_formats if f not in LOG_FORMATS]
         if bad:
             raise ConfigError(f"unknown log format(s) {', '.join(bad)}; expected some of {', '.join(LOG_FORMATS)}")
-        if "tensorboard" in self.log_formats and importlib.util.find_spec("tensorboard") is None:
-            raise ConfigError(
-                "--log-format tensorboard needs the tensorboard package: pip install 'policylib[tensorboard]'"
-            )
-        if self.tensorboard_log is not None and importlib.util.find_spec("tensorboard") is None:
-            raise ConfigError("--tensorboard needs the tensorboard package: pip install 'policylib[tensorboard]'")
+        tensorboard = "tensorboard" in self.log_formats or self.tensorboard_log is not None
+        if tensorboard and importlib.util.find_spec("tensorboard") is None:
+            flag = "--log-format tensorboard" if "tensorboard" in self.log_formats else "--tensorboard"
+            raise ConfigError(f"{flag} needs the tensorboard package: pip install 'policylib[tensorboard]'")
         return self
 
     @property

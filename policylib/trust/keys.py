@@ -22,6 +22,7 @@ from pathlib import Path
 from cryptography.exceptions import UnsupportedAlgorithm
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+from cryptography.hazmat.primitives.asymmetric.types import PrivateKeyTypes
 
 from policylib.errors import ConfigError
 
@@ -87,8 +88,18 @@ def make_private_dir(path: str | Path) -> Path:
     return Path(path)
 
 
-def _write_new(path: Path, data: bytes, mode: int) -> None:
-    """Write ``data`` to a file that must not exist yet, with permission bits ``mode``."""
+def private_pem(key: PrivateKeyTypes) -> bytes:
+    """A private key (Ed25519, or the PKI's ECDSA) as the unencrypted PKCS#8 PEM of its key file."""
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
+
+
+def write_new(path: Path, data: bytes, mode: int) -> None:
+    """Write ``data`` to a file that must not exist yet, with permission bits ``mode`` (``fsync`` ed).
+
+    :raises FileExistsError: the file exists.
+    """
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
     try:
         os.fchmod(fd, mode)
@@ -113,18 +124,15 @@ def generate_key(name: str, out_dir: str | Path = ".") -> tuple[Path, Path]:
         if path.exists() or path.is_symlink():
             raise ConfigError(f"refusing to overwrite existing key file {path}; choose another name or directory")
     private_key = Ed25519PrivateKey.generate()
-    private_pem = private_key.private_bytes(
-        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
-    )
     public_pem = private_key.public_key().public_bytes(
         serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo
     )
     try:
-        _write_new(private_path, private_pem, 0o600)
+        write_new(private_path, private_pem(private_key), 0o600)
     except FileExistsError as exc:
         raise ConfigError(f"refusing to overwrite existing key file {private_path}") from exc
     try:
-        _write_new(public_path, public_pem, 0o644)
+        write_new(public_path, public_pem, 0o644)
     except FileExistsError as exc:
         private_path.unlink()
         raise ConfigError(f"refusing to overwrite existing key file {public_path}") from exc
@@ -157,10 +165,6 @@ def read_bounded(path: str | Path, limit: int, what: str) -> bytes:
         raise ConfigError(f"cannot read {what} {path}: {exc.reason}") from None
 
 
-def _read_key_file(path: str | Path, what: str) -> bytes:
-    return read_bounded(path, MAX_KEY_FILE, what)
-
-
 def load_private_key(path: str | Path) -> Ed25519PrivateKey:
     """Load an Ed25519 private key from a PEM PKCS#8 file written by :func:`generate_key`.
 
@@ -170,7 +174,7 @@ def load_private_key(path: str | Path) -> Ed25519PrivateKey:
     :raises ConfigError: missing or unreadable file, not PEM, or not an Ed25519 private key.
     :return: the private key.
     """
-    data = _read_key_file(path, "private key file")
+    data = read_bounded(path, MAX_KEY_FILE, "private key file")
     try:
         key = serialization.load_pem_private_key(data, password=None)
     except (ValueError, TypeError, UnsupportedAlgorithm) as exc:
@@ -189,7 +193,7 @@ def load_public_key(path: str | Path) -> Ed25519PublicKey:
     :raises ConfigError: missing or unreadable file, not PEM, or not an Ed25519 public key.
     :return: the public key.
     """
-    data = _read_key_file(path, "public key file")
+    data = read_bounded(path, MAX_KEY_FILE, "public key file")
     try:
         key = serialization.load_pem_public_key(data)
     except (ValueError, TypeError, UnsupportedAlgorithm) as exc:

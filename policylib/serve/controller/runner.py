@@ -30,7 +30,7 @@ class Controller:
     :param make_env: builds the environment of a task (called once per task).
     :param task: execute only this task (wait until it is active); default: follow the active task.
     :param max_steps: most actions per episode.
-    :param wait_timeout: seconds :meth:`next_task` waits for a task to be active (``None``: no limit).
+    :param wait_timeout: seconds :meth:`episode` waits for a task to be active (``None``: no limit).
     :param interval: seconds between two ``status`` reads while waiting.
     :param failsafe: the loop's rate and fail-safe settings (default: free-running, see :class:`FailSafe`).
     :param on_tick: passed to the :class:`ControlLoop`.
@@ -87,15 +87,6 @@ class Controller:
                 )
             time.sleep(self.interval)
         return None
-
-    def next_task(self, stop: threading.Event | None = None) -> str | None:
-        """The task of the next episode: ``task`` once it is active, else the active task.
-
-        :param stop: return ``None`` as soon as it is set.
-        :raises ServiceTimeout: no such task became active within ``wait_timeout`` seconds.
-        """
-        st = self._wait_active(stop)
-        return None if st is None else st.active_task
 
     def episode(self, stop: threading.Event | None = None) -> Episode | None:
         """Run one episode of the active task (pinned to the adapter ``status`` names) and report it.

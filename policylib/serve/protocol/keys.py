@@ -76,15 +76,16 @@ MAX_PREFETCH_TASKS = 16
 # --------------------------------------------------------------------------- keys
 
 
-def validate_robot(robot: object) -> str:
+def validate_robot(robot: object, error: type[Exception] = BadRequest) -> str:
     """Return ``robot`` if it is a valid robot id (one key chunk, no wildcards).
 
     :param robot: the candidate robot id.
-    :raises BadRequest: otherwise.
+    :param error: the exception raised otherwise (a configuration's robot id: ``ConfigError``).
+    :raises BadRequest: otherwise (or ``error``).
     :return: ``robot``.
     """
     if not isinstance(robot, str) or not ROBOT_PATTERN.fullmatch(robot):
-        raise BadRequest(f"invalid robot id {robot!r}: must match {ROBOT_PATTERN.pattern}")
+        raise error(f"invalid robot id {robot!r}: must match {ROBOT_PATTERN.pattern}")
     return robot
 
 
