@@ -94,11 +94,7 @@ class LoRAActorCriticPolicy(ActorCriticPolicy):
         :raises ConfigError: on missing/unexpected keys or shape mismatches.
         """
         own = self.state_dict()
-        mapping: dict[str, str] = {}
-        for key in own:
-            if ".lora_" in key:
-                continue
-            mapping[key.replace(".base_layer.", ".")] = key
+        mapping = {key.replace(".base_layer.", "."): key for key in own if ".lora_" not in key}
         missing = sorted(set(mapping) - set(state))
         unexpected = sorted(set(state) - set(mapping))
         if missing or unexpected:

@@ -63,13 +63,7 @@ def _check_lowrank(names: list[str], weights: list[tuple], lowrank: Mapping[str,
         if n not in lowrank:
             continue
         a, sb = lowrank[n]
-        if (
-            a.ndim != 2
-            or sb.ndim != 2
-            or a.shape[1] != w.shape[1]
-            or sb.shape[0] != w.shape[0]
-            or a.shape[0] != sb.shape[1]
-        ):
+        if a.ndim != 2 or a.shape[1] != w.shape[1] or sb.shape != (w.shape[0], a.shape[0]):
             raise ValueError(
                 f"low-rank terms of {n} have shapes {a.shape} and {sb.shape}, which do not fit its weight {w.shape}"
             )

@@ -57,8 +57,13 @@ _ZENOH_DEFAULTS = {"transport/link/tx/lease": 10000, "transport/link/tx/keep_ali
 
 
 def _set_by_file(conf: Any, key: str) -> bool:
+    value = config_value(conf, key)
+    return value is not None and value != _ZENOH_DEFAULTS[key]
+
+
+def config_value(config: Any, key: str) -> Any:
+    """The value of ``key`` (``transport/link/tx/lease``, ...) in a ``zenoh.Config``, or ``None``."""
     try:
-        value = json.loads(conf.get_json(key))
+        return json.loads(config.get_json(key))
     except Exception:
-        return False
-    return value != _ZENOH_DEFAULTS[key]
+        return None

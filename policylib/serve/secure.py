@@ -110,6 +110,15 @@ def view_grants(prefix: str = f"{KEY_PREFIX}/*") -> list[Grant]:
     ]
 
 
+def controller_grants(k: Keys) -> list[Grant]:
+    """What the controller of robot ``k.robot`` may do: query ``act`` and ``status``, publish on
+    ``events/controller`` (its episode reports), never on the server's ``events``."""
+    return _query([k.act, k.status]) + [
+        Grant(("put",), "ingress", (k.controller_events,)),
+        Grant(("declare_subscriber",), "egress", (f"{k.events}/**",)),  # who listens: declarations only
+    ]
+
+
 def role_rules(robot: str, role: str) -> list[Grant]:
     """What ``role`` may do on the server of ``robot``.
 
@@ -134,14 +143,10 @@ def role_rules(robot: str, role: str) -> list[Grant]:
     if role in ("operator", SERVER):
         grants = _everything([f"{KEY_PREFIX}/{robot}/**"])
         return grants + view_grants() if role == "operator" else grants
-    grants = _query([k.status])
     if role == "controller":
-        grants += _query([k.act])
-        grants += [
-            Grant(("put",), "ingress", (k.controller_events,)),
-            Grant(("declare_subscriber",), "egress", (f"{k.events}/**",)),  # who listens: declarations only
-        ]
-    elif role == "supervisor":
+        return controller_grants(k)
+    grants = _query([k.status])
+    if role == "supervisor":
         grants += _query([k.select, k.prefetch])
         grants += view_grants(f"{KEY_PREFIX}/{robot}") + view_grants()
     elif role == "trainer":

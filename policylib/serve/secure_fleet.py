@@ -52,6 +52,7 @@ from policylib.serve.secure import (
     _write_pem,
     acl_section,
     client_zenoh_config,
+    controller_grants,
     create_ca,
     issue_certificate,
     tls_config,
@@ -92,14 +93,9 @@ def fleet_rules(name: str) -> list[Grant]:
     robot, _, role = name.rpartition("-")
     if role not in ROBOT_ROLES or not robot:
         raise ConfigError(f"unknown fleet certificate {name!r}")
-    k = Keys(robot)
     if role == "server":
         return _everything([f"{KEY_PREFIX}/{robot}/**"]) + _query(reads)
-    grants = _query([k.act, k.status])  # the controller publishes on events/controller only, never the server's events
-    return grants + [
-        Grant(("put",), "ingress", (k.controller_events,)),
-        Grant(("declare_subscriber",), "egress", (f"{k.events}/**",)),
-    ]
+    return controller_grants(Keys(robot))
 
 
 def _names(robots: Sequence[str]) -> list[str]:

@@ -31,7 +31,7 @@ from typing import Any
 import zenoh
 
 from policylib.errors import AddressInUse, BadEndpoint, ConfigError, NetworkError, NotReachable
-from policylib.serve.linkwatch import apply_link_settings
+from policylib.serve.linkwatch import apply_link_settings, config_value
 
 #: The embedded default endpoint (the server listens, clients connect).
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -154,9 +154,7 @@ def server_config(
     """
     if mode in (None, "peer") and not listen and not connect and config_file is None:
         listen = [DEFAULT_ENDPOINT]
-    return build_config(
-        mode, listen=listen, connect=connect, multicast=multicast, config_file=config_file, lowlatency=lowlatency
-    )
+    return build_config(mode, listen, connect, multicast, config_file, lowlatency)
 
 
 def client_config(
@@ -172,9 +170,7 @@ def client_config(
     """
     if not connect and config_file is None:
         connect = [DEFAULT_ENDPOINT]
-    return build_config(
-        mode, listen=listen, connect=connect, multicast=multicast, config_file=config_file, lowlatency=lowlatency
-    )
+    return build_config(mode, listen, connect, multicast, config_file, lowlatency)
 
 
 _HANDED_OUT: set[int] = set()
@@ -311,13 +307,6 @@ def check_endpoint(endpoint: object, role: str = "connect") -> str:
     return text
 
 
-def _get(config: Any, key: str) -> Any:
-    try:
-        return json.loads(config.get_json(key))
-    except Exception:
-        return None
-
-
 def _mode_entry(value: Any, mode: str) -> list[str]:
     if isinstance(value, dict):  # the per-mode form {"peer": [...], "router": [...]}
         value = value.get(mode)
@@ -336,22 +325,22 @@ def is_lowlatency(config: Any) -> bool:
     :return: ``True`` when the key is set to ``true``; ``False`` otherwise (also for anything
         that is not a config).
     """
-    return _get(config, "transport/unicast/lowlatency") is True
+    return config_value(config, "transport/unicast/lowlatency") is True
 
 
 def mtls_enabled(config: Any) -> bool:
     """Whether ``config`` turns mutual TLS on (``transport/link/tls/enable_mtls``)."""
-    return _get(config, "transport/link/tls/enable_mtls") is True
+    return config_value(config, "transport/link/tls/enable_mtls") is True
 
 
 def acl_enabled(config: Any) -> bool:
     """Whether ``config`` turns zenoh's access control on (``access_control/enabled``)."""
-    return _get(config, "access_control/enabled") is True
+    return config_value(config, "access_control/enabled") is True
 
 
 def config_mode(config: Any) -> str:
     """The mode of a ``zenoh.Config`` (``peer`` when it names none)."""
-    mode = _get(config, "mode")
+    mode = config_value(config, "mode")
     return mode if isinstance(mode, str) else "peer"
 
 
@@ -364,12 +353,12 @@ def listen_endpoints(config: Any) -> list[str]:
     :return: the endpoints.
     """
     mode = config_mode(config)
-    return _mode_entry(_get(config, "listen/endpoints"), mode) or list(ZENOH_DEFAULT_LISTEN.get(mode, []))
+    return _mode_entry(config_value(config, "listen/endpoints"), mode) or list(ZENOH_DEFAULT_LISTEN.get(mode, []))
 
 
 def connect_endpoints(config: Any) -> list[str]:
     """The endpoints a session of ``config`` connects to."""
-    return _mode_entry(_get(config, "connect/endpoints"), config_mode(config))
+    return _mode_entry(config_value(config, "connect/endpoints"), config_mode(config))
 
 
 def describe_links(config: Any) -> str:

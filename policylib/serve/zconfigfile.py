@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from policylib.errors import ConfigError
+from policylib.serve.linkwatch import config_value
 from policylib.trust.keys import read_bounded
 
 __all__ = ["MAX_CONFIG_BYTES", "MAX_PEM_BYTES", "TLS_FILE_KEYS", "check_tls_files", "read_config_text"]
@@ -59,9 +60,6 @@ def check_tls_files(config: Any, path: str | Path) -> None:
     :raises ConfigError: one is missing, not a regular file or too large.
     """
     for key in TLS_FILE_KEYS:
-        try:
-            named = json.loads(config.get_json(f"transport/link/tls/{key}"))
-        except Exception:
-            named = None
+        named = config_value(config, f"transport/link/tls/{key}")
         if isinstance(named, str) and named:
             read_bounded(named, MAX_PEM_BYTES, f"{key} file (named by {path})")

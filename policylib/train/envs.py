@@ -54,18 +54,10 @@ def make_env(task: str, seed: int, *, evaluation: bool = False, render: dict[str
     check_task(task)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
+        kwargs = {"task_select": "pseudorandom", **(render or {})} if evaluation else dict(render or {})
+        env = gym.make("Meta-World/MT1", env_name=task, seed=seed, disable_env_checker=True, **kwargs)
         if evaluation:
-            env = gym.make(
-                "Meta-World/MT1",
-                env_name=task,
-                seed=seed,
-                task_select="pseudorandom",
-                disable_env_checker=True,
-                **(render or {}),
-            )
             env.get_wrapper_attr("toggle_sample_tasks_on_reset")(True)
-        else:
-            env = gym.make("Meta-World/MT1", env_name=task, seed=seed, disable_env_checker=True, **(render or {}))
     return env
 
 

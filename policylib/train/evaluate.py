@@ -157,24 +157,20 @@ def evaluate(
         env = EpisodeVideo(env, task, video)
     rule = METAWORLD_SUCCESS if gym_env is None else gym_env.success
     max_steps = EPISODE_STEPS if gym_env is None else gym_env.max_steps(env)
-    successes: list[bool] = []
-    steps: list[int] = []
-    returns: list[float] = []
-    aborted = False
+    result = EvalResult(task=task, seed=seed, successes=[])
+    successes = result.successes
     try:
         for _ in range(episodes):
             success, t, ret = _run_episode(env, act, stop_on_success, rule, max_steps)
             successes.append(success)
-            steps.append(t)
-            returns.append(ret)
+            result.episode_steps.append(t)
+            result.episode_returns.append(ret)
             if on_episode is not None:
                 on_episode(success)
             failures = len(successes) - sum(successes)
             if len(successes) < episodes and failures > max_failures and len(successes) >= min_episodes:
-                aborted = True
+                result.aborted = True
                 break
     finally:
         env.close()
-    return EvalResult(
-        task=task, seed=seed, successes=successes, episode_steps=steps, aborted=aborted, episode_returns=returns
-    )
+    return result

@@ -26,6 +26,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from policylib.errors import CheckpointError, ConfigError
 from policylib.files.artifacts import BaseArtifact, ObsNorm, load_base
+from policylib.lora.policy import count_trainable
 from policylib.stats import wilson_interval
 from policylib.train.checkpoint import (
     load_checkpoint,
@@ -201,7 +202,7 @@ class TrainingSession:
     def banner(self) -> None:
         """Log what this session trains: task, mode, ``r``, trainable parameters, budget and output."""
         cfg, model = self.cfg, self.model
-        trainable = sum(p.numel() for p in model.policy.parameters() if p.requires_grad)
+        trainable = count_trainable(model.policy)
         rank = f" r={cfg.lora_config.r}" if cfg.mode == "lora" and cfg.lora_config is not None else ""
         rollout = self.hp.rollout_size
         budget = -(-cfg.timesteps // rollout) * rollout

@@ -96,12 +96,10 @@ UNPACK_LIMITS: dict[str, dict[str, Any]] = {
 }
 #: msgpack unpack options of each endpoint's replies (read by clients; ``status`` lists many tasks).
 REPLY_LIMITS: dict[str, dict[str, Any]] = {
+    **UNPACK_LIMITS,  # select, prefetch and events: as their requests
     ACT: _unpack_limits(4 * KiB, 64, 16),
-    SELECT: _unpack_limits(4 * KiB, 64, 16),
     STATUS: _unpack_limits(64 * KiB, 100_000, 100_000),  # tasks and adapters: one entry per task
     ADD: _unpack_limits(4 * KiB, 64, 16),
-    PREFETCH: _unpack_limits(4 * KiB, MAX_PREFETCH_TASKS + 1, 16),
-    EVENTS: _unpack_limits(4 * KiB, MAX_OBS_VALUES, 64),
 }
 
 
