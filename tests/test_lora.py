@@ -32,7 +32,7 @@ def test_scaling_default_alpha_is_r_and_paper_formula():
     assert LoRALinear(nn.Linear(5, 3), r=4, lora_alpha=8).scaling == 2.0
 
 
-def test_merge_unmerge_agree():
+def test_merge_agrees_with_the_unmerged_layers():
     model = _mlp()
     inject_lora(model, ["0", "2", "4"], r=4, lora_alpha=8)
     for layer in lora_layers(model).values():
@@ -43,13 +43,7 @@ def test_merge_unmerge_agree():
     for layer in lora_layers(model).values():
         layer.merge()
     torch.testing.assert_close(model(x).detach(), unmerged, atol=1e-5, rtol=0)
-    for layer in lora_layers(model).values():
-        layer.unmerge()
-    torch.testing.assert_close(model(x).detach(), unmerged, atol=1e-5, rtol=0)
-    torch.testing.assert_close(model[0].base_layer.weight, w0, atol=1e-6, rtol=0)
-    with pytest.raises(RuntimeError, match="not merged"):
-        model[0].unmerge()
-    model[0].merge()
+    torch.testing.assert_close(model[0].base_layer.weight, w0 + model[0].delta_weight(), atol=1e-6, rtol=0)
     with pytest.raises(RuntimeError, match="already merged"):
         model[0].merge()
 

@@ -7,8 +7,7 @@ A :class:`LoRALinear` wraps a frozen ``base_layer`` and adds ``lora_B @ lora_A``
 
 ``lora_B`` starts at zero, so a fresh adapter is an exact no-op. With the default
 ``lora_alpha = r`` the scaling is 1, which is the paper's ``h = base(x) + up(down(x))``.
-:meth:`LoRALinear.merge` folds the update into the base weight (for serving or export);
-:meth:`LoRALinear.unmerge` takes it out again.
+:meth:`LoRALinear.merge` folds the update into the base weight (for serving or export).
 """
 
 from __future__ import annotations
@@ -97,14 +96,6 @@ class LoRALinear(nn.Module):
             raise RuntimeError("LoRALinear.merge: already merged")
         self.base_layer.weight += self.delta_weight()
         self.merged = True
-
-    @torch.no_grad()
-    def unmerge(self) -> None:
-        """Subtract the update from ``base_layer.weight`` (inverse of :meth:`merge`)."""
-        if not self.merged:
-            raise RuntimeError("LoRALinear.unmerge: not merged")
-        self.base_layer.weight -= self.delta_weight()
-        self.merged = False
 
     def extra_repr(self) -> str:
         return f"r={self.r}, lora_alpha={self.lora_alpha}, scaling={self.scaling}, merged={self.merged}"

@@ -99,7 +99,7 @@ def waited_phrase(t0: float, timeout: float) -> str:
     return f"within {waited:.2f} s"
 
 
-class PolicyClient:
+class PolicyClient(zconfig.SessionUser):
     """Talks to ``policylib/<robot>/*``.
 
     :param robot: the robot id.
@@ -143,29 +143,17 @@ class PolicyClient:
         self._backoff = SpinBackoff() if self.spin_s else None
         self.robot = robot
         self.timeout = float(timeout)
-        self._own = session is None
         if lowlatency is None:
-            lowlatency = self._own and config is not None and zconfig.is_lowlatency(config)
+            lowlatency = session is None and config is not None and zconfig.is_lowlatency(config)
         #: Whether requests are held to :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD`.
         self.lowlatency = bool(lowlatency)
         #: the config turns on mutual TLS or access control: a timeout may be a denial
         self.guarded = guarded(config)
-        self.session = session if session is not None else zconfig.open_session(config)
+        super().__init__(config, session=session)
         self._act_querier = self.session.declare_querier(self.keys.act, timeout=self.timeout)
         self._publisher: Any = None
 
     # -- plumbing ------------------------------------------------------------------------
-    def close(self) -> None:
-        """Close the session (if this client opened it)."""
-        if self._own and not self.session.is_closed():
-            self.session.close()
-
-    def __enter__(self) -> PolicyClient:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     def _reply_payload(self, replies, spin_s: float = 0.0) -> bytes | None:
         """The first reply's payload; ``None`` when the query ended without one.
 
@@ -187,11 +175,9 @@ class PolicyClient:
         raise protocol.decode_error(err)
 
     def _no_reply(self, key: str, timeout: float, t0: float, tries: int = 1) -> ServiceTimeout:
-        waited = (
-            waited_phrase(t0, timeout)
-            if tries == 1
-            else f"within {timeout:g} s ({tries} queries, each ended without a reply)"
-        )
+        waited = f"within {timeout:g} s ({tries} queries, each ended without a reply)"
+        if tries == 1:
+            waited = waited_phrase(t0, timeout)
         hint = f"; {ACCESS_HINT}" if self.guarded else ""
         return ServiceTimeout(
             f"no reply on {key} {waited} (is `policylib serve --robot {self.robot}` running and reachable?{hint})"

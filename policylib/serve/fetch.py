@@ -51,27 +51,12 @@ class BadTransfer(AdapterError):
     """A registry's transfer that lies: another size, object or offset, a wrong length, a wrong digest."""
 
 
-class RegistryClient:
+class RegistryClient(zconfig.SessionUser):
     """Queries the registry keys over one zenoh session.
 
     :param config: the zenoh config of a session of its own (ignored with ``session``).
     :param session: an open session to share (not closed by :meth:`close`).
     """
-
-    def __init__(self, config: zenoh.Config | None = None, *, session: zenoh.Session | None = None) -> None:
-        self._own = session is None
-        self.session = session if session is not None else zconfig.open_session(config)
-
-    def close(self) -> None:
-        """Close the session (if this client opened it)."""
-        if self._own and not self.session.is_closed():
-            self.session.close()
-
-    def __enter__(self) -> RegistryClient:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
         """The first answer of a registry to one query.

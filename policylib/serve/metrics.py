@@ -193,14 +193,8 @@ class ServerMetrics:
                 for code, n in sorted(by_code.items()):
                     codes.add_metric([r, code], n)
                 active = svc.runtime.active
-                info.add_metric(
-                    [r],
-                    {
-                        "task": active.task if active else "",
-                        "adapter": active.digest if active else "",
-                        "base": str(svc.runtime.fleet.base_digest),
-                    },
-                )
+                task, adapter = (active.task, active.digest) if active else ("", "")
+                info.add_metric([r], {"task": task, "adapter": adapter, "base": str(svc.runtime.fleet.base_digest)})
                 up.add_metric([r], self.server.uptime_s())
         fleet = self.server.fleet
         size = GaugeMetricFamily("policylib_adapter_cache_bytes", "Bytes of the adapter cache.")

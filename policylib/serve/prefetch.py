@@ -57,8 +57,5 @@ def prefetch(service: Any, request: protocol.PrefetchRequest) -> protocol.Prefet
     """Answer a ``prefetch`` request: one result per task, then the (unchanged) active task and adapter."""
     results = [prefetch_one(service, task) for task in request.tasks]
     active = service.runtime.active
-    return protocol.PrefetchReply(
-        results=results,
-        active_task=active.task if active is not None else None,
-        adapter=active.digest if active is not None else None,
-    )
+    task, adapter = (active.task, active.digest) if active is not None else (None, None)
+    return protocol.PrefetchReply(results=results, active_task=task, adapter=adapter)

@@ -167,12 +167,10 @@ class RobotService:
         }
         self._queryables = queryables
         for endpoint, q in zip(endpoints, queryables, strict=True):
-            loop: Callable[..., None] = self._act_loop if endpoint == ACT else self._control_loop
-            args = (
-                (self._poller(inboxes.get(ACT, q)),)
-                if endpoint == ACT
-                else (inboxes[endpoint], endpoint, handlers[endpoint])
-            )
+            if endpoint == ACT:
+                loop, args = self._act_loop, (self._poller(inboxes.get(ACT, q)),)
+            else:
+                loop, args = self._control_loop, (inboxes[endpoint], endpoint, handlers[endpoint])
             name = f"policylib-{self.robot}-{endpoint.replace('/', '-')}"
             self.threads.append(threading.Thread(target=loop, args=args, daemon=True, name=name))
 
@@ -363,6 +361,14 @@ class RobotService:
         marks = self.options.library_marks
         return {t: marks[d][1].text() for t, d in refs.items() if d in marks}
 
+    def refs(self) -> dict[str, str] | None:
+        """The store's refs, task -> adapter digest; ``None`` (and a warning) when it cannot list them."""
+        try:
+            return {t: str(d) for t, d in self.options.store.refs().items()}
+        except Exception as e:  # the status reply says so (no task list) rather than failing
+            logger.warning("cannot list the store's tasks: %s", e)
+            return None
+
     def memory(self) -> dict[str, int]:
         """Bytes of this robot (``robot``: its act-time ring and its share of the folded copy it acts
         with) and of the whole process (``base``, ``adapters``, ``folded``, ``rss``), and ``robots``."""
@@ -373,12 +379,7 @@ class RobotService:
 
     def status(self) -> protocol.StatusReply:
         """The current status (what the ``status`` queryable replies)."""
-        opts, active = self.options, self.runtime.active
-        refs: dict[str, str] | None = None
-        try:
-            refs = {t: str(d) for t, d in opts.store.refs().items()}
-        except Exception as e:
-            logger.warning("cannot list the store's tasks: %s", e)
+        opts, active, refs = self.options, self.runtime.active, self.refs()
         with self._codes_lock:
             codes = dict(self._codes)
         links = opts.links()

@@ -198,9 +198,7 @@ class Runtime:
         logger.info(
             "selected %s (%s) in %.3f ms%s", name, prepared.digest, select_ms, " (cached)" if was_cached else ""
         )
-        return SelectResult(
-            task=name, digest=prepared.digest, select_ms=select_ms, cached=was_cached, persisted=persisted
-        )
+        return SelectResult(name, prepared.digest, select_ms, was_cached, persisted)
 
     def _served_as(self, task: str, digest: str) -> str | None:
         """The task a select of ``task`` (resolved to ``digest``) serves, after the trust policy's check.

@@ -260,30 +260,17 @@ class PolicyServer:
         links = zconfig.describe_links(self.config)
         for svc in self._services.values():
             active = svc.runtime.active
-            svc.publish(
-                "started",
-                task=active.task if active else None,
-                adapter=active.digest if active else None,
-                base=self.fleet.base_digest,
-                version=__version__,
-            )
+            task, adapter = (active.task, active.digest) if active else (None, None)
+            svc.publish("started", task=task, adapter=adapter, base=self.fleet.base_digest, version=__version__)
             logger.info(
-                "serving robot %s (base %s, active task %s): %s",
-                svc.robot,
-                self.fleet.base_digest,
-                active.task if active else None,
-                links,
+                "serving robot %s (base %s, active task %s): %s", svc.robot, self.fleet.base_digest, task, links
             )
         return self
 
     def _log_below_bar(self) -> None:
         """Warn once at start-up about each stored task whose adapter the shipped library marks below its bar."""
-        try:
-            refs = {t: str(d) for t, d in self.store.refs().items()}
-        except Exception as e:  # the status path reports a store that cannot list its tasks
-            logger.warning("cannot list the store's tasks: %s", e)
-            return
-        for task, text in sorted(self._services[self.robots[0]].below_bar(refs).items()):  # the marks are shared
+        first = self._services[self.robots[0]]  # the store and the marks are shared
+        for task, text in sorted(first.below_bar(first.refs() or {}).items()):
             logger.warning("task %s is %s; selecting it still works", task, text)
 
     def locators(self) -> list[str]:

@@ -96,12 +96,8 @@ def vecnormalize_state(venv: VecNormalize) -> tuple[dict[str, np.ndarray], dict[
     scalars = {
         "obs_count": float(venv.obs_rms.count),
         "ret_count": float(venv.ret_rms.count),
-        "clip_obs": float(venv.clip_obs),
-        "clip_reward": float(venv.clip_reward),
-        "gamma": float(venv.gamma),
-        "epsilon": float(venv.epsilon),
-        "norm_obs": bool(venv.norm_obs),
-        "norm_reward": bool(venv.norm_reward),
+        **{k: float(getattr(venv, k)) for k in ("clip_obs", "clip_reward", "gamma", "epsilon")},
+        **{k: bool(getattr(venv, k)) for k in ("norm_obs", "norm_reward")},
     }
     return arrays, scalars
 
