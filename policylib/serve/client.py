@@ -28,7 +28,7 @@ import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import zenoh
@@ -99,7 +99,34 @@ def waited_phrase(t0: float, timeout: float) -> str:
     return f"within {waited:.2f} s"
 
 
-class PolicyClient(zconfig.SessionUser):
+_User = TypeVar("_User", bound="SessionUser")
+
+
+class SessionUser:
+    """A client over one zenoh session: its own, opened from ``config`` (default
+    :func:`~policylib.serve.zconfig.client_config`) and closed by :meth:`close`, or a shared
+    ``session``, left open.
+
+    :raises NetworkError: its own session cannot open (:func:`~policylib.serve.zconfig.open_session`).
+    """
+
+    def __init__(self, config: zenoh.Config | None = None, *, session: zenoh.Session | None = None) -> None:
+        self._own = session is None
+        self.session = session if session is not None else zconfig.open_session(config)
+
+    def close(self) -> None:
+        """Close the session (if this client opened it)."""
+        if self._own and not self.session.is_closed():
+            self.session.close()
+
+    def __enter__(self: _User) -> _User:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class PolicyClient(SessionUser):
     """Talks to ``policylib/<robot>/*``.
 
     :param robot: the robot id.

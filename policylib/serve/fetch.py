@@ -29,6 +29,7 @@ import zenoh
 
 from policylib.errors import AdapterError, RegistryUnreachable, ServiceError
 from policylib.serve import protocol, zconfig
+from policylib.serve.client import SessionUser
 from policylib.serve.protocol import registry as rp
 
 logger = logging.getLogger(__name__)
@@ -51,7 +52,7 @@ class BadTransfer(AdapterError):
     """A registry's transfer that lies: another size, object or offset, a wrong length, a wrong digest."""
 
 
-class RegistryClient(zconfig.SessionUser):
+class RegistryClient(SessionUser):
     """Queries the registry keys over one zenoh session.
 
     :param config: the zenoh config of a session of its own (ignored with ``session``).

@@ -105,30 +105,27 @@ class RegistryServer:
 
     # -- lifecycle ------------------------------------------------------------------------
     def _handler(self, endpoint: str, fn: Callable[[Any], Any]) -> Callable[[zenoh.Query], None]:
+        """The queryable's callback of ``endpoint``: each query answered by ``fn``, then finalized."""
         key = zenoh.KeyExpr(rp.registry_key(endpoint))
-
-        def on_query(query: zenoh.Query) -> None:
-            with query:  # finalized on return: the querier gets its final message now, not at its timeout
-                self._answer(query, key, endpoint, fn)
-
-        return on_query
+        return lambda query: self._answer(query, key, endpoint, fn)
 
     def _answer(self, query: zenoh.Query, key: zenoh.KeyExpr, endpoint: str, fn: Callable[[Any], Any]) -> None:
-        try:
-            payload = query.payload
-            req = rp.decode_registry_request(endpoint, payload.to_bytes() if payload is not None else None)
-            reply = rp.encode_message(fn(req))
-            self.served[endpoint] += 1
-            query.reply(key, reply)
-        except Exception as e:
-            self.errors[endpoint] += 1
-            code, payload = protocol.error_payload(e)
-            log = logger.error if code == protocol.ErrorCode.INTERNAL.value else logger.debug
-            log("registry %s error reply %s: %s", endpoint, code, e)
+        with query:  # finalized on return: the querier gets its final message now, not at its timeout
             try:
-                query.reply_err(payload)
-            except Exception as exc:
-                logger.debug("could not send an error reply on registry %s: %s", endpoint, exc)
+                payload = query.payload
+                req = rp.decode_registry_request(endpoint, payload.to_bytes() if payload is not None else None)
+                reply = rp.encode_message(fn(req))
+                self.served[endpoint] += 1
+                query.reply(key, reply)
+            except Exception as e:
+                self.errors[endpoint] += 1
+                code, payload = protocol.error_payload(e)
+                log = logger.error if code == protocol.ErrorCode.INTERNAL.value else logger.debug
+                log("registry %s error reply %s: %s", endpoint, code, e)
+                try:
+                    query.reply_err(payload)
+                except Exception as exc:
+                    logger.debug("could not send an error reply on registry %s: %s", endpoint, exc)
 
     def start(self) -> RegistryServer:
         """Open the session and declare the queryables.

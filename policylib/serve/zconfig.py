@@ -26,7 +26,7 @@ import re
 import socket
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import zenoh
 
@@ -485,29 +485,3 @@ def open_session(config: zenoh.Config | None = None) -> zenoh.Session:
             f"zenoh cannot start its runtimes from {RUNTIME_ENV}={os.environ[RUNTIME_ENV]!r} ({clean_message(str(e))}); "
             f"unset it for policylib's setting, or give a RON map such as {ONE_THREAD_RUNTIME!r}"
         ) from None
-
-
-_User = TypeVar("_User", bound="SessionUser")
-
-
-class SessionUser:
-    """A client over one zenoh session: its own, opened from ``config`` (default
-    :func:`client_config`) and closed by :meth:`close`, or a shared ``session``, left open.
-
-    :raises NetworkError: its own session cannot open (:func:`open_session`).
-    """
-
-    def __init__(self, config: zenoh.Config | None = None, *, session: zenoh.Session | None = None) -> None:
-        self._own = session is None
-        self.session = session if session is not None else open_session(config)
-
-    def close(self) -> None:
-        """Close the session (if this client opened it)."""
-        if self._own and not self.session.is_closed():
-            self.session.close()
-
-    def __enter__(self: _User) -> _User:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -76,13 +76,8 @@ class EvalCheckpointCallback(BaseCallback):
         scalars: Callable[[], Mapping[str, float]] | None = None,
     ) -> None:
         super().__init__()
-        self._due = due
-        self._evaluate = evaluate
-        self._checkpoint = checkpoint
-        self._scalars = scalars
-        self.stop = stop
-        self.early_stop = early_stop
-        self.solved = solved
+        self._due, self._evaluate, self._checkpoint, self._scalars = due, evaluate, checkpoint, scalars
+        self.stop, self.early_stop, self.solved = stop, early_stop, solved
 
     def _on_rollout_start(self) -> None:
         if self.solved or not self._due(self.num_timesteps):

@@ -45,8 +45,7 @@ class LeanVecNormalize(VecNormalize):
         if not (self.norm_obs and self.norm_reward and isinstance(self.obs_rms, RunningMeanStd)):
             return super().step_wait()
         obs, rewards, dones, infos = self.venv.step_wait()
-        self.old_obs = obs
-        self.old_reward = rewards
+        self.old_obs, self.old_reward = obs, rewards
         if self.training:
             update_running_moments(self.obs_rms, obs)
         norm_obs = self._normalize_obs(obs, self.obs_rms).astype(np.float32)

@@ -67,9 +67,7 @@ class Controller:
         self.latency: dict[str, list[float]] = {}
         self.acts: dict[str, int] = {}
         self.results: dict[str, list[bool]] = {}
-        self.interrupted = 0
-        self.aborted = 0
-        self.episodes = 0
+        self.interrupted = self.aborted = self.episodes = 0
         #: this controller's id in its ``episode`` events (with ``episode``, a report's identity)
         self.run_id = secrets.token_hex(6)
         self.totals: dict[str, float] = {}
