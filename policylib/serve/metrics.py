@@ -197,8 +197,6 @@ class ServerMetrics:
                 info.add_metric([r], {"task": task, "adapter": adapter, "base": str(svc.runtime.fleet.base_digest)})
                 up.add_metric([r], self.server.uptime_s())
         fleet = self.server.fleet
-        size = GaugeMetricFamily("policylib_adapter_cache_bytes", "Bytes of the adapter cache.")
-        size.add_metric([], fleet.cache_nbytes())
-        count = GaugeMetricFamily("policylib_adapter_cache_adapters", "Adapters in the cache.")
-        count.add_metric([], len(fleet.cached()))
+        size = GaugeMetricFamily("policylib_adapter_cache_bytes", "Bytes of the adapter cache.", fleet.cache_nbytes())
+        count = GaugeMetricFamily("policylib_adapter_cache_adapters", "Adapters in the cache.", len(fleet.cached()))
         return [lat, dropped, req, codes, hits, info, up, size, count]

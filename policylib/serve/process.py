@@ -84,7 +84,10 @@ def serve(
     :raises policylib.errors.LatencyQosError: the request cannot be made, or the CPUs are not available.
     :raises policylib.errors.ConfigError: ``poll_us`` out of range, an unreadable trust key, or an unprotected session without ``insecure``.
     """
-    _check_cpu_options(cpus, poll_us)  # a bad list is a start error before anything else happens
+    if cpus is not None:  # a bad list is a start error before anything else happens
+        parse_cpu_list(cpus)
+    if poll_us is not None:
+        check_poll_us(poll_us)
     conf = zconfig.server_config(
         listen=listen, connect=connect, mode=mode, config_file=zenoh_config, multicast=multicast, lowlatency=lowlatency
     )
@@ -123,14 +126,6 @@ def _start_metrics(server: PolicyServer, port: int | None, stack: contextlib.Exi
     for svc in server.services():
         svc.metrics = server.metrics
     stack.callback(server.metrics.close)
-
-
-def _check_cpu_options(cpus: str | None, poll_us: float | None) -> None:
-    """Raise for a ``cpus`` list or a ``poll_us`` that cannot be used."""
-    if cpus is not None:
-        parse_cpu_list(cpus)
-    if poll_us is not None:
-        check_poll_us(poll_us)
 
 
 def read_robots_file(path: Path | str) -> list[str]:

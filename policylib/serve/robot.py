@@ -277,12 +277,8 @@ class RobotService:
 
     def _refuser(self, endpoint: str) -> Callable[[Any], None]:
         """What answers a query of ``endpoint`` beyond the queue's capacity: a ``bad_request`` error reply."""
-
-        def refuse(query: Any) -> None:
-            exc = BadRequest(f"robot {self.robot} has {self.options.queue_size} {endpoint} requests waiting; try again")
-            self._reply_error(query, exc, endpoint)
-
-        return refuse
+        exc = BadRequest(f"robot {self.robot} has {self.options.queue_size} {endpoint} requests waiting; try again")
+        return lambda query: self._reply_error(query, exc, endpoint)
 
     def _control_loop(self, inbox: Inbox, endpoint: str, handler: Callable[[bytes | None], bytes]) -> None:
         reply_key = zenoh.KeyExpr(protocol.key(self.robot, endpoint))

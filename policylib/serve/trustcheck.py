@@ -149,11 +149,6 @@ class AdapterTrust:
         offered = [signature] if signature else []
         stored, reasons = self._stored(digest)
         signed, document = self._first_valid(task, digest, base_digest, offered + stored, reasons)
-        logger.info(
-            "adapter %s for task %s is signed by %s (%s)",
-            digest,
-            task,
-            self.trust.name_of(signed.statement.key_id),
-            signed.statement.key_id,
-        )
+        kid = signed.statement.key_id
+        logger.info("adapter %s for task %s is signed by %s (%s)", digest, task, self.trust.name_of(kid), kid)
         return document if signature is not None and document is signature else None

@@ -103,11 +103,10 @@ def _learn(session: TrainingSession, *, resume: bool) -> int | None:
 def _final_evaluation(session: TrainingSession) -> None:
     """A full (unscreened) evaluation at the budget, if the last one is stale or was cut short."""
     state, now = session.state, session.model.num_timesteps
-    last_aborted = bool(state.curve and state.curve[-1].get("aborted"))
-    if state.last_eval_at == now and not last_aborted:
-        return
     if state.last_eval_at == now:
-        state.curve.pop()  # replaced by the full evaluation at the same step
+        if not (state.curve and state.curve[-1].get("aborted")):
+            return
+        state.curve.pop()  # an evaluation screened out early: replaced by the full one at the same step
     session.evaluate(screen=False)
     session.log_eval()
 

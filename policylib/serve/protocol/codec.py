@@ -209,11 +209,9 @@ def decode_act(
     if len(data) == len(prefix) + 4 * obs_dim and data[: len(prefix)] == prefix:
         return np.frombuffer(data, F32LE, obs_dim, len(prefix)), None, None
     m = unpack(data, ACT)
-    try:
-        obs = m["obs"]
-    except KeyError:
-        raise BadRequest("act: obs: Field required") from None
-    obs = decode_obs(obs)
+    if "obs" not in m:
+        raise BadRequest("act: obs: Field required")
+    obs = decode_obs(m["obs"])
     seq = m.get("seq")
     if seq is not None and (type(seq) is not int or not SEQ_MIN <= seq < SEQ_END):
         raise BadRequest(f"act: seq must be an integer, got {type(seq).__name__}")
