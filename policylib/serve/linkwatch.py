@@ -47,9 +47,8 @@ def apply_link_settings(conf: Any, keep_set: bool = True) -> Any:
     :return: ``conf``.
     """
     for key, value in LINK_SETTINGS.items():
-        if keep_set and _set_by_file(conf, key):
-            continue
-        conf.insert_json5(key, json.dumps(value))
+        if not (keep_set and _set_by_file(conf, key)):
+            conf.insert_json5(key, json.dumps(value))
     return conf
 
 

@@ -155,12 +155,11 @@ class DeferredRolloutBuffer(RolloutBuffer):
 
 def _truncations(step: int, dones: np.ndarray, infos: list[dict[str, Any]]) -> list[Truncation]:
     """The envs whose episode the time limit cut at ``step`` (SB3's test for bootstrapping)."""
-    out = []
-    for idx in np.flatnonzero(dones):
-        terminal = infos[idx].get("terminal_observation")
-        if terminal is not None and infos[idx].get("TimeLimit.truncated", False):
-            out.append((step, int(idx), terminal))
-    return out
+    return [
+        (step, int(i), infos[i]["terminal_observation"])
+        for i in np.flatnonzero(dones)
+        if infos[i].get("terminal_observation") is not None and infos[i].get("TimeLimit.truncated", False)
+    ]
 
 
 class RolloutPPO(PPO):

@@ -132,9 +132,7 @@ class FailSafe:
     @property
     def deadline(self) -> float:
         """The step deadline in seconds."""
-        if self.deadline_s is not None:
-            return float(self.deadline_s)
-        return self.period_s or FREE_RUN_DEADLINE_S
+        return float(self.deadline_s) if self.deadline_s is not None else (self.period_s or FREE_RUN_DEADLINE_S)
 
     def fallback_action(self, obs: Any, hold: Sequence[float] | None = None) -> np.ndarray:
         """The fallback for ``obs`` (float32, as many values as the action space has).
