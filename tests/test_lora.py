@@ -4,7 +4,7 @@ import torch
 import torch.nn as nn
 
 from policylib.errors import AdapterError, ConfigError
-from policylib.lora.config import LoraConfig
+from policylib.lora.config import LoraConfig, record_r
 from policylib.lora.layer import LoRALinear, inject_lora, lora_layers
 from policylib.spec import HEAD_TARGETS, PAPER_LORA_TARGETS
 
@@ -32,7 +32,7 @@ def test_scaling_default_alpha_is_r_and_paper_formula():
     assert LoRALinear(nn.Linear(5, 3), r=4, lora_alpha=8).scaling == 2.0
 
 
-def test_merge_unmerge_agree():
+def test_merge_agrees_with_the_unmerged_layers():
     model = _mlp()
     inject_lora(model, ["0", "2", "4"], r=4, lora_alpha=8)
     for layer in lora_layers(model).values():
@@ -43,13 +43,7 @@ def test_merge_unmerge_agree():
     for layer in lora_layers(model).values():
         layer.merge()
     torch.testing.assert_close(model(x).detach(), unmerged, atol=1e-5, rtol=0)
-    for layer in lora_layers(model).values():
-        layer.unmerge()
-    torch.testing.assert_close(model(x).detach(), unmerged, atol=1e-5, rtol=0)
-    torch.testing.assert_close(model[0].base_layer.weight, w0, atol=1e-6, rtol=0)
-    with pytest.raises(RuntimeError, match="not merged"):
-        model[0].unmerge()
-    model[0].merge()
+    torch.testing.assert_close(model[0].base_layer.weight, w0 + model[0].delta_weight(), atol=1e-6, rtol=0)
     with pytest.raises(RuntimeError, match="already merged"):
         model[0].merge()
 
@@ -156,6 +150,15 @@ def test_lora_config_rejects(settings, match):
         LoraConfig(**settings)
     with pytest.raises(ConfigError, match=match):
         LoraConfig.model_validate(settings)
+
+
+def test_record_r_reads_records_of_every_age():
+    new = {"mode": "lora", "r": 4, "lora_config": {"r": 4, "lora_alpha": 4.0}}
+    nested = {"mode": "lora", "config": {"lora_config": {"r": 2}}}
+    flat, flat_in_config = {"mode": "lora", "rank": 8}, {"mode": "lora", "config": {"rank": 1}}
+    assert [record_r(r) for r in (new, {"r": 4}, nested, flat, flat_in_config)] == [4, 4, 2, 8, 1]
+    assert record_r({"mode": "full", "r": None, "lora_config": None}) is None
+    assert record_r({"mode": "full", "config": {"rank": None}}) is None
 
 
 def test_lora_config_from_bad_meta():

@@ -141,7 +141,8 @@ def test_mean_curve_carries_each_run_forward():
 
 
 def test_records_name_the_rank_either_way():
-    from policylib.library.selection import config_name, lora_r
+    from policylib.library.selection import config_name
+    from policylib.lora.config import record_r
     from policylib.report.records import wilson95
     from policylib.stats import wilson_interval
 
@@ -149,7 +150,7 @@ def test_records_name_the_rank_either_way():
     nested = {"mode": "lora", "lora_config": {"r": 8, "lora_alpha": 8.0, "target_modules": []}}
     in_config = {"mode": "lora", "config": {"lora_config": {"r": 2}}}
     assert [config_name(r) for r in (flat, nested, in_config)] == ["lora-4", "lora-8", "lora-2"]
-    assert lora_r({"mode": "full", "config": {"rank": None}}) is None
+    assert record_r({"mode": "full", "config": {"rank": None}}) is None
     assert config_name({"mode": "scratch"}) == "scratch"
     assert wilson95({"successes": 49, "episodes": 50}) == wilson_interval(49, 50)
     assert wilson95({"wilson95": [0.1, 0.9]}) == (0.1, 0.9)

@@ -22,6 +22,7 @@ from adapters_store.fsio import atomic_write_text
 from policylib.library import LIBRARY_DIR, listing_path, read_listing
 from policylib.library.marks import apply_mark
 from policylib.library.paths import portable_path
+from policylib.lora.config import record_r
 from policylib.spec import SUCCESS_THRESHOLD
 
 logger = logging.getLogger(__name__)
@@ -33,24 +34,10 @@ RULE = (
 )
 
 
-def lora_r(record: dict[str, Any]) -> int | None:
-    """LoRA ``r`` of a run record: ``lora_config.r`` (top level or in ``config``), else the flat ``rank``.
-
-    :return: ``None`` when the record has neither (not a LoRA run).
-    """
-    config = record.get("config") or {}
-    for holder in (record, config):
-        lc = holder.get("lora_config")
-        if isinstance(lc, dict) and lc.get("r") is not None:
-            return int(lc["r"])
-    r = record.get("rank", config.get("rank"))
-    return None if r is None else int(r)
-
-
 def config_name(record: dict[str, Any]) -> str:
-    """The configuration of a run record: ``lora-<r>`` (:func:`lora_r`), ``full``, ``scratch`` or
+    """The configuration of a run record: ``lora-<r>`` (:func:`~policylib.lora.config.record_r`), ``full``, ``scratch`` or
     ``base``, with ``+<preset>`` for a run of a named recipe (``lora-8+lora-hi-lr``)."""
-    name = f"lora-{lora_r(record)}" if record["mode"] == "lora" else record["mode"]
+    name = f"lora-{record_r(record)}" if record["mode"] == "lora" else record["mode"]
     preset = record.get("preset") or (record.get("config") or {}).get("preset")
     return f"{name}+{preset}" if preset else name
 
@@ -136,7 +123,7 @@ def _chosen_record(entry: dict[str, Any], task: str, records: list[dict[str, Any
         if run and _run_of(r) == run:
             return r
     for r in records:
-        if (r["task"], r["mode"], r.get("rank"), r.get("seed")) == (task, "lora", entry.get("r"), entry.get("seed")):
+        if (r["task"], r["mode"], record_r(r), r.get("seed")) == (task, "lora", entry.get("r"), entry.get("seed")):
             return r
     return None
 

@@ -15,7 +15,8 @@ import json
 from collections import defaultdict
 from typing import Any
 
-from policylib.library.selection import config_name, lora_r
+from policylib.library.selection import config_name
+from policylib.lora.config import record_r
 from policylib.report.findings import AGREES, Counts, greater
 from policylib.spec import PAPER_LORA_TARGETS
 
@@ -39,7 +40,7 @@ def learning_settings(record: dict[str, Any]) -> dict[str, str]:
         if isinstance(lc, dict):
             scaling, targets = lc["lora_alpha"] / lc["r"], lc["target_modules"]
         else:
-            scaling = 1.0 if cfg.get("lora_alpha") is None else cfg["lora_alpha"] / lora_r(record)
+            scaling = 1.0 if cfg.get("lora_alpha") is None else cfg["lora_alpha"] / record_r(record)
             targets = cfg.get("lora_targets") or list(PAPER_LORA_TARGETS)
         out["LoRA scaling"] = f"{scaling:g}"
         out["LoRA targets"] = ",".join(targets)

@@ -28,12 +28,13 @@ import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import zenoh
 
 from adapters_store.formats import ParsedObject
+from adapters_store.names import digest_of
 from adapters_store.readers import read_input_file
 from policylib.errors import BadReply, ProtocolError, ServiceTimeout, TooLarge
 from policylib.serve import protocol, zconfig
@@ -70,7 +71,7 @@ DISCOVERY_TIMEOUT = 2.0
 ALIVE_ANY = f"{protocol.KEY_PREFIX}/*/{protocol.ALIVE}"
 
 
-def bundle_of(adapter: bytes | Path | str | ParsedObject) -> tuple[bytes, str]:
+def adapter_payload(adapter: bytes | Path | str | ParsedObject) -> tuple[bytes, str]:
     """An adapter to send and its digest, hashed once: the bytes given, those of a parsed file (whose
     digest is known), or those of a file, read with the store's one bounded reader (a regular file
     of at most :data:`adapters_store.MAX_OBJECT_BYTES`, as ``add-adapter`` reads; a FIFO or a
@@ -81,7 +82,7 @@ def bundle_of(adapter: bytes | Path | str | ParsedObject) -> tuple[bytes, str]:
     if isinstance(adapter, ParsedObject):
         return adapter.data, str(adapter.digest)
     data = read_input_file(adapter, what="the adapter file") if isinstance(adapter, (str, Path)) else bytes(adapter)
-    return data, protocol.bundle_digest(data)
+    return data, str(digest_of(data))
 
 
 def waited_phrase(t0: float, timeout: float) -> str:
@@ -99,7 +100,34 @@ def waited_phrase(t0: float, timeout: float) -> str:
     return f"within {waited:.2f} s"
 
 
-class PolicyClient:
+_User = TypeVar("_User", bound="SessionUser")
+
+
+class SessionUser:
+    """A client over one zenoh session: its own, opened from ``config`` (default
+    :func:`~policylib.serve.zconfig.client_config`) and closed by :meth:`close`, or a shared
+    ``session``, left open.
+
+    :raises NetworkError: its own session cannot open (:func:`~policylib.serve.zconfig.open_session`).
+    """
+
+    def __init__(self, config: zenoh.Config | None = None, *, session: zenoh.Session | None = None) -> None:
+        self._own = session is None
+        self.session = session if session is not None else zconfig.open_session(config)
+
+    def close(self) -> None:
+        """Close the session (if this client opened it)."""
+        if self._own and not self.session.is_closed():
+            self.session.close()
+
+    def __enter__(self: _User) -> _User:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class PolicyClient(SessionUser):
     """Talks to ``policylib/<robot>/*``.
 
     :param robot: the robot id.
@@ -143,29 +171,17 @@ class PolicyClient:
         self._backoff = SpinBackoff() if self.spin_s else None
         self.robot = robot
         self.timeout = float(timeout)
-        self._own = session is None
         if lowlatency is None:
-            lowlatency = self._own and config is not None and zconfig.is_lowlatency(config)
+            lowlatency = session is None and config is not None and zconfig.is_lowlatency(config)
         #: Whether requests are held to :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD`.
         self.lowlatency = bool(lowlatency)
         #: the config turns on mutual TLS or access control: a timeout may be a denial
         self.guarded = guarded(config)
-        self.session = session if session is not None else zconfig.open_session(config)
+        super().__init__(config, session=session)
         self._act_querier = self.session.declare_querier(self.keys.act, timeout=self.timeout)
         self._publisher: Any = None
 
     # -- plumbing ------------------------------------------------------------------------
-    def close(self) -> None:
-        """Close the session (if this client opened it)."""
-        if self._own and not self.session.is_closed():
-            self.session.close()
-
-    def __enter__(self) -> PolicyClient:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     def _reply_payload(self, replies, spin_s: float = 0.0) -> bytes | None:
         """The first reply's payload; ``None`` when the query ended without one.
 
@@ -187,11 +203,9 @@ class PolicyClient:
         raise protocol.decode_error(err)
 
     def _no_reply(self, key: str, timeout: float, t0: float, tries: int = 1) -> ServiceTimeout:
-        waited = (
-            waited_phrase(t0, timeout)
-            if tries == 1
-            else f"within {timeout:g} s ({tries} queries, each ended without a reply)"
-        )
+        waited = f"within {timeout:g} s ({tries} queries, each ended without a reply)"
+        if tries == 1:
+            waited = waited_phrase(t0, timeout)
         hint = f"; {ACCESS_HINT}" if self.guarded else ""
         return ServiceTimeout(
             f"no reply on {key} {waited} (is `policylib serve --robot {self.robot}` running and reachable?{hint})"
@@ -282,13 +296,13 @@ class PolicyClient:
     def add_adapter(
         self,
         task: str,
-        bundle: bytes | Path | str | ParsedObject,
+        adapter: bytes | Path | str | ParsedObject,
         timeout: float | None = None,
         signature: bytes | None = None,
     ) -> protocol.AddReply:
-        """Push an adapter bundle (bytes, a file path or a parsed file) for ``task``; returns the stored digest.
+        """Push an adapter (bytes, a file path or a parsed file) for ``task``; returns the stored digest.
 
-        The bundle's sha256 is sent along so the server detects corruption in transit.
+        The adapter's sha256 is sent along so the server detects corruption in transit.
 
         :param signature: the adapter's detached signature document (``policylib sign``); a
             robot with a trust policy refuses an adapter without a valid one.
@@ -296,10 +310,10 @@ class PolicyClient:
             :data:`~policylib.serve.zconfig.LOWLATENCY_MAX_PAYLOAD` (a rank-8 adapter already is).
         :raises RemoteIncompatibleAdapter, RemoteCorruptAdapter, RemoteUntrustedAdapter, ServiceTimeout:
         """
-        return self._add(task, *bundle_of(bundle), timeout, signature)
+        return self._add(task, *adapter_payload(adapter), timeout, signature)
 
     def _add(self, task: str, data: bytes, digest: str, timeout: float | None, signature: bytes | None):
-        req = protocol.encode(protocol.AddRequest(task=task, bundle=data, digest=digest, signature=signature or None))
+        req = protocol.encode(protocol.AddRequest(task=task, adapter=data, digest=digest, signature=signature or None))
         protocol.check_size(ADD, len(req))
         reply = self.request(ADD, req, ADD_TIMEOUT if timeout is None else timeout)
         return protocol.decode_reply(ADD, reply)  # type: ignore[return-value]
@@ -439,7 +453,7 @@ def push_adapter(
     :raises ServiceError: the robot refused the adapter (code says why) or did not answer.
     :raises adapters_store.BadInputFile: the file is missing, not a regular file, too large or unreadable.
     """
-    data, digest = bundle_of(path)
+    data, digest = adapter_payload(path)
     with PolicyClient(robot, config, timeout=timeout) as client:
         client.wait_ready(timeout=min(timeout, 10.0))
         ack = client._add(task, data, digest, timeout, signature)

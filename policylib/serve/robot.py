@@ -38,7 +38,7 @@ from policylib.errors import BadRequest
 from policylib.serve import protocol, zconfig
 from policylib.serve.actwait import QueryPoller, WarmPoller, warm_up
 from policylib.serve.inbox import Inbox
-from policylib.serve.intake import check_bundle
+from policylib.serve.intake import check_adapter
 from policylib.serve.options import ServiceOptions
 from policylib.serve.prefetch import prefetch
 from policylib.serve.protocol import ACT, ADD, PREFETCH, SELECT, STATUS, Keys
@@ -115,10 +115,6 @@ class RobotService:
         #: a :class:`~policylib.serve.actwait.WarmPoller`: its ``warms`` counts the warm-ups), once declared
         self.act_poller: Any = None
 
-    @property
-    def state_file(self) -> Path | None:
-        return self.runtime.state_file
-
     # -- lifecycle ---------------------------------------------------------------------
     def initial_select(self, task: str | None) -> None:
         """Restore the robot's persisted task; else select ``task`` (an error if it cannot serve)."""
@@ -127,7 +123,7 @@ class RobotService:
             restored = self.runtime.restore()
         except Exception as e:
             logger.warning(
-                "could not restore the last active task of robot %s from %s: %s", self.robot, self.state_file, e
+                "could not restore the last active task of robot %s from %s: %s", self.robot, self.runtime.state_file, e
             )
         if restored is not None:
             logger.info("restored active task %s (%s) of robot %s", restored.task, restored.digest, self.robot)
@@ -171,12 +167,10 @@ class RobotService:
         }
         self._queryables = queryables
         for endpoint, q in zip(endpoints, queryables, strict=True):
-            loop: Callable[..., None] = self._act_loop if endpoint == ACT else self._control_loop
-            args = (
-                (self._poller(inboxes.get(ACT, q)),)
-                if endpoint == ACT
-                else (inboxes[endpoint], endpoint, handlers[endpoint])
-            )
+            if endpoint == ACT:
+                loop, args = self._act_loop, (self._poller(inboxes.get(ACT, q)),)
+            else:
+                loop, args = self._control_loop, (inboxes[endpoint], endpoint, handlers[endpoint])
             name = f"policylib-{self.robot}-{endpoint.replace('/', '-')}"
             self.threads.append(threading.Thread(target=loop, args=args, daemon=True, name=name))
 
@@ -283,12 +277,8 @@ class RobotService:
 
     def _refuser(self, endpoint: str) -> Callable[[Any], None]:
         """What answers a query of ``endpoint`` beyond the queue's capacity: a ``bad_request`` error reply."""
-
-        def refuse(query: Any) -> None:
-            exc = BadRequest(f"robot {self.robot} has {self.options.queue_size} {endpoint} requests waiting; try again")
-            self._reply_error(query, exc, endpoint)
-
-        return refuse
+        exc = BadRequest(f"robot {self.robot} has {self.options.queue_size} {endpoint} requests waiting; try again")
+        return lambda query: self._reply_error(query, exc, endpoint)
 
     def _control_loop(self, inbox: Inbox, endpoint: str, handler: Callable[[bytes | None], bytes]) -> None:
         reply_key = zenoh.KeyExpr(protocol.key(self.robot, endpoint))
@@ -367,6 +357,14 @@ class RobotService:
         marks = self.options.library_marks
         return {t: marks[d][1].text() for t, d in refs.items() if d in marks}
 
+    def refs(self) -> dict[str, str] | None:
+        """The store's refs, task -> adapter digest; ``None`` (and a warning) when it cannot list them."""
+        try:
+            return {t: str(d) for t, d in self.options.store.refs().items()}
+        except Exception as e:  # the status reply says so (no task list) rather than failing
+            logger.warning("cannot list the store's tasks: %s", e)
+            return None
+
     def memory(self) -> dict[str, int]:
         """Bytes of this robot (``robot``: its act-time ring and its share of the folded copy it acts
         with) and of the whole process (``base``, ``adapters``, ``folded``, ``rss``), and ``robots``."""
@@ -377,12 +375,7 @@ class RobotService:
 
     def status(self) -> protocol.StatusReply:
         """The current status (what the ``status`` queryable replies)."""
-        opts, active = self.options, self.runtime.active
-        refs: dict[str, str] | None = None
-        try:
-            refs = {t: str(d) for t, d in opts.store.refs().items()}
-        except Exception as e:
-            logger.warning("cannot list the store's tasks: %s", e)
+        opts, active, refs = self.options, self.runtime.active, self.refs()
         with self._codes_lock:
             codes = dict(self._codes)
         links = opts.links()
@@ -431,25 +424,25 @@ class RobotService:
 
     # -- adapters/add ------------------------------------------------------------------
     def add_adapter(
-        self, task: str, bundle: bytes, digest: str | None = None, signature: bytes | None = None
+        self, task: str, data: bytes, digest: str | None = None, signature: bytes | None = None
     ) -> protocol.AddReply:
-        """Verify an adapter bundle against the server's base, store it under ``task``, cache it.
+        """Verify an adapter against the server's base, store it under ``task``, cache it.
 
         The store and the cache are the server's: every robot it serves can select the task next.
 
         :param task: the task name to store it under.
-        :param bundle: the adapter file's bytes.
+        :param data: the adapter file's bytes.
         :param digest: the sha256 digest announced with it (checked when given).
         :param signature: its detached signature document, stored with it.
         :raises DigestMismatch, AdapterError, IncompatibleAdapterError: see
-            :func:`policylib.serve.intake.check_bundle`.
+            :func:`policylib.serve.intake.check_adapter`.
         :raises UntrustedAdapterError: refused by the trust policy
             (:meth:`policylib.serve.trustcheck.AdapterTrust.accept_push`).
         :raises adapters_store.StoreError: invalid task name or tensors, or the store write failed.
         :return: the reply (stored digest, whether it was stored already).
         """
         store, trust = self.options.store, self.options.trust
-        adapter = check_bundle(bundle, digest, self.runtime.fleet.base_digest, self.runtime.fleet.base_meta)
+        adapter = check_adapter(data, digest, self.runtime.fleet.base_digest, self.runtime.fleet.base_meta)
         new_signature = trust.accept_push(task, adapter, signature)
         res = store.add_adapter(adapter, task)
         if new_signature is not None:
@@ -459,18 +452,18 @@ class RobotService:
             "added adapter %s for task %s (%d bytes%s)",
             res.digest,
             task,
-            len(bundle),
+            len(data),
             ", already stored" if res.existed else "",
         )
-        self.publish("adapter_added", task=task, adapter=str(res.digest), previous=res.previous, size=len(bundle))
+        self.publish("adapter_added", task=task, adapter=str(res.digest), previous=res.previous, size=len(data))
         previous = str(res.previous) if res.previous else None
         return protocol.AddReply(task=task, adapter=str(res.digest), existed=bool(res.existed), previous=previous)
 
     def _handle_add(self, data: bytes | None) -> bytes:
         if data is None:
-            raise BadRequest('adapters/add needs a payload: {"task": <name>, "bundle": <bytes>}')
+            raise BadRequest('adapters/add needs a payload: {"task": <name>, "adapter": <bytes>}')
         req = protocol.decode_request(ADD, data)
-        return protocol.encode(self.add_adapter(req.task, req.bundle, req.digest, req.signature))
+        return protocol.encode(self.add_adapter(req.task, req.adapter, req.digest, req.signature))
 
     def _handle_prefetch(self, data: bytes | None) -> bytes:
         if data is None:

@@ -131,7 +131,7 @@ class AdapterTrust:
 
         :param task: the task the adapter is pushed for.
         :param adapter: the pushed adapter, validated against the base the robot serves
-            (:func:`policylib.serve.intake.check_bundle`): its digest and base digest are checked.
+            (:func:`policylib.serve.intake.check_adapter`): its digest and base digest are checked.
         :param signature: the signature document sent along, if any.
         :raises UntrustedAdapterError: a trust policy is on and neither the signature sent nor
             a stored one is valid; or, without one, a signature that is malformed or about
@@ -149,11 +149,6 @@ class AdapterTrust:
         offered = [signature] if signature else []
         stored, reasons = self._stored(digest)
         signed, document = self._first_valid(task, digest, base_digest, offered + stored, reasons)
-        logger.info(
-            "adapter %s for task %s is signed by %s (%s)",
-            digest,
-            task,
-            self.trust.name_of(signed.statement.key_id),
-            signed.statement.key_id,
-        )
+        kid = signed.statement.key_id
+        logger.info("adapter %s for task %s is signed by %s (%s)", digest, task, self.trust.name_of(kid), kid)
         return document if signature is not None and document is signature else None

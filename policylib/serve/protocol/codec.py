@@ -96,12 +96,10 @@ UNPACK_LIMITS: dict[str, dict[str, Any]] = {
 }
 #: msgpack unpack options of each endpoint's replies (read by clients; ``status`` lists many tasks).
 REPLY_LIMITS: dict[str, dict[str, Any]] = {
+    **UNPACK_LIMITS,  # select, prefetch and events: as their requests
     ACT: _unpack_limits(4 * KiB, 64, 16),
-    SELECT: _unpack_limits(4 * KiB, 64, 16),
     STATUS: _unpack_limits(64 * KiB, 100_000, 100_000),  # tasks and adapters: one entry per task
     ADD: _unpack_limits(4 * KiB, 64, 16),
-    PREFETCH: _unpack_limits(4 * KiB, MAX_PREFETCH_TASKS + 1, 16),
-    EVENTS: _unpack_limits(4 * KiB, MAX_OBS_VALUES, 64),
 }
 
 
@@ -129,17 +127,25 @@ def unpack(data: bytes | bytearray | memoryview, endpoint: str, *, reply: bool =
     """
     if not reply:
         check_size(endpoint, len(data))
+    return unpack_map(data, (REPLY_LIMITS if reply else UNPACK_LIMITS)[endpoint], f"{endpoint} payload")
+
+
+def unpack_map(data: bytes | bytearray | memoryview, limits: dict[str, Any], what: str) -> dict[str, Any]:
+    """Unpack one msgpack map with ``limits`` (:func:`_unpack_limits`); ``what`` names it in the errors.
+
+    :raises BadRequest: anything that is not exactly one well-formed msgpack map.
+    """
     try:
-        obj = msgpack.unpackb(data, **(REPLY_LIMITS if reply else UNPACK_LIMITS)[endpoint])
+        obj = msgpack.unpackb(data, **limits)
     except ProtocolError:
         raise
     except Exception as e:  # msgpack raises ValueError, TypeError, UnicodeDecodeError, StackError, ...
         if "max_ext_len" in str(e):
-            raise BadRequest(f"msgpack ext types are not allowed in {endpoint} payloads") from None
+            raise BadRequest(f"msgpack ext types are not allowed in {what}s") from None
         detail = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
-        raise BadRequest(f"malformed msgpack in {endpoint} payload ({detail})") from None
+        raise BadRequest(f"malformed msgpack in {what} ({detail})") from None
     if not isinstance(obj, dict):
-        raise BadRequest(f"{endpoint} payload must be a msgpack map, got {type(obj).__name__}")
+        raise BadRequest(f"{what} must be a msgpack map, got {type(obj).__name__}")
     return obj
 
 
@@ -203,11 +209,9 @@ def decode_act(
     if len(data) == len(prefix) + 4 * obs_dim and data[: len(prefix)] == prefix:
         return np.frombuffer(data, F32LE, obs_dim, len(prefix)), None, None
     m = unpack(data, ACT)
-    try:
-        obs = m["obs"]
-    except KeyError:
-        raise BadRequest("act: obs: Field required") from None
-    obs = decode_obs(obs)
+    if "obs" not in m:
+        raise BadRequest("act: obs: Field required")
+    obs = decode_obs(m["obs"])
     seq = m.get("seq")
     if seq is not None and (type(seq) is not int or not SEQ_MIN <= seq < SEQ_END):
         raise BadRequest(f"act: seq must be an integer, got {type(seq).__name__}")
@@ -307,6 +311,7 @@ def encode(message: Message) -> bytes:
 
 
 def _validate(model: type[Message], obj: dict[str, Any], endpoint: str) -> Message:
+    """``obj`` as a ``model`` (:class:`BadObservation` or :class:`BadRequest` naming ``endpoint``)."""
     try:
         return model.model_validate(obj)
     except ValidationError as e:
@@ -407,14 +412,3 @@ def decode_event(data: bytes | bytearray | memoryview) -> Event:
         return Event.model_validate(obj)
     except ValidationError as e:
         raise BadRequest(f"events: {error_message(e)}") from None
-
-
-def bundle_digest(bundle: bytes) -> str:
-    """``sha256:<hex>`` of an adapter file's bytes (what the store names it).
-
-    :param bundle: the adapter bytes.
-    :return: the digest.
-    """
-    from adapters_store.names import digest_of
-
-    return str(digest_of(bundle))
