@@ -40,9 +40,9 @@ __all__ = ["DEFAULT_FETCH_DEADLINE", "BadTransfer", "RegistryClient"]
 DEFAULT_FETCH_DEADLINE = 30.0
 #: Seconds a ref or signatures query waits for a registry (a query nothing serves ends sooner).
 LOOKUP_TIMEOUT = 5.0
-#: Seconds after a query's first empty answer during which it is asked again: a route that is
+#: Seconds after a lookup's first empty answer during which it is asked again: a route that is
 #: still being set up (a session just opened, a queryable just reconnected) can answer empty,
-#: at once or after a while.
+#: at once or after a while. A chunk of a fetch is asked again up to the fetch's deadline.
 EMPTY_ANSWER_GRACE = 1.0
 #: zenoh's own error payload for a query that a reached queryable did not answer in time.
 _ZENOH_TIMEOUT = b"Timeout"
@@ -59,8 +59,8 @@ class RegistryClient(SessionUser):
     :param session: an open session to share (not closed by :meth:`close`).
     """
 
-    def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
-        """The first answer of a registry to one query.
+    def request(self, endpoint: str, payload: bytes, timeout: float, grace: float = EMPTY_ANSWER_GRACE) -> bytes:
+        """The first answer of a registry to one query, asked again for ``grace`` s after an empty answer.
 
         :raises ServiceError: the registry's error reply (``Remote*`` of its code).
         :raises RegistryUnreachable: no registry answered within ``timeout``.
@@ -75,7 +75,7 @@ class RegistryClient(SessionUser):
             now = time.monotonic()
             first_empty = first_empty or now
             waited = now - t0
-            if waited >= timeout or now - first_empty >= EMPTY_ANSWER_GRACE:
+            if waited >= timeout or now - first_empty >= grace:
                 break
             time.sleep(0.05)  # an empty answer after a route change (zenoh#2767): ask again
         why = "no registry is reachable" if waited < 0.9 * timeout else "the registry stalled"
@@ -97,8 +97,8 @@ class RegistryClient(SessionUser):
             raise RegistryUnreachable(f"cannot query {key}: {zconfig.clean_message(str(e))}") from None
         return None
 
-    def _ask(self, endpoint: str, message: Any, timeout: float) -> Any:
-        data = self.request(endpoint, rp.encode_message(message), timeout)
+    def _ask(self, endpoint: str, message: Any, timeout: float, grace: float = EMPTY_ANSWER_GRACE) -> Any:
+        data = self.request(endpoint, rp.encode_message(message), timeout, grace)
         try:
             return rp.decode_registry_reply(endpoint, data)
         except protocol.BadReply as e:
@@ -147,7 +147,8 @@ class RegistryClient(SessionUser):
                 )
             want = min(rp.MAX_CHUNK, size - len(buf))
             try:
-                c = self._ask(rp.OBJECT, rp.ChunkRequest(digest=digest, offset=len(buf), length=want), left)
+                # a registry that gave the ref is there: an empty answer is asked again up to the deadline
+                c = self._ask(rp.OBJECT, rp.ChunkRequest(digest=digest, offset=len(buf), length=want), left, left)
             except RegistryUnreachable as e:
                 raise RegistryUnreachable(f"{e} after {len(buf)} of {size} bytes of {digest}") from None
             except ServiceError as e:
