@@ -243,6 +243,7 @@ def test_robots_file_errors(tmp_path, text, match):
 # --------------------------------------------------------------------------- the benchmark
 
 
+@pytest.mark.slow  # the benchmark's smoke run (~20 s): its figures come from `policylib bench fleet`
 def test_bench_fleet_quick(tmp_path):
     import psutil
 
