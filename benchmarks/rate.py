@@ -289,7 +289,7 @@ def run_rate_bench(
     :param contention: repeat the run beside :data:`CONTENTION_PROCS` CPU-bound processes.
     :param note: what else ran on the machine.
     :param quick: :data:`QUICK` settings (for tests).
-    :raises LatencyQosError: ``cpu_latency`` without access to the device.
+    :raises ConfigError: ``cpu_latency`` without access to the device.
     :return: ``passes`` (``default``, ``cpu_latency``, ``contention``) of per-rate figures, ``layout``
         (:func:`~benchmarks.rate_layout.layout_figures`), ``think`` (:func:`~benchmarks.rate_layout.think_figures`),
         ``targets``, ``settings``.

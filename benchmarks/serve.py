@@ -50,7 +50,7 @@ from benchmarks.serve_load import measure_load
 from benchmarks.serve_report import TARGETS, print_load_summary, print_summary
 from benchmarks.serve_wire import MTLS_ROW, set_nice, wire
 from policylib.cli.outputs import DOCS_DIR, SCRATCH_DOCS_DIR
-from policylib.errors import LatencyQosError, PolicylibError
+from policylib.errors import ConfigError, PolicylibError
 from policylib.spec import OBS_DIM
 from policylib.stats import percentiles
 
@@ -198,7 +198,7 @@ def _wire_variants(store_dir: Path, obs: np.ndarray, n: int, n_select: int, nice
     try:  # the same rows while this process holds a CPU latency request of 0 µs (system-wide)
         with cpu_latency_request(0):
             res["wire_qos"] = _wire_variant(store_dir, obs, n, min(n, VARIANT_N_SELECT), nice)
-    except LatencyQosError as e:
+    except ConfigError as e:
         res["wire_qos"] = {"unavailable": str(e)}
     logger.info("wire with the CPU latency request: %s", "done" if "act" in res["wire_qos"] else "unavailable")
     cpus = sorted(os.sched_getaffinity(0))

@@ -11,8 +11,7 @@ exception into the code of its error reply (``internal`` for anything without on
     PolicylibError
     ├── UnknownTaskError          bad_request   (not a task of the family; a store without the task's
     │                                            ref raises the store's UnknownTask: unknown_task)
-    ├── ConfigError               bad_request
-    │   └── LatencyQosError
+    ├── ConfigError               bad_request   (also a CPU latency request or pinning that cannot be made)
     ├── AdapterError              corrupt_adapter   (ArtifactError: its older name, for one release)
     │   └── IncompatibleAdapterError  incompatible_adapter
     ├── UntrustedAdapterError     untrusted_adapter
@@ -83,10 +82,6 @@ class ConfigError(PolicylibError, ValueError):
     ``MUJOCO_GL`` that names no OpenGL back-end able to render offscreen."""
 
     code: ClassVar[str] = ErrorCode.BAD_REQUEST.value
-
-
-class LatencyQosError(ConfigError):
-    """A CPU latency request or CPU pinning that cannot be made (no device, no permission, bad CPU list)."""
 
 
 class AdapterError(PolicylibError):

@@ -7,7 +7,7 @@ import struct
 
 import pytest
 
-from policylib.errors import LatencyQosError
+from policylib.errors import ConfigError
 from policylib.serve.hostqos import DEVICE, cpu_latency_request
 from tests.conftest import run_cli
 
@@ -20,13 +20,13 @@ def test_request_is_written_and_held_for_the_block(tmp_path):
 
 
 def test_request_errors(tmp_path):
-    with pytest.raises(LatencyQosError, match="does not exist: CPU latency requests need Linux"):
+    with pytest.raises(ConfigError, match="does not exist: CPU latency requests need Linux"):
         with cpu_latency_request(0, device=str(tmp_path / "missing")):
             pass
-    with pytest.raises(LatencyQosError, match="cannot open .* for a CPU latency request"):
+    with pytest.raises(ConfigError, match="cannot open .* for a CPU latency request"):
         with cpu_latency_request(0, device=str(tmp_path)):  # a directory
             pass
-    with pytest.raises(LatencyQosError, match="must be 0..2e9 µs, got -1"):
+    with pytest.raises(ConfigError, match="must be 0..2e9 µs, got -1"):
         with cpu_latency_request(-1):
             pass
 
@@ -75,7 +75,7 @@ def test_cpu_lists():
         ("3-1", "range 3-1 runs backwards"),
         ("-1", "not a CPU list"),
     ):
-        with pytest.raises(LatencyQosError, match=msg):
+        with pytest.raises(ConfigError, match=msg):
             parse_cpu_list(bad)
 
 
@@ -90,7 +90,7 @@ def test_pin_cpus_in_a_child_process():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
     cpu = min(os.sched_getaffinity(0))
     assert out[0] == out[1] == f"[{cpu}]"
-    with pytest.raises(LatencyQosError, match="none of these CPUs is available"):
+    with pytest.raises(ConfigError, match="none of these CPUs is available"):
         from policylib.serve.hostqos import pin_cpus
 
         pin_cpus("4096")

@@ -412,7 +412,6 @@ def test_error_code_mapping():
         pe.BadPolicyError("x"): "bad_policy",
         pe.UntrustedAdapterError("x"): "untrusted_adapter",
         pe.ConfigError("x"): "bad_request",
-        pe.LatencyQosError("x"): "bad_request",
         pe.CheckpointError("x"): "internal",
         pe.PolicylibError("x"): "internal",
         pe.RemoteUnknownTask("x"): "internal",  # a client-side error inside the server is the server's failure

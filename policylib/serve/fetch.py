@@ -34,7 +34,7 @@ from policylib.serve.protocol import registry as rp
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DEFAULT_FETCH_DEADLINE", "BadTransfer", "RegistryClient"]
+__all__ = ["DEFAULT_FETCH_DEADLINE", "RegistryClient"]
 
 #: Default deadline of one fetch (every chunk of one object), in seconds.
 DEFAULT_FETCH_DEADLINE = 30.0
@@ -46,10 +46,6 @@ LOOKUP_TIMEOUT = 5.0
 EMPTY_ANSWER_GRACE = 1.0
 #: zenoh's own error payload for a query that a reached queryable did not answer in time.
 _ZENOH_TIMEOUT = b"Timeout"
-
-
-class BadTransfer(AdapterError):
-    """A registry's transfer that lies: another size, object or offset, a wrong length, a wrong digest."""
 
 
 class RegistryClient(SessionUser):
@@ -102,18 +98,18 @@ class RegistryClient(SessionUser):
         try:
             return rp.decode_registry_reply(endpoint, data)
         except protocol.BadReply as e:
-            raise BadTransfer(str(e)) from None
+            raise AdapterError(str(e)) from None
 
     def ref(self, task: str, timeout: float = LOOKUP_TIMEOUT) -> rp.RefReply:
         """The registry's ref of ``task``.
 
         :raises RemoteUnknownTask: the registry has no ref for it.
         :raises RegistryUnreachable: no registry answered.
-        :raises BadTransfer: a malformed reply, or a ref of another task.
+        :raises AdapterError: a malformed reply, or a ref of another task.
         """
         ref = self._ask(rp.REF, rp.RefRequest(task=task), timeout)
         if ref.task != task:
-            raise BadTransfer(f"the registry answered the ref of {ref.task!r} to a query for {task!r}")
+            raise AdapterError(f"the registry answered the ref of {ref.task!r} to a query for {task!r}")
         return ref
 
     def signatures(self, digest: str, timeout: float = LOOKUP_TIMEOUT) -> list[bytes]:
@@ -123,18 +119,18 @@ class RegistryClient(SessionUser):
         """
         reply = self._ask(rp.SIGNATURES, rp.SignaturesRequest(digest=digest), timeout)
         if reply.digest != digest:
-            raise BadTransfer(f"the registry answered the signatures of {reply.digest} to a query for {digest}")
+            raise AdapterError(f"the registry answered the signatures of {reply.digest} to a query for {digest}")
         return list(reply.signatures)
 
     def fetch(self, digest: str, size: int, deadline_s: float = DEFAULT_FETCH_DEADLINE) -> bytes:
         """The bytes of object ``digest`` of ``size`` bytes, verified, fetched before ``deadline_s``.
 
-        :raises BadTransfer: a size above the bound, or a transfer that lies (see the module docstring).
+        :raises AdapterError: a size above the bound, or a transfer that lies (see the module docstring).
         :raises RegistryUnreachable: no chunk came before the deadline.
         :raises ServiceError: a registry's error reply (for example a corrupt object in its store).
         """
         if not 0 < size <= rp.MAX_OBJECT:
-            raise BadTransfer(f"the registry announces {digest} as {size} bytes; a robot fetches 1..{rp.MAX_OBJECT}")
+            raise AdapterError(f"the registry announces {digest} as {size} bytes; a robot fetches 1..{rp.MAX_OBJECT}")
         t0 = time.monotonic()
         end = t0 + deadline_s
         buf = bytearray()
@@ -152,17 +148,17 @@ class RegistryClient(SessionUser):
             except RegistryUnreachable as e:
                 raise RegistryUnreachable(f"{e} after {len(buf)} of {size} bytes of {digest}") from None
             except ServiceError as e:
-                raise BadTransfer(f"the registry refused {digest} at offset {len(buf)}: {e}") from None
+                raise AdapterError(f"the registry refused {digest} at offset {len(buf)}: {e}") from None
             if c.digest != digest or c.size != size or c.offset != len(buf):
-                raise BadTransfer(
+                raise AdapterError(
                     f"the registry sent a chunk of {c.digest} ({c.size} bytes) at offset {c.offset}, "
                     f"asked for {digest} ({size} bytes) at offset {len(buf)}"
                 )
             if not 0 < len(c.data) <= want:
-                raise BadTransfer(f"the registry sent {len(c.data)} bytes of {digest}, asked for {want}")
+                raise AdapterError(f"the registry sent {len(c.data)} bytes of {digest}, asked for {want}")
             buf += c.data
         got = "sha256:" + hashlib.sha256(buf).hexdigest()
         if got != digest:
-            raise BadTransfer(f"the {size} bytes fetched hash to {got}, not {digest}; nothing was stored")
+            raise AdapterError(f"the {size} bytes fetched hash to {got}, not {digest}; nothing was stored")
         logger.info("fetched %s (%d bytes) in %.3f s", digest, size, time.monotonic() - t0)
         return bytes(buf)

@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from policylib.errors import ConfigError, LatencyQosError
+from policylib.errors import ConfigError
 
 logger = logging.getLogger(__name__)
 
@@ -166,21 +166,21 @@ def poll_recv(channel, window_s: float, backoff: SpinBackoff | None = None):
 def cpu_latency_request(max_us: int = 0, device: str = DEVICE) -> Iterator[None]:
     """Hold a PM QoS CPU latency request of ``max_us`` microseconds for the ``with`` block.
 
-    :raises LatencyQosError: ``max_us`` out of range, the device is missing, or not writable.
+    :raises ConfigError: ``max_us`` out of range, the device is missing, or not writable.
     """
     if not 0 <= int(max_us) <= 2_000_000_000:
-        raise LatencyQosError(f"the CPU latency request must be 0..2e9 µs, got {max_us}")
+        raise ConfigError(f"the CPU latency request must be 0..2e9 µs, got {max_us}")
     try:
         fd = os.open(device, os.O_WRONLY)
     except FileNotFoundError:
-        raise LatencyQosError(f"{device} does not exist: CPU latency requests need Linux with PM QoS") from None
+        raise ConfigError(f"{device} does not exist: CPU latency requests need Linux with PM QoS") from None
     except PermissionError:
-        raise LatencyQosError(
+        raise ConfigError(
             f"no permission to write {device}: run as root, grant the serving user write "
             "access (udev rule), or pass the device into the container"
         ) from None
     except OSError as e:
-        raise LatencyQosError(f"cannot open {device} for a CPU latency request: {e.strerror or e}") from None
+        raise ConfigError(f"cannot open {device} for a CPU latency request: {e.strerror or e}") from None
     try:
         os.write(fd, struct.pack("i", int(max_us)))
         logger.info("holding a CPU latency request of %d µs (%s): idle CPUs poll instead of sleeping", max_us, device)
@@ -274,17 +274,17 @@ def check_poll_us(poll_us: float) -> float:
 def parse_cpu_list(spec: str) -> set[int]:
     """Parse a CPU list as ``taskset -c`` takes it: ``"1"``, ``"0,2"``, ``"2-3"``, ``"0,2-3"``.
 
-    :raises LatencyQosError: not a CPU list.
+    :raises ConfigError: not a CPU list.
     """
     cpus: set[int] = set()
     for part in str(spec).split(","):
         part = part.strip()
         lo, sep, hi = part.partition("-")
         if not lo.isdigit() or (sep and not hi.isdigit()):
-            raise LatencyQosError(f"not a CPU list: {spec!r} (expected e.g. 1, 0,2 or 2-3)")
+            raise ConfigError(f"not a CPU list: {spec!r} (expected e.g. 1, 0,2 or 2-3)")
         a, b = int(lo), int(hi) if sep else int(lo)
         if b < a:
-            raise LatencyQosError(f"not a CPU list: {spec!r} (range {part} runs backwards)")
+            raise ConfigError(f"not a CPU list: {spec!r} (range {part} runs backwards)")
         cpus.update(range(a, b + 1))
     return cpus
 
@@ -297,18 +297,18 @@ def pin_cpus(spec: str) -> set[int]:
     controller, keeps its caches warm and avoids cross-CPU wake-ups (measured in
     ``docs/benchmarks.md``).
 
-    :raises LatencyQosError: not a CPU list, or none of its CPUs is available to this process.
+    :raises ConfigError: not a CPU list, or none of its CPUs is available to this process.
     """
     cpus = parse_cpu_list(spec)
     allowed = os.sched_getaffinity(0)
     if not cpus & allowed:
-        raise LatencyQosError(
+        raise ConfigError(
             f"--cpus {spec}: none of these CPUs is available (this process may use "
             f"{','.join(map(str, sorted(allowed)))})"
         )
     try:
         os.sched_setaffinity(0, cpus & allowed)
     except OSError as e:
-        raise LatencyQosError(f"cannot pin to CPUs {spec}: {e.strerror or e}") from None
+        raise ConfigError(f"cannot pin to CPUs {spec}: {e.strerror or e}") from None
     logger.info("pinned to CPUs %s", ",".join(map(str, sorted(cpus & allowed))))
     return cpus & allowed

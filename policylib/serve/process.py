@@ -81,7 +81,7 @@ def serve(
     :param insecure: serve even if reachable from the network without TLS (a warning); else refused (:func:`.check_protected`).
     :param lowlatency: zenoh's low-latency unicast transport, QoS off (:data:`.zconfig.LOWLATENCY`); clients too.
     :param metrics_port: serve Prometheus metrics on this TCP port (:mod:`policylib.serve.metrics`).
-    :raises policylib.errors.LatencyQosError: the request cannot be made, or the CPUs are not available.
+    :raises policylib.errors.ConfigError: the request cannot be made, or the CPUs are not available.
     :raises policylib.errors.ConfigError: ``poll_us`` out of range, an unreadable trust key, or an unprotected session without ``insecure``.
     """
     if cpus is not None:  # a bad list is a start error before anything else happens

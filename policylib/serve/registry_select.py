@@ -68,7 +68,7 @@ class RegistrySelect:
         """Select ``task`` on ``service``'s robot, fetching it first when the registry has a newer one.
 
         :raises RegistryUnreachable: the robot lacks the task and no registry answered, or the fetch stalled.
-        :raises BadTransfer, AdapterError, IncompatibleAdapterError, UntrustedAdapterError: the fetched
+        :raises AdapterError, IncompatibleAdapterError, UntrustedAdapterError: the fetched
             adapter was refused (nothing stored).
         :raises UnknownTask: neither the robot nor the registry knows the task.
         """
