@@ -114,3 +114,32 @@ def test_the_router_logs_what_its_acl_denies_and_not_what_it_allows(tmp_path):
     assert "access control denied r2-controller: Query (ingress) on policylib/r1/act (and 3 more times" in text
     assert "is authorized to" not in text and "is unauthorized to" not in text  # the raw trace is not passed on
     assert "policylib/r2/act" not in text  # the allowed query is not logged
+
+
+def test_a_flood_of_distinct_denials_keeps_a_bounded_memory_and_says_the_forgotten_repeats(caplog, monkeypatch):
+    from policylib.serve import acllog
+
+    monkeypatch.setattr(acllog, "MAX_TRACKED", 3)
+    log = DenialLog(window_s=10.0)
+    first = Denial("r2-controller", "Query (ingress)", "policylib/r1/k0")
+    with caplog.at_level(logging.WARNING, logger="policylib.serve.acllog"):
+        log.note(first, now=0.0)
+        log.note(first, now=1.0)  # a repeat, counted
+        for i in range(1, 6):
+            log.note(Denial("r2-controller", "Query (ingress)", f"policylib/r1/k{i}"), now=2.0)
+    assert len(log._seen) == 3
+    said = [r.getMessage() for r in caplog.records]
+    assert said[3] == (  # k0, k1, k2, then k3 pushes k0 out
+        "access control denied r2-controller: Query (ingress) on policylib/r1/k0 (and 1 more times since the last such line)"
+    )
+    assert len(said) == 7  # k0, k1..k5, and k0's repeat when it was forgotten
+
+
+def test_the_reader_keeps_a_bounded_table_of_senders(monkeypatch):
+    from policylib.serve import acllog
+
+    monkeypatch.setattr(acllog, "MAX_TRACKED", 2)
+    reader = TraceReader()
+    for zid in ("aa01", "aa02", "aa03"):
+        reader.feed(DENIED_QUERY.replace("63515cf78e8aae3a", zid))
+    assert list(reader.subjects) == ["aa02", "aa03"]

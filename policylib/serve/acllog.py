@@ -30,6 +30,8 @@ __all__ = ["REPEAT_WINDOW_S", "Denial", "DenialLog", "TraceReader"]
 
 #: Seconds during which the same denial is counted, not logged again.
 REPEAT_WINDOW_S = 10.0
+#: The most senders and denials kept (a peer denied on ever new keys cannot grow them without bound).
+MAX_TRACKED = 4096
 #: The trace filter: zenoh's warnings, and every decision of its access-control interceptor.
 TRACE_FILTER = "warn,zenoh::net::routing::interceptor::access_control=trace"
 
@@ -85,6 +87,8 @@ class TraceReader:
             return None
         if m["subject"] is not None:
             cn = _CN.search(m["subject"])
+            if len(self.subjects) >= MAX_TRACKED and m["zid"] not in self.subjects:
+                del self.subjects[next(iter(self.subjects))]  # the oldest
             self.subjects[m["zid"]] = cn[1] if cn else m["subject"]
         if not m["cached"] and self._caching.get(tid) == m["key"]:
             return None  # a cache being filled, not a message
@@ -134,8 +138,7 @@ class DenialLog:
         os.close(self._out)
         self._out = None
         for denial, (_, repeats) in self._seen.items():
-            if repeats:
-                self._warn(denial, repeats)
+            self._warn(denial, repeats, final=True)
 
     def __enter__(self) -> DenialLog:
         return self.start()
@@ -162,9 +165,14 @@ class DenialLog:
         if last is not None and now - last < self.window_s:
             self._seen[denial] = (last, repeats + 1)
             return
+        if last is None and len(self._seen) >= MAX_TRACKED:
+            oldest = next(iter(self._seen))
+            self._warn(oldest, self._seen.pop(oldest)[1], final=True)  # its repeats said before it goes
         self._seen[denial] = (now, 0)
         self._warn(denial, repeats)
 
-    def _warn(self, denial: Denial, repeats: int) -> None:
+    def _warn(self, denial: Denial, repeats: int, final: bool = False) -> None:
+        if final and not repeats:
+            return
         more = f" (and {repeats} more times since the last such line)" if repeats else ""
         logger.warning("access control denied %s: %s on %s%s", denial.subject, denial.message, denial.key, more)

@@ -203,9 +203,10 @@ class PolicyClient(SessionUser):
         raise protocol.decode_error(err)
 
     def _no_reply(self, key: str, timeout: float, t0: float, tries: int = 1) -> ServiceTimeout:
-        waited = f"within {timeout:g} s ({tries} queries, each ended without a reply)"
         if tries == 1:
             waited = waited_phrase(t0, timeout)
+        else:
+            waited = f"within {timeout:g} s ({tries} queries, each ended without a reply)"
         hint = f"; {ACCESS_HINT}" if self.guarded else ""
         return ServiceTimeout(
             f"no reply on {key} {waited} (is `policylib serve --robot {self.robot}` running and reachable?{hint})"
